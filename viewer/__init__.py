@@ -1,0 +1,1 @@
+"""The viser web viewer: live point clouds, the robot, the predicted action chunk, controls."""
