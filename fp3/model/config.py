@@ -1,0 +1,261 @@
+"""FP3 network configurations as data: frozen dataclasses saved (as JSON) with every checkpoint.
+
+Three named configs:
+
+* ``large``: the released FP3 (``horipse01/3d-foundation-policy``): two separate Uni3D-L point encoders,
+  width 1024, an 18-layer fusion encoder and a 24-layer adaLN causal decoder: 1,302,338,186 parameters.
+* ``base``: our reading of the paper's FP3-Base ablation (about 365M). The released code has no such config,
+  so this is a documented choice: two Uni3D-B encoders (``eva02_base_patch14_448`` blocks, width 768, 12 layers)
+  and a ViT-Base-width transformer (768 wide, 12 heads) with 8 fusion-encoder and 12 decoder layers (the
+  depths are the ones that land nearest 365M while keeping the release's encoder:decoder ratio close to 3:4).
+* ``tiny``: for CPU work and tests: Uni3D-Ti-width point encoders (``eva02_tiny_patch14_224`` blocks, width
+  192) cut to 2 blocks, 64 groups of 16 points and a narrow mini-PointNet; a 128-wide transformer with 2 + 2
+  layers. One chunk takes a few ms on a 2-core CPU.
+
+Departures from the release are switches on :class:`ModelConfig`; their defaults are what a user expects
+(see the field docstrings and docs/model.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+#: names of the camera views, in the released token order (hand camera first). Our roles (robot.types.CameraRole).
+DEFAULT_VIEWS: tuple[str, ...] = ("wrist", "third_person")
+
+
+class ConfigError(ValueError):
+    """A model config that cannot be built or read (names the field at fault)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PointEncoderConfig:
+    """One view's Uni3D point encoder (``baaivision/Uni3D: models/point_encoder.py``, as FP3 uses it).
+
+    Input: (B, N, 6) float32, xyz in metres in the robot base frame and rgb in [0, 1]. No centring or scaling.
+    """
+
+    timm_model: str = "eva02_large_patch14_448"
+    """timm model whose ``blocks``/``norm``/``fc_norm`` form the trunk (Uni3D-L = ``eva02_large_patch14_448``)"""
+    depth: int | None = None
+    """override of the timm model's depth (number of blocks); None keeps timm's (24 for Uni3D-L)"""
+    width: int = 1024
+    """the trunk's width (timm ``embed_dim``; Uni3D's ``pc_feat_dim``); checked against the timm model"""
+    embed_dim: int = 1024
+    """output width of ``trans2embed`` (the CLIP embedding size in Uni3D)"""
+    num_group: int = 512
+    """number of farthest-point-sampled centres (patches)"""
+    group_size: int = 32
+    """k of the kNN neighbourhood of each centre (Uni3D's release scripts use 64; FP3 32)"""
+    pointnet_dims: tuple[int, int, int, int] = (128, 256, 512, 512)
+    """mini-PointNet widths: first_conv hidden, first_conv out, second_conv hidden, output (Uni3D ``pc_encoder_dim``)"""
+    pos_hidden: int = 128
+    """hidden width of the centre-position MLP (3 -> pos_hidden -> width)"""
+    patch_dropout: float = 0.5
+    """fraction of group tokens dropped (CLS kept); FP3 hard-codes 0.5"""
+    drop_path_rate: float = 0.2
+    """stochastic depth of the trunk, rising linearly over the blocks (timm); off in eval mode"""
+    point_dropout_max: float = 0.8
+    """max ratio of the random point dropout (ratio ~ U(0, max) per cloud; dropped points copy the first point)"""
+    fps_skip_near_origin: bool = True
+    """as the pointnet2 CUDA FPS kernels do: points with |p|^2 <= 1e-3 m^2 are never picked as centres after the
+    first, so the zeroed (cropped / invalid) points at the base origin never become patches"""
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The whole FP3 network and its diffusion settings. Defaults are the released FP3 (``large``).
+
+    Departure switches (defaults are what a user expects, not the release's behaviour):
+
+    * ``augment_at_inference`` (default False): the release runs its point dropout U(0, 0.8) and patch dropout
+      0.5 in every forward pass, at inference too (no ``self.training`` gate), which makes predictions noisy
+      beyond the diffusion noise. We apply both only in training mode; set True to get the release's behaviour.
+
+    Kept exactly as released (no switch needed, listed so nobody "fixes" them by accident): no positional
+    embedding in the fusion encoder or the decoder; the adaLN modulation Linear keeps PyTorch's default (non-zero)
+    init; the modulation is ``shift + LN(x) * scale`` (not ``x * (1 + scale)``); proprio is not normalised
+    (``normalize_proprio`` False); the ReLU after each point encoder; mean pooling of the 7 fusion tokens.
+    """
+
+    name: str = "large"
+    """config name (large, base, tiny, or a user's own)"""
+    views: tuple[str, ...] = DEFAULT_VIEWS
+    """camera views in token order; each has its own point encoder unless ``share_view_encoder``"""
+    share_view_encoder: bool = False
+    """one point encoder for all views (the release has two separate ones)"""
+    point_encoder: PointEncoderConfig = dataclasses.field(default_factory=PointEncoderConfig)
+    """per-view Uni3D encoder"""
+    num_points: int = 4000
+    """nominal points per view (the encoder takes any N >= group_size; the released data has 4000 or 8000)"""
+    proprio_dim: int = 7
+    """proprio: DROID ``cartesian_position`` (6: xyz m + extrinsic Euler "xyz" rad) then gripper position (1)"""
+    lang_dim: int = 1024
+    """width of the frozen CLIP text embedding (EVA02-E-14-plus: 1024)"""
+    action_dim: int = 10
+    """action: absolute flange position (3, m, base frame) + 6D rotation (first two rows of R) + gripper (1)"""
+    obs_horizon: int = 2
+    """To: observation frames (t-1, t)"""
+    pred_horizon: int = 16
+    """Tp: actions per chunk"""
+    action_horizon: int = 8
+    """Ta: actions executed per chunk (indices To-1 .. To-1+Ta-1)"""
+    width: int = 1024
+    """transformer width (``embed_dim`` of the release)"""
+    n_heads: int = 16
+    """attention heads in the fusion encoder and the decoder"""
+    n_enc_layers: int = 18
+    """fusion-encoder depth"""
+    n_dec_layers: int = 24
+    """causal adaLN decoder depth"""
+    state_hidden: int = 512
+    """hidden width of the proprio MLP (proprio -> hidden -> Mish -> width)"""
+    mlp_size: int = 2048
+    """hidden width of the output head (width -> mlp_size -> GELU -> action_dim)"""
+    attn_pdrop: float = 0.3
+    """attention dropout (training only)"""
+    resid_pdrop: float = 0.1
+    """dropout after each attention output projection (training only)"""
+    mlp_pdrop: float = 0.05
+    """dropout after each block MLP (training only)"""
+    num_train_timesteps: int = 100
+    """diffusion training steps (DDIM as released)"""
+    num_inference_steps: int = 10
+    """DDIM sampling steps (release 10; the paper says 16)"""
+    beta_schedule: str = "squaredcos_cap_v2"
+    """diffusers beta schedule"""
+    prediction_type: str = "epsilon"
+    """the denoiser predicts the noise"""
+    clip_sample: bool = True
+    """clip the predicted x0 to [-1, 1] at every DDIM step"""
+    set_alpha_to_one: bool = True
+    """DDIM's final alpha_cumprod is 1"""
+    steps_offset: int = 0
+    """DDIM timestep offset"""
+    noise_samples: int = 8
+    """K: noise samples per training item sharing one condition (release 8)"""
+    augment_at_inference: bool = False
+    """DEPARTURE: False applies point dropout and patch dropout only in training mode; True as released (always)"""
+    normalize_proprio: bool = False
+    """min-max normalise proprio with the checkpoint's stats (the release feeds it raw: False)"""
+
+    def __post_init__(self) -> None:
+        if self.width % self.n_heads:
+            raise ConfigError(f"model config {self.name!r}: width {self.width} is not divisible by n_heads {self.n_heads}")
+        if not self.views:
+            raise ConfigError(f"model config {self.name!r}: views is empty")
+        if len(set(self.views)) != len(self.views):
+            raise ConfigError(f"model config {self.name!r}: views has duplicates: {self.views}")
+        if not 0 < self.action_horizon <= self.pred_horizon - self.obs_horizon + 1:
+            raise ConfigError(f"model config {self.name!r}: action_horizon {self.action_horizon} does not fit the chunk")
+        if self.num_inference_steps < 1 or self.num_inference_steps > self.num_train_timesteps:
+            raise ConfigError(f"model config {self.name!r}: num_inference_steps must be in 1..num_train_timesteps")
+        if self.prediction_type != "epsilon":
+            raise ConfigError(f"model config {self.name!r}: only prediction_type 'epsilon' is implemented")
+
+    @property
+    def num_obs_tokens(self) -> int:
+        """Tokens into the fusion encoder: 1 language + To proprio + To * views point clouds (7 as released)."""
+        return 1 + self.obs_horizon + self.obs_horizon * len(self.views)
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        """A copy with some fields changed (``point_encoder`` may be given as a dict of its changes)."""
+        pe = changes.pop("point_encoder", None)
+        if isinstance(pe, dict):
+            changes["point_encoder"] = dataclasses.replace(self.point_encoder, **pe)
+        elif pe is not None:
+            changes["point_encoder"] = pe
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, source: str = "config") -> ModelConfig:
+        """Read a config saved by :meth:`to_dict`; unknown or mistyped fields are named in the error."""
+        data = dict(data)
+        pe_data = dict(data.pop("point_encoder", {}) or {})
+        pe = _build(PointEncoderConfig, pe_data, f"{source}: point_encoder")
+        data["point_encoder"] = pe
+        return _build(cls, data, source)
+
+    @classmethod
+    def from_json(cls, text: str, *, source: str = "config") -> ModelConfig:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{source}: not valid JSON ({e})") from e
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        return cls.from_dict(data, source=source)
+
+
+def _build(cls: type, data: dict[str, Any], source: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{source}: unknown field(s) {unknown} for {cls.__name__}")
+    kwargs = {}
+    for k, v in data.items():
+        kwargs[k] = tuple(v) if isinstance(v, list) else v  # JSON has no tuples
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ConfigError(f"{source}: {e}") from e
+
+
+def _large() -> ModelConfig:
+    return ModelConfig()
+
+
+def _base() -> ModelConfig:
+    return ModelConfig(
+        name="base",
+        point_encoder=PointEncoderConfig(timm_model="eva02_base_patch14_448", width=768, embed_dim=1024),
+        width=768,
+        n_heads=12,
+        n_enc_layers=8,
+        n_dec_layers=12,
+    )
+
+
+def _tiny() -> ModelConfig:
+    return ModelConfig(
+        name="tiny",
+        point_encoder=PointEncoderConfig(
+            timm_model="eva02_tiny_patch14_224",
+            depth=2,
+            width=192,
+            embed_dim=192,
+            num_group=64,
+            group_size=16,
+            pointnet_dims=(32, 64, 128, 128),
+            pos_hidden=64,
+            drop_path_rate=0.0,
+        ),
+        width=128,
+        n_heads=4,
+        n_enc_layers=2,
+        n_dec_layers=2,
+        state_hidden=64,
+        mlp_size=256,
+        attn_pdrop=0.0,
+        resid_pdrop=0.0,
+        mlp_pdrop=0.0,
+    )
+
+
+CONFIGS = {"large": _large, "base": _base, "tiny": _tiny}
+
+
+def get_config(name: str) -> ModelConfig:
+    """The named config: ``large`` (released FP3), ``base`` (FP3-Base, our choice) or ``tiny`` (CPU/tests)."""
+    try:
+        return CONFIGS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown model config {name!r}; known: {sorted(CONFIGS)}") from None

@@ -1,0 +1,134 @@
+"""The safety layer clips and refuses as specified, and reports every intervention."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from robot import Action, ConfigError, RobotState, SafetyConfig, SafetyLayer
+from robot.geometry import make_pose, rotation_angle
+from robot.panda import HOME_JOINT_POSITIONS, JOINT_LIMITS
+
+R_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def state_at(p=(0.5, 0.0, 0.4), R=R_DOWN, gripper=0.0) -> RobotState:
+    return RobotState(
+        joint_positions=HOME_JOINT_POSITIONS.copy(),
+        joint_velocities=np.zeros(7),
+        T_base_flange=make_pose(R, p),
+        gripper_position=gripper,
+        timestamp_ns=0,
+    )
+
+
+def test_small_move_passes_unchanged():
+    layer = SafetyLayer()
+    target = make_pose(R_DOWN, [0.52, 0.01, 0.39])
+    report = layer.filter(Action(target, 0.5), state_at())
+    assert report.ok
+    np.testing.assert_allclose(report.action.T_base_flange, target, atol=1e-12)
+    assert report.action.gripper_position == 0.5
+
+
+def test_translation_is_bounded_per_tick_along_the_same_direction():
+    layer = SafetyLayer()
+    state = state_at()
+    target = make_pose(R_DOWN, [0.7, 0.2, 0.4])  # 28 cm away
+    report = layer.filter(Action(target, 0.0), state)
+    assert report.clipped == ("translation",)
+    step = report.action.T_base_flange[:3, 3] - state.T_base_flange[:3, 3]
+    assert np.linalg.norm(step) == pytest.approx(0.075)
+    direction = (target[:3, 3] - state.T_base_flange[:3, 3]) / np.linalg.norm(target[:3, 3] - state.T_base_flange[:3, 3])
+    np.testing.assert_allclose(step / np.linalg.norm(step), direction, atol=1e-12)
+
+
+def test_rotation_is_bounded_per_tick():
+    layer = SafetyLayer()
+    state = state_at()
+    R_target = Rotation.from_euler("z", 0.6).as_matrix() @ R_DOWN
+    report = layer.filter(Action(make_pose(R_target, [0.5, 0.0, 0.4]), 0.0), state)
+    assert report.clipped == ("rotation",)
+    R_sent = report.action.T_base_flange[:3, :3]
+    assert rotation_angle(R_sent @ R_DOWN.T) == pytest.approx(0.15, abs=1e-9)
+    # the clipped rotation is part of the way along the same axis
+    assert rotation_angle(R_target @ R_sent.T) == pytest.approx(0.45, abs=1e-9)
+
+
+def test_workspace_box_clips_the_target():
+    cfg = SafetyConfig(max_translation_per_tick=10.0)
+    layer = SafetyLayer(cfg)
+    report = layer.filter(Action(make_pose(R_DOWN, [0.5, 0.0, -0.2]), 0.0), state_at())
+    assert "workspace" in report.clipped
+    assert report.action.T_base_flange[2, 3] == pytest.approx(cfg.workspace_min[2])
+
+
+def test_gripper_is_clipped_to_unit_interval():
+    report = SafetyLayer().filter(Action(make_pose(R_DOWN, [0.5, 0.0, 0.4]), 1.7), state_at())
+    assert report.clipped == ("gripper",)
+    assert report.action.gripper_position == 1.0
+
+
+@pytest.mark.parametrize(
+    "action, reason",
+    [
+        (Action(np.full((4, 4), np.nan), 0.0), "NaN"),
+        (Action(make_pose(R_DOWN, [np.inf, 0, 0.4]), 0.0), "NaN or inf"),
+        (Action(make_pose(R_DOWN, [0.5, 0, 0.4]), float("nan")), "gripper"),
+        (Action(make_pose(2 * R_DOWN, [0.5, 0, 0.4]), 0.0), "rotation"),
+        (Action(np.eye(3), 0.0), "shape"),
+        ("go left", "not an Action"),
+    ],
+)
+def test_malformed_targets_are_refused_and_the_pose_held(action, reason):
+    layer = SafetyLayer()
+    state = state_at(gripper=0.3)
+    report = layer.filter(action, state)
+    assert report.refused is not None and reason in report.refused
+    np.testing.assert_array_equal(report.action.T_base_flange, state.T_base_flange)
+    assert report.action.gripper_position == 0.3
+    assert layer.n_refused == 1
+    assert np.all(np.isfinite(report.action.T_base_flange))
+
+
+def test_latched_stop_refuses_until_released():
+    layer = SafetyLayer()
+    state = state_at()
+    good = Action(make_pose(R_DOWN, [0.51, 0.0, 0.4]), 0.0)
+    layer.latch_stop("operator pressed stop")
+    for _ in range(3):
+        report = layer.filter(good, state)
+        assert report.refused is not None and "operator pressed stop" in report.refused
+        np.testing.assert_array_equal(report.action.T_base_flange, state.T_base_flange)
+    layer.release_stop()
+    assert layer.filter(good, state).ok
+
+
+def test_joint_targets_are_kept_inside_the_limits_less_the_margin():
+    layer = SafetyLayer(SafetyConfig(joint_limit_margin=0.1))
+    lower, upper = JOINT_LIMITS
+    q = upper + 0.5
+    q_safe, clamped = layer.clamp_joint_targets(q)
+    assert clamped
+    np.testing.assert_allclose(q_safe, upper - 0.1)
+    q_inside = (lower + upper) / 2
+    q_same, clamped = layer.clamp_joint_targets(q_inside)
+    assert not clamped
+    np.testing.assert_array_equal(q_same, q_inside)
+    with pytest.raises(ValueError):
+        layer.clamp_joint_targets(np.full(7, np.nan))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(workspace_min=(1.0, 0.0, 0.0), workspace_max=(0.5, 1.0, 1.0)),
+        dict(max_translation_per_tick=0.0),
+        dict(max_rotation_per_tick=float("nan")),
+        dict(joint_limit_margin=-0.1),
+    ],
+)
+def test_bad_safety_configs_are_rejected(kwargs):
+    with pytest.raises(ConfigError):
+        SafetyConfig(**kwargs)
