@@ -110,18 +110,34 @@ class SimWorld:
     def render(
         self, camera: str, width: int, height: int
     ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
-        """RGB (H, W, 3) uint8 and planar depth (H, W) float32 metres of ``camera`` at the current state."""
+        """RGB (H, W, 3) uint8 and planar depth (H, W) float32 metres of ``camera`` at the current state.
+
+        One render pass gives both buffers (mujoco.Renderer would draw the scene twice, and on a
+        software GL the draw is most of the cost).
+        """
         renderer = self._renderer(width, height)
         renderer.update_scene(self.data, camera=camera)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
             renderer.scene.flags[flag] = 0
-        rgb = renderer.render().copy()
-        renderer.enable_depth_rendering()
-        try:
-            depth = renderer.render().astype(np.float32)
-        finally:
-            renderer.disable_depth_rendering()
-        return rgb, depth
+        gl, ctx, rect = renderer._gl_context, renderer._mjr_context, renderer._rect  # noqa: SLF001 (pinned mujoco)
+        if gl is not None:
+            gl.make_current()
+        mujoco.mjr_render(rect, renderer.scene, ctx)
+        rgb = np.empty((height, width, 3), dtype=np.uint8)
+        zbuf = np.empty((height, width), dtype=np.float32)
+        mujoco.mjr_readPixels(rgb, zbuf, rect, ctx)
+        return np.flipud(rgb).copy(), np.flipud(self._metric_depth(zbuf)).copy()
+
+    def _metric_depth(self, zbuf: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Undo the reversed-Z OpenGL projection, as mujoco.Renderer does (float32 constants, float64 maths)."""
+        extent = self.model.stat.extent
+        znear = np.float32(self.model.vis.map.znear * extent)
+        zfar = np.float32(self.model.vis.map.zfar * extent)
+        c = -(zfar + znear) / (zfar - znear)
+        d = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        c = np.float32(-0.5) * c - np.float32(0.5)
+        d = np.float32(-0.5) * d
+        return (d / (zbuf.astype(np.float64) + c)).astype(np.float32)
 
     def render_segmentation(self, camera: str, width: int, height: int) -> npt.NDArray[np.int32]:
         """Per pixel, the id of the geom seen (-1 for none): ground truth for tests and task checks."""

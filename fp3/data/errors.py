@@ -1,0 +1,17 @@
+"""Specific errors of the data layer; each message names the file (and key or step) at fault."""
+
+
+class DataError(RuntimeError):
+    """Base class of the data layer's errors."""
+
+
+class EpisodeFormatError(DataError, ValueError):
+    """A raw or processed episode file is missing a key, has a wrong shape, or cannot be read."""
+
+
+class EpisodeStateError(DataError):
+    """An episode writer was used after close/discard, or asked to do something out of order."""
+
+
+class NonFiniteSampleError(DataError, ValueError):
+    """A training sample holds NaN or inf; the message names the episode file, the key and the step."""

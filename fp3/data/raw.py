@@ -1,0 +1,678 @@
+"""Raw episodes in DROID's layout: a crash-safe writer and a reader for ours and DROID's.
+
+Layout (DROID's, reference/droid-stack.md 5.1)::
+
+    <root>/{success|failure}/<YYYY-MM-DD>/<asctime, spaces -> '_'>/
+        trajectory.h5                    DROID's keys (below), one row per control step
+        recordings/RGBD/<serial>.h5      ours: rgb (T, H, W, 3) uint8, depth (T, H, W) float32 m, timestamp_ns (T,)
+        recordings/SVO/<serial>.svo      when a real ZED recorded (DROID's; read through pyzed)
+
+Keys written in ``trajectory.h5`` (the subset of DROID's this setup has): ``action/{cartesian_position (6),
+gripper_position}``, ``observation/robot_state/{cartesian_position (6), gripper_position, joint_positions (7),
+joint_velocities (7)}``, ``observation/camera_extrinsics/<serial>_left (6)`` (T_base_cam as xyz + scipy extrinsic
+Euler "xyz"; the wrist camera also ``<serial>_left_gripper_offset``, T_flange_cam), ``observation/
+camera_intrinsics/<serial>_left (3, 3)``, ``observation/camera_type/<serial>`` (0 wrist, 1 exterior),
+``observation/controller_info/{movement_enabled, controller_on, success, failure}``, ``observation/timestamp/
+{robot_state/{robot_timestamp_seconds, robot_timestamp_nanos}, cameras/<serial>_{frame_received,
+estimated_capture} (ms), cameras/<serial>_timestamp_ns, control/{step_start, step_end} (ms)}``; file attributes
+``user, building, scene_id, current_task, time, robot_serial_number, version_number, success, failure``.
+
+Crash safety: an episode is written under ``<root>/.incomplete/<name>/``; every step is appended to SWMR HDF5
+files and flushed (frames first, then trajectory.h5), so a killed writer leaves files that open read-only and
+hold every step flushed before the kill. ``close(success=...)`` writes the final attributes and renames the
+folder into ``success/`` or ``failure/``; nothing in ``.incomplete`` is ever listed as an episode.
+:func:`recover_episode` turns an interrupted folder into a finished (by default ``failure/``) episode holding
+its complete steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fp3.data.errors import EpisodeFormatError, EpisodeStateError
+
+log = logging.getLogger(__name__)
+
+TRAJECTORY_FILE = "trajectory.h5"
+RGBD_DIR = Path("recordings") / "RGBD"
+SVO_DIR = Path("recordings") / "SVO"
+INCOMPLETE_DIR = ".incomplete"
+#: DROID's observation/camera_type codes
+CAMERA_TYPE_WRIST = 0
+CAMERA_TYPE_EXTERIOR = 1
+ROLE_TO_CAMERA_TYPE = {"wrist": CAMERA_TYPE_WRIST, "third_person": CAMERA_TYPE_EXTERIOR}
+WRITER_VERSION = "fp3-raw-1"
+
+
+def pose_to_droid6(T: npt.ArrayLike) -> np.ndarray:
+    """A 4x4 pose as DROID's 6-vector: xyz (m) + scipy extrinsic Euler "xyz" (rad)."""
+    from robot.geometry import cartesian_position_from_pose
+
+    return cartesian_position_from_pose(np.asarray(T, dtype=np.float64))
+
+
+def droid6_to_pose(v: npt.ArrayLike) -> np.ndarray:
+    """DROID's 6-vector(s) (..., 6) as 4x4 pose(s) (..., 4, 4); the inverse of :func:`pose_to_droid6`."""
+    from scipy.spatial.transform import Rotation
+
+    a = np.asarray(v, dtype=np.float64)
+    flat = a.reshape(-1, 6)
+    T = np.tile(np.eye(4), (flat.shape[0], 1, 1))
+    T[:, :3, :3] = Rotation.from_euler("xyz", flat[:, 3:6]).as_matrix()
+    T[:, :3, 3] = flat[:, :3]
+    return T.reshape(*a.shape[:-1], 4, 4)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeMetadata:
+    """What the collection GUI knows about an episode (DROID's h5 attributes).
+
+    Attributes:
+        current_task: the language instruction (DROID's ``current_task``).
+        scene_id: the scene (DROID draws a random integer per scene).
+        user: operator name.
+        building: lab / building name.
+        robot_serial_number: e.g. ``panda-<SN>`` or ``sim``.
+        extra: more attributes (strings or numbers), written as they are.
+    """
+
+    current_task: str = ""
+    scene_id: str = ""
+    user: str = ""
+    building: str = ""
+    robot_serial_number: str = ""
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSpec:
+    """A camera in an episode: its serial and role (``wrist`` or ``third_person``)."""
+
+    serial: str
+    role: str
+
+
+def _episode_name(now: float) -> str:
+    return time.asctime(time.localtime(now)).replace(" ", "_").replace("__", "_")
+
+
+class _Appender:
+    """Resizable datasets in one SWMR HDF5 file; :meth:`append` adds one row to each and flushes."""
+
+    def __init__(self, path: Path, *, compression: str | None) -> None:
+        import h5py
+
+        self.path = path
+        self.file = h5py.File(path, "w", libver="latest")
+        self.compression = compression
+        self.datasets: dict[str, Any] = {}
+        self.swmr = False
+
+    def create(self, key: str, example: np.ndarray, *, compress: bool = False) -> None:
+        ex = np.asarray(example)
+        chunk_rows = 1 if ex.size > 4096 else 256
+        self.datasets[key] = self.file.create_dataset(
+            key,
+            shape=(0, *ex.shape),
+            maxshape=(None, *ex.shape),
+            dtype=ex.dtype,
+            chunks=(chunk_rows, *ex.shape),
+            compression=self.compression if compress else None,
+        )
+
+    def start_swmr(self) -> None:
+        self.file.swmr_mode = True
+        self.swmr = True
+
+    def append(self, values: Mapping[str, np.ndarray]) -> None:
+        for key, value in values.items():
+            ds = self.datasets[key]
+            n = ds.shape[0]
+            ds.resize(n + 1, axis=0)
+            ds[n] = value
+        self.file.flush()
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+
+class RawEpisodeWriter:
+    """Records one episode in DROID's layout, crash-safe (see the module docstring).
+
+    Use::
+
+        with RawEpisodeWriter(root, metadata=EpisodeMetadata(current_task="put the ball in the cup"),
+                              cameras=[CameraSpec("tp0", "third_person"), CameraSpec("wr0", "wrist")]) as w:
+            for ...:
+                w.add_step(observation=obs, action=action)
+            w.close(success=True)
+
+    Leaving the ``with`` block without ``close`` or ``discard`` (an exception) leaves the episode in
+    ``<root>/.incomplete`` for :func:`recover_episode`.
+
+    Args:
+        root: the data folder holding ``success/`` and ``failure/``.
+        metadata: DROID's episode attributes.
+        cameras: the cameras to record; frames of other roles are refused.
+        compression: HDF5 filter for the frames (``"lzf"`` is fast enough for 15 Hz; ``None`` for raw).
+        now: the episode's start time (seconds since the epoch; default: now). Names the folder.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        metadata: EpisodeMetadata,
+        cameras: list[CameraSpec],
+        compression: str | None = "lzf",
+        now: float | None = None,
+    ) -> None:
+        roles = [c.role for c in cameras]
+        bad = [r for r in roles if r not in ROLE_TO_CAMERA_TYPE]
+        if bad or len(set(roles)) != len(roles):
+            raise ValueError(f"cameras need distinct roles among {sorted(ROLE_TO_CAMERA_TYPE)}, got {roles}")
+        self.root = Path(root)
+        self.metadata = metadata
+        self.cameras = list(cameras)
+        self._by_role = {c.role: c for c in cameras}
+        self.started = time.time() if now is None else now
+        name = _episode_name(self.started)
+        base = self.root / INCOMPLETE_DIR
+        base.mkdir(parents=True, exist_ok=True)
+        path = base / name
+        k = 1
+        while path.exists() or any((self.root / s / self._date() / path.name).exists() for s in ("success", "failure")):
+            path = base / f"{name}_{k}"
+            k += 1
+        path.mkdir(parents=True)
+        (path / RGBD_DIR).mkdir(parents=True)
+        self.path = path
+        self.compression = compression
+        self.n_steps = 0
+        self._state = "open"
+        self._traj = _Appender(path / TRAJECTORY_FILE, compression=None)
+        self._frames = {c.serial: _Appender(path / RGBD_DIR / f"{c.serial}.h5", compression=compression) for c in cameras}
+        self._write_start_attrs()
+
+    def _date(self) -> str:
+        return datetime.date.fromtimestamp(self.started).isoformat()
+
+    def _write_start_attrs(self) -> None:
+        # attributes cannot change once SWMR starts, so the final ones (success/failure) are written at close
+        a = self._traj.file.attrs
+        md = self.metadata
+        for key in ("current_task", "scene_id", "user", "building", "robot_serial_number"):
+            a[key] = str(getattr(md, key))
+        a["time"] = time.asctime(time.localtime(self.started))
+        a["version_number"] = "1.3"
+        a["fp3_writer"] = WRITER_VERSION
+        a["fp3_camera_roles"] = json.dumps({c.serial: c.role for c in self.cameras})
+        for key, value in md.extra.items():
+            a[key] = value
+        for c in self.cameras:
+            self._frames[c.serial].file.attrs["serial"] = c.serial
+            self._frames[c.serial].file.attrs["role"] = c.role
+
+    def svo_path(self, serial: str) -> Path:
+        """Where a real ZED driver should record this episode's SVO for ``serial``."""
+        p = self.path / SVO_DIR
+        p.mkdir(parents=True, exist_ok=True)
+        return p / f"{serial}.svo"
+
+    def _require_open(self) -> None:
+        if self._state != "open":
+            raise EpisodeStateError(f"episode {self.path} is already {self._state}")
+
+    def add_step(
+        self,
+        *,
+        observation,
+        action,
+        movement_enabled: bool = True,
+        step_start_ns: int | None = None,
+        extra: Mapping[str, npt.ArrayLike] | None = None,
+    ) -> int:
+        """Append one control step and flush it; returns the step index.
+
+        Args:
+            observation: a ``robot.Observation`` (robot state, a frame per role, ``T_base_cam`` per role).
+            action: the ``robot.Action`` sent at this step (absolute flange target + gripper position).
+            movement_enabled: DROID's ``controller_info/movement_enabled`` (False: the operator was not moving
+                the robot; the converter drops such steps as FP3 does).
+            step_start_ns: wall-clock start of the step (``time.time_ns()``), for DROID's control timestamps.
+            extra: more per-step arrays, by their full key (e.g. ``{"action/cartesian_velocity": v}``); shapes
+                must stay the same across steps.
+        """
+        self._require_open()
+        state = observation.robot
+        rows: dict[str, np.ndarray] = {}
+        rows["action/cartesian_position"] = pose_to_droid6(action.T_base_flange)
+        rows["action/gripper_position"] = np.float64(action.gripper_position)
+        rows["observation/robot_state/cartesian_position"] = pose_to_droid6(state.T_base_flange)
+        rows["observation/robot_state/gripper_position"] = np.float64(state.gripper_position)
+        rows["observation/robot_state/joint_positions"] = np.asarray(state.joint_positions, np.float64)
+        rows["observation/robot_state/joint_velocities"] = np.asarray(state.joint_velocities, np.float64)
+        rows["observation/timestamp/robot_state/robot_timestamp_seconds"] = np.int64(state.timestamp_ns // 1_000_000_000)
+        rows["observation/timestamp/robot_state/robot_timestamp_nanos"] = np.int64(state.timestamp_ns % 1_000_000_000)
+        rows["observation/controller_info/movement_enabled"] = np.bool_(movement_enabled)
+        rows["observation/controller_info/controller_on"] = np.bool_(True)
+        rows["observation/controller_info/success"] = np.bool_(False)
+        rows["observation/controller_info/failure"] = np.bool_(False)
+        start = time.time_ns() if step_start_ns is None else int(step_start_ns)
+        rows["observation/timestamp/control/step_start"] = np.int64(start // 1_000_000)
+        frames_rows: dict[str, dict[str, np.ndarray]] = {}
+        frames = {getattr(r, "value", r): f for r, f in observation.frames.items()}
+        poses = {getattr(r, "value", r): T for r, T in observation.T_base_cam.items()}
+        if set(frames) != set(self._by_role):
+            raise ValueError(f"step {self.n_steps}: frames for roles {sorted(frames)}, episode records {sorted(self._by_role)}")
+        T_inv_flange = np.linalg.inv(np.asarray(state.T_base_flange, np.float64))
+        for role, cam in self._by_role.items():
+            frame = frames[role]
+            if role not in poses:
+                raise ValueError(f"step {self.n_steps}: no T_base_cam for the {role} camera")
+            s = cam.serial
+            rows[f"observation/camera_extrinsics/{s}_left"] = pose_to_droid6(poses[role])
+            if role == "wrist":
+                rows[f"observation/camera_extrinsics/{s}_left_gripper_offset"] = pose_to_droid6(T_inv_flange @ poses[role])
+            rows[f"observation/camera_intrinsics/{s}_left"] = np.asarray(frame.K, np.float64)
+            rows[f"observation/camera_type/{s}"] = np.int64(ROLE_TO_CAMERA_TYPE[role])
+            rows[f"observation/timestamp/cameras/{s}_frame_received"] = np.int64(frame.timestamp_ns // 1_000_000)
+            rows[f"observation/timestamp/cameras/{s}_estimated_capture"] = np.int64(frame.timestamp_ns // 1_000_000)
+            rows[f"observation/timestamp/cameras/{s}_timestamp_ns"] = np.int64(frame.timestamp_ns)
+            frames_rows[s] = {
+                "rgb": np.asarray(frame.rgb, np.uint8),
+                "depth": np.asarray(frame.depth, np.float32),
+                "timestamp_ns": np.int64(frame.timestamp_ns),
+            }
+        for key, value in (extra or {}).items():
+            rows[key] = np.asarray(value)
+        rows["observation/timestamp/control/step_end"] = np.int64(time.time_ns() // 1_000_000)
+        if self.n_steps == 0:
+            for s, fr in frames_rows.items():
+                app = self._frames[s]
+                for key, value in fr.items():
+                    app.create(key, value, compress=key != "timestamp_ns")
+                app.start_swmr()
+            for key, value in rows.items():
+                self._traj.create(key, value)
+            self._traj.start_swmr()
+        else:
+            missing = set(self._traj.datasets) ^ set(rows)
+            if missing:
+                raise ValueError(f"step {self.n_steps}: keys differ from the first step's: {sorted(missing)}")
+        # frames first: a step counts once its trajectory row (written last) is there
+        for s, fr in frames_rows.items():
+            self._frames[s].append(fr)
+        self._traj.append(rows)
+        self.n_steps += 1
+        return self.n_steps - 1
+
+    def _close_files(self) -> None:
+        for app in [self._traj, *self._frames.values()]:
+            app.close()
+
+    def close(self, *, success: bool) -> Path:
+        """Finish the episode: final attributes, then move it into ``success/`` or ``failure/``; returns its path."""
+        self._require_open()
+        self._close_files()
+        _finalize_attrs(self.path / TRAJECTORY_FILE, success=success)
+        dest = _move_to(self.path, self.root / ("success" if success else "failure") / self._date())
+        self._state = "closed"
+        self.path = dest
+        return dest
+
+    def discard(self) -> None:
+        """Throw the episode away (nothing is kept)."""
+        self._require_open()
+        self._close_files()
+        shutil.rmtree(self.path, ignore_errors=True)
+        self._state = "discarded"
+
+    def __enter__(self) -> RawEpisodeWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._state == "open":
+            # leave it recoverable in .incomplete; never a finished episode
+            self._close_files()
+            self._state = "abandoned"
+            log.warning("episode %s left unfinished in %s (recover with fp3.data.recover_episode)", self.path.name, self.path.parent)
+
+
+def _finalize_attrs(path: Path, *, success: bool, extra: Mapping[str, Any] | None = None) -> None:
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        f.attrs["success"] = bool(success)
+        f.attrs["failure"] = not success
+        for key, value in (extra or {}).items():
+            f.attrs[key] = value
+        n = f["observation/controller_info/success"].shape[0] if "observation/controller_info/success" in f else 0
+        if n:
+            # DROID marks the outcome on the last step too
+            f["observation/controller_info/success"][n - 1] = bool(success)
+            f["observation/controller_info/failure"][n - 1] = not success
+
+
+def _move_to(src: Path, dest_parent: Path) -> Path:
+    dest_parent.mkdir(parents=True, exist_ok=True)
+    dest = dest_parent / src.name
+    k = 1
+    while dest.exists():
+        dest = dest_parent / f"{src.name}_{k}"
+        k += 1
+    os.replace(src, dest)  # atomic on one filesystem: the episode appears whole or not at all
+    return dest
+
+
+def incomplete_episodes(root: str | os.PathLike) -> list[Path]:
+    """Interrupted recordings under ``<root>/.incomplete`` (never listed as episodes)."""
+    base = Path(root) / INCOMPLETE_DIR
+    return sorted(p for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
+
+
+def _copy_rows(src_path: Path, dst_path: Path, n: int) -> None:
+    """Copy the first ``n`` rows of every dataset and all attributes from a (possibly crashed) SWMR file."""
+    import h5py
+
+    with h5py.File(src_path, "r", swmr=True) as src, h5py.File(dst_path, "w") as dst:
+        for k, v in src.attrs.items():
+            dst.attrs[k] = v
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                dst.create_dataset(name, data=obj[:n], chunks=obj.chunks, compression=obj.compression)
+
+        src.visititems(visit)
+
+
+def _dataset_lengths(path: Path) -> list[int]:
+    import h5py
+
+    out: list[int] = []
+    with h5py.File(path, "r", swmr=True) as f:
+        f.visititems(lambda name, obj: out.append(obj.shape[0]) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def recover_episode(path: str | os.PathLike, *, success: bool = False) -> tuple[Path, int]:
+    """Turn an interrupted recording (a folder in ``.incomplete``) into a finished episode.
+
+    Keeps the steps that were completely flushed (every dataset in every file has them), rewrites the files
+    cleanly, marks the attribute ``fp3_recovered``, and moves the folder to ``failure/`` (or ``success/``).
+    Returns (the new path, the number of steps kept). Raises :class:`EpisodeFormatError` when the files cannot
+    be read at all.
+    """
+    src = Path(path)
+    files = [src / TRAJECTORY_FILE, *sorted((src / RGBD_DIR).glob("*.h5"))]
+    try:
+        lengths = [n for f in files for n in _dataset_lengths(f)]
+    except (OSError, KeyError) as e:
+        raise EpisodeFormatError(f"{src}: cannot read the interrupted recording: {e}") from e
+    n = min(lengths) if lengths else 0
+    for f in files:
+        tmp = f.with_suffix(".recovered.h5")
+        _copy_rows(f, tmp, n)
+        os.replace(tmp, f)
+    _finalize_attrs(src / TRAJECTORY_FILE, success=success, extra={"fp3_recovered": True})
+    import h5py
+
+    with h5py.File(src / TRAJECTORY_FILE, "r") as f:
+        t = str(f.attrs.get("time", ""))
+    try:
+        date = datetime.datetime.strptime(t, "%a %b %d %H:%M:%S %Y").date().isoformat()
+    except ValueError:
+        date = datetime.date.today().isoformat()
+    root = src.parent.parent
+    dest = _move_to(src, root / ("success" if success else "failure") / date)
+    return dest, n
+
+
+# ----------------------------------------------------------------------------------------------------- reading
+
+
+def find_episodes(root: str | os.PathLike, *, include_failure: bool = False) -> list[Path]:
+    """Episode folders (holding ``trajectory.h5``) under ``root``, sorted; ``.incomplete`` is never included,
+    and folders under a ``failure`` directory only when asked."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if d != INCOMPLETE_DIR and not d.startswith("."))
+        if TRAJECTORY_FILE in filenames:
+            p = Path(dirpath)
+            if not include_failure and "failure" in p.relative_to(root).parts:
+                continue
+            out.append(p)
+    return sorted(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class RawFrame:
+    """One camera frame read back: rgb (H, W, 3) uint8, depth (H, W) float32 m (NaN invalid), K (3, 3)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+
+
+class RawEpisode:
+    """Reads one raw episode folder, ours or DROID's (same keys); frames from ``recordings/RGBD`` or, for
+    DROID's own episodes, from ``recordings/SVO`` through pyzed.
+
+    Args:
+        path: the episode folder (or its ``trajectory.h5``).
+        svo_resolution: (width, height) at which SVO depth and images are retrieved (the released converter:
+            320 x 180). Ignored for RGBD recordings.
+        third_person_serial: which exterior camera is the ``third_person`` view when there are several (DROID
+            has two); default the first by sorted serial, as the released converter enables.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        svo_resolution: tuple[int, int] = (320, 180),
+        third_person_serial: str | None = None,
+    ) -> None:
+        import h5py
+
+        p = Path(path)
+        self.path = p.parent if p.name == TRAJECTORY_FILE else p
+        self.file_path = self.path / TRAJECTORY_FILE
+        self.svo_resolution = svo_resolution
+        try:
+            self._f = h5py.File(self.file_path, "r")
+        except (OSError, FileNotFoundError) as e:
+            raise EpisodeFormatError(f"{self.file_path}: cannot open as HDF5 ({e})") from e
+        self._svo: dict[str, Any] = {}
+        self._rgbd: dict[str, Any] = {}
+        try:
+            self.length = self._read_length()
+            self.cameras = self._read_cameras(third_person_serial)
+        except Exception:
+            self._f.close()
+            raise
+
+    # -- structure
+    def _need(self, key: str):
+        if key not in self._f:
+            raise EpisodeFormatError(f"{self.file_path}: missing key {key!r}")
+        return self._f[key]
+
+    def _read_length(self) -> int:
+        n = self._need("action/cartesian_position").shape[0]
+        for key in ("observation/robot_state/cartesian_position", "observation/robot_state/gripper_position", "action/gripper_position"):
+            m = self._need(key).shape[0]
+            if m != n:
+                raise EpisodeFormatError(f"{self.file_path}: {key} has {m} rows, action/cartesian_position {n}")
+        return int(n)
+
+    def _read_cameras(self, third_person_serial: str | None) -> dict[str, str]:
+        """{role: serial} for the wrist camera and one exterior camera."""
+        if "fp3_camera_roles" in self._f.attrs:
+            roles = json.loads(self._f.attrs["fp3_camera_roles"])
+            return {role: serial for serial, role in roles.items()}
+        types = self._need("observation/camera_type")
+        wrist, exterior = [], []
+        for serial in sorted(types.keys()):
+            code = int(np.asarray(types[serial])[0]) if types[serial].shape and types[serial].shape[0] else int(np.asarray(types[serial][()]))
+            (wrist if code == CAMERA_TYPE_WRIST else exterior).append(serial)
+        out = {}
+        if wrist:
+            out["wrist"] = wrist[0]
+        if third_person_serial is not None:
+            if third_person_serial not in exterior:
+                raise EpisodeFormatError(f"{self.file_path}: no exterior camera {third_person_serial!r} (have {exterior})")
+            out["third_person"] = third_person_serial
+        elif exterior:
+            out["third_person"] = exterior[0]
+        return out
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in self._f.attrs.items()}
+
+    @property
+    def instruction(self) -> str:
+        """The language instruction: ``lang.txt`` beside the file if present (the released pipeline's), else
+        the ``current_task`` attribute."""
+        lang = self.path / "lang.txt"
+        if lang.is_file():
+            return lang.read_text().strip()
+        v = self._f.attrs.get("current_task", "")
+        return (v.decode() if isinstance(v, bytes) else str(v)).strip()
+
+    @property
+    def success(self) -> bool | None:
+        v = self._f.attrs.get("success")
+        return None if v is None else bool(v)
+
+    # -- low-dim arrays
+    def array(self, key: str) -> np.ndarray:
+        """Any dataset by key, all rows."""
+        return np.asarray(self._need(key)[()])
+
+    @property
+    def cartesian_position(self) -> np.ndarray:
+        """(T, 6) flange pose: xyz + scipy extrinsic Euler xyz."""
+        return self.array("observation/robot_state/cartesian_position").astype(np.float64).reshape(self.length, 6)
+
+    @property
+    def gripper_position(self) -> np.ndarray:
+        """(T,) in [0, 1], 0 open."""
+        return self.array("observation/robot_state/gripper_position").astype(np.float64).reshape(self.length)
+
+    @property
+    def action_cartesian_position(self) -> np.ndarray:
+        return self.array("action/cartesian_position").astype(np.float64).reshape(self.length, 6)
+
+    @property
+    def action_gripper_position(self) -> np.ndarray:
+        return self.array("action/gripper_position").astype(np.float64).reshape(self.length)
+
+    @property
+    def movement_enabled(self) -> np.ndarray:
+        """(T,) bool; all True when the file does not record it."""
+        key = "observation/controller_info/movement_enabled"
+        if key not in self._f:
+            return np.ones(self.length, dtype=bool)
+        return self.array(key).astype(bool).reshape(self.length)
+
+    def T_base_cam(self, role: str) -> np.ndarray:
+        """(T, 4, 4) pose of ``role``'s left camera in the base frame, per step."""
+        serial = self._serial(role)
+        return droid6_to_pose(self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6))
+
+    def intrinsics(self, role: str) -> np.ndarray | None:
+        """(T, 3, 3) K of the left camera at its native resolution, or None when the file has none."""
+        key = f"observation/camera_intrinsics/{self._serial(role)}_left"
+        if key not in self._f:
+            return None
+        k = self.array(key).astype(np.float64)
+        return np.broadcast_to(k.reshape(-1, 3, 3), (self.length, 3, 3)) if k.size in (9, self.length * 9) else k
+
+    def _serial(self, role: str) -> str:
+        if role not in self.cameras:
+            raise EpisodeFormatError(f"{self.file_path}: no {role} camera (have {self.cameras})")
+        return self.cameras[role]
+
+    # -- frames
+    def frame_source(self, role: str) -> str:
+        """``"rgbd"`` (our recordings), ``"svo"`` (a ZED recording) or ``"none"``."""
+        serial = self._serial(role)
+        if (self.path / RGBD_DIR / f"{serial}.h5").is_file():
+            return "rgbd"
+        if (self.path / SVO_DIR / f"{serial}.svo").is_file() or (self.path / SVO_DIR / f"{serial}.svo2").is_file():
+            return "svo"
+        return "none"
+
+    def frame(self, role: str, t: int) -> RawFrame:
+        """The ``role`` camera's frame at step ``t``."""
+        if not 0 <= t < self.length:
+            raise IndexError(f"{self.file_path}: step {t} out of range [0, {self.length})")
+        src = self.frame_source(role)
+        serial = self._serial(role)
+        if src == "rgbd":
+            f = self._rgbd.get(serial)
+            if f is None:
+                import h5py
+
+                fp = self.path / RGBD_DIR / f"{serial}.h5"
+                try:
+                    f = h5py.File(fp, "r")
+                except OSError as e:
+                    raise EpisodeFormatError(f"{fp}: cannot open as HDF5 ({e})") from e
+                if f["rgb"].shape[0] < self.length or f["depth"].shape[0] < self.length:
+                    raise EpisodeFormatError(f"{fp}: {f['rgb'].shape[0]} frames for {self.length} steps")
+                self._rgbd[serial] = f
+            K = self.intrinsics(role)
+            if K is None:
+                raise EpisodeFormatError(f"{self.file_path}: no observation/camera_intrinsics/{serial}_left")
+            return RawFrame(rgb=np.asarray(f["rgb"][t]), depth=np.asarray(f["depth"][t], dtype=np.float32), K=np.array(K[t]))
+        if src == "svo":
+            reader = self._svo.get(serial)
+            if reader is None:
+                from fp3.data.svo import SvoReader
+
+                path = self.path / SVO_DIR / f"{serial}.svo"
+                if not path.is_file():
+                    path = path.with_suffix(".svo2")
+                reader = SvoReader(path, resolution=self.svo_resolution)
+                self._svo[serial] = reader
+            rgb, depth, K = reader.read(t)
+            return RawFrame(rgb=rgb, depth=depth, K=K)
+        raise EpisodeFormatError(
+            f"{self.path}: no frames for the {role} camera {serial} (neither {RGBD_DIR}/{serial}.h5 nor {SVO_DIR}/{serial}.svo)"
+        )
+
+    def frames(self, role: str) -> Iterator[RawFrame]:
+        for t in range(self.length):
+            yield self.frame(role, t)
+
+    def close(self) -> None:
+        for f in self._rgbd.values():
+            f.close()
+        for r in self._svo.values():
+            r.close()
+        self._rgbd.clear()
+        self._svo.clear()
+        if self._f.id.valid:
+            self._f.close()
+
+    def __enter__(self) -> RawEpisode:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,447 @@
+"""The real Franka Panda + Robotiq 2F-85, through Polymetis (the DROID NUC's servers).
+
+On the NUC run the Polymetis robot server (``launch_robot.py robot_client=franka_hardware``, port 50051) and the
+gripper server (``launch_gripper.py gripper=robotiq_2f``, port 50052); this driver runs on the workstation and
+talks to both over gRPC. ``polymetis`` is imported when the driver connects, never at ``import robot``.
+
+Control, as FP3 and DROID use it: at 15 Hz an absolute flange target (base frame, already filtered by the shared
+safety layer in :meth:`robot.Robot.command`) is turned into joint targets by damped-least-squares IK on the
+twin's Panda model (:mod:`robot.kinematics`), bounded per tick, clamped to the joint limits less a margin, and
+streamed with ``update_desired_joint_positions`` to a joint impedance controller started once at connect.
+
+Faults: a refused or lost connection, a controller that stopped (a Franka reflex, a limit, the user stop), or an
+absent gripper server each become a :class:`~robot.errors.RobotFaultError` that names the host and port and what
+to check. From then on the driver sends nothing (every call raises the same error) until it is reconnected;
+there is no retry loop that could hide a dead robot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+
+from robot import panda
+from robot.errors import ConfigError, MissingDependencyError, RobotFaultError
+from robot.geometry import FloatArray
+from robot.kinematics import IKConfig, IKResult, PandaKinematics
+from robot.robot import Robot
+from robot.safety import SafetyConfig
+from robot.types import Action, RobotState
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+#: A value that example files use in place of a real address; it is refused like a missing one.
+PLACEHOLDER_HOSTS = frozenset({"ROBOT_HOST_HERE", "GRIPPER_HOST_HERE", "NUC_HOST_HERE"})
+
+POLYMETIS_INSTALL_HINT = (
+    "the Franka driver needs Polymetis (facebookresearch/fairo), which is not on PyPI. On the workstation: "
+    "`conda install -c pytorch -c fair-robotics -c aihabitat -c conda-forge polymetis` into this environment, or "
+    "build it from source (`pip install -e ./polymetis` inside a fairo checkout, same version as the NUC's). "
+    "See docs/hardware.md. Without the robot, use `--robot sim`."
+)
+
+#: DROID's per-tick joint bound (relative_max_joint_delta, rad per 1/15 s step).
+DROID_MAX_JOINT_DELTA = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class FrankaConfig:
+    """Where the Polymetis servers are and how the arm and gripper are driven.
+
+    Attributes:
+        host: address of the NUC that runs the Polymetis robot server. Required: there is no default, set it
+            in the site config (``[robot] host``).
+        port: the robot server's port (Polymetis default 50051).
+        gripper_host: address of the gripper server; None means the same machine as ``host``.
+        gripper_port: the gripper server's port (Polymetis default 50052).
+        enforce_version: refuse to connect when the client and server Polymetis versions differ (Polymetis's check).
+        Kq: joint stiffness (Nm/rad) of the impedance controller (DROID's franka_hardware.yaml ``default_Kq``).
+        Kqd: joint damping (Nm s/rad) (DROID's ``default_Kqd``).
+        adaptive_impedance: Polymetis's ``adaptive`` flag: True adds the Cartesian stiffness J^T Kx J of the
+            server's ``default_Kx`` to the joint gains (HybridJointImpedanceControl, the controller DROID ran);
+            False is plain joint impedance with ``Kq``, ``Kqd``.
+        max_joint_delta_per_tick: bound (rad) on each joint target's distance from the measured joint, per tick
+            (DROID: 0.2 rad per 1/15 s).
+        check_controller_every_tick: ask the server whether the controller still runs before each update, so a
+            controller ended by a reflex is reported at once instead of after a rejected update.
+        home_joint_positions: the posture of ``home()`` (DROID's reset pose [0, -pi/5, 0, -4pi/5, 0, 3pi/5, 0]).
+        home_joint_speed: mean joint speed (rad/s) of the blocking move home; Polymetis's rule is 1/8 of the
+            velocity limit (2.175 rad/s / 8).
+        home_min_time_s: shortest duration of the move home (Polymetis's ``time_to_go_default``).
+        home_tolerance: the move home counts as done when every joint is within this (rad) of the target.
+        gripper_speed: Robotiq finger speed (m/s) for position commands (DROID: 0.05).
+        gripper_force: Robotiq grip force (DROID: 0.1, the server's normalised force).
+        gripper_tolerance: a gripper target (in [0, 1]) within this of the last one sent is not sent again.
+        ik: the inverse kinematics settings.
+    """
+
+    host: str
+    port: int = 50051
+    gripper_host: str | None = None
+    gripper_port: int = 50052
+    enforce_version: bool = True
+    Kq: tuple[float, ...] = (40.0, 30.0, 50.0, 25.0, 35.0, 25.0, 10.0)
+    Kqd: tuple[float, ...] = (4.0, 6.0, 5.0, 5.0, 3.0, 2.0, 1.0)
+    adaptive_impedance: bool = True
+    max_joint_delta_per_tick: float = DROID_MAX_JOINT_DELTA
+    check_controller_every_tick: bool = True
+    home_joint_positions: tuple[float, ...] = tuple(float(v) for v in panda.HOME_JOINT_POSITIONS)
+    home_joint_speed: float = 2.175 / 8
+    home_min_time_s: float = 2.0
+    home_tolerance: float = 0.05
+    gripper_speed: float = 0.05
+    gripper_force: float = 0.1
+    gripper_tolerance: float = 0.01
+    ik: IKConfig = dataclasses.field(default_factory=IKConfig)
+
+    def __post_init__(self) -> None:
+        _check_host("robot.host", self.host)
+        if self.gripper_host is not None:
+            _check_host("gripper.host", self.gripper_host)
+        for name in ("port", "gripper_port"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not 0 < value < 65536:
+                raise ConfigError(f"robot.{name} must be a TCP port in 1..65535, got {value!r}")
+        for name in ("Kq", "Kqd", "home_joint_positions"):
+            value = getattr(self, name)
+            if len(value) != 7 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value):
+                raise ConfigError(f"robot.{name} must be 7 finite numbers, got {value!r}")
+        if any(v < 0 for v in (*self.Kq, *self.Kqd)):
+            raise ConfigError(f"robot.Kq and robot.Kqd must be non-negative, got {self.Kq}, {self.Kqd}")
+        lower, upper = panda.JOINT_LIMITS
+        home = np.asarray(self.home_joint_positions)
+        if np.any(home < lower) or np.any(home > upper):
+            raise ConfigError(f"robot.home_joint_positions {self.home_joint_positions} are outside the Panda's limits")
+        for name in ("max_joint_delta_per_tick", "home_joint_speed", "home_min_time_s", "home_tolerance",
+                     "gripper_speed", "gripper_force", "gripper_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"robot.{name} must be a positive number, got {value!r}")
+
+    @property
+    def robot_address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    @property
+    def gripper_address(self) -> str:
+        return f"{self.gripper_host or self.host}:{self.gripper_port}"
+
+
+def _check_host(field: str, host: object) -> None:
+    if not isinstance(host, str) or not host.strip():
+        raise ConfigError(
+            f"{field} is not set: give the address of the NUC that runs the Polymetis servers in the site config "
+            f"(`[robot] host = \"...\"`, see examples/site.example.toml); there is no default"
+        )
+    if host.strip() in PLACEHOLDER_HOSTS:
+        raise ConfigError(f"{field} is still the placeholder {host!r}: replace it with your NUC's address")
+
+
+def gripper_position_from_width(width: float, max_width: float) -> float:
+    """DROID's gripper position in [0, 1] (0 open, 1 closed) from the finger width (m): 1 - width / max_width."""
+    if not max_width > 0:
+        raise ValueError(f"max_width must be positive, got {max_width}")
+    return float(min(max(1.0 - float(width) / max_width, 0.0), 1.0))
+
+
+def gripper_width_from_position(position: float, max_width: float) -> float:
+    """The finger width (m) for a gripper position in [0, 1] (0 open = ``max_width``, 1 closed = 0)."""
+    if not max_width > 0:
+        raise ValueError(f"max_width must be positive, got {max_width}")
+    return float(max_width * (1.0 - min(max(float(position), 0.0), 1.0)))
+
+
+def _import_polymetis() -> Any:
+    try:
+        import polymetis
+    except ImportError as exc:
+        raise MissingDependencyError(POLYMETIS_INSTALL_HINT) from exc
+    return polymetis
+
+
+def _describe(exc: BaseException) -> str:
+    details = getattr(exc, "details", None)
+    if callable(details):
+        try:
+            return f"{type(exc).__name__}: {details()}"
+        except Exception:  # noqa: BLE001 - fall back to str()
+            pass
+    return f"{type(exc).__name__}: {exc}"
+
+
+class FrankaRobot(Robot):
+    """The Panda + Robotiq 2F-85 through the Polymetis robot and gripper servers.
+
+    Args:
+        config: where the servers are, gains, gripper settings.
+        safety: the limits of the shared safety layer (applied in :meth:`robot.Robot.command`).
+        read_only: connect and read state without starting a controller; commands and ``home()`` are refused.
+            ``fp3 check-hardware`` uses this.
+        kinematics: the FK/IK model (the twin's Panda); built from ``config.ik`` when omitted.
+    """
+
+    def __init__(
+        self,
+        config: FrankaConfig,
+        *,
+        safety: SafetyConfig | None = None,
+        read_only: bool = False,
+        kinematics: PandaKinematics | None = None,
+    ) -> None:
+        super().__init__(name=f"Franka at {config.robot_address}", safety=safety)
+        self.config = config
+        self.read_only = read_only
+        self._kin = kinematics
+        self._robot: Any = None
+        self._gripper: Any = None
+        self._torch: Any = None
+        self._fault: RobotFaultError | None = None
+        self.max_width: float = 0.0
+        self._last_gripper_target: float | None = None
+        self.last_ik: IKResult | None = None
+        self.n_sent = 0
+
+    # Faults --------------------------------------------------------------------------------------
+
+    @property
+    def fault(self) -> RobotFaultError | None:
+        """The fault that stopped the driver, or None."""
+        return self._fault
+
+    def _raise_fault(self, message: str, cause: BaseException | None = None) -> None:
+        self._fault = RobotFaultError(message)
+        # The latched stop makes the safety layer refuse too, should anyone call command() after catching this.
+        self.safety.latch_stop(f"robot fault: {message}")
+        log.error("%s", message)
+        raise self._fault from cause
+
+    def _require_healthy(self) -> None:
+        if self._fault is not None:
+            raise RobotFaultError(f"{self._fault} (the driver sends nothing until it is reconnected)")
+
+    def _robot_call(self, what: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        self._require_healthy()
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the robot link
+            self._raise_fault(
+                f"lost the Polymetis robot server at {self.config.robot_address} while {what} ({_describe(exc)}). "
+                f"The driver has stopped sending commands. Check on the NUC that launch_robot.py "
+                f"(robot_client=franka_hardware) is still running and what its log says, check the Franka in Desk "
+                f"(reflex, safety error, e-stop; unlock and clear it), and the network to {self.config.host}; then "
+                f"reconnect.",
+                exc,
+            )
+            raise AssertionError("unreachable")  # _raise_fault always raises
+
+    def _gripper_call(self, what: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        self._require_healthy()
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the gripper link
+            self._raise_fault(
+                f"lost the Robotiq gripper server at {self.config.gripper_address} while {what} ({_describe(exc)}). "
+                f"The driver has stopped sending commands. Check on the NUC that launch_gripper.py "
+                f"(gripper=robotiq_2f gripper.comport=/dev/ttyUSB0) is still running, and the gripper's USB/RS-485 "
+                f"cable; then reconnect.",
+                exc,
+            )
+            raise AssertionError("unreachable")
+
+    # Lifecycle -----------------------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        polymetis = _import_polymetis()
+        import torch
+
+        self._torch = torch
+        self._fault = None
+        cfg = self.config
+        try:
+            self._robot = polymetis.RobotInterface(ip_address=cfg.host, port=cfg.port,
+                                                   enforce_version=cfg.enforce_version)
+        except Exception as exc:  # noqa: BLE001 - connection refused, timeout, version mismatch
+            raise RobotFaultError(
+                f"cannot connect to the Polymetis robot server at {cfg.robot_address} ({_describe(exc)}). Check that "
+                f"the NUC is on and reachable from here (ping {cfg.host}), that launch_robot.py "
+                f"robot_client=franka_hardware is running on it and listening on port {cfg.port}, that the Franka is "
+                f"unlocked with FCI enabled in Desk, and that this machine's polymetis version equals the NUC's."
+            ) from exc
+        try:
+            self._gripper = polymetis.GripperInterface(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port)
+            metadata = getattr(self._gripper, "metadata", None)
+            max_width = float(getattr(metadata, "max_width", 0.0) or 0.0)
+            self._gripper.get_state()
+        except Exception as exc:  # noqa: BLE001
+            self._robot = None
+            raise RobotFaultError(
+                f"cannot connect to the Robotiq gripper server at {cfg.gripper_address} ({_describe(exc)}). Check "
+                f"that launch_gripper.py gripper=robotiq_2f gripper.comport=/dev/ttyUSB0 is running on the NUC and "
+                f"listening on port {cfg.gripper_port}, and that the gripper is powered and its USB adapter is "
+                f"/dev/ttyUSB0 (readable by that user)."
+            ) from exc
+        if not max_width > 0:
+            self._robot = self._gripper = None
+            raise RobotFaultError(
+                f"the gripper server at {cfg.gripper_address} reports no gripper (max_width = {max_width}): it was "
+                f"started without one (gripper=none?). Start it with launch_gripper.py gripper=robotiq_2f."
+            )
+        self.max_width = max_width
+        if self._kin is None:
+            self._kin = PandaKinematics(cfg.ik, home=cfg.home_joint_positions)
+        self._last_gripper_target = None
+        if not self.read_only:
+            self._start_controller()
+        log.info("connected to the Franka at %s and the gripper at %s (max width %.4f m)", cfg.robot_address,
+                 cfg.gripper_address, max_width)
+
+    def _start_controller(self) -> None:
+        torch = self._torch
+        cfg = self.config
+        if self._robot_call("asking whether a controller runs", self._robot.is_running_policy):
+            self._robot_call("ending the controller already running", self._robot.terminate_current_policy,
+                             return_log=False)
+        self._robot_call(
+            "starting the joint impedance controller",
+            self._robot.start_joint_impedance,
+            Kq=torch.tensor(cfg.Kq, dtype=torch.float32),
+            Kqd=torch.tensor(cfg.Kqd, dtype=torch.float32),
+            adaptive=cfg.adaptive_impedance,
+        )
+        if not self._robot_call("checking the new controller", self._robot.is_running_policy):
+            self._raise_fault(
+                f"the joint impedance controller did not start on the Polymetis server at {self.config.robot_address}. "
+                f"Check the NUC's launch_robot.py log and Desk for a Franka error."
+            )
+
+    def _disconnect(self) -> None:
+        try:
+            if self._fault is None and not self.read_only and self._robot is not None:
+                # Hand the arm back to Polymetis's default controller, which holds the current pose.
+                if self._robot.is_running_policy():
+                    self._robot.terminate_current_policy(return_log=False)
+        except Exception as exc:  # noqa: BLE001 - disconnecting must not raise over a dead link
+            log.warning("while disconnecting from %s: %s", self.config.robot_address, _describe(exc))
+        finally:
+            self._robot = self._gripper = None
+
+    # State ---------------------------------------------------------------------------------------
+
+    def _read_state(self) -> RobotState:
+        t0 = time.monotonic_ns()
+        proto = self._robot_call("reading the robot state", self._robot.get_robot_state)
+        t1 = time.monotonic_ns()
+        gripper = self._gripper_call("reading the gripper state", self._gripper.get_state)
+        q = np.asarray(proto.joint_positions, dtype=np.float64)
+        dq = np.asarray(proto.joint_velocities, dtype=np.float64)
+        if q.shape != (7,) or dq.shape != (7,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            self._raise_fault(
+                f"the Polymetis server at {self.config.robot_address} sent a malformed state (joint positions "
+                f"{q.tolist()}); check that it drives a 7-joint Panda (robot_client=franka_hardware)."
+            )
+        assert self._kin is not None
+        return RobotState(
+            joint_positions=q,
+            joint_velocities=dq,
+            T_base_flange=self._kin.forward(q),
+            gripper_position=gripper_position_from_width(gripper.width, self.max_width),
+            # The NUC's clock is not ours; the reading is dated by the middle of the round trip.
+            timestamp_ns=(t0 + t1) // 2,
+        )
+
+    # Commands ------------------------------------------------------------------------------------
+
+    def joint_targets(self, T_base_flange: FloatArray, state: RobotState) -> FloatArray:
+        """The joint targets (rad) this driver would send for a flange target, given the measured state:
+        IK from the measured joints, bounded per tick, clamped to the joint limits less the safety margin."""
+        assert self._kin is not None
+        result = self._kin.inverse(T_base_flange, state.joint_positions)
+        self.last_ik = result
+        if not result.converged:
+            log.warning("IK did not converge (%.1f mm, %.2f deg off); sending the closest joints found",
+                        result.position_error * 1e3, math.degrees(result.rotation_error))
+        step = self.config.max_joint_delta_per_tick
+        q = np.clip(result.q, state.joint_positions - step, state.joint_positions + step)
+        q, _ = self.safety.clamp_joint_targets(q)
+        return q
+
+    def _send(self, action: Action, state: RobotState) -> None:
+        self._require_writable("send commands")
+        q = self.joint_targets(action.T_base_flange, state)
+        if self.config.check_controller_every_tick and not self._robot_call(
+            "checking the controller", self._robot.is_running_policy
+        ):
+            self._controller_stopped()
+        torch = self._torch
+        self._robot_call("sending joint targets", self._robot.update_desired_joint_positions,
+                         torch.tensor(q, dtype=torch.float32))
+        self.n_sent += 1
+        self._command_gripper(action.gripper_position)
+
+    def _controller_stopped(self) -> None:
+        self._raise_fault(
+            f"the joint impedance controller on the Polymetis server at {self.config.robot_address} is no longer "
+            f"running: a Franka reflex, a joint or Cartesian limit of the server, or the user stop ended it. The "
+            f"driver has stopped sending commands. Look in Desk and the NUC's launch_robot.py log for the reason, "
+            f"clear it, then reconnect (which restarts the controller) and home."
+        )
+
+    def _command_gripper(self, position: float, *, blocking: bool = False) -> None:
+        last = self._last_gripper_target
+        if last is not None and abs(position - last) < self.config.gripper_tolerance:
+            return
+        width = gripper_width_from_position(position, self.max_width)
+        self._gripper_call("commanding the gripper", self._gripper.goto, width=width,
+                           speed=self.config.gripper_speed, force=self.config.gripper_force, blocking=blocking)
+        self._last_gripper_target = float(position)
+
+    def _home(self) -> None:
+        self._require_writable("home")
+        torch = self._torch
+        cfg = self.config
+        self._command_gripper(0.0, blocking=True)
+        q_now = np.asarray(
+            self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions, dtype=np.float64
+        )
+        home = np.asarray(cfg.home_joint_positions, dtype=np.float64)
+        time_to_go = max(cfg.home_min_time_s, float(np.max(np.abs(home - q_now))) / cfg.home_joint_speed)
+        if self._robot_call("asking whether a controller runs", self._robot.is_running_policy):
+            self._robot_call("ending the impedance controller before homing", self._robot.terminate_current_policy,
+                             return_log=False)
+        log.info("homing: %.1f s to %s", time_to_go, np.round(home, 3).tolist())
+        self._robot_call("moving home", self._robot.move_to_joint_positions,
+                         torch.tensor(home, dtype=torch.float32), time_to_go=time_to_go)
+        q_end = np.asarray(
+            self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions, dtype=np.float64
+        )
+        off = float(np.max(np.abs(q_end - home)))
+        if off > cfg.home_tolerance:
+            self._raise_fault(
+                f"the move home on {cfg.robot_address} ended {off:.3f} rad from the home posture: the trajectory "
+                f"was cut short (a reflex or a collision?). Check Desk and the NUC's log."
+            )
+        self._start_controller()
+
+    def _halt(self) -> None:
+        if self._fault is not None or self.read_only or self._robot is None:
+            return
+        # Hold where the arm is now: the measured joints become the impedance controller's target.
+        proto = self._robot_call("reading the joints to hold them", self._robot.get_robot_state)
+        q = np.asarray(proto.joint_positions, dtype=np.float64)
+        if self._robot_call("checking the controller", self._robot.is_running_policy):
+            torch = self._torch
+            self._robot_call("holding the pose", self._robot.update_desired_joint_positions,
+                             torch.tensor(q, dtype=torch.float32))
+
+    def _require_writable(self, what: str) -> None:
+        self._require_healthy()
+        if self.read_only:
+            raise RobotFaultError(f"{self.name} was connected read-only; it does not {what}")

@@ -1,0 +1,582 @@
+"""A stand-in for ``pyzed.sl`` (stereolabs/zed-python-api, SDK 4.0 surface) with the calls the ZED driver makes.
+
+Names, signatures and defaults follow SDK 4.0's ``sl.pyx``: ``Camera`` (``open``, ``close``, ``is_opened``,
+``grab``, ``retrieve_image``, ``retrieve_measure``, ``get_timestamp``, ``get_camera_information``,
+``enable_recording``, ``disable_recording``, static ``get_device_list`` and ``get_sdk_version``),
+``InitParameters`` (default ``coordinate_units=UNIT.MILLIMETER`` and ``depth_mode=DEPTH_MODE.PERFORMANCE``, as the
+real SDK 4.0: a driver that forgets to ask for metres gets millimetres), ``RuntimeParameters``,
+``RecordingParameters``, ``Mat`` (``get_data`` gives BGRA uint8 images and float32 depth), ``Resolution`` and the
+enums.
+
+Cameras are :class:`FakeZedDevice` objects registered by serial with :func:`add_device`. Each sees a flat,
+textured wall ``wall_depth_m`` in front of it (depth is exactly that, in the units asked for, except a few
+invalid pixels: NaN, +inf and -inf as the SDK reports them), and the left image is a constant colour with a
+known BGR order. ``grab()`` paces itself to the camera's frame rate. Fault switches on the device: ``unplug()``
+(grab returns CAMERA_NOT_DETECTED), ``drop_next(n)`` (n grabs return CORRUPTED_FRAME), ``raise_next(n)`` (n grabs
+raise), ``stall()`` / ``resume()`` (grab blocks: frames stop arriving), ``refuse_open``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class _Enum(enum.Enum):
+    def __str__(self) -> str:  # pyzed prints enum values by name
+        return self.name
+
+    def __repr__(self) -> str:
+        return self.name
+
+
+class ERROR_CODE(_Enum):
+    SUCCESS = 0
+    FAILURE = 1
+    NO_GPU_COMPATIBLE = 2
+    NOT_ENOUGH_GPU_MEMORY = 3
+    CAMERA_NOT_DETECTED = 4
+    SENSORS_NOT_INITIALIZED = 5
+    SENSORS_NOT_AVAILABLE = 6
+    INVALID_RESOLUTION = 7
+    LOW_USB_BANDWIDTH = 8
+    CALIBRATION_FILE_NOT_AVAILABLE = 9
+    INVALID_CALIBRATION_FILE = 10
+    INVALID_SVO_FILE = 11
+    SVO_RECORDING_ERROR = 12
+    SVO_UNSUPPORTED_COMPRESSION = 13
+    END_OF_SVOFILE_REACHED = 14
+    INVALID_COORDINATE_SYSTEM = 15
+    INVALID_FIRMWARE = 16
+    INVALID_FUNCTION_PARAMETERS = 17
+    CUDA_ERROR = 18
+    CAMERA_NOT_INITIALIZED = 19
+    NVIDIA_DRIVER_OUT_OF_DATE = 20
+    INVALID_FUNCTION_CALL = 21
+    CORRUPTED_SDK_INSTALLATION = 22
+    INCOMPATIBLE_SDK_VERSION = 23
+    INVALID_AREA_FILE = 24
+    INCOMPATIBLE_AREA_FILE = 25
+    CAMERA_FAILED_TO_SETUP = 26
+    CAMERA_DETECTION_ISSUE = 27
+    CANNOT_START_CAMERA_STREAM = 28
+    NO_GPU_DETECTED = 29
+    PLANE_NOT_FOUND = 30
+    MODULE_NOT_COMPATIBLE_WITH_CAMERA = 31
+    MOTION_SENSORS_REQUIRED = 32
+    MODULE_NOT_COMPATIBLE_WITH_CUDA_VERSION = 33
+    CORRUPTED_FRAME = 34
+
+
+class RESOLUTION(_Enum):
+    HD2K = 0
+    HD1080 = 1
+    HD720 = 2
+    VGA = 3
+    AUTO = 4
+
+
+class DEPTH_MODE(_Enum):
+    NONE = 0
+    PERFORMANCE = 1
+    QUALITY = 2
+    ULTRA = 3
+    NEURAL = 4
+
+
+class UNIT(_Enum):
+    MILLIMETER = 0
+    CENTIMETER = 1
+    METER = 2
+    INCH = 3
+    FOOT = 4
+
+
+class COORDINATE_SYSTEM(_Enum):
+    IMAGE = 0
+    LEFT_HANDED_Y_UP = 1
+    RIGHT_HANDED_Y_UP = 2
+    RIGHT_HANDED_Z_UP = 3
+    LEFT_HANDED_Z_UP = 4
+    RIGHT_HANDED_Z_UP_X_FWD = 5
+
+
+class VIEW(_Enum):
+    LEFT = 0
+    RIGHT = 1
+    LEFT_GRAY = 2
+    RIGHT_GRAY = 3
+    LEFT_UNRECTIFIED = 4
+    RIGHT_UNRECTIFIED = 5
+    LEFT_UNRECTIFIED_GRAY = 6
+    RIGHT_UNRECTIFIED_GRAY = 7
+    SIDE_BY_SIDE = 8
+    DEPTH = 9
+    CONFIDENCE = 10
+    NORMALS = 11
+    DEPTH_RIGHT = 12
+    NORMALS_RIGHT = 13
+
+
+class MEASURE(_Enum):
+    DISPARITY = 0
+    DEPTH = 1
+    CONFIDENCE = 2
+    XYZ = 3
+    XYZRGBA = 4
+    XYZBGRA = 5
+    XYZARGB = 6
+    XYZABGR = 7
+    NORMALS = 8
+    DISPARITY_RIGHT = 9
+    DEPTH_RIGHT = 10
+    XYZ_RIGHT = 11
+    XYZRGBA_RIGHT = 12
+    XYZBGRA_RIGHT = 13
+    XYZARGB_RIGHT = 14
+    XYZABGR_RIGHT = 15
+    NORMALS_RIGHT = 16
+    DEPTH_U16_MM = 17
+    DEPTH_U16_MM_RIGHT = 18
+
+
+class MEM(_Enum):
+    CPU = 0
+    GPU = 1
+
+
+class FLIP_MODE(_Enum):
+    OFF = 0
+    ON = 1
+    AUTO = 2
+
+
+class SVO_COMPRESSION_MODE(_Enum):
+    LOSSLESS = 0
+    H264 = 1
+    H265 = 2
+    H264_LOSSLESS = 3
+    H265_LOSSLESS = 4
+
+
+class TIME_REFERENCE(_Enum):
+    IMAGE = 0
+    CURRENT = 1
+
+
+class MODEL(_Enum):
+    ZED = 0
+    ZED_M = 1
+    ZED2 = 2
+    ZED2i = 3
+    ZED_X = 4
+    ZED_XM = 5
+
+
+class CAMERA_STATE(_Enum):
+    AVAILABLE = 0
+    NOT_AVAILABLE = 1
+
+
+#: Native size and frame rates of each mode (ZED 2 / ZED mini).
+_MODES = {
+    RESOLUTION.HD2K: ((2208, 1242), (15,)),
+    RESOLUTION.HD1080: ((1920, 1080), (30, 15)),
+    RESOLUTION.HD720: ((1280, 720), (60, 30, 15)),
+    RESOLUTION.VGA: ((672, 376), (100, 60, 30, 15)),
+}
+
+#: The factory calibration of the fake cameras' left eye at HD720 (rectified: no distortion).
+HD720_LEFT = {"fx": 700.0, "fy": 701.0, "cx": 641.5, "cy": 362.25}
+
+#: The fake left image's colour, as the camera delivers it (B, G, R, A).
+BGRA = (30, 120, 210, 255)
+
+
+class Resolution:
+    def __init__(self, width: int = 0, height: int = 0) -> None:
+        self.width = int(width)
+        self.height = int(height)
+
+    def area(self) -> int:
+        return self.width * self.height
+
+
+@dataclasses.dataclass
+class CameraParameters:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    disto: list[float]
+    image_size: Resolution
+    h_fov: float = 0.0
+    v_fov: float = 0.0
+
+
+@dataclasses.dataclass
+class CalibrationParameters:
+    left_cam: CameraParameters
+    right_cam: CameraParameters
+    stereo_transform: Any = None
+
+    def get_camera_baseline(self) -> float:
+        return 0.12
+
+
+@dataclasses.dataclass
+class CameraConfiguration:
+    resolution: Resolution
+    fps: float
+    calibration_parameters: CalibrationParameters
+    calibration_parameters_raw: CalibrationParameters
+    firmware_version: int = 1523
+
+
+@dataclasses.dataclass
+class CameraInformation:
+    serial_number: int
+    camera_model: MODEL
+    camera_configuration: CameraConfiguration
+
+
+@dataclasses.dataclass
+class DeviceProperties:
+    serial_number: int
+    camera_model: MODEL
+    camera_state: CAMERA_STATE
+    id: int
+    path: str
+
+
+class Timestamp:
+    def __init__(self, ns: int = 0) -> None:
+        self._ns = int(ns)
+
+    def get_nanoseconds(self) -> int:
+        return self._ns
+
+    def get_microseconds(self) -> int:
+        return self._ns // 1000
+
+    def get_milliseconds(self) -> int:
+        return self._ns // 1_000_000
+
+    def get_seconds(self) -> int:
+        return self._ns // 1_000_000_000
+
+
+class InitParameters:
+    """SDK 4.0's defaults; every field is a settable attribute."""
+
+    def __init__(
+        self,
+        camera_resolution: RESOLUTION = RESOLUTION.HD720,
+        camera_fps: int = 0,
+        svo_real_time_mode: bool = False,
+        depth_mode: DEPTH_MODE = DEPTH_MODE.PERFORMANCE,
+        coordinate_units: UNIT = UNIT.MILLIMETER,
+        coordinate_system: COORDINATE_SYSTEM = COORDINATE_SYSTEM.IMAGE,
+        sdk_verbose: int = 0,
+        sdk_gpu_id: int = -1,
+        depth_minimum_distance: float = -1.0,
+        depth_maximum_distance: float = -1.0,
+        camera_disable_self_calib: bool = False,
+        camera_image_flip: FLIP_MODE = FLIP_MODE.AUTO,
+        enable_right_side_measure: bool = False,
+        depth_stabilization: int = 1,
+        **kwargs: Any,
+    ) -> None:
+        self.camera_resolution = camera_resolution
+        self.camera_fps = camera_fps
+        self.svo_real_time_mode = svo_real_time_mode
+        self.depth_mode = depth_mode
+        self.coordinate_units = coordinate_units
+        self.coordinate_system = coordinate_system
+        self.sdk_verbose = sdk_verbose
+        self.sdk_gpu_id = sdk_gpu_id
+        self.depth_minimum_distance = depth_minimum_distance
+        self.depth_maximum_distance = depth_maximum_distance
+        self.camera_disable_self_calib = camera_disable_self_calib
+        self.camera_image_flip = camera_image_flip
+        self.enable_right_side_measure = enable_right_side_measure
+        self.depth_stabilization = depth_stabilization
+        for key, value in kwargs.items():
+            setattr(self, key, value)
+        self._serial: int | None = None
+        self._svo: str | None = None
+        self._camera_id: int | None = None
+
+    def set_from_serial_number(self, serial_number: int) -> None:
+        if not isinstance(serial_number, int):
+            raise TypeError("serial_number must be an int")
+        self._serial = serial_number
+
+    def set_from_camera_id(self, id: int) -> None:  # noqa: A002 - the SDK's name
+        self._camera_id = id
+
+    def set_from_svo_file(self, svo_input_filename: str) -> None:
+        self._svo = svo_input_filename
+
+    def set_from_stream(self, sender_ip: str, port: int = 30000) -> None:
+        raise NotImplementedError("the fake has no network streaming")
+
+
+class RuntimeParameters:
+    def __init__(self, enable_depth: bool = True, enable_fill_mode: bool = False, confidence_threshold: int = 100,
+                 texture_confidence_threshold: int = 100, **kwargs: Any) -> None:
+        self.enable_depth = enable_depth
+        self.enable_fill_mode = enable_fill_mode
+        self.confidence_threshold = confidence_threshold
+        self.texture_confidence_threshold = texture_confidence_threshold
+
+
+class RecordingParameters:
+    def __init__(self, video_filename: str = "myRecording.svo",
+                 compression_mode: SVO_COMPRESSION_MODE = SVO_COMPRESSION_MODE.H264, target_framerate: int = 0,
+                 bitrate: int = 0, transcode_streaming_input: bool = False) -> None:
+        self.video_filename = video_filename
+        self.compression_mode = compression_mode
+        self.target_framerate = target_framerate
+        self.bitrate = bitrate
+        self.transcode_streaming_input = transcode_streaming_input
+
+
+class Mat:
+    def __init__(self) -> None:
+        self._data: np.ndarray | None = None
+
+    def get_data(self, memory_type: MEM = MEM.CPU, deep_copy: bool = False) -> np.ndarray:
+        if self._data is None:
+            raise RuntimeError("Mat is empty")
+        return self._data.copy() if deep_copy else self._data
+
+    def get_width(self) -> int:
+        return 0 if self._data is None else int(self._data.shape[1])
+
+    def get_height(self) -> int:
+        return 0 if self._data is None else int(self._data.shape[0])
+
+
+# The fake devices ---------------------------------------------------------------------------------
+
+_UNIT_PER_METRE = {UNIT.MILLIMETER: 1000.0, UNIT.CENTIMETER: 100.0, UNIT.METER: 1.0, UNIT.INCH: 1 / 0.0254,
+                   UNIT.FOOT: 1 / 0.3048}
+
+
+class FakeZedDevice:
+    """One plugged-in camera and its fault switches.
+
+    Attributes:
+        serial: the serial number.
+        model: ``MODEL.ZED2`` or ``MODEL.ZED_M``...
+        wall_depth_m: the depth (m) of the flat wall every pixel sees.
+        latency_s: how long before ``grab()`` returns the image was exposed (its IMAGE timestamp).
+        grabs: successful grabs so far; ``opened_with``: the InitParameters of the last ``open``.
+    """
+
+    def __init__(self, serial: int, *, model: MODEL = MODEL.ZED2, wall_depth_m: float = 1.25,
+                 latency_s: float = 0.01) -> None:
+        self.serial = int(serial)
+        self.model = model
+        self.wall_depth_m = wall_depth_m
+        self.latency_s = latency_s
+        self.refuse_open = False
+        self.plugged = True
+        self._drop = 0
+        self._raise = 0
+        self._running = threading.Event()
+        self._running.set()
+        self.grabs = 0
+        self.opened_with: InitParameters | None = None
+        self.in_use = False
+
+    def unplug(self) -> None:
+        self.plugged = False
+
+    def plug(self) -> None:
+        self.plugged = True
+
+    def drop_next(self, n: int) -> None:
+        self._drop = n
+
+    def raise_next(self, n: int) -> None:
+        self._raise = n
+
+    def stall(self) -> None:
+        """grab() blocks until :meth:`resume` (a camera that stops delivering frames)."""
+        self._running.clear()
+
+    def resume(self) -> None:
+        self._running.set()
+
+
+_DEVICES: dict[int, FakeZedDevice] = {}
+
+
+def add_device(serial: int, **kwargs: Any) -> FakeZedDevice:
+    device = FakeZedDevice(serial, **kwargs)
+    _DEVICES[device.serial] = device
+    return device
+
+
+def reset() -> None:
+    for device in _DEVICES.values():
+        device.resume()
+    _DEVICES.clear()
+
+
+def _left_params(size: tuple[int, int]) -> CameraParameters:
+    sx, sy = size[0] / 1280.0, size[1] / 720.0
+    p = HD720_LEFT
+    return CameraParameters(fx=p["fx"] * sx, fy=p["fy"] * sy, cx=p["cx"] * sx, cy=p["cy"] * sy,
+                            disto=[0.0] * 5, image_size=Resolution(*size))
+
+
+class Camera:
+    def __init__(self) -> None:
+        self._device: FakeZedDevice | None = None
+        self._init: InitParameters | None = None
+        self._size = (0, 0)
+        self._fps = 0
+        self._next_frame = 0.0
+        self._image_ns = 0
+        self._recording: Path | None = None
+        self._recorded = 0
+
+    @staticmethod
+    def get_device_list() -> list[DeviceProperties]:
+        return [DeviceProperties(serial_number=d.serial, camera_model=d.model,
+                                 camera_state=CAMERA_STATE.NOT_AVAILABLE if d.in_use else CAMERA_STATE.AVAILABLE,
+                                 id=i, path=f"/dev/video{2 * i}") for i, d in enumerate(_DEVICES.values()) if d.plugged]
+
+    @staticmethod
+    def get_sdk_version() -> str:
+        return "4.0.8"
+
+    def open(self, py_init: InitParameters | None = None) -> ERROR_CODE:
+        init = py_init or InitParameters()
+        device = _DEVICES.get(init._serial) if init._serial is not None else next(iter(_DEVICES.values()), None)
+        if device is None or not device.plugged or device.refuse_open:
+            return ERROR_CODE.CAMERA_NOT_DETECTED
+        if device.in_use:
+            return ERROR_CODE.CAMERA_DETECTION_ISSUE
+        size, rates = _MODES.get(init.camera_resolution, _MODES[RESOLUTION.HD720])
+        fps = init.camera_fps if init.camera_fps in rates else rates[min(1, len(rates) - 1)]
+        self._device, self._init, self._size, self._fps = device, init, size, fps
+        device.in_use = True
+        device.opened_with = init
+        self._next_frame = time.monotonic()
+        return ERROR_CODE.SUCCESS
+
+    def is_opened(self) -> bool:
+        return self._device is not None
+
+    def close(self) -> None:
+        if self._device is not None:
+            self._device.in_use = False
+        self._device = None
+        self._recording = None
+
+    def _require(self) -> FakeZedDevice:
+        if self._device is None:
+            raise RuntimeError("camera not opened")
+        return self._device
+
+    def grab(self, py_runtime: RuntimeParameters | None = None) -> ERROR_CODE:
+        device = self._device
+        if device is None:
+            return ERROR_CODE.CAMERA_NOT_INITIALIZED
+        # Pace to the frame rate, as the SDK does (grab waits for the next frame).
+        period = 1.0 / self._fps
+        now = time.monotonic()
+        if self._next_frame > now:
+            time.sleep(self._next_frame - now)
+        self._next_frame = max(self._next_frame + period, time.monotonic())
+        while not device._running.wait(timeout=0.01):
+            if self._device is None:
+                return ERROR_CODE.CAMERA_NOT_INITIALIZED
+        if device._raise > 0:
+            device._raise -= 1
+            raise RuntimeError(f"fake ZED {device.serial}: grab raised (fault switch)")
+        if not device.plugged:
+            return ERROR_CODE.CAMERA_NOT_DETECTED
+        if device._drop > 0:
+            device._drop -= 1
+            return ERROR_CODE.CORRUPTED_FRAME
+        self._image_ns = time.time_ns() - int(device.latency_s * 1e9)
+        device.grabs += 1
+        if self._recording is not None:
+            self._recorded += 1
+            with self._recording.open("a") as f:
+                f.write(f"frame {self._recorded} {self._image_ns}\n")
+        return ERROR_CODE.SUCCESS
+
+    def _out_size(self, resolution: Resolution | None) -> tuple[int, int]:
+        if resolution is None or resolution.width == 0 or resolution.height == 0:
+            return self._size
+        return resolution.width, resolution.height
+
+    def retrieve_image(self, py_mat: Mat, view: VIEW = VIEW.LEFT, type: MEM = MEM.CPU,  # noqa: A002
+                       resolution: Resolution | None = None) -> ERROR_CODE:
+        self._require()
+        if view is not VIEW.LEFT:
+            return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
+        w, h = self._out_size(resolution)
+        image = np.empty((h, w, 4), dtype=np.uint8)
+        image[...] = BGRA
+        py_mat._data = image
+        return ERROR_CODE.SUCCESS
+
+    def retrieve_measure(self, py_mat: Mat, measure: MEASURE = MEASURE.DEPTH, type: MEM = MEM.CPU,  # noqa: A002
+                         resolution: Resolution | None = None) -> ERROR_CODE:
+        device = self._require()
+        if measure is not MEASURE.DEPTH:
+            return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
+        assert self._init is not None
+        w, h = self._out_size(resolution)
+        depth = np.full((h, w), device.wall_depth_m * _UNIT_PER_METRE[self._init.coordinate_units], dtype=np.float32)
+        # The SDK's invalid values: NaN (occlusion), +inf (too far), -inf (too close).
+        depth[0, 0] = np.nan
+        depth[0, 1] = np.inf
+        depth[0, 2] = -np.inf
+        py_mat._data = depth
+        return ERROR_CODE.SUCCESS
+
+    def get_timestamp(self, time_reference: TIME_REFERENCE) -> Timestamp:
+        if time_reference is TIME_REFERENCE.IMAGE:
+            return Timestamp(self._image_ns)
+        return Timestamp(time.time_ns())
+
+    def get_camera_information(self, resizer: Resolution | None = None) -> CameraInformation:
+        device = self._require()
+        size = self._out_size(resizer)
+        left = _left_params(size)
+        right = dataclasses.replace(left)
+        calib = CalibrationParameters(left_cam=left, right_cam=right)
+        config = CameraConfiguration(resolution=Resolution(*size), fps=float(self._fps),
+                                     calibration_parameters=calib, calibration_parameters_raw=calib)
+        return CameraInformation(serial_number=device.serial, camera_model=device.model, camera_configuration=config)
+
+    def get_init_parameters(self) -> InitParameters:
+        assert self._init is not None
+        return self._init
+
+    def enable_recording(self, record: RecordingParameters) -> ERROR_CODE:
+        self._require()
+        path = Path(record.video_filename)
+        if not path.parent.is_dir():
+            return ERROR_CODE.SVO_RECORDING_ERROR
+        path.write_text(f"fake SVO {record.compression_mode.name}\n")
+        self._recording = path
+        self._recorded = 0
+        return ERROR_CODE.SUCCESS
+
+    def disable_recording(self) -> None:
+        self._recording = None

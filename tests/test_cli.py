@@ -1,0 +1,57 @@
+"""The ``fp3`` console script: every subcommand exists, and the demo runs the twin to completion."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from fp3.cli import COMMANDS, main
+
+REQUIRED = {"demo", "collect", "calibrate", "convert", "train", "finetune", "run", "eval", "check-hardware"}
+
+
+def test_all_required_subcommands_exist():
+    assert REQUIRED <= set(COMMANDS)
+
+
+def test_top_level_help_lists_every_command(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in out
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_each_subcommand_has_help(name, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([name, "--help"])
+    assert exit_info.value.code == 0
+    assert f"fp3 {name}" in capsys.readouterr().out
+
+
+def test_unknown_command_is_a_usage_error(capsys):
+    assert main(["fly"]) == 2
+    assert "unknown command 'fly'" in capsys.readouterr().err
+
+
+def test_pending_message_is_plain(capsys):
+    from fp3.commands._pending import NOT_IMPLEMENTED, not_implemented
+
+    assert not_implemented("thing", issue=99, missing="The thing is not built.") == NOT_IMPLEMENTED
+    err = capsys.readouterr().err
+    assert "not implemented yet" in err and "#99" in err and "nothing was done" in err
+
+
+@pytest.mark.slow
+def test_demo_runs_the_twin_headless_to_completion():
+    env = dict(os.environ, MUJOCO_GL="egl")
+    proc = subprocess.run(
+        [sys.executable, "-m", "fp3.cli", "demo", "--headless", "--episodes", "1"],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "success: 1/1 picks" in proc.stdout
+    assert "lifted the ball" in proc.stdout
