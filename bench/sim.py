@@ -16,7 +16,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from robot import Action  # noqa: E402
-from robot.sim import CAMERA_NAMES, Twin, TwinConfig  # noqa: E402
+from robot.sim import CAMERA_NAMES, SceneConfig, Twin, TwinConfig  # noqa: E402
 
 
 def two_pass_baseline(twin: Twin, camera: str, width: int, height: int) -> None:
@@ -30,7 +30,15 @@ def two_pass_baseline(twin: Twin, camera: str, width: int, height: int) -> None:
     renderer.disable_depth_rendering()
 
 
+def tick_ms(twin: Twin) -> float:
+    with twin.env() as env:
+        hold = Action.hold(env.robot.state())
+        return median_ms(lambda: (env.observe(), env.step(hold)), repeats=20)
+
+
 def main() -> None:
+    with Twin(TwinConfig(scene=SceneConfig(visual_mesh_cell=None))) as full:
+        full_tick = tick_ms(full)
     twin = Twin(TwinConfig())
     rows = []
     with twin:
@@ -57,6 +65,8 @@ def main() -> None:
         rows.append(("step() (safety+IK+physics)", "1/15 s", f"{step:.1f}", "", ""))
         rows.append(("tick = observe + step", "320x180", f"{tick:.1f}", f"{period_ms:.1f}",
                      f"{period_ms / tick:.2f}x real time"))
+        rows.append(("tick with the full visual meshes", "320x180", f"{full_tick:.1f}", f"{tick:.1f}",
+                     f"simplified meshes {full_tick / tick:.2f}x faster"))
     print_table(rows, ("what", "setting", "median ms", "baseline ms", "ratio"))
     print(f"headline: a 15 Hz twin tick with two 320x180 RGB-D cameras takes {tick:.1f} ms, "
           f"{period_ms / tick:.2f}x faster than real time")

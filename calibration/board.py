@@ -122,7 +122,7 @@ class PrintedBoard:
 
 
 def write_board_pdf(
-    config: BoardConfig, path: str | Path, *, dpi: float = 600.0, margin_mm: float = 10.0, label_mm: float = 12.0
+    config: BoardConfig, path: str | Path, *, dpi: float = 600.0, margin_mm: float = 8.0, label_mm: float = 10.0
 ) -> PrintedBoard:
     """Write a one-page PDF of the board at exact physical scale (print it at 100 %, "actual size").
 
@@ -156,7 +156,7 @@ def write_board_pdf(
     w_mm, h_mm = (s * 1000.0 for s in config.size)
     lines = [
         config.describe(),
-        f"Print at 100% (actual size). The black-white board edge must measure {w_mm:g} mm x {h_mm:g} mm; "
+        f"Print at 100% (actual size). The squares must span {w_mm:g} mm x {h_mm:g} mm; "
         f"one square {square_mm:g} mm.",
     ]
     y = margin_px + bh + int(round(1.5 * px_per_mm))

@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "run a policy in closed loop on the twin or the robot, with the live viewer"),
     "eval": ("eval", "score a checkpoint with the paper's protocol in the twin"),
     "check-hardware": ("check_hardware", "connect to the robot and cameras named in a site config and report"),
+    "info": ("info", "print a model config's parameter count, by component"),
+    "convert-checkpoint": ("convert_checkpoint", "convert a released FP3 or Uni3D checkpoint into our format"),
 }
 
 

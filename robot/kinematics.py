@@ -181,7 +181,9 @@ class PandaKinematics:
             score = p_err + cfg.rotation_weight * r_err
             if best is None or score < best[0]:
                 best = (score, q.copy(), p_err, r_err)
-            if p_err < cfg.position_tolerance and r_err < cfg.rotation_tolerance:
+            # Even a target already reached gets one step, so the null-space pull keeps working while the
+            # arm holds a pose.
+            if iterations > 1 and p_err < cfg.position_tolerance and r_err < cfg.rotation_tolerance:
                 return IKResult(q=q, position_error=p_err, rotation_error=r_err, iterations=iterations - 1,
                                 converged=True)
             Jw = J * w[:, None]

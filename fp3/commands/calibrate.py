@@ -1,17 +1,227 @@
-"""fp3 calibrate: not implemented yet (issue #9)."""
+"""fp3 calibrate: ChArUco hand-eye calibration of the third-person (eye-to-hand) and wrist (eye-in-hand) cameras.
+
+  fp3 calibrate board --out board.pdf                 print this, at 100 %, and fix it to the gripper / table
+  fp3 calibrate run --robot sim --camera third_person  move through poses, solve, validate, save
+  fp3 calibrate run --robot sim --camera wrist
+  fp3 calibrate verify --robot sim                     the clouds against the robot model and each other
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import sys
+from typing import Annotated, Literal, Union
 
-from fp3.commands._pending import not_implemented
+import tyro
+
+from calibration.board import BoardConfig
+
+log = logging.getLogger(__name__)
+
+#: exit status when a calibration is refused (outside the thresholds) or cannot be made
+REFUSED = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Board:
+    """Write the printable board."""
+
+    out: str = "board.pdf"
+    """the PDF to write"""
+    board: BoardConfig = dataclasses.field(default_factory=BoardConfig)
+    """the board (DROID's by default)"""
+    dpi: float = 600.0
+    """print resolution (adjusted so a square is a whole number of pixels)"""
+    margin_mm: float = 8.0
+    """white margin around the board (mm); the default page (296 x 206 mm) fits A4 landscape"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """Calibrate one camera: the arm moves through poses with the board in view; solve; validate; save."""
+
+    robot: Literal["sim", "real"] = "sim"
+    """``sim``: the MuJoCo twin with a rendered board; ``real``: the robot of the site config"""
+    camera: Literal["third_person", "wrist"] = "third_person"
+    """third_person (board on the gripper, eye-to-hand) or wrist (board on the table, eye-in-hand)"""
+    file: str = "calibration.json"
+    """the site's calibration file (created or updated)"""
+    board: BoardConfig = dataclasses.field(default_factory=BoardConfig)
+    """the board"""
+    views: int = 24
+    """poses to visit"""
+    max_rotation: float = 0.35
+    """largest flange rotation from the start pose (rad)"""
+    method: str = "auto"
+    """hand-eye method: auto (compare all, keep the most consistent), tsai, park, horaud, andreff, daniilidis, shah, li"""
+    max_translation_mm: float = 10.0
+    """refuse when the held-out flange-position RMS error exceeds this (mm)"""
+    max_rotation_deg: float = 1.0
+    """refuse when the held-out flange-rotation RMS error exceeds this (deg)"""
+    force: bool = False
+    """save even when outside the thresholds (the file records that it was forced)"""
+    width: int = 1280
+    """sim: render width (the ZED's HD720)"""
+    height: int = 720
+    """sim: render height"""
+    start: tuple[float, float, float] | None = None
+    """start flange position (m, base frame), flange pointing down; default: a pose that shows the board"""
+    seed: int = 0
+    """of the pose set and the validation split"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Verify:
+    """Check the saved calibration: each cloud against the gripper model, and the two clouds against each other."""
+
+    robot: Literal["sim", "real"] = "sim"
+    """``sim`` or ``real``"""
+    file: str = "calibration.json"
+    """the site's calibration file"""
+    max_age_hours: float = 1.0
+    """warn when a calibration is older than this (DROID: 1 h)"""
+    width: int = 1280
+    """sim: render width"""
+    height: int = 720
+    """sim: render height"""
+    view: bool = False
+    """serve the fused cloud over the robot model in viser and wait for Ctrl-C"""
+    port: int = 8080
+    """viser port (bound to 127.0.0.1)"""
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    camera: str = "third_person"
-    """third_person or wrist"""
+    command: Annotated[
+        Union[
+            Annotated[Board, tyro.conf.subcommand("board")],
+            Annotated[Run, tyro.conf.subcommand("run")],
+            Annotated[Verify, tyro.conf.subcommand("verify")],
+        ],
+        tyro.conf.arg(name=""),
+    ]
 
 
 def main(config: Config) -> int:
-    return not_implemented("calibrate", issue=9, missing="ChArUco detection and the hand-eye solves are not built.")
+    cmd = config.command
+    if isinstance(cmd, Board):
+        return _board(cmd)
+    if cmd.robot == "real":
+        print(
+            "fp3 calibrate: --robot real needs the Polymetis and ZED drivers and the site config (issue #3), which "
+            "are not built yet; nothing was done. `--robot sim` runs the same procedure on the twin.",
+            file=sys.stderr,
+        )
+        return 3
+    if isinstance(cmd, Run):
+        return _run_sim(cmd)
+    return _verify_sim(cmd)
+
+
+def _board(cmd: Board) -> int:
+    from calibration.board import write_board_pdf
+
+    printed = write_board_pdf(cmd.board, cmd.out, dpi=cmd.dpi, margin_mm=cmd.margin_mm)
+    w, h = printed.page_size_mm
+    print(f"wrote {printed.path}: {cmd.board.describe()}")
+    print(f"page {w:.1f} x {h:.1f} mm at {printed.dpi:.2f} dpi; print at 100 % and check one square measures "
+          f"{cmd.board.square_length * 1000:g} mm")
+    return 0
+
+
+# sim start poses that show the board well: the gripper's board ~0.5 m from the third-person camera, the
+# wrist camera ~0.4 m above the table's board
+_SIM_START = {"third_person": (0.65, 0.30, 0.45), "wrist": (0.50, 0.0, 0.42)}
+
+
+def _run_sim(cmd: Run) -> int:
+    import numpy as np
+
+    from calibration.errors import CalibrationError
+    from calibration.procedure import PoseSetConfig, calibrate
+    from calibration.solve import SolveConfig
+    from calibration.store import CalibrationStore, entry_from_result
+    from calibration.twin_board import GripperBoard, TableBoard, TwinBoardConfig
+    from robot.geometry import make_pose, pose_error
+    from robot.sim import Twin, TwinConfig
+    from robot.types import CameraRole
+
+    role = CameraRole(cmd.camera)
+    twin_board = TwinBoardConfig(board=cmd.board)
+    placement = GripperBoard(config=twin_board) if role is CameraRole.THIRD_PERSON else TableBoard(config=twin_board)
+    start = make_pose(np.diag([1.0, -1.0, -1.0]), cmd.start or _SIM_START[cmd.camera])
+    solve = SolveConfig(method=cmd.method, seed=cmd.seed, max_translation_mm=cmd.max_translation_mm,
+                        max_rotation_deg=cmd.max_rotation_deg)
+    poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
+    with Twin(TwinConfig(width=cmd.width, height=cmd.height), edit_spec=placement.edit) as twin:
+        with twin.env(roles=(role,)) as env:
+            try:
+                collected, result = calibrate(env, role, start, board=cmd.board, poses=poses, solve=solve)
+            except CalibrationError as exc:
+                print(f"fp3 calibrate: {exc}", file=sys.stderr)
+                return REFUSED
+            true = twin.true_T_base_cam(role) if role is CameraRole.THIRD_PERSON else twin.true_T_flange_cam()
+    print(collected.report())
+    print(result.report())
+    dp, dr = pose_error(result.X, true)
+    print(f"twin ground truth: error {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
+    try:
+        entry = entry_from_result(result, serial=collected.serial, K=collected.K, image_size=collected.image_size,
+                                  duration_s=collected.seconds, force=cmd.force)
+    except CalibrationError as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return REFUSED
+    store = CalibrationStore.load_or_empty(cmd.file)
+    store.put(entry)
+    path = store.save()
+    print(f"saved the {role.value} calibration of {entry.serial} to {path}" + (" (FORCED)" if entry.forced else ""))
+    return 0
+
+
+def _verify_sim(cmd: Verify) -> int:
+    import numpy as np
+
+    from calibration.errors import CalibrationError
+    from calibration.procedure import move_to
+    from calibration.store import CalibrationStore
+    from calibration.verify import RobotModel, show, verify_observation
+    from robot.geometry import make_pose, pose_error
+    from robot.sim import Twin, TwinConfig
+    from robot.types import CameraRole
+
+    try:
+        store = CalibrationStore.load(cmd.file)
+        for line in store.stale(max_age_s=cmd.max_age_hours * 3600):
+            print(f"warning: {line}")
+        roles = tuple(r for r in CameraRole if any(e.role is r for e in store.entries.values()))
+        mounts = store.mounts(roles, max_age_s=cmd.max_age_hours * 3600)
+    except CalibrationError as exc:
+        print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
+        return REFUSED
+    model = RobotModel()
+    with Twin(TwinConfig(width=cmd.width, height=cmd.height)) as twin:
+        with twin.env(mounts=mounts, roles=roles) as env:
+            # the gripper in view of the third-person camera, fingertips in view of the wrist camera
+            move_to(env, make_pose(np.diag([1.0, -1.0, -1.0]), [0.5, 0.1, 0.35]))
+            obs = env.observe()
+            truth = twin.true_mounts()
+        report, clouds = verify_observation(obs, model, stride=1 if cmd.width <= 640 else 2)
+    for role, mount in mounts.items():
+        dp, dr = pose_error(mount.T_parent_cam, truth[role].T_parent_cam)
+        print(f"{role.value:>12s} calibration vs twin ground truth: {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
+    for line in report.lines():
+        print(line)
+    if cmd.view:
+        server = show(clouds, model.points(obs.robot.joint_positions), port=cmd.port)
+        print(f"viewer on http://127.0.0.1:{cmd.port} (Ctrl-C to stop)")
+        try:
+            import time
+
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.stop()
+    return 0

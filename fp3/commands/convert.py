@@ -1,19 +1,104 @@
-"""fp3 convert: not implemented yet (issue #4)."""
+"""fp3 convert: raw episodes (ours or DROID's) to FP3 point-cloud training files and a manifest.
+
+Each episode's wrist and third-person depth become N-point clouds in the base frame (cropped to the workspace
+box, farthest point sampled), idle steps are dropped as the released FP3 converter does, and the result is
+written as ``<output>/<episode path>/trajectory_pcd.h5`` plus ``<output>/manifest.json``. Re-running skips
+episodes already converted with the same settings; a corrupt input is reported and skipped. On a cluster,
+``--shard i/N`` splits the episodes; join the shard manifests afterwards with ``--merge-manifests``.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-
-from fp3.commands._pending import not_implemented
+import sys
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     input: str = ""
-    """folder of raw episodes"""
+    """folder of raw episodes (searched recursively for trajectory.h5; .incomplete is ignored), or one episode"""
     output: str = ""
-    """folder for the processed files"""
+    """folder for the processed files and the manifest"""
+    workers: int = 0
+    """processes (0: one per CPU core; 1: no pool)"""
+    shard: str = ""
+    """i/N: convert every N-th episode starting at i (cluster array jobs); empty: all"""
+    n_points: int = 4000
+    """points per view (FP3: 4000; the released converter wrote 8000)"""
+    crop_min: tuple[float, float, float] = (-1.0, -1.0, -1.0)
+    """workspace box lower corner, m in the base frame (released: -1 m on every axis)"""
+    crop_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """workspace box upper corner, m in the base frame"""
+    voxel_size: float = 0.0
+    """if > 0, one point per voxel of this edge (m) before FPS (for high-resolution depth)"""
+    seed: int = 0
+    """seeds FPS start points and the validation split"""
+    include_failure: bool = False
+    """also convert episodes under failure/ (the released converter takes success only)"""
+    keep_idle: bool = False
+    """keep DROID's idle steps (movement_enabled false) instead of dropping them"""
+    svo_width: int = 320
+    """width of depth and images read from DROID's SVO recordings (released: 320)"""
+    svo_height: int = 180
+    """height of depth and images read from SVO recordings (released: 180)"""
+    third_person_serial: str = ""
+    """which exterior camera is the third-person view when there are several (default: first by serial)"""
+    text_encoder: str = ""
+    """package.module:function (or :factory()) giving str -> embedding; empty: store the raw instruction only"""
+    n_val: int = 5
+    """episodes marked train=false in the manifest (released: 5)"""
+    merge_manifests: bool = False
+    """only join the manifest.shard-*.json files in --output into manifest.json, convert nothing"""
+    progress: bool = True
+    """show a progress bar"""
 
 
 def main(config: Config) -> int:
-    return not_implemented("convert", issue=4, missing="Depth-to-point-cloud conversion and the FP3 training files are not built.")
+    from fp3.data.convert import ConvertSettings, load_text_encoder, merge_manifests, parse_shard, run_convert
+    from fp3.perception.cloud import PerceptionConfig
+
+    if not config.output:
+        print("fp3 convert: --output is required", file=sys.stderr)
+        return 2
+    if config.merge_manifests:
+        try:
+            print(f"manifest: {merge_manifests(config.output)}")
+        except FileNotFoundError as e:
+            print(f"fp3 convert: {e}", file=sys.stderr)
+            return 1
+        return 0
+    if not config.input:
+        print("fp3 convert: --input is required", file=sys.stderr)
+        return 2
+    try:
+        shard = parse_shard(config.shard)
+        perception = PerceptionConfig(
+            n_points=config.n_points, crop_min=tuple(config.crop_min), crop_max=tuple(config.crop_max),
+            voxel_size=config.voxel_size, seed=config.seed,
+        )
+    except ValueError as e:
+        print(f"fp3 convert: {e}", file=sys.stderr)
+        return 2
+    encoder = None
+    if config.text_encoder:
+        encoder = load_text_encoder(config.text_encoder)
+    else:
+        print("fp3 convert: no --text-encoder given: storing the raw instruction only (no language embedding)", file=sys.stderr)
+    settings = ConvertSettings(
+        perception=perception,
+        drop_idle=not config.keep_idle,
+        svo_resolution=(config.svo_width, config.svo_height),
+        third_person_serial=config.third_person_serial or None,
+        text_encoder=config.text_encoder,
+    )
+    try:
+        summary = run_convert(
+            config.input, config.output, settings=settings, workers=config.workers, shard=shard,
+            include_failure=config.include_failure, text_encoder=encoder, n_val=config.n_val, progress=config.progress,
+        )
+    except FileNotFoundError as e:
+        print(f"fp3 convert: {e}", file=sys.stderr)
+        return 2
+    for line in summary.lines():
+        print(line)
+    return 1 if summary.failed and not summary.converted and not summary.skipped else 0

@@ -1,19 +1,166 @@
-"""fp3 run: not implemented yet (issue #7)."""
+"""fp3 run: run a policy in closed loop on the twin or the robot at 15 Hz, with the live viewer.
+
+The browser shows both cameras' clouds, the robot and the predicted 16-step chunk; its controls start, pause
+and stop episodes and latch an emergency stop. ``--mode sync`` executes 8 actions per chunk as released;
+``--mode async`` predicts the next chunk while the current one runs. See docs/viewer.md.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import sys
+from typing import Literal
 
-from fp3.commands._pending import not_implemented
+log = logging.getLogger("fp3.run")
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
+    robot: Literal["sim", "franka"] = "sim"
+    """sim: the MuJoCo twin; franka: the real robot (needs a site config)"""
     checkpoint: str = ""
-    """policy checkpoint"""
+    """policy checkpoint: our checkpoint folder or a released FP3 .pth"""
     instruction: str = ""
-    """language instruction"""
+    """language instruction of the episode"""
+    mode: Literal["sync", "async"] = "sync"
+    """sync: wait for each chunk and execute 8 of its 16 actions (as released); async: predict the next chunk
+    while the current one executes"""
+    scripted: bool = False
+    """ignore --checkpoint and run a scripted circle-tracing chunk policy (to try the loop and the viewer
+    without a trained model)"""
+    max_steps: int = 600
+    """control ticks per episode (15 Hz: 600 is 40 s)"""
+    device: str | None = None
+    """torch device for the policy (default: cuda if available, else cpu)"""
+    language_cache: str = ""
+    """folder of cached CLIP instruction embeddings (fp3.model.language.EmbeddingCache)"""
+    clip_weights: str = ""
+    """CLIP weights file used to fill the language cache on a miss"""
+    zero_language: bool = False
+    """feed a zero language embedding (the instruction is ignored): for checkpoints trained without language.
+    On the twin this is the fallback when no --language-cache is given."""
+    seed: int = 0
+    """seeds the diffusion noise of each chunk"""
+    inference_timeout_s: float = 2.0
+    """the watchdog holds the pose when a needed chunk is this late (s)"""
+    viewer: bool = True
+    """serve the live viewer"""
+    host: str = "127.0.0.1"
+    """viewer interface; 0.0.0.0 exposes it (and its robot controls) to the network"""
+    port: int = 8080
+    """viewer port"""
+    point_size_mm: float = 3.0
+    """viewer point size (mm)"""
+    autostart: bool = True
+    """start the first episode at once; off: wait for Start in the viewer"""
+    linger: bool = True
+    """with the viewer: after an episode, keep serving (Start runs another; Ctrl-C quits)"""
+    home: bool = True
+    """home the robot before each episode"""
+    record_dir: str = ""
+    """record each rollout here in the raw episode layout, with the predicted chunks (empty: no recording)"""
+    record_frames: bool = True
+    """with --record-dir: also store the camera frames"""
+    realtime: bool = True
+    """sim: pace the loop to wall time (off: as fast as the machine allows)"""
+    width: int = 320
+    """sim: camera width (px)"""
+    height: int = 180
+    """sim: camera height (px)"""
+    site_config: str = ""
+    """franka: the site config (TOML) naming the robot host and the cameras"""
 
 
 def main(config: Config) -> int:
-    return not_implemented("run", issue=7, missing="The closed-loop policy runner and its viewer are not built.")
+    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError, RunnerConfig, RunSession, ScriptedCirclePolicy
+    from robot.errors import RobotError
+
+    if config.robot == "franka":
+        import importlib.util
+
+        if importlib.util.find_spec("robot.franka") is None:
+            print(
+                "fp3 run --robot franka: the real Franka + ZED driver (robot.franka) is not in this tree yet, so "
+                "nothing was done. Use --robot sim to run on the twin.",
+                file=sys.stderr,
+            )
+            return 3
+        print("fp3 run --robot franka: wiring of the real driver into fp3 run is not done yet; nothing was done.", file=sys.stderr)
+        return 3
+
+    if not config.scripted and not config.checkpoint:
+        print("fp3 run: give --checkpoint PATH (or --scripted to try the loop without a model)", file=sys.stderr)
+        return 2
+    try:
+        runner_config = RunnerConfig(mode=config.mode, max_steps=config.max_steps, inference_timeout_s=config.inference_timeout_s)
+    except ValueError as exc:
+        print(f"fp3 run: {exc}", file=sys.stderr)
+        return 2
+
+    if config.scripted:
+        policy = ScriptedCirclePolicy()
+    else:
+        zero = config.zero_language
+        if not zero and not config.language_cache:
+            zero = True
+            print(
+                "WARNING: no --language-cache given: the policy gets a zero language embedding and ignores the "
+                "instruction (fine for a random or language-free checkpoint; not for a trained one).",
+                file=sys.stderr,
+            )
+        try:
+            policy = FP3ChunkPolicy.from_checkpoint(
+                config.checkpoint,
+                device=config.device,
+                language_cache=config.language_cache or None,
+                clip_weights=config.clip_weights or None,
+                zero_language=zero,
+                seed=config.seed,
+            )
+        except PolicyUnavailableError as exc:
+            print(f"fp3 run: {exc}", file=sys.stderr)
+            return 3
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"fp3 run: could not load checkpoint {config.checkpoint}: {exc}", file=sys.stderr)
+            return 2
+
+    from robot.sim import Twin, TwinConfig
+
+    viewer = None
+    if config.viewer:
+        from viewer.server import LiveViewer, ViewerConfig
+
+        viewer = LiveViewer(
+            ViewerConfig(host=config.host, port=config.port, point_size_mm=config.point_size_mm, instruction=config.instruction)
+        )
+        viewer.start()
+    try:
+        with Twin(TwinConfig(width=config.width, height=config.height, realtime=config.realtime, seed=config.seed)) as twin:
+            with twin.env() as env:
+                session = RunSession(
+                    env,
+                    policy,
+                    runner_config,
+                    viewer=viewer,
+                    record_dir=config.record_dir or None,
+                    record_frames=config.record_frames,
+                    home_on_start=config.home,
+                )
+                try:
+                    session.serve(config.instruction, autostart=config.autostart, linger=config.linger)
+                except KeyboardInterrupt:
+                    print("fp3 run: interrupted; holding pose and shutting down", file=sys.stderr)
+                for path in session.recordings:
+                    print(f"recorded: {path}")
+                last = session.results[-1] if session.results else None
+                if last is not None:
+                    print(f"episode: {last.state}, {last.ticks} ticks, {last.chunks} chunks, {last.holds} held ticks"
+                          + (f" ({last.message})" if last.message else ""))
+                return 0 if last is None or last.state in ("done", "stopped") else 1
+    except RobotError as exc:
+        print(f"fp3 run: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if viewer is not None:
+            viewer.close()

@@ -394,7 +394,12 @@ def _copy_rows(src_path: Path, dst_path: Path, n: int) -> None:
 
         def visit(name: str, obj: Any) -> None:
             if isinstance(obj, h5py.Dataset):
-                dst.create_dataset(name, data=obj[:n], chunks=obj.chunks, compression=obj.compression)
+                if n == 0 or obj.chunks is None:
+                    dst.create_dataset(name, shape=(n, *obj.shape[1:]), maxshape=(None, *obj.shape[1:]), dtype=obj.dtype,
+                                       chunks=obj.chunks or True)
+                else:
+                    chunks = (min(obj.chunks[0], n), *obj.chunks[1:])
+                    dst.create_dataset(name, data=obj[:n], chunks=chunks, compression=obj.compression)
 
         src.visititems(visit)
 

@@ -45,8 +45,21 @@ class FP3Model(nn.Module):
         self.camera_emb = nn.Linear(pe.embed_dim, D)
         self.lang_emb = nn.Linear(cfg.lang_dim, D)
         self.denoiser = Denoiser(cfg)
-        self.scheduler = make_scheduler(cfg)
+        with torch.device("cpu"):  # real tensors even when the model is built on the meta device
+            self.scheduler = make_scheduler(cfg)
         self._samplers: dict[int, DDIMSampler] = {}
+
+    def materialize_nonpersistent_buffers(self, device: str | torch.device = "cpu") -> None:
+        """After loading a state dict into a model built on the meta device, create the buffers no state dict
+        carries (timm's fused-qkv attention keeps a constant zero ``k_bias``)."""
+        for mod_name, mod in self.named_modules():
+            for name in list(getattr(mod, "_non_persistent_buffers_set", ())):
+                buf = mod._buffers.get(name)
+                if buf is None or not buf.is_meta:
+                    continue
+                if name != "k_bias":
+                    raise RuntimeError(f"non-persistent buffer {mod_name}.{name} has no known value to rebuild")
+                mod._buffers[name] = torch.zeros(buf.shape, dtype=buf.dtype, device=device)
 
     # ----------------------------------------------------------------------------------------------- encoding
     def _view_clouds(self, point_clouds: torch.Tensor | Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -144,7 +157,8 @@ class FP3Model(nn.Module):
     def sampler(self, num_inference_steps: int | None = None) -> DDIMSampler:
         n = self.cfg.num_inference_steps if num_inference_steps is None else int(num_inference_steps)
         if n not in self._samplers:
-            self._samplers[n] = DDIMSampler(make_scheduler(self.cfg), n, clip_sample=self.cfg.clip_sample)
+            with torch.device("cpu"):
+                self._samplers[n] = DDIMSampler(make_scheduler(self.cfg), n, clip_sample=self.cfg.clip_sample)
         return self._samplers[n]
 
     def sample_from_context(

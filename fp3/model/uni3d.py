@@ -30,19 +30,19 @@ def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool =
     if n > N:
         raise ValueError(f"farthest_point_sample: asked for {n} centres from a cloud of {N} points")
     xyz = xyz.float()
+    # distances (not squared: same argmax, one kernel fewer per step, which matters for the GPU launch count)
     dist = torch.full((B, N), 1e10, device=xyz.device, dtype=xyz.dtype)
     if skip_near_origin:
         # -1 is below every real distance, so these points never win the argmax
         dist = torch.where((xyz * xyz).sum(-1) <= 1e-3, torch.full_like(dist, -1.0), dist)
-    idx = torch.zeros(B, n, dtype=torch.long, device=xyz.device)
-    farthest = torch.zeros(B, dtype=torch.long, device=xyz.device)
-    batch = torch.arange(B, device=xyz.device)
-    for i in range(n):
-        idx[:, i] = farthest
-        centre = xyz[batch, farthest].unsqueeze(1)
-        dist = torch.minimum(dist, ((xyz - centre) ** 2).sum(-1))
-        farthest = dist.argmax(-1)
-    return idx
+    farthest = torch.zeros(B, 1, 1, dtype=torch.long, device=xyz.device)
+    picks = []
+    for _ in range(n):
+        picks.append(farthest)
+        centre = torch.gather(xyz, 1, farthest.expand(B, 1, 3))
+        torch.minimum(dist, torch.linalg.vector_norm(xyz - centre, dim=-1), out=dist)
+        farthest = dist.argmax(-1).view(B, 1, 1)
+    return torch.cat(picks, dim=1).view(B, n)
 
 
 def square_distance(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
@@ -54,6 +54,11 @@ def square_distance(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
 
 def group_points(pc: torch.Tensor, num_group: int, group_size: int, *, skip_near_origin: bool = True):
     """FPS centres (B, G, 3) and kNN groups (B, G, M, 6) of ``pc`` (B, N, 6): xyz relative to the centre, rgb as is."""
+    with torch.autocast(pc.device.type, enabled=False):  # bf16 distances would pick the wrong neighbours
+        return _group_points(pc.float(), num_group, group_size, skip_near_origin)
+
+
+def _group_points(pc: torch.Tensor, num_group: int, group_size: int, skip_near_origin: bool):
     xyz = pc[..., :3].contiguous()
     B, N, _ = xyz.shape
     if N < group_size:

@@ -44,6 +44,9 @@ class PerceptionConfig:
         voxel_size: if > 0, points are first reduced to one per voxel of this edge (m) before FPS, which bounds
             the extra coverage error by ``voxel_size * sqrt(3)``; 0 (default) runs FPS on every valid point.
             Worth it only for high-resolution depth (e.g. 1280x720), see docs/data.md.
+        pixel_stride: if > 1, only every ``pixel_stride``-th pixel in each image direction is back-projected
+            (K is scaled to match). 1 (default) uses every pixel; 2 or 4 make 1280x720 depth cost about what
+            640x360 or 320x180 does, at a small coverage cost (measured in bench/perception.py).
         seed: seeds the FPS start point, so a cloud is a deterministic function of its inputs.
     """
 
@@ -52,6 +55,7 @@ class PerceptionConfig:
     crop_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
     fps_h: int | None = None
     voxel_size: float = 0.0
+    pixel_stride: int = 1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -61,6 +65,8 @@ class PerceptionConfig:
             raise ValueError("perception.crop_min and crop_max must have 3 numbers each (x, y, z in metres)")
         if any(lo >= hi for lo, hi in zip(self.crop_min, self.crop_max)):
             raise ValueError(f"perception.crop_min {self.crop_min} must be below crop_max {self.crop_max} on every axis")
+        if self.pixel_stride < 1:
+            raise ValueError(f"perception.pixel_stride must be >= 1, got {self.pixel_stride}")
         if self.voxel_size < 0:
             raise ValueError(f"perception.voxel_size must be >= 0, got {self.voxel_size}")
 
@@ -235,6 +241,12 @@ def cloud_from_depth(
     d = np.asarray(depth)
     if rgb_a.shape[:2] != d.shape or rgb_a.ndim != 3 or rgb_a.shape[2] != 3:
         raise ValueError(f"rgb must be (H, W, 3) matching depth {d.shape}, got {rgb_a.shape}")
+    if cfg.pixel_stride > 1:
+        s = cfg.pixel_stride
+        d = d[::s, ::s]
+        rgb_a = rgb_a[::s, ::s]
+        # pixel u' of the strided image is pixel s*u' of the full one: fx, fy, cx, cy scale by 1/s
+        K = np.diag([1.0 / s, 1.0 / s, 1.0]) @ np.asarray(K, dtype=np.float64)
     pts_cam, pix = backproject(d, K)
     pts = transform_points(T_base_cam, pts_cam)
     keep = crop_mask(pts, cfg.crop_min, cfg.crop_max)

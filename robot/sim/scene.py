@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from robot import panda
 from robot.assets import panda_xml_path
+from robot.sim.meshes import use_decimated_visual_meshes
 
 #: Vertical fields of view (deg) of the ZED 2 and the ZED mini at 16:9 (Stereolabs datasheets: 70 and 60).
 ZED2_FOVY_DEG = 70.0
@@ -48,6 +49,9 @@ class SceneConfig:
         ball_rgba: ball colour.
         servo_kp: joint position-servo stiffness (N m/rad), joints 1-7.
         max_resolution: largest (width, height) any camera will render at (sizes the offscreen buffer).
+        visual_mesh_cell: grid size (m) to which the visual meshes are simplified for faster software
+            rendering (4 mm keeps the look and cuts the triangles 3x); None keeps the full meshes. The
+            collision meshes and the dynamics are the same either way.
     """
 
     third_person_position: tuple[float, float, float] = (1.0, 0.65, 0.65)
@@ -62,6 +66,7 @@ class SceneConfig:
     ball_rgba: tuple[float, float, float, float] = (0.9, 0.2, 0.15, 1.0)
     servo_kp: tuple[float, ...] = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
     max_resolution: tuple[int, int] = (1280, 720)
+    visual_mesh_cell: float | None = 0.004
 
 
 def look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
@@ -99,6 +104,8 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
     spec.visual.map.znear = 0.01
 
+    if config.visual_mesh_cell is not None:
+        use_decimated_visual_meshes(spec, config.visual_mesh_cell)
     _make_servos(spec, config)
     for i in range(1, 8):
         spec.body(f"link{i}").gravcomp = 1.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import os
 import weakref
 
 import mujoco
@@ -10,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from robot import panda
+from robot.errors import CameraError
 from robot.geometry import FloatArray
 from robot.sim.scene import (
     ARM_ACTUATORS,
@@ -158,11 +160,21 @@ class SimWorld:
 
     def close(self) -> None:
         for renderer in self._renderers.values():
-            renderer.close()
+            try:
+                renderer.close()
+            except Exception:  # noqa: BLE001 - at interpreter exit the GL display may already be gone
+                pass
         self._renderers.clear()
 
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (int(width), int(height))
         if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            try:
+                self._renderers[key] = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            except Exception as exc:  # GLFW/EGL/OSMesa errors have no common base class
+                raise CameraError(
+                    f"MuJoCo could not open an offscreen GL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): "
+                    f"{exc}. On a machine without a display set MUJOCO_GL=egl (or MUJOCO_GL=osmesa after "
+                    "`apt-get install libosmesa6`) before mujoco is first imported."
+                ) from exc
         return self._renderers[key]

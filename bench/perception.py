@@ -1,0 +1,120 @@
+"""Benchmark of per-tick perception: two RGB-D views from the twin to two N-point base-frame clouds.
+
+Ours (fp3.perception: invalid and out-of-box points removed, exact FPS with fpsample over what remains)
+against the released FP3 robot-time pipeline (fp3.perception.released: every pixel kept, NaN and out-of-box
+points zero-filled, FPS over all H*W points with h=7), on the same frames, in the same run, alternating.
+Coverage radius = the largest distance from any valid in-box point to its nearest sample (lower is better).
+
+Run: python bench/perception.py [--ticks 12] [--hd-ticks 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _common import print_table  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+
+def record_frames(width: int, height: int, ticks: int):
+    """Observations from the twin while the flange moves along a small arc (so the wrist view changes)."""
+    from robot import Action
+    from robot.sim import Twin, TwinConfig
+
+    twin = Twin(TwinConfig(width=width, height=height))
+    out = []
+    with twin.env() as env:
+        obs = env.observe()
+        T0 = obs.robot.T_base_flange.copy()
+        for k in range(ticks):
+            T = T0.copy()
+            T[:3, 3] += [0.004 * k, 0.006 * np.sin(k / 3), -0.003 * k]
+            env.step(Action(T_base_flange=T, gripper_position=0.0))
+            out.append(env.observe())
+    twin.close()
+    return out
+
+
+def in_box_points(frame, T):
+    from fp3.perception import backproject, crop_mask, transform_points
+
+    p, _ = backproject(frame.depth, frame.K)
+    p = transform_points(T, p)
+    return p[crop_mask(p, (-1, -1, -1), (1, 1, 1))]
+
+
+_RELEASED: dict = {}
+
+
+def run(obs_list, n_points: int, *, voxel: float = 0.0, stride: int = 1, label: str = ""):
+    from fp3.perception import PerceptionConfig, clouds_from_observation
+    from fp3.perception.released import released_cloud
+
+    cfg = PerceptionConfig(n_points=n_points, voxel_size=voxel, pixel_stride=stride)
+    t_ours, t_rel, cov_ours, cov_rel, n_in = [], [], [], [], []
+    for i, obs in enumerate(obs_list):
+        t = time.perf_counter()
+        ours = clouds_from_observation(obs, cfg, seed=i)
+        t_ours.append(time.perf_counter() - t)
+        key = (id(obs), n_points)
+        if key not in _RELEASED:  # the baseline is the same for every variant of ours on these frames
+            t = time.perf_counter()
+            rel = {r.value: released_cloud(depth=f.depth, rgb=f.rgb, K=f.K, T_base_cam=obs.T_base_cam[r], n_points=n_points, seed=i)
+                   for r, f in obs.frames.items()}
+            _RELEASED[key] = (rel, time.perf_counter() - t)
+        rel, dt = _RELEASED[key]
+        t_rel.append(dt)
+        for r, f in obs.frames.items():
+            pts = in_box_points(f, obs.T_base_cam[r])
+            n_in.append(len(pts))
+            cov_ours.append(cKDTree(ours[r.value][:, :3]).query(pts)[0].max())
+            cov_rel.append(cKDTree(rel[r.value][:, :3]).query(pts)[0].max())
+    return {
+        "label": label,
+        "ours_ms": float(np.median(t_ours) * 1e3),
+        "released_ms": float(np.median(t_rel) * 1e3),
+        "cov_ours_mm": float(np.median(cov_ours) * 1e3),
+        "cov_rel_mm": float(np.median(cov_rel) * 1e3),
+        "cov_ratio": float(np.median(np.array(cov_ours) / np.array(cov_rel))),
+        "in_box": int(np.median(n_in)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=12, help="control ticks at 320x180")
+    ap.add_argument("--hd-ticks", type=int, default=3, help="control ticks at 1280x720 (0 to skip)")
+    ap.add_argument("--n-points", type=int, default=4000)
+    args = ap.parse_args()
+
+    results = []
+    sd = record_frames(320, 180, args.ticks)
+    results.append(run(sd, args.n_points, label="320x180"))
+    if args.hd_ticks > 0:
+        hd = record_frames(1280, 720, args.hd_ticks)
+        results.append(run(hd, args.n_points, label="1280x720"))
+        results.append(run(hd, args.n_points, stride=2, label="1280x720, ours with pixel_stride 2"))
+        results.append(run(hd, args.n_points, stride=4, label="1280x720, ours with pixel_stride 4"))
+    rows = [
+        (r["label"], f"{r['ours_ms']:.1f}", f"{r['released_ms']:.1f}", f"{r['released_ms'] / r['ours_ms']:.2f}x",
+         f"{r['cov_ours_mm']:.2f}", f"{r['cov_rel_mm']:.2f}", f"{r['cov_ratio']:.3f}", str(r["in_box"]))
+        for r in results
+    ]
+    print(f"per control tick: 2 views -> 2 x {args.n_points} points (medians; twin frames; same frames for both)")
+    print_table(rows, ("frames", "ours ms", "released ms", "speed-up", "cov ours mm", "cov released mm", "cov ratio", "in-box pts/view"))
+    r = results[0]
+    print(
+        f"headline: 2 views 320x180 -> 2x{args.n_points} points per tick: ours {r['ours_ms']:.1f} ms, released "
+        f"{r['released_ms']:.1f} ms ({r['released_ms'] / r['ours_ms']:.2f}x faster), coverage ratio {r['cov_ratio']:.3f} (<= 1 is as good or better)"
+    )
+
+
+if __name__ == "__main__":
+    main()

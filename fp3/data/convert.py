@@ -1,0 +1,339 @@
+"""Raw episodes (ours or DROID's) to processed FP3 files: the engine behind ``fp3 convert``.
+
+Per episode: read the wrist and third-person frames step by step, turn each into an N-point base-frame cloud
+(:mod:`fp3.perception`), drop DROID's idle steps (``movement_enabled`` false) as the released converter does,
+and write ``trajectory_pcd.h5`` atomically (temporary file, then rename) under the output folder at the episode's
+relative path. Episodes run in a process pool. An episode whose output exists with the same settings is skipped
+(resume); a corrupt or truncated input is reported with its path and reason and never stops the run or leaves
+a partial output. ``shard=(i, n)`` takes every n-th episode (by sorted path) starting at i, so a cluster array
+job splits DROID; each shard writes ``manifest.shard-<i>-of-<n>.json`` and :func:`merge_manifests` joins them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fp3.data.processed import (
+    ATTR_SETTINGS,
+    MANIFEST_FILE,
+    PROCESSED_FILE,
+    ManifestEntry,
+    ProcessedEpisode,
+    ProcessedFile,
+    TextEncoderCache,
+    read_manifest,
+    split_validation,
+    write_manifest,
+    write_processed,
+)
+from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes
+from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertSettings:
+    """What determines a processed file (an output with other settings is converted again).
+
+    Attributes:
+        perception: crop box, N, FPS settings, seed.
+        drop_idle: drop steps with ``movement_enabled`` false (released default).
+        svo_resolution: (width, height) for DROID's SVO depth (released: 320 x 180).
+        third_person_serial: the exterior camera to use when there are several (default: first by serial).
+        text_encoder: a name for the encoder used (recorded; ``""`` when none).
+    """
+
+    perception: PerceptionConfig = PerceptionConfig()
+    drop_idle: bool = True
+    svo_resolution: tuple[int, int] = (320, 180)
+    third_person_serial: str | None = None
+    text_encoder: str = ""
+
+    def to_json(self) -> str:
+        d = dataclasses.asdict(self)
+        return json.dumps(d, sort_keys=True)
+
+
+@dataclasses.dataclass
+class ConvertSummary:
+    """What a run did. ``failed`` holds (input path, reason)."""
+
+    planned: int = 0
+    converted: int = 0
+    skipped: int = 0
+    frames: int = 0
+    idle_dropped: int = 0
+    padded_frames: int = 0
+    failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    manifest: str = ""
+    seconds: float = 0.0
+
+    def lines(self) -> list[str]:
+        fps = self.frames / self.seconds if self.seconds > 0 else 0.0
+        out = [
+            f"episodes planned {self.planned}: converted {self.converted}, skipped (already converted) {self.skipped}, failed {len(self.failed)}",
+            f"frames written {self.frames} ({fps:.1f} frames/s), idle frames dropped {self.idle_dropped}, "
+            f"views with fewer than N points (padded) {self.padded_frames}",
+        ]
+        out += [f"FAILED {p}: {r}" for p, r in self.failed]
+        if self.manifest:
+            out.append(f"manifest: {self.manifest}")
+        return out
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/N"`` (0 <= i < N) to (i, N); ``""`` is the whole run (0, 1)."""
+    if not text:
+        return 0, 1
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError as e:
+        raise ValueError(f"--shard must look like i/N (e.g. 3/64), got {text!r}") from e
+    if n < 1 or not 0 <= i < n:
+        raise ValueError(f"--shard {text!r}: need 0 <= i < N")
+    return i, n
+
+
+def output_path_for(episode: Path, input_root: Path, output_root: Path) -> Path:
+    """Where an episode's processed file goes: its path relative to the input root, under the output root."""
+    try:
+        rel = episode.relative_to(input_root)
+    except ValueError:
+        rel = Path(episode.name)
+    if str(rel) == ".":
+        rel = Path(episode.name)
+    return output_root / rel / PROCESSED_FILE
+
+
+def _already_done(out: Path, settings_json: str) -> bool:
+    if not out.is_file():
+        return False
+    try:
+        with ProcessedFile(out) as f:
+            return f.settings is not None and json.dumps(f.settings, sort_keys=True) == settings_json
+    except Exception:  # noqa: BLE001 - an unreadable old output is simply redone
+        return False
+
+
+def convert_episode(
+    episode: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    settings: ConvertSettings = ConvertSettings(),
+    language_embedding: npt.ArrayLike | None = None,
+) -> dict[str, Any]:
+    """Convert one raw episode folder into ``out_path``; returns counts and the instruction.
+
+    Raises on unreadable input (:class:`fp3.data.errors.EpisodeFormatError` and the like); ``out_path`` is then
+    untouched.
+    """
+    cfg = settings.perception
+    with RawEpisode(episode, svo_resolution=settings.svo_resolution, third_person_serial=settings.third_person_serial) as ep:
+        roles = [r for r in ("wrist", "third_person") if r in ep.cameras]
+        if not roles:
+            raise ValueError(f"{ep.file_path}: no wrist or exterior camera recorded")
+        keep = np.flatnonzero(ep.movement_enabled) if settings.drop_idle else np.arange(ep.length)
+        if keep.size == 0:
+            raise ValueError(f"{ep.file_path}: every one of its {ep.length} steps is idle (movement_enabled false)")
+        poses = {r: ep.T_base_cam(r) for r in roles}
+        clouds = {r: np.empty((keep.size, cfg.n_points, 6), np.float32) for r in roles}
+        intr = {r: np.empty((keep.size, 3, 3)) for r in roles}
+        padded = 0
+        for j, t in enumerate(keep):
+            for r in roles:
+                fr = ep.frame(r, int(t))
+                view = cloud_from_depth(depth=fr.depth, rgb=fr.rgb, K=fr.K, T_base_cam=poses[r][t], config=cfg, seed=cfg.seed + int(t))
+                clouds[r][j] = view.points
+                intr[r][j] = fr.K
+                padded += int(view.padded)
+        from fp3.data.raw import pose_to_droid6
+
+        extr = {r: np.stack([pose_to_droid6(T) for T in poses[r][keep]]) for r in roles}
+        instruction = ep.instruction
+        processed = ProcessedEpisode(
+            clouds=clouds,
+            cartesian_position=ep.cartesian_position[keep],
+            gripper_position=ep.gripper_position[keep],
+            action_cartesian_position=ep.action_cartesian_position[keep],
+            action_gripper_position=ep.action_gripper_position[keep],
+            instruction=instruction,
+            language_embedding=None if language_embedding is None else np.asarray(language_embedding, np.float32),
+            extrinsics=extr,
+            intrinsics=intr,
+            attrs={
+                ATTR_SETTINGS: settings.to_json(),
+                "fp3_source": str(Path(episode).resolve()),
+                "fp3_source_steps": int(ep.length),
+                "fp3_kept_steps": json.dumps(keep.tolist()),
+                "fp3_padded_views": int(padded),
+                "fp3_language_embedding": "given" if language_embedding is not None else "none: raw instruction only",
+                "success": bool(ep.success) if ep.success is not None else False,
+            },
+        )
+        write_processed(out_path, processed)
+        return {"frames": int(keep.size), "idle_dropped": int(ep.length - keep.size), "padded": padded, "instruction": instruction}
+
+
+def _worker(task: tuple[str, str, str, Any]) -> tuple[str, str, dict[str, Any] | None, str]:
+    episode, out, settings_json, emb = task
+    settings = _settings_from_json(settings_json)
+    try:
+        result = convert_episode(episode, out, settings=settings, language_embedding=emb)
+        return episode, out, result, ""
+    except Exception as e:  # noqa: BLE001 - reported per episode, the run goes on
+        return episode, out, None, f"{type(e).__name__}: {e}"
+
+
+def _settings_from_json(text: str) -> ConvertSettings:
+    d = json.loads(text)
+    p = d.pop("perception")
+    p["crop_min"] = tuple(p["crop_min"])
+    p["crop_max"] = tuple(p["crop_max"])
+    d["svo_resolution"] = tuple(d["svo_resolution"])
+    return ConvertSettings(perception=PerceptionConfig(**p), **d)
+
+
+def _instruction_of(episode: Path) -> str:
+    with RawEpisode(episode) as ep:
+        return ep.instruction
+
+
+def run_convert(
+    input_root: str | os.PathLike,
+    output_root: str | os.PathLike,
+    *,
+    settings: ConvertSettings = ConvertSettings(),
+    workers: int = 0,
+    shard: tuple[int, int] = (0, 1),
+    include_failure: bool = False,
+    text_encoder: Callable[[str], npt.ArrayLike] | None = None,
+    n_val: int = 5,
+    progress: bool = True,
+) -> ConvertSummary:
+    """Convert every episode under ``input_root`` (this shard's share) into ``output_root``.
+
+    Args:
+        workers: processes (0: one per CPU; 1: in this process, no pool).
+        include_failure: also convert episodes under ``failure/`` (the released converter takes success only).
+        text_encoder: ``str -> (D,)`` embedding (the network's CLIP); each distinct instruction is encoded
+            once. ``None``: only the raw instruction is stored, and the file says so.
+        n_val: episodes marked ``train: false`` in the manifest (released: 5), chosen by a seeded hash of the
+            whole run's episode list so that shards agree.
+    """
+    t0 = time.perf_counter()
+    inp, outp = Path(input_root), Path(output_root)
+    if not inp.exists():
+        raise FileNotFoundError(f"input folder {inp} does not exist")
+    episodes = [inp] if (inp / TRAJECTORY_FILE).is_file() else find_episodes(inp, include_failure=include_failure)
+    all_outs = [output_path_for(e, inp, outp) for e in episodes]
+    val = split_validation([str(o.relative_to(outp)) for o in all_outs], n_val=n_val, seed=settings.perception.seed)
+    i, n = shard
+    mine = [(e, o) for k, (e, o) in enumerate(zip(episodes, all_outs)) if k % n == i]
+    summary = ConvertSummary(planned=len(mine))
+    sj = settings.to_json()
+    todo, done_ok = [], []
+    for e, o in mine:
+        if _already_done(o, sj):
+            summary.skipped += 1
+            done_ok.append(o)
+        else:
+            todo.append((e, o))
+    embeddings: dict[str, np.ndarray] = {}
+    instr_by_episode: dict[Path, str] = {}
+    if text_encoder is not None and todo:
+        cache = text_encoder if isinstance(text_encoder, TextEncoderCache) else TextEncoderCache(text_encoder)
+        for e, _ in todo:
+            try:
+                instr_by_episode[e] = _instruction_of(e)
+                embeddings[instr_by_episode[e]] = cache(instr_by_episode[e])
+            except Exception:  # noqa: BLE001 - the worker reports the unreadable file
+                pass
+    tasks = [(str(e), str(o), sj, embeddings.get(instr_by_episode.get(e, ""), None) if text_encoder else None) for e, o in todo]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc=f"convert{'' if n == 1 else f' shard {i}/{n}'}", unit="ep")
+
+    def record(res: tuple[str, str, dict[str, Any] | None, str]) -> None:
+        episode, out, result, err = res
+        if result is None:
+            summary.failed.append((episode, err))
+            log.warning("skipped %s: %s", episode, err)
+        else:
+            summary.converted += 1
+            summary.frames += result["frames"]
+            summary.idle_dropped += result["idle_dropped"]
+            summary.padded_frames += result["padded"]
+            done_ok.append(Path(out))
+        if bar is not None:
+            bar.update(1)
+
+    nproc = (os.cpu_count() or 1) if workers <= 0 else workers
+    if nproc == 1 or len(tasks) <= 1:
+        for task in tasks:
+            record(_worker(task))
+    else:
+        with ProcessPoolExecutor(max_workers=min(nproc, len(tasks))) as pool:
+            futures = [pool.submit(_worker, task) for task in tasks]
+            for fut in as_completed(futures):
+                record(fut.result())
+    if bar is not None:
+        bar.close()
+    entries = []
+    for o in sorted(done_ok):
+        rel = o.relative_to(outp)
+        try:
+            with ProcessedFile(o) as f:
+                lang = f.instruction
+        except Exception as e:  # noqa: BLE001
+            summary.failed.append((str(o), f"output unreadable after conversion: {e}"))
+            continue
+        entries.append(ManifestEntry(path=str(rel), lang=lang, train=str(rel) not in val))
+    name = MANIFEST_FILE if n == 1 else f"manifest.shard-{i}-of-{n}.json"
+    write_manifest(outp / name, entries)
+    summary.manifest = str(outp / name)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def merge_manifests(output_root: str | os.PathLike) -> Path:
+    """Join every ``manifest.shard-*.json`` in ``output_root`` into ``manifest.json`` (sorted, no duplicates)."""
+    outp = Path(output_root)
+    seen: dict[str, ManifestEntry] = {}
+    shards = sorted(outp.glob("manifest.shard-*.json"))
+    if not shards:
+        raise FileNotFoundError(f"no manifest.shard-*.json in {outp}")
+    for p in shards:
+        for e in read_manifest(p):
+            rel = os.path.relpath(e.path, outp)
+            seen[rel] = ManifestEntry(path=rel, lang=e.lang, train=e.train)
+    dest = outp / MANIFEST_FILE
+    write_manifest(dest, [seen[k] for k in sorted(seen)])
+    return dest
+
+
+def load_text_encoder(spec: str) -> Callable[[str], npt.ArrayLike]:
+    """``"package.module:function"`` to that callable; ``"package.module:factory()"`` calls the factory (no
+    arguments) and uses the encoder it returns (e.g. one that loads CLIP once)."""
+    import importlib
+
+    factory = spec.endswith("()")
+    mod_name, _, attr = spec.removesuffix("()").partition(":")
+    if not mod_name or not attr:
+        raise ValueError(f"--text-encoder must look like package.module:function, got {spec!r}")
+    obj = getattr(importlib.import_module(mod_name), attr)
+    return obj() if factory else obj
+

@@ -1,0 +1,181 @@
+"""A run session: the runner, the live viewer and the optional recorder wired together.
+
+The viewer's controls act on the runner from viser's thread: Start begins (or resumes) an episode with the
+text box's instruction, Pause holds the pose, Stop ends the episode, EMERGENCY STOP latches the robot's stop
+(released only by restarting ``fp3 run``). Between episodes the session keeps the viewer live at a few Hz.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+from fp3.runner.chunk import ChunkPolicy, PlannedChunk
+from fp3.runner.loop import EpisodeResult, Runner, RunnerConfig, TickRecord
+from fp3.runner.recording import RolloutRecorder
+from robot.env import RobotEnv
+from robot.types import Observation
+
+log = logging.getLogger(__name__)
+
+
+class RunSession:
+    """Runs episodes of a policy with an optional viewer and recorder.
+
+    Args:
+        env: a connected environment.
+        policy: the chunk policy.
+        config: chunk execution settings.
+        viewer: a started ``viewer.server.LiveViewer`` (or None); its ``on_command`` is set to this session's.
+        record_dir: record each rollout under this folder (raw episode layout); None records nothing.
+        record_frames: with ``record_dir``, also store the camera frames.
+        home_on_start: home the robot before each episode.
+    """
+
+    def __init__(
+        self,
+        env: RobotEnv,
+        policy: ChunkPolicy,
+        config: RunnerConfig | None = None,
+        *,
+        viewer=None,  # noqa: ANN001 - viewer.server.LiveViewer; imported lazily
+        record_dir: str | Path | None = None,
+        record_frames: bool = True,
+        home_on_start: bool = True,
+    ) -> None:
+        self.env = env
+        self.runner = Runner(env, policy, config, on_tick=self._on_tick, on_chunk=self._on_chunk)
+        self.viewer = viewer
+        if viewer is not None:
+            viewer.on_command = self.handle_command
+        self.record_dir = None if record_dir is None else Path(record_dir)
+        self.record_frames = record_frames
+        self.home_on_start = home_on_start
+        self.results: list[EpisodeResult] = []
+        self.recordings: list[Path] = []
+        self._start = threading.Event()
+        self._quit = threading.Event()
+        self._instruction = ""
+        self._recorder: RolloutRecorder | None = None
+
+    # Controls ------------------------------------------------------------------------------------
+
+    def handle_command(self, command) -> None:  # noqa: ANN001 - viewer.server.ViewerCommand
+        kind = command.kind
+        if kind == "estop":
+            self.runner.emergency_stop("emergency stop pressed in the viewer")
+        elif kind == "stop":
+            self.runner.request_stop()
+        elif kind == "pause":
+            self.runner.request_pause()
+        elif kind == "start":
+            if self.runner.state == "paused":
+                self.runner.request_resume()
+            elif self.runner.state != "running":
+                self._instruction = command.instruction
+                self._start.set()
+
+    def quit(self) -> None:
+        """End the session after the current episode (stops it too)."""
+        self._quit.set()
+        self._start.set()
+        self.runner.request_stop()
+
+    # Episodes ------------------------------------------------------------------------------------
+
+    def run_episode(self, instruction: str) -> EpisodeResult:
+        """Home (if configured), then run one episode; records it if a record folder was given."""
+        self.runner.request_resume()
+        if self.home_on_start and not self.env.robot.safety.stopped:
+            with self.runner._io_lock:
+                self.env.reset()
+        if self.record_dir is not None:
+            self._recorder = RolloutRecorder(
+                self.record_dir, task=instruction, mode=self.runner.config.mode, record_frames=self.record_frames
+            )
+        try:
+            result = self.runner.run_episode(instruction)
+        finally:
+            if self._recorder is not None:
+                self.recordings.append(self._recorder.close())
+                self._recorder = None
+        self.results.append(result)
+        log.info("episode: %s after %d ticks, %d chunks, %d held ticks", result.state, result.ticks, result.chunks, result.holds)
+        self._publish_idle()
+        return result
+
+    def serve(self, instruction: str, *, autostart: bool = True, linger: bool = True) -> None:
+        """Run episodes: the first at once if ``autostart``, later ones when Start is pressed; returns on
+        :meth:`quit`, or after the first episode when ``linger`` is off (or there is no viewer)."""
+        self._instruction = instruction
+        if autostart:
+            self._start.set()
+        while not self._quit.is_set():
+            if not self._start.is_set():
+                self._publish_idle()
+                self._start.wait(0.2)
+                continue
+            self._start.clear()
+            if self._quit.is_set():
+                break
+            self.run_episode(self._instruction)
+            if not linger or self.viewer is None:
+                break
+
+    # Hooks ---------------------------------------------------------------------------------------
+
+    def _on_chunk(self, planned: PlannedChunk) -> None:
+        if self._recorder is not None:
+            self._recorder.add_chunk(
+                planned.chunk.T_base_flange, planned.chunk.gripper, chunk_id=planned.chunk_id,
+                obs_tick=planned.obs_tick, inference_s=planned.inference_s,
+            )
+
+    def _on_tick(self, record: TickRecord, obs: Observation, current: PlannedChunk | None) -> None:
+        if self._recorder is not None:
+            self._recorder.add_tick(
+                obs, record.report.action, record.requested, chunk_id=record.chunk_id,
+                chunk_index=record.chunk_index, hold=record.hold,
+            )
+        if self.viewer is not None:
+            from viewer.server import ChunkView, ViewerFrame
+
+            chunk_view = None
+            clouds = None
+            if current is not None:
+                cfg = self.runner.config
+                executed = current.index_for(record.tick, cfg.obs_horizon) + (0 if record.hold else 1)
+                chunk_view = ChunkView(current.chunk.T_base_flange, current.chunk.gripper, executed, current.chunk_id)
+                if current.obs_tick == record.tick or record.tick - current.obs_tick <= 1:
+                    clouds = current.chunk.clouds
+            self.viewer.publish(ViewerFrame(observation=obs, clouds=clouds, chunk=chunk_view, status=self._status(record.tick)))
+
+    def _status(self, tick: int):  # noqa: ANN202 - viewer.server.ViewerStatus
+        from viewer.server import ViewerStatus
+
+        r = self.runner
+        return ViewerStatus(
+            state=r.state, control_hz=r.control_hz, inference_ms=1000.0 * r.last_inference_s, tick=tick,
+            message=r.message, mode=r.config.mode,
+        )
+
+    def _publish_idle(self) -> None:
+        if self.viewer is None:
+            return
+        from viewer.server import ViewerFrame
+
+        try:
+            with self.runner._io_lock:
+                obs = self.env.observe(self._instruction)
+        except Exception:  # noqa: BLE001 - the viewer just misses a frame
+            log.exception("could not observe between episodes")
+            return
+        state = "estopped" if self.env.robot.safety.stopped else ("idle" if self.runner.state == "running" else self.runner.state)
+        from viewer.server import ViewerStatus
+
+        self.viewer.publish(
+            ViewerFrame(observation=obs, status=ViewerStatus(state=state, message=self.runner.message, mode=self.runner.config.mode))
+        )
+        time.sleep(0)  # let the viewer thread run

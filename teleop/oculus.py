@@ -1,0 +1,218 @@
+"""The Quest 2 teleoperator: rail-berkeley's ``oculus_reader`` read in its own thread, DROID's mapping per tick.
+
+``oculus_reader`` (git + adb, not on PyPI) is imported only when :meth:`OculusAgent.start` runs without a reader
+given; its absence is a :class:`~robot.errors.MissingDependencyError` that says how to install it. The reader
+thread polls ``get_transformations_and_buttons()`` at 50 Hz, as DROID's ``VRPolicy`` does, and feeds
+:class:`teleop.mapping.ControllerMapping`; :meth:`OculusAgent.act` turns the latest state into this tick's
+absolute flange target (base frame, metres) and gripper position ([0, 1], 0 open).
+
+A "new message" is a new object from the reader: oculus_reader builds fresh dicts for every logcat line and
+returns the same ones until the next, so a headset that stopped sending (asleep, unplugged, out of range)
+shows up as the same object returned again, and after ``headset_timeout_s`` the robot stops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any
+
+from robot.errors import ConfigError, MissingDependencyError
+from robot.types import Action, Observation
+from teleop.mapping import ControllerMapping, MappingConfig, TeleopCommand
+
+log = logging.getLogger(__name__)
+
+INSTALL_HINT = (
+    "the Quest 2 teleoperator needs rail-berkeley's oculus_reader: `sudo apt install android-tools-adb git-lfs`, "
+    "`git lfs install`, `git clone https://github.com/rail-berkeley/oculus_reader && pip install -e oculus_reader` "
+    "in this environment (the clone must fetch the APK through Git LFS); see docs/collect.md"
+)
+
+
+def import_oculus_reader() -> type:
+    """The ``OculusReader`` class, imported now (the package is optional)."""
+    try:
+        import oculus_reader  # noqa: PLC0415 - optional SDK, imported on use only
+    except ImportError as e:
+        raise MissingDependencyError(INSTALL_HINT) from e
+    cls = getattr(oculus_reader, "OculusReader", None)
+    if cls is None:
+        try:
+            from oculus_reader.reader import OculusReader as cls  # noqa: PLC0415, N813 - the upstream layout
+        except ImportError as e:
+            raise MissingDependencyError(f"oculus_reader is installed but has no OculusReader ({e}); {INSTALL_HINT}") from e
+    return cls
+
+
+@dataclasses.dataclass(frozen=True)
+class OculusConfig:
+    """The Quest 2 teleoperator.
+
+    Attributes:
+        mapping: DROID's controller -> robot mapping (gains, per-tick limits, which controller, timeout).
+        ip_address: the headset's IP for adb over Wi-Fi; None: the headset on USB (DROID's default).
+        poll_hz: how often the reader thread polls oculus_reader (DROID: 50 Hz).
+    """
+
+    mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
+    ip_address: str | None = None
+    poll_hz: float = 50.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.poll_hz <= 1000:
+            raise ConfigError(f"teleop.poll_hz must be in (0, 1000], got {self.poll_hz}")
+
+
+class OculusAgent:
+    """An agent (``act(observation) -> Action``) driven by a Quest 2 controller.
+
+    Args:
+        config: the mapping and the reader's settings.
+        reader: an object with ``get_transformations_and_buttons()`` (oculus_reader's ``OculusReader`` or a
+            test double); None: :meth:`start` constructs ``oculus_reader.OculusReader``.
+        clock: monotonic seconds (tests pass a fake clock).
+    """
+
+    def __init__(
+        self,
+        config: OculusConfig | None = None,
+        *,
+        reader: Any | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config or OculusConfig()
+        self.mapping = ControllerMapping(self.config.mapping)
+        self.reader = reader
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._last_obj: object | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.last_command: TeleopCommand | None = None
+        self.reads = 0
+        self.messages = 0
+        self._last_logged = ""
+
+    # Lifecycle ----------------------------------------------------------------------------------
+
+    def start(self, *, thread: bool = True) -> OculusAgent:
+        """Open the reader (imports oculus_reader if none was given) and start the 50 Hz reader thread."""
+        if self.reader is None:
+            cls = import_oculus_reader()
+            kwargs = {} if self.config.ip_address is None else {"ip_address": self.config.ip_address}
+            try:
+                self.reader = cls(**kwargs)
+            except SystemExit as e:  # oculus_reader calls exit(1) when no headset is found
+                raise ConfigError(
+                    "oculus_reader found no Quest: check `adb devices` lists it (USB debugging allowed in the "
+                    "headset), or give --oculus-ip for Wi-Fi; see docs/collect.md"
+                ) from e
+        if thread and self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="oculus-reader", daemon=True)
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop the reader thread and the reader."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        stop = getattr(self.reader, "stop", None)
+        if callable(stop):
+            try:
+                stop()
+            except Exception:  # noqa: BLE001 - closing must not raise over the real error
+                log.exception("error while stopping oculus_reader")
+
+    def __enter__(self) -> OculusAgent:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        period = 1.0 / self.config.poll_hz
+        while not self._stop.is_set():
+            try:
+                self.poll()
+            except Exception:  # noqa: BLE001 - a bad message must not kill the thread; the timeout stops motion
+                log.exception("oculus_reader read failed")
+            self._stop.wait(period)
+
+    # Reading ------------------------------------------------------------------------------------
+
+    def poll(self) -> bool:
+        """Read the reader once and feed the mapping; returns whether it was a new message.
+
+        The reader thread calls this at ``poll_hz``; tests call it directly to replay a recording step by step.
+        """
+        if self.reader is None:
+            raise ConfigError("OculusAgent.poll() before start(): no reader")
+        transforms, buttons = self.reader.get_transformations_and_buttons()
+        now = self.clock()
+        with self._lock:
+            self.reads += 1
+            new = bool(transforms) and transforms is not self._last_obj
+            if new:
+                self._last_obj = transforms
+                self.messages += 1
+            self.mapping.update(transforms or {}, buttons or {}, now, new=new)
+        return new
+
+    # Agent --------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Before each episode: forget origins, clutch and episode buttons (DROID's ``reset_state``)."""
+        with self._lock:
+            self.mapping.reset()
+            self.last_command = None
+
+    def act(self, observation: Observation) -> Action:
+        """This tick's absolute flange target (base frame) and gripper position."""
+        with self._lock:
+            cmd = self.mapping.command(observation.robot, self.clock())
+            self.last_command = cmd
+        if cmd.message != self._last_logged:
+            self._last_logged = cmd.message
+            if cmd.message:
+                (log.warning if not cmd.controller_on else log.info)("teleop: %s", cmd.message)
+        return cmd.action
+
+    def episode_end(self) -> bool | None:
+        """True after A (success), False after B (failure), None while the episode goes on."""
+        with self._lock:
+            return self.mapping.episode_end()
+
+    @property
+    def movement_enabled(self) -> bool:
+        cmd = self.last_command
+        return bool(cmd and cmd.movement_enabled)
+
+    @property
+    def controller_on(self) -> bool:
+        with self._lock:
+            return self.mapping.controller_on(self.clock())
+
+    @property
+    def status_message(self) -> str:
+        cmd = self.last_command
+        return cmd.message if cmd else ""
+
+    def step_info(self) -> dict[str, Any]:
+        """DROID's per-step controller info and targets of the last tick, for the episode file."""
+        cmd = self.last_command
+        return {
+            "movement_enabled": bool(cmd and cmd.movement_enabled),
+            "controller_on": bool(cmd and cmd.controller_on),
+            "target_T_base_flange": None if cmd is None else cmd.target_T_base_flange,
+            "target_gripper_position": None if cmd is None else cmd.target_gripper_position,
+        }

@@ -1,0 +1,150 @@
+"""fp3 convert: a twin episode converts, idle steps drop, corrupt inputs are skipped by path, runs resume,
+shards split, DROID-layout (SVO-only) episodes convert, and language embeddings are cached per instruction."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from test_raw_episode import build_droid_episode, svo_pyzed, write_episode  # noqa: F401 - svo_pyzed is a fixture
+
+from fp3.data.convert import ConvertSettings, parse_shard, run_convert
+from fp3.data.processed import ProcessedFile, cloud_key, read_manifest
+from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
+from fp3.perception import PerceptionConfig
+
+SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))
+
+
+@pytest.fixture(scope="module")
+def twin_episode(twin, tmp_path_factory):
+    """Five steps recorded from the twin with the raw writer (the arm holds still, the ball rests)."""
+    from robot import Action
+
+    root = tmp_path_factory.mktemp("twin_raw")
+    twin.reset()
+    cams = [CameraSpec(c.serial, c.role.value) for c in twin.cameras]
+    with twin.env() as env:
+        w = RawEpisodeWriter(root, metadata=EpisodeMetadata(current_task="push the red ball", robot_serial_number="sim"), cameras=cams)
+        for _ in range(5):
+            obs = env.observe()
+            action = Action.hold(obs.robot)
+            w.add_step(observation=obs, action=action)
+            env.step(action)
+        path = w.close(success=True)
+    return root, path, twin.data.body("ball").xpos.copy(), twin.config.ball_radius
+
+
+def test_twin_episode_converts(twin_episode, tmp_path):
+    from robot.geometry import rotation_to_6d
+
+    root, ep_path, ball, radius = twin_episode
+    s = run_convert(root, tmp_path / "out", workers=1, progress=False)
+    assert (s.converted, s.skipped, s.failed, s.frames) == (1, 0, [], 5)
+    (entry,) = read_manifest(tmp_path / "out" / "manifest.json")
+    assert entry.lang == "push the red ball" and entry.train
+    out = Path(entry.path)
+    assert out == tmp_path / "out" / ep_path.relative_to(root) / "trajectory_pcd.h5"
+    with h5py.File(out, "r") as f:
+        for role in ("wrist", "third_person"):
+            d = f[cloud_key(role)]
+            assert d.shape == (5, 4000, 6) and d.dtype == np.float16
+        tp = f[cloud_key("third_person")][4].astype(np.float32)
+        assert (np.abs(np.linalg.norm(tp[:, :3] - ball, axis=1) - radius) < 0.005).sum() >= 5  # the ball is in the cloud
+        assert np.abs(tp[:, :3]).max() <= 1.0 + 1e-3
+        assert f["action/abs_pos"].shape == (5, 3) and f["action/gripper_position"].shape == (5, 1)
+        c = f["action/cartesian_position"][()]
+        from scipy.spatial.transform import Rotation
+
+        np.testing.assert_allclose(f["action/abs_rot_6d"][()], rotation_to_6d(Rotation.from_euler("xyz", c[:, 3:]).as_matrix()))
+        assert f["observation/lang_fixed/language_raw"][0] == b"push the red ball"
+        assert "language_distilbert" not in f["observation/lang_fixed"]
+        assert "raw instruction only" in f.attrs["fp3_language_embedding"]
+
+
+def test_corrupt_input_is_skipped_by_path_and_the_run_resumes(tmp_path, capsys):
+    raw = tmp_path / "raw"
+    good = write_episode(raw, 4, idle=(1,), now=1_700_000_000)
+    bad = write_episode(raw, 4, now=1_700_000_100)
+    bad_frames = write_episode(raw, 4, now=1_700_000_200)
+    data = (bad / "trajectory.h5").read_bytes()
+    (bad / "trajectory.h5").write_bytes(data[: len(data) // 2])  # a truncated HDF5 file
+    frames = bad_frames / "recordings/RGBD/wr01.h5"
+    frames.write_bytes(frames.read_bytes()[:4000])
+    out = tmp_path / "out"
+    s = run_convert(raw, out, settings=SMALL, workers=2, progress=False)
+    assert s.converted == 1 and s.frames == 3 and s.idle_dropped == 1
+    failed = dict(s.failed)
+    assert set(failed) == {str(bad), str(bad_frames)}
+    assert "trajectory.h5" in failed[str(bad)] and "wr01.h5" in failed[str(bad_frames)]
+    assert not (out / bad.relative_to(raw)).exists() or not any((out / bad.relative_to(raw)).iterdir())
+    assert not (out / bad_frames.relative_to(raw) / "trajectory_pcd.h5").exists()
+    assert not list(out.rglob(".*.tmp-*"))  # no half-written output
+    assert [Path(e.path) for e in read_manifest(out / "manifest.json")] == [out / good.relative_to(raw) / "trajectory_pcd.h5"]
+    # resume: the good one is skipped, the bad ones are tried again and reported again
+    s2 = run_convert(raw, out, settings=SMALL, workers=1, progress=False)
+    assert (s2.converted, s2.skipped, len(s2.failed)) == (0, 1, 2)
+    # other settings: converted again
+    s3 = run_convert(raw, out, settings=ConvertSettings(perception=PerceptionConfig(n_points=32)), workers=1, progress=False)
+    assert (s3.converted, s3.skipped) == (1, 0)
+    with ProcessedFile(out / good.relative_to(raw) / "trajectory_pcd.h5") as f:
+        assert f.n_points == 32 and f.length == 3
+    # the command prints the summary with the failing paths
+    from fp3.commands.convert import Config, main
+
+    rc = main(Config(input=str(raw), output=str(out), n_points=32, workers=1, progress=False))
+    text = capsys.readouterr().out
+    assert rc == 0 and f"FAILED {bad}:" in text and "skipped (already converted) 1" in text
+
+
+def test_shards_split_the_episodes(tmp_path):
+    raw = tmp_path / "raw"
+    eps = [write_episode(raw, 2, now=1_700_000_000 + 10 * i) for i in range(5)]
+    seen = []
+    for i in range(3):
+        s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, shard=(i, 3), progress=False, n_val=1)
+        seen += [Path(e.path) for e in read_manifest(s.manifest)]
+    assert sorted(seen) == sorted(tmp_path / "out" / e.relative_to(raw) / "trajectory_pcd.h5" for e in eps)
+    from fp3.data.convert import merge_manifests
+
+    merged = read_manifest(merge_manifests(tmp_path / "out"))
+    assert len(merged) == 5 and sum(not e.train for e in merged) == 1
+    assert parse_shard("3/64") == (3, 64)
+    with pytest.raises(ValueError):
+        parse_shard("64/64")
+
+
+def test_droid_layout_episode_converts_dropping_idle_steps(tmp_path, svo_pyzed):
+    raw = tmp_path / "droid"
+    ep = build_droid_episode(raw / "success/2023-02-16/Thu_Feb_16_16:27:00_2023", n=5, idle=(1,))
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert (s.converted, s.frames, s.idle_dropped, s.failed) == (1, 4, 1, [])
+    with ProcessedFile(tmp_path / "out" / ep.relative_to(raw) / "trajectory_pcd.h5") as f:
+        assert f.length == 4 and f.instruction == "put the marker in the cup"
+        assert json.loads(f._f.attrs["fp3_kept_steps"]) == [0, 2, 3, 4]
+        tp = f.clouds("third_person", 0, 4)
+        # exterior camera looks straight down from z = 0.9 at a wall 0.8 + 0.01 i away: z = 0.1 - 0.01 i
+        np.testing.assert_allclose(tp[1, :, 2], 0.9 - 0.82, atol=2e-3)
+        np.testing.assert_allclose(tp[0, :, 3:], np.broadcast_to([30 / 255, 20 / 255, 10 / 255], (64, 3)), atol=2e-3)
+
+
+def test_language_embedding_is_encoded_once_per_instruction(tmp_path):
+    raw = tmp_path / "raw"
+    write_episode(raw, 2, task="wipe the table", now=1_700_000_000)
+    write_episode(raw, 3, task="wipe the table", now=1_700_000_010)
+    write_episode(raw, 2, task="open the drawer", now=1_700_000_020)
+    calls = []
+
+    def encode(text: str) -> np.ndarray:
+        calls.append(text)
+        return np.full(8, len(text), np.float32)
+
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=2, text_encoder=encode, progress=False)
+    assert s.converted == 3 and sorted(calls) == ["open the drawer", "wipe the table"]
+    for e in read_manifest(tmp_path / "out" / "manifest.json"):
+        with ProcessedFile(e.path) as f:
+            np.testing.assert_array_equal(f.language_embedding(), np.full(8, len(e.lang), np.float32))
+            assert f._f["observation/lang_fixed/language_distilbert"].shape == (f.length, 8)

@@ -1,0 +1,378 @@
+"""The Polymetis Franka driver against the fake ``polymetis`` (tests/fakes/polymetis.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from fakes.fixtures import fake_polymetis, fake_zed, loopback_only, no_sdks  # noqa: F401 - fixtures
+from scipy.spatial.transform import Rotation
+
+from robot import Action, MissingDependencyError, RobotFaultError, panda
+from robot.errors import ConfigError
+from robot.franka import FrankaConfig, FrankaRobot, gripper_position_from_width, gripper_width_from_position
+from robot.kinematics import default_kinematics
+from robot.safety import SafetyConfig
+from test_kinematics import dh_flange
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def servers(fake_polymetis):  # noqa: ANN001, F811
+    robot = fake_polymetis.register(fake_polymetis.FakeRobotServer(host="127.0.0.1", port=50051))
+    gripper = fake_polymetis.register(fake_polymetis.FakeGripperServer(host="127.0.0.1", port=50052))
+    return robot, gripper
+
+
+def _robot(**overrides) -> FrankaRobot:  # noqa: ANN003
+    return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics())
+
+
+def _moves(server) -> list[tuple[str, object]]:  # noqa: ANN001
+    return [c for c in server.commands if c[0] != "start_joint_impedance"]
+
+
+# Unit conversions ----------------------------------------------------------------------------------
+
+
+def test_gripper_width_conversion_by_hand() -> None:
+    assert gripper_position_from_width(0.085, 0.085) == 0.0  # open
+    assert gripper_position_from_width(0.0, 0.085) == 1.0  # closed
+    assert gripper_position_from_width(0.0625, 0.085) == pytest.approx(1 - 0.0625 / 0.085)
+    assert gripper_position_from_width(0.09, 0.085) == 0.0  # clipped
+    assert gripper_width_from_position(0.25, 0.085) == pytest.approx(0.06375)
+    assert gripper_width_from_position(1.5, 0.085) == 0.0
+    with pytest.raises(ValueError):
+        gripper_position_from_width(0.01, 0.0)
+
+
+# Connecting, state, commands -------------------------------------------------------------------------
+
+
+def test_connect_starts_one_joint_impedance_controller_with_the_configured_gains(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    kq = (60.0, 50.0, 60.0, 40.0, 30.0, 20.0, 10.0)
+    with _robot(Kq=kq, adaptive_impedance=False) as robot:
+        for _ in range(3):
+            robot.command(Action.hold(robot.state()))
+    starts = [c for c in robot_server.commands if c[0] == "start_joint_impedance"]
+    assert len(starts) == 1
+    gains = starts[0][1]
+    assert isinstance(gains["Kq"], torch.Tensor) and gains["Kq"].tolist() == list(kq)
+    assert gains["Kqd"].tolist() == [4, 6, 5, 5, 3, 2, 1] and gains["adaptive"] is False
+    # Disconnecting hands the arm back to the server's default (holding) controller.
+    assert robot_server.commands[-1][0] == "terminate_current_policy"
+
+
+def test_state_has_fk_flange_and_gripper_from_server_width(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    q = np.array([0.1, -0.5, 0.2, -2.2, 0.1, 1.9, 0.3])
+    robot_server.q = q.copy()
+    gripper_server.width = 0.085 * 0.25
+    with _robot() as robot:
+        state = robot.state()
+    np.testing.assert_allclose(state.joint_positions, q)
+    np.testing.assert_allclose(state.T_base_flange, dh_flange(q), atol=1e-6)
+    assert state.gripper_position == pytest.approx(0.75)
+    assert robot.max_width == 0.085
+
+
+def test_cartesian_target_becomes_joint_targets_that_reach_it(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    with _robot() as robot:
+        state = robot.state()
+        target = state.T_base_flange.copy()
+        target[:3, 3] += [0.04, 0.03, -0.03]
+        target[:3, :3] = Rotation.from_rotvec([0.0, 0.08, -0.05]).as_matrix() @ target[:3, :3]
+        report = robot.command(Action(T_base_flange=target, gripper_position=0.0))
+        assert report.ok
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    assert len(sent) == 1
+    T = dh_flange(sent[0])  # Franka's DH parameters: independent of the driver's model
+    assert np.linalg.norm(T[:3, 3] - target[:3, 3]) < 1e-3  # float32 on the wire
+    assert np.linalg.norm(Rotation.from_matrix(T[:3, :3] @ target[:3, :3].T).as_rotvec()) < 1e-3
+
+
+def test_safety_filters_before_anything_is_sent(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    safety = SafetyConfig()
+    with FrankaRobot(FrankaConfig(host="127.0.0.1"), safety=safety, kinematics=default_kinematics()) as robot:
+        state = robot.state()
+        p0 = state.T_base_flange[:3, 3].copy()
+        far = state.T_base_flange.copy()
+        far[:3, 3] = [2.0, 1.0, -0.5]  # far outside the workspace and the per-tick bound
+        report = robot.command(Action(T_base_flange=far, gripper_position=0.0))
+        assert "translation" in report.clipped
+        nan = state.T_base_flange.copy()
+        nan[0, 3] = np.nan
+        refused = robot.command(Action(T_base_flange=nan, gripper_position=0.0))
+        assert refused.refused is not None
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    assert len(sent) == 2
+    p1 = dh_flange(sent[0])[:3, 3]
+    assert np.linalg.norm(p1 - p0) <= safety.max_translation_per_tick + 1e-3
+    assert np.all(p1 >= np.array(safety.workspace_min) - 1e-3) and np.all(p1 <= np.array(safety.workspace_max) + 1e-3)
+    # The refused NaN target became "hold": the joints sent are the ones measured then.
+    np.testing.assert_allclose(sent[1], sent[0], atol=1e-3)
+    lo, hi = panda.JOINT_LIMITS
+    for q in sent:
+        assert np.all(q >= lo + safety.joint_limit_margin - 1e-6) and np.all(q <= hi - safety.joint_limit_margin + 1e-6)
+
+
+def test_joint_targets_are_bounded_per_tick(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    with _robot(max_joint_delta_per_tick=0.01) as robot:
+        state = robot.state()
+        target = state.T_base_flange.copy()
+        target[2, 3] += 0.07
+        robot.command(Action(T_base_flange=target, gripper_position=0.0))
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"][0]
+    assert np.max(np.abs(sent - state.joint_positions)) <= 0.01 + 1e-6
+
+
+def test_gripper_commands_map_to_width_and_repeats_are_not_resent(servers) -> None:  # noqa: ANN001
+    _, gripper_server = servers
+    with _robot(gripper_speed=0.07, gripper_force=0.2) as robot:
+        for g in (0.0, 0.0, 0.004, 0.6, 0.6, 0.6, 1.0):
+            robot.command(Action(T_base_flange=robot.state().T_base_flange, gripper_position=g))
+        assert robot.state().gripper_position == pytest.approx(1.0)
+    gotos = [c[1] for c in gripper_server.commands if c[0] == "goto"]
+    assert [round(g["width"], 6) for g in gotos] == [0.085, round(0.085 * 0.4, 6), 0.0]
+    assert all(g["speed"] == 0.07 and g["force"] == 0.2 and g["blocking"] is False for g in gotos)
+
+
+def test_home_opens_gripper_moves_to_droid_reset_pose_and_restarts_the_controller(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot_server.q = np.array([0.3, 0.0, 0.0, -2.0, 0.0, 2.2, 0.5])
+    gripper_server.width = 0.0
+    with _robot() as robot:
+        robot.home()
+        state = robot.state()
+    np.testing.assert_allclose(state.joint_positions, panda.HOME_JOINT_POSITIONS, atol=1e-6)
+    assert state.gripper_position == 0.0
+    names = [c[0] for c in robot_server.commands]
+    i = names.index("move_to_joint_positions")
+    assert names[i - 1] == "terminate_current_policy" and names[i + 1] == "start_joint_impedance"
+    goal, time_to_go = robot_server.commands[i][1]
+    np.testing.assert_allclose(goal, panda.HOME_JOINT_POSITIONS, atol=1e-6)
+    # The largest joint move is joint 2's pi/5 rad, at 2.175/8 rad/s.
+    assert time_to_go == pytest.approx(np.pi / 5 / (2.175 / 8), rel=1e-5)
+    assert gripper_server.commands[0][1]["blocking"] is True and gripper_server.commands[0][1]["width"] == 0.085
+
+
+def test_read_only_starts_no_controller_and_refuses_commands(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), read_only=True, kinematics=default_kinematics())
+    with robot:
+        state = robot.state()
+        with pytest.raises(RobotFaultError, match="read-only"):
+            robot.command(Action.hold(state))
+        with pytest.raises(RobotFaultError, match="read-only"):
+            robot.home()
+    assert robot_server.commands == []
+
+
+# Faults ---------------------------------------------------------------------------------------------
+
+
+def test_refused_connection_names_host_port_and_what_to_check(fake_polymetis) -> None:  # noqa: ANN001, F811
+    robot = _robot(port=50071)
+    with pytest.raises(RobotFaultError) as info:
+        robot.connect()
+    message = str(info.value)
+    assert "127.0.0.1:50071" in message and "launch_robot.py" in message and "Connection refused" in message
+    assert not robot.is_connected
+
+
+def test_absent_gripper_server_is_a_clear_error_and_nothing_is_sent(fake_polymetis) -> None:  # noqa: ANN001, F811
+    robot_server = fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    robot = _robot()
+    with pytest.raises(RobotFaultError) as info:
+        robot.connect()
+    assert "127.0.0.1:50052" in str(info.value) and "launch_gripper.py" in str(info.value)
+    assert robot_server.commands == []
+
+
+def test_gripper_server_without_a_gripper_is_refused(fake_polymetis) -> None:  # noqa: ANN001, F811
+    fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    fake_polymetis.register(fake_polymetis.FakeGripperServer(max_width=0.0))
+    with pytest.raises(RobotFaultError, match="reports no gripper"):
+        _robot().connect()
+
+
+def test_version_mismatch_is_refused(fake_polymetis) -> None:  # noqa: ANN001, F811
+    fake_polymetis.register(fake_polymetis.FakeRobotServer(version="0.1.0"))
+    fake_polymetis.register(fake_polymetis.FakeGripperServer())
+    with pytest.raises(RobotFaultError, match="polymetis version"):
+        _robot().connect()
+
+
+def _run_until_fault(robot: FrankaRobot, ticks: int = 20) -> RobotFaultError:
+    for _ in range(ticks):
+        try:
+            state = robot.state()
+            target = state.T_base_flange.copy()
+            target[1, 3] += 0.01
+            robot.command(Action(T_base_flange=target, gripper_position=0.0))
+        except RobotFaultError as exc:
+            return exc
+    raise AssertionError("no fault")
+
+
+def _assert_dead_and_silent(robot: FrankaRobot, *servers) -> None:  # noqa: ANN002
+    """After a fault nothing reaches any server: not commands, not even state reads."""
+    before = [(len(s.calls), len(s.commands)) for s in servers]
+    for call in (robot.state, lambda: robot.command(Action(T_base_flange=np.eye(4), gripper_position=0.0)),
+                 robot.home):
+        with pytest.raises(RobotFaultError, match="sends nothing|stop is latched"):
+            call()
+    robot.stop("operator")
+    robot.disconnect()
+    assert [(len(s.calls), len(s.commands)) for s in servers] == before
+    assert robot.safety.stopped
+
+
+def test_killing_the_robot_server_mid_episode(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot()
+    robot.connect()
+    for _ in range(5):
+        robot.command(Action(T_base_flange=robot.state().T_base_flange, gripper_position=0.0))
+    sent_before = len(_moves(robot_server))
+    robot_server.kill()
+    error = _run_until_fault(robot)
+    message = str(error)
+    assert "127.0.0.1:50051" in message and "stopped sending" in message and "Desk" in message
+    assert len(_moves(robot_server)) == sent_before
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_controller_that_died_is_reported_and_nothing_more_is_sent(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot()
+    robot.connect()
+    robot.command(Action(T_base_flange=robot.state().T_base_flange, gripper_position=0.0))
+    sent_before = len(_moves(robot_server))
+    robot_server.stop_controller()  # a reflex: the server answers but the policy is gone
+    error = _run_until_fault(robot)
+    assert "no longer running" in str(error) and "127.0.0.1:50051" in str(error)
+    assert len(_moves(robot_server)) == sent_before
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_controller_death_is_caught_even_without_the_per_tick_check(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot(check_controller_every_tick=False)
+    robot.connect()
+    robot_server.stop_controller()
+    error = _run_until_fault(robot)  # the server rejects the update
+    assert "127.0.0.1:50051" in str(error) and "no controller running" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_server_raising_mid_run(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot()
+    robot.connect()
+    robot_server.fail_after(7)
+    _run_until_fault(robot)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_gripper_server_dying_mid_run(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot()
+    robot.connect()
+    gripper_server.kill()
+    error = _run_until_fault(robot)
+    assert "127.0.0.1:50052" in str(error) and "launch_gripper.py" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_reconnecting_after_a_fault_works_again(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    robot = _robot()
+    robot.connect()
+    robot_server.stop_controller()
+    _run_until_fault(robot)
+    robot.disconnect()
+    robot.release_stop()
+    robot.connect()
+    robot.command(Action(T_base_flange=robot.state().T_base_flange, gripper_position=0.0))
+    assert robot.fault is None and robot_server.policy is not None
+    robot.disconnect()
+
+
+# No SDK, no default address ---------------------------------------------------------------------------
+
+
+def test_missing_polymetis_gives_an_install_hint(no_sdks) -> None:  # noqa: ANN001, F811
+    with pytest.raises(MissingDependencyError, match="conda install"):
+        _robot().connect()
+
+
+def test_import_robot_needs_no_sdk() -> None:
+    code = ("import sys; sys.modules['polymetis'] = None; sys.modules['pyzed'] = None; "
+            "import robot, robot.franka, robot.zed, robot.site_config; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_there_is_no_default_robot_host() -> None:
+    host = next(f for f in dataclasses.fields(FrankaConfig) if f.name == "host")
+    assert host.default is dataclasses.MISSING and host.default_factory is dataclasses.MISSING
+    for bad in ("", "   ", "ROBOT_HOST_HERE"):
+        with pytest.raises(ConfigError, match="robot.host"):
+            FrankaConfig(host=bad)
+
+
+def test_no_robot_address_literal_in_the_driver_code() -> None:
+    ip = re.compile(r"(?<![\d.])(\d{1,3}\.\d{1,3}\.\d{1,3}\.\d{1,3})(?![\d.])")
+    files = [*(REPO / "robot").glob("*.py"), REPO / "fp3" / "commands" / "check_hardware.py",
+             REPO / "examples" / "site.example.toml"]
+    found = {f"{p.name}: {m}" for p in files for m in ip.findall(p.read_text()) if m not in ("127.0.0.1", "0.0.0.0")}
+    assert not found
+
+
+def test_killing_the_robot_mid_episode_in_a_robot_env_with_real_drivers(servers, fake_zed) -> None:  # noqa: ANN001, F811
+    """The whole loop (RobotEnv, both real drivers on the fakes): the episode ends with the robot's error and the
+    dead server gets nothing more."""
+    from robot import CameraMount, CameraRole, EnvConfig, RobotEnv, run_episode
+    from robot.zed import ZedCamera, ZedConfig
+
+    robot_server, gripper_server = servers
+    fake_zed.add_device(50000001)
+    camera = ZedCamera("50000001", CameraRole.THIRD_PERSON, ZedConfig(resolution="VGA", fps=100,
+                                                                      retrieve_size=(84, 47)))
+    mount = CameraMount(role=CameraRole.THIRD_PERSON, T_parent_cam=np.eye(4), source="test")
+
+    class Sway:
+        def reset(self) -> None: ...
+
+        def act(self, observation):  # noqa: ANN001, ANN202
+            T = observation.robot.T_base_flange.copy()
+            T[1, 3] += 0.005
+            return Action(T_base_flange=T, gripper_position=0.0)
+
+    def kill_at_step_5(step, obs, action, report):  # noqa: ANN001, ANN202
+        if step == 5:
+            robot_server.kill()
+
+    env = RobotEnv(robot=_robot(), cameras=[camera], mounts={CameraRole.THIRD_PERSON: mount},
+                   config=EnvConfig(control_hz=100.0))
+    with env:
+        with pytest.raises(RobotFaultError, match="127.0.0.1:50051"):
+            run_episode(env, Sway(), max_steps=50, on_step=kill_at_step_5)
+        updates = [c for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+        assert len(updates) == 5
+        calls = len(robot_server.calls), len(gripper_server.calls)
+        with pytest.raises(RobotFaultError):
+            env.step(Action(T_base_flange=np.eye(4), gripper_position=0.0))
+    assert (len(robot_server.calls), len(gripper_server.calls)) == calls

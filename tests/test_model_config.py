@@ -1,0 +1,110 @@
+"""Configs as data, exact parameter counts, and the released key map checked against the released model's keys."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from fp3.model import FP3Model, ModelConfig, count_parameters, get_config
+from fp3.model.config import ConfigError
+
+REF = Path(__file__).resolve().parents[1] / "shared" / "reference"
+if not REF.is_dir():
+    REF = Path("/work/shared/reference")
+
+
+def _tsv(name: str) -> dict[str, tuple[int, ...]]:
+    path = REF / name
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    out = {}
+    with path.open() as f:
+        for row in csv.DictReader(f, delimiter="\t"):
+            shape = () if row["shape"] == "scalar" else tuple(int(x) for x in row["shape"].split("x"))
+            out[row["key"]] = shape
+    return out
+
+
+@pytest.fixture(scope="module")
+def large_meta() -> FP3Model:
+    with torch.device("meta"):
+        return FP3Model(get_config("large"))
+
+
+def test_large_has_exactly_the_released_parameter_count(large_meta):
+    counts = count_parameters(large_meta)
+    assert counts["total"] == 1_302_338_186
+    # the hand count of the reference notes, component by component
+    assert counts["point_encoder[wrist]"] == counts["point_encoder[third_person]"] == 304_671_552
+    assert counts["fusion encoder"] == 226_585_600
+    assert counts["decoder"] == 453_256_192
+    assert counts["obs glue (state_emb, camera_emb, lang_emb)"] == 2_628_608
+
+
+def test_large_keys_and_shapes_equal_the_released_state_dict(large_meta):
+    from fp3.model.release_layout import to_release
+
+    released = _tsv("fp3-release-state-dict.tsv")
+    ours = {k: tuple(v.shape) for k, v in to_release(large_meta).items()}
+    assert set(ours) == set(released), (sorted(set(ours) - set(released))[:5], sorted(set(released) - set(ours))[:5])
+    assert ours == released
+    n_params = sum(torch.Size(s).numel() for k, s in released.items() if "running_" not in k and "num_batches" not in k)
+    assert n_params == 1_302_338_186
+
+
+def test_lora_layout_merges_back_to_the_released_keys():
+    from fp3.model.release_layout import merge_lora
+
+    lora = _tsv("fp3-release-lora-keys.tsv")
+    plain = _tsv("fp3-release-state-dict.tsv")
+    sd = {k: torch.empty(s, device="meta") for k, s in lora.items()}
+    merged = merge_lora(sd)
+    assert {k: tuple(v.shape) for k, v in merged.items()} == plain
+
+
+def test_base_is_about_365m_and_tiny_is_small():
+    with torch.device("meta"):
+        base = count_parameters(FP3Model(get_config("base")))["total"]
+        tiny = count_parameters(FP3Model(get_config("tiny")))["total"]
+    assert base == 366_360_074
+    assert abs(base - 365e6) / 365e6 < 0.01
+    assert tiny < 5_000_000
+
+
+def test_config_round_trips_through_json_and_rejects_unknown_fields():
+    for name in ("large", "base", "tiny"):
+        cfg = get_config(name)
+        back = ModelConfig.from_json(cfg.to_json())
+        assert back == cfg
+        assert isinstance(back.point_encoder.pointnet_dims, tuple)
+    bad = get_config("tiny").to_dict()
+    bad["n_layerz"] = 3
+    with pytest.raises(ConfigError, match="n_layerz"):
+        ModelConfig.from_dict(bad)
+    with pytest.raises(ConfigError, match="divisible"):
+        dataclasses.replace(get_config("tiny"), n_heads=3)
+    with pytest.raises(ConfigError, match="unknown model config"):
+        get_config("huge")
+
+
+def test_release_defaults_are_the_released_values():
+    cfg = get_config("large")
+    assert (cfg.num_train_timesteps, cfg.num_inference_steps, cfg.beta_schedule) == (100, 10, "squaredcos_cap_v2")
+    assert cfg.noise_samples == 8 and cfg.clip_sample and cfg.prediction_type == "epsilon"
+    assert (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon) == (2, 16, 8)
+    assert cfg.num_obs_tokens == 7
+    pe = cfg.point_encoder
+    assert (pe.num_group, pe.group_size, pe.patch_dropout, pe.drop_path_rate) == (512, 32, 0.5, 0.2)
+    assert cfg.augment_at_inference is False  # our departure: augmentation only in training mode
+
+
+def test_info_command_prints_counts(capsys):
+    from fp3.commands.info import Config, main
+
+    assert main(Config(model="large")) == 0
+    out = capsys.readouterr().out
+    assert "1,302,338,186" in out and "point_encoder[wrist]" in out
