@@ -228,9 +228,12 @@ def collect(
     views: list[View] = []
     K = np.eye(3)
     size = (0, 0)
+    home = env.robot.state().T_base_flange.copy()  # where the procedure started: known to be reachable
     for i, target in enumerate(targets):
         if not move_to(env, target, move):
             view = View(i, target, None, None, "the arm did not reach the pose (joint limits or IK)")
+            # an arm left at a joint limit can drag the next moves into a bad branch: start them afresh
+            move_to(env, home, move)
         else:
             state = env.robot.state()
             frame = camera.read()

@@ -11,8 +11,9 @@ streamed with ``update_desired_joint_positions`` to a joint impedance controller
 
 Faults: a refused or lost connection, a controller that stopped (a Franka reflex, a limit, the user stop), or an
 absent gripper server each become a :class:`~robot.errors.RobotFaultError` that names the host and port and what
-to check. From then on the driver sends nothing (every call raises the same error) until it is reconnected;
-there is no retry loop that could hide a dead robot.
+to check. From then on the driver sends nothing (every call raises the same error, without contacting the servers)
+and the safety stop is latched; there is no retry loop that could hide a dead robot. To resume: fix the cause,
+``disconnect()``, ``connect()`` (which restarts the controller), ``release_stop()``, ``home()``.
 """
 
 from __future__ import annotations

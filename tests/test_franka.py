@@ -376,3 +376,17 @@ def test_killing_the_robot_mid_episode_in_a_robot_env_with_real_drivers(servers,
         with pytest.raises(RobotFaultError):
             env.step(Action(T_base_flange=np.eye(4), gripper_position=0.0))
     assert (len(robot_server.calls), len(gripper_server.calls)) == calls
+
+
+def test_the_loopback_guard_refuses_other_addresses(loopback_only) -> None:  # noqa: ANN001, F811
+    import socket
+
+    from fakes.fixtures import NonLoopbackSocketError
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.1)
+        with pytest.raises(NonLoopbackSocketError):
+            s.connect(("198.51.100.7", 50051))  # TEST-NET-2: refused before any packet leaves
+        with pytest.raises(NonLoopbackSocketError):
+            s.bind(("0.0.0.0", 0))
+        s.bind(("127.0.0.1", 0))  # loopback is fine

@@ -195,3 +195,29 @@ def test_depth_noise_adds_holes_and_keeps_most_pixels():
     assert np.isnan(dn).sum() > np.isnan(dc).sum()
     assert both.sum() > 0.5 * np.isfinite(dc).sum()
     assert np.median(np.abs(dn[both] - dc[both])) < 0.02
+
+
+def test_simplified_visual_meshes_keep_dynamics_and_shape():
+    import mujoco
+
+    from robot.sim.scene import SceneConfig, build_spec
+
+    full = build_spec(SceneConfig(visual_mesh_cell=None)).compile()
+    light = build_spec(SceneConfig(visual_mesh_cell=0.004)).compile()
+    assert light.mesh_facenum.sum() < 0.5 * full.mesh_facenum.sum()
+    np.testing.assert_allclose(light.body_mass, full.body_mass)
+    np.testing.assert_allclose(light.body_inertia, full.body_inertia)
+    d_full, d_light = mujoco.MjData(full), mujoco.MjData(light)
+    for m, d in ((full, d_full), (light, d_light)):
+        mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d_light.qM, d_full.qM)
+
+    def world_bounds(m, d, g):
+        mid = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mid] : m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+        w = v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+        return np.concatenate([w.min(0), w.max(0)])
+
+    for g in range(full.ngeom):
+        if full.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and full.geom_group[g] == 2:
+            np.testing.assert_allclose(world_bounds(light, d_light, g), world_bounds(full, d_full, g), atol=0.004)

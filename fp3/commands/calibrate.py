@@ -132,7 +132,7 @@ def _board(cmd: Board) -> int:
 
 # sim start poses that show the board well: the gripper's board ~0.5 m from the third-person camera, the
 # wrist camera ~0.4 m above the table's board
-_SIM_START = {"third_person": (0.65, 0.30, 0.45), "wrist": (0.50, 0.0, 0.42)}
+_SIM_START = {"third_person": (0.60, 0.28, 0.50), "wrist": (0.50, 0.0, 0.42)}
 
 
 def _run_sim(cmd: Run) -> int:
