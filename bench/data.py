@@ -42,7 +42,19 @@ def make_processed(folder: Path, n_episodes: int, T: int, n_points: int = 4000) 
     return folder / "manifest.json"
 
 
-def loader_rate(manifest: Path, workers: int, batches: int) -> float:
+def loader_rate(manifest: Path, workers: int, batches: int, *, torch_threads: int | None = None) -> float:
+    import torch
+
+    before = torch.get_num_threads()
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    try:
+        return _loader_rate(manifest, workers, batches)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _loader_rate(manifest: Path, workers: int, batches: int) -> float:
     import torch
 
     from fp3.data.dataset import FP3Dataset
@@ -99,6 +111,7 @@ def main() -> None:
     try:
         manifest = make_processed(tmp / "processed", n_episodes=4, T=60)
         r0 = loader_rate(manifest, 0, args.batches)
+        r0t = loader_rate(manifest, 0, args.batches, torch_threads=1)
         r2 = loader_rate(manifest, 2, args.batches)
         ep = record_twin_episode(tmp / "raw", args.steps)
         s1 = run_convert(tmp / "raw", tmp / "out1", settings=ConvertSettings(), workers=1, progress=False)
@@ -106,6 +119,7 @@ def main() -> None:
         s2 = run_convert(tmp / "raw", tmp / "out2", settings=ConvertSettings(), workers=2, progress=False)
         rows = [
             ("DataLoader, 0 workers, batch 8", f"{r0:.1f} samples/s", "1.00x"),
+            ("DataLoader, 0 workers, torch.set_num_threads(1)", f"{r0t:.1f} samples/s", f"{r0t / r0:.2f}x"),
             ("DataLoader, 2 workers, batch 8", f"{r2:.1f} samples/s", f"{r2 / r0:.2f}x"),
             (f"convert, 1 worker, 1 episode x {s1.frames} frames", f"{s1.frames / s1.seconds:.1f} frames/s", "1.00x"),
             (f"convert, 2 workers, 2 episodes x {s2.frames // 2} frames", f"{s2.frames / s2.seconds:.1f} frames/s",
@@ -113,6 +127,8 @@ def main() -> None:
         ]
         print("data path (medians are rates over the whole timed run; 2 x 4000-point views per sample / frame)")
         print_table(rows, ("what", "rate", "vs first of its kind"))
+        print("note: with 0 workers the batch collation (torch.stack) runs on torch's intra-op threads in this process;"
+              " on a busy 2-core machine one thread is much faster")
         print(f"headline: DataLoader {r0:.0f} samples/s (0 workers), {r2:.0f} samples/s (2 workers); "
               f"convert {s1.frames / s1.seconds:.1f} frames/s per worker")
     finally:

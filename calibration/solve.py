@@ -310,7 +310,7 @@ def closed_form(pairs: Sequence[Pair], setup: Setup, method: str) -> tuple[Float
 def refine(
     X: FloatArray, Y: FloatArray, pairs: Sequence[Pair], setup: Setup, K: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """Minimise the reprojection error of all corners over ``X`` and ``Y`` (robust soft-L1 loss, 1 px scale)."""
+    """Minimise the reprojection error (px) of all corners of all pairs over ``X`` and ``Y`` together."""
     from scipy.optimize import least_squares
 
     G = [_G(p, setup) for p in pairs]
@@ -334,15 +334,15 @@ def refine(
             out.append((uv[:, :2] / uv[:, 2:3] - u).ravel())
         return np.concatenate(out)
 
-    sol = least_squares(fun, np.zeros(12), loss="soft_l1", f_scale=1.0, x_scale=[0.01] * 3 + [0.01] * 3 + [0.01] * 6,
-                        method="trf", max_nfev=200)
+    # Levenberg-Marquardt (MINPACK): outlier pairs are already gone and each view passed the reprojection check
+    sol = least_squares(fun, np.zeros(12), method="lm", x_scale=np.full(12, 0.01), max_nfev=400)
     return unpack(sol.x)
 
 
 def _fit(
-    pairs: Sequence[Pair], setup: Setup, K: FloatArray, config: SolveConfig
+    pairs: Sequence[Pair], setup: Setup, K: FloatArray, config: SolveConfig, *, refine_it: bool | None = None
 ) -> tuple[FloatArray, FloatArray, str, dict[str, tuple[float, float]]]:
-    """Closed form (the most consistent method when ``auto``), then refinement."""
+    """Closed form (the most consistent method when ``auto``), then refinement (when configured)."""
     methods = METHODS if config.method == "auto" else (config.method,)
     scores: dict[str, tuple[float, float]] = {}
     best: tuple[float, str, FloatArray, FloatArray] | None = None
@@ -363,7 +363,7 @@ def _fit(
     if best is None:
         raise NotEnoughViewsError(f"every hand-eye method failed on {len(pairs)} pairs")
     _, method, X, Y = best
-    if config.refine:
+    if config.refine if refine_it is None else refine_it:
         X, Y = refine(X, Y, pairs, setup, K)
         method += "+refine"
     return X, Y, method, scores
@@ -407,7 +407,8 @@ def solve_hand_eye(
     # Fit on the training pairs, dropping outliers until none is left (at most a few rounds).
     keep = train_idx.copy()
     outliers: list[tuple[int, str]] = []
-    X, Y, method, scores = _fit([pairs[i] for i in keep], setup, K, config)
+    # (closed form only while looking for outliers: refinement is for the final inlier set)
+    X, Y, method, scores = _fit([pairs[i] for i in keep], setup, K, config, refine_it=False)
     for _ in range(3):
         res = residuals(X, Y, [pairs[i] for i in keep], setup, K)
         bad = _outliers(res, config)
@@ -415,7 +416,10 @@ def solve_hand_eye(
             break
         outliers += [(int(keep[j]), _why(res, j)) for j in np.nonzero(bad)[0]]
         keep = keep[~bad]
-        X, Y, method, scores = _fit([pairs[i] for i in keep], setup, K, config)
+        X, Y, method, scores = _fit([pairs[i] for i in keep], setup, K, config, refine_it=False)
+    if config.refine:
+        X, Y = refine(X, Y, [pairs[i] for i in keep], setup, K)
+        method += "+refine"
     train_res = residuals(X, Y, [pairs[i] for i in keep], setup, K)
 
     # Held-out pairs: the train-only model predicts them; outliers among them are counted, not hidden.

@@ -43,9 +43,9 @@ T = TypeVar("T")
 PLACEHOLDER_HOSTS = frozenset({"ROBOT_HOST_HERE", "GRIPPER_HOST_HERE", "NUC_HOST_HERE"})
 
 POLYMETIS_INSTALL_HINT = (
-    "the Franka driver needs Polymetis (facebookresearch/fairo), which is not on PyPI. On the workstation: "
-    "`conda install -c pytorch -c fair-robotics -c aihabitat -c conda-forge polymetis` into this environment, or "
-    "build it from source (`pip install -e ./polymetis` inside a fairo checkout, same version as the NUC's). "
+    "the Franka driver needs the Polymetis client (facebookresearch/fairo), which is not on PyPI: build polymetis "
+    "with torchcontrol from the fairo commit your NUC runs, inside this environment (`pip install -e ./polymetis` "
+    "in a fairo checkout; the prebuilt `conda install -c fair-robotics polymetis` targets Python 3.8 only). "
     "See docs/hardware.md. Without the robot, use `--robot sim`."
 )
 
@@ -143,7 +143,10 @@ def _check_host(field: str, host: object) -> None:
             f"(`[robot] host = \"...\"`, see examples/site.example.toml); there is no default"
         )
     if host.strip() in PLACEHOLDER_HOSTS:
-        raise ConfigError(f"{field} is still the placeholder {host!r}: replace it with your NUC's address")
+        section, key = field.split(".")
+        raise ConfigError(
+            f"{field} is still the placeholder {host!r}: set `[{section}] {key}` in the site config to your NUC's address"
+        )
 
 
 def gripper_position_from_width(width: float, max_width: float) -> float:

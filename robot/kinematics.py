@@ -134,7 +134,11 @@ class PandaKinematics:
         self.home = np.asarray(panda.HOME_JOINT_POSITIONS if home is None else home, dtype=np.float64)
         if self.home.shape != (7,):
             raise ConfigError(f"ik home posture must be 7 joint positions, got shape {self.home.shape}")
-        self._tool = torch.tensor([0.0, 0.0, panda.FLANGE_OFFSET], dtype=torch.float64)
+        import pytorch_kinematics.transforms as pk_tf
+
+        # Built once: constructing the tool transform per call costs more than the Jacobian's arithmetic.
+        self._tool = pk_tf.Transform3d(pos=torch.tensor([0.0, 0.0, panda.FLANGE_OFFSET], dtype=torch.float64),
+                                       dtype=torch.float64)
 
     def _fk_jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(T_base_flange (4, 4), geometric Jacobian (6, 7) of the flange in the base frame: [v; w])."""

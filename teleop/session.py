@@ -345,6 +345,8 @@ class ScriptedPick:
         obj = twin.data.body("ball").xpos.copy()
         quat = twin.data.body("ball").xquat
         yaw = float(2 * np.arctan2(quat[3], quat[0]))
+        # a box looks the same every quarter turn: grasp across the faces nearest the home orientation
+        yaw = float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
         pinch = twin.model.site("pinch").id
         T_flange_pinch = invert_pose(twin.world.T_base_flange()) @ twin.world.site_pose(pinch)
         c, s = np.cos(yaw), np.sin(yaw)

@@ -314,7 +314,7 @@ def test_reconnecting_after_a_fault_works_again(servers) -> None:  # noqa: ANN00
 
 
 def test_missing_polymetis_gives_an_install_hint(no_sdks) -> None:  # noqa: ANN001, F811
-    with pytest.raises(MissingDependencyError, match="conda install"):
+    with pytest.raises(MissingDependencyError, match="pip install -e ./polymetis"):
         _robot().connect()
 
 

@@ -221,3 +221,19 @@ def test_simplified_visual_meshes_keep_dynamics_and_shape():
     for g in range(full.ngeom):
         if full.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and full.geom_group[g] == 2:
             np.testing.assert_allclose(world_bounds(light, d_light, g), world_bounds(full, d_full, g), atol=0.004)
+
+
+@pytest.mark.slow
+def test_torch_compile_stack_imports_after_a_render():
+    """Regression: triton segfaulted on import after Mesa's llvmpipe had loaded the system LLVM."""
+    import subprocess
+    import sys
+
+    code = (
+        "from robot.sim import Twin\n"
+        "t = Twin(); t.world.render('wrist', 64, 36)\n"
+        "import torch._dynamo, torchvision.ops\n"
+        "t.close(); print('imported')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "imported" in proc.stdout, proc.stderr[-2000:]

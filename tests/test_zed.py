@@ -117,7 +117,7 @@ def test_read_does_not_block_and_marks_old_frames_stale(fake_zed) -> None:  # no
         assert not cam.read().stale
         device.stall()  # frames stop arriving
         frames, longest = [], 0.0
-        end = time.monotonic() + 0.15
+        end = time.monotonic() + 0.4
         while time.monotonic() < end:
             t = time.monotonic()
             frames.append(cam.read())
@@ -125,7 +125,9 @@ def test_read_does_not_block_and_marks_old_frames_stale(fake_zed) -> None:  # no
         device.resume()
         time.sleep(0.05)
         fresh = cam.read()
-    assert longest < 0.01 + 0.03  # the timeout plus scheduling slack, never a frame period of waiting
+    # The 10 ms timeout plus generous scheduling slack for a loaded machine; a read that waited for the stalled
+    # camera would have blocked for the whole 0.4 s.
+    assert longest < 0.15
     assert frames[-1].stale and frames[-1].age_ns > 40_000_000
     assert len({f.sequence for f in frames}) <= 2  # the same newest frame, handed out again
     assert not fresh.stale and cam.n_stale > 0

@@ -200,17 +200,10 @@ class LiveViewer:
         """Start the server and the drawing thread; print and return the URL."""
         import viser
 
-        if self.config.host not in ("127.0.0.1", "localhost", "::1"):
-            log.warning(
-                "viewer bound to %s: anyone who can reach port %d can see the cameras and press the robot's "
-                "controls (Start, Stop). Use --viewer.host 127.0.0.1 unless you need remote viewing.",
-                self.config.host,
-                self.config.port,
-            )
-            print(
-                f"WARNING: the viewer is exposed on {self.config.host}:{self.config.port}; its controls move the robot.",
-                flush=True,
-            )
+        warning = exposure_warning(self.config.host, self.config.port)
+        if warning is not None:
+            log.warning(warning)
+            print(f"WARNING: {warning}", flush=True)
         self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
         self._build_scene()
         self._build_gui()
@@ -552,6 +545,16 @@ class LiveViewer:
         if status.message:
             lines.append(f"**{status.message}**")
         return "  \n".join(lines)
+
+
+def exposure_warning(host: str, port: int) -> str | None:
+    """The warning to print when ``host`` exposes the viewer beyond this machine, else None."""
+    if host in ("127.0.0.1", "localhost", "::1"):
+        return None
+    return (
+        f"the viewer listens on {host}:{port}: anyone who can reach this port sees the cameras and can press the "
+        "robot's controls (Start, Stop). Bind 127.0.0.1 (the default) unless you need remote viewing."
+    )
 
 
 def _wxyz_xyz(T: FloatArray) -> tuple[np.ndarray, np.ndarray]:

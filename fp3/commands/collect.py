@@ -1,21 +1,234 @@
-"""fp3 collect: not implemented yet (issue #8)."""
+"""fp3 collect: record teleoperated demonstrations across the scenes of a collection plan (FP3: 8 x 10).
+
+The session walks the plan (``--plan plan.toml``, see examples/plan.example.toml): for each scene it says what
+to set up, then per demo resets the robot to home, records at 15 Hz (RGB-D of both cameras, robot state, the
+commanded absolute flange targets, timestamps, intrinsics and extrinsics, scene and object ids, instruction,
+operator) until the operator ends it as success or failure, and lets the operator keep or discard it.
+Episodes go to ``<root>/success`` and ``<root>/failure`` in DROID's layout; an interrupted session resumes
+from what is on disk. Ctrl-C never loses a saved episode. Keys, buttons and the Quest set-up: docs/collect.md.
+
+Examples::
+
+    fp3 collect --robot sim --teleop scripted --plan examples/plan.example.toml --root data/raw
+    fp3 collect --robot sim --teleop oculus --plan plan.toml --operator "Ada Lovelace"
+    fp3 collect --robot franka --site site.toml --teleop oculus --plan plan.toml --operator "Ada Lovelace"
+"""
 
 from __future__ import annotations
 
 import dataclasses
-
-from fp3.commands._pending import not_implemented
+from typing import Literal
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    robot: str = "sim"
-    """sim or franka"""
-    teleop: str = "browser"
-    """oculus, browser or scripted"""
-    plan: str | None = None
-    """collection plan (TOML)"""
+    plan: str
+    """collection plan (TOML): task, instruction, scenes, demos per scene (examples/plan.example.toml)"""
+    robot: Literal["sim", "franka"] = "sim"
+    """sim (the MuJoCo twin, one variation per scene) or franka (the site config's robot and cameras)"""
+    teleop: Literal["oculus", "browser", "scripted"] = "oculus"
+    """oculus (Quest 2 through oculus_reader), browser (the viewer's gizmo) or scripted (a twin pick, no operator)"""
+    root: str = "data/raw"
+    """data folder: episodes go to ROOT/success and ROOT/failure; a session resumes from what is there"""
+    operator: str = ""
+    """the operator's name (DROID's `user`); default: the login name"""
+    site: str | None = None
+    """site config (TOML) with the robot host and cameras, for --robot franka"""
+    yes: bool = False
+    """answer every prompt with its default (start, keep): no keyboard needed"""
+    realtime: bool | None = None
+    """pace the twin to wall time (default: on for a human operator, off for scripted)"""
+    width: int = 320
+    """twin render width (FP3: 320)"""
+    height: int = 180
+    """twin render height (FP3: 180)"""
+    seed: int = 0
+    """seeds the twin's per-demo object placements"""
+    oculus_ip: str | None = None
+    """the Quest's IP for adb over Wi-Fi (default: USB)"""
+    left_controller: bool = False
+    """teleoperate with the left controller (grip LG, trigger, X success, Y failure)"""
+    scripted_speed: float = 1.0
+    """speed of the scripted pick (2 = twice as fast)"""
+    max_attempts_per_scene: int | None = None
+    """stop a scene after this many attempts (default: unlimited; scripted: 3 x demos_per_scene)"""
+    viewer: bool = False
+    """show the session in the live browser viewer (always on for --teleop browser)"""
+    viewer_port: int = 8080
+    """the viewer's port (bound to 127.0.0.1)"""
 
 
 def main(config: Config) -> int:
-    return not_implemented("collect", issue=8, missing="Teleoperated collection (Quest 2, browser teleop, collection plans) is not built.")
+    import getpass
+    import logging
+    import signal
+    import sys
+    from pathlib import Path
+
+    from robot.errors import RobotError
+    from teleop.plan import PlanError, load_plan
+    from teleop.session import AutoUI, CollectionSession, ConsoleUI, ScriptedPick, SessionConfig, TwinBackend
+
+    try:
+        plan = load_plan(config.plan)
+    except PlanError as e:
+        print(f"fp3 collect: {e}", file=sys.stderr)
+        return 2
+    if config.teleop == "scripted" and config.robot != "sim":
+        print("fp3 collect: --teleop scripted picks the twin's object from ground truth; use it with --robot sim",
+              file=sys.stderr)
+        return 2
+    operator = config.operator or getpass.getuser()
+    # every clip is recorded per step (action/safety_clipped); one log line per tick would bury the prompts
+    logging.getLogger("robot.safety").setLevel(logging.WARNING)
+
+    # SIGTERM becomes a KeyboardInterrupt, so a `kill` leaves the same recoverable state as Ctrl-C
+    def _term(signum, frame):  # noqa: ANN001
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _term)
+    stack = []
+    try:
+        if config.robot == "sim":
+            realtime = config.realtime if config.realtime is not None else config.teleop != "scripted"
+            backend = TwinBackend(width=config.width, height=config.height, seed=config.seed, realtime=realtime)
+        else:
+            backend = _franka_backend(config)
+            if backend is None:
+                return 3
+            stack.append(backend.env.disconnect)
+        agent, closer = _make_agent(config, backend)
+        if agent is None:
+            return 3
+        if closer is not None:
+            stack.append(closer)
+        on_tick = None
+        if config.viewer or config.teleop == "browser":
+            viewer = _start_viewer(config, agent)
+            if viewer is None:
+                return 3
+            stack.append(viewer.close)
+            on_tick = _viewer_tick(viewer)
+        scripted = config.teleop == "scripted"
+        ui = AutoUI(stdout=sys.stdout) if (config.yes or scripted) else ConsoleUI()
+        max_attempts = config.max_attempts_per_scene
+        if max_attempts is None:
+            max_attempts = 3 * plan.demos_per_scene if scripted else 0
+        session = CollectionSession(
+            plan,
+            backend=backend,
+            agent=agent,
+            ui=ui,
+            config=SessionConfig(root=Path(config.root), operator=operator, teleop=config.teleop,
+                                 max_attempts_per_scene=max_attempts),
+            on_tick=on_tick,
+        )
+        print(f"[collect] {plan.task}: {plan.instruction!r}; {len(plan.scenes)} scenes x {plan.demos_per_scene} demos "
+              f"into {config.root} ({config.robot}, {config.teleop}, operator {operator})", flush=True)
+        try:
+            results = session.run()
+        except KeyboardInterrupt:
+            session.refresh_progress()
+            print("\n[collect] interrupted: every saved episode is intact; the demo in progress (if any) stays in "
+                  f"{Path(config.root) / '.incomplete'} and is recovered as a failure on the next run.", flush=True)
+            print(session.progress_table(), flush=True)
+            return 130
+        kept = [r for r in results if not r.discarded]
+        print(f"[collect] this session: {len(kept)} saved ({sum(r.success for r in kept)} successes), "
+              f"{len(results) - len(kept)} discarded", flush=True)
+        complete = all(p.done for p in session.progress.values())
+        print(f"[collect] plan {'complete' if complete else 'not complete yet: run the same command to resume'}")
+        return 0
+    except RobotError as e:
+        print(f"fp3 collect: {e}", file=sys.stderr)
+        return 1
+    finally:
+        for close in reversed(stack):
+            try:
+                close()
+            except Exception as e:  # noqa: BLE001 - do not hide the real outcome
+                print(f"[collect] while closing: {e}", file=sys.stderr)
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _make_agent(config: Config, backend):  # noqa: ANN001, ANN202
+    from teleop.mapping import MappingConfig
+
+    if config.teleop == "scripted":
+        from teleop.session import ScriptedPick
+
+        return ScriptedPick(backend, speed=config.scripted_speed), None
+    mapping = MappingConfig(right_controller=not config.left_controller)
+    if config.teleop == "oculus":
+        from teleop.oculus import OculusAgent, OculusConfig
+
+        agent = OculusAgent(OculusConfig(mapping=mapping, ip_address=config.oculus_ip)).start()
+        return agent, agent.close
+    from teleop.browser import BrowserTeleop
+
+    return BrowserTeleop(mapping), None
+
+
+def _start_viewer(config: Config, agent):  # noqa: ANN001, ANN202
+    import sys
+
+    from teleop.browser import BrowserTeleop
+
+    try:
+        from viewer.server import LiveViewer, ViewerConfig
+    except ImportError as e:
+        print(f"fp3 collect: the live viewer is not available ({e})", file=sys.stderr)
+        return None
+    viewer = LiveViewer(ViewerConfig(port=config.viewer_port))
+    if isinstance(agent, BrowserTeleop):
+        attach = getattr(viewer, "attach_teleop", None)
+        if attach is None:
+            print("fp3 collect --teleop browser: not implemented yet. The viewer has no teleop widgets (gizmo, "
+                  "gripper slider, episode buttons) to drive teleop.browser.BrowserTeleop; they land with the "
+                  "viewer work. Use --teleop oculus or --teleop scripted; nothing was recorded.", file=sys.stderr)
+            return None
+        attach(agent)
+    viewer.start()
+    return viewer
+
+
+def _viewer_tick(viewer):  # noqa: ANN001, ANN202
+    from viewer.server import ViewerFrame, ViewerStatus
+
+    tick = [0]
+
+    def on_tick(obs, action, report, agent):  # noqa: ANN001
+        tick[0] += 1
+        viewer.publish(ViewerFrame(observation=obs, status=ViewerStatus(
+            state="recording", tick=tick[0], message=getattr(agent, "status_message", ""))))
+
+    return on_tick
+
+
+def _franka_backend(config: Config):  # noqa: ANN202
+    import sys
+
+    from robot.env import RobotEnv
+    from teleop.session import EnvBackend
+
+    if not config.site:
+        print("fp3 collect --robot franka needs --site site.toml (the robot host and the cameras)", file=sys.stderr)
+        return None
+    from robot.site_config import load_site_config
+
+    site = load_site_config(config.site)
+    if site.calibration_file is None:
+        print(f"fp3 collect: {config.site} names no calibration file; run `fp3 calibrate` first", file=sys.stderr)
+        return None
+    try:
+        from calibration.store import CalibrationStore
+    except ImportError as e:
+        print(f"fp3 collect --robot franka: not available yet: the calibration store ({e}) that gives the "
+              "cameras' extrinsics is missing; nothing was done.", file=sys.stderr)
+        return None
+    mounts = CalibrationStore.load(site.calibration_file).mounts(serials=site.serials)
+    env = RobotEnv(robot=site.make_robot(), cameras=site.make_cameras(), mounts=mounts)
+    env.connect()
+    serial = f"panda-{site.robot.host}"
+    backend = EnvBackend(env, robot_serial=serial)
+    return backend

@@ -245,6 +245,8 @@ def run_convert(
     sj = settings.to_json()
     todo, done_ok = [], []
     for e, o in mine:
+        for stale in o.parent.glob(f".{PROCESSED_FILE}.tmp-*") if o.parent.is_dir() else []:
+            stale.unlink(missing_ok=True)  # left by a worker killed mid-write; this episode is only ours
         if _already_done(o, sj):
             summary.skipped += 1
             done_ok.append(o)

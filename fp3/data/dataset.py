@@ -188,7 +188,7 @@ class FP3Dataset(torch.utils.data.Dataset):
         item["episode"] = ep
         item["step"] = t
         for key, value in item.items():
-            if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+            if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.isfinite(value).all():
                 bad = np.argwhere(~np.isfinite(value))
                 if bad.size:
                     step = int((obs_idx if key.startswith(("pointcloud", "proprio")) else act_idx)[bad[0, 0]]) if value.ndim > 1 else t

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import atexit
+import importlib
+import importlib.util
 import os
+import sys
 import weakref
 
 import mujoco
@@ -24,6 +27,21 @@ from robot.sim.scene import (
 
 #: OpenCV camera axes (x right, y down, z forward) expressed in MuJoCo's (x right, y up, z backward).
 T_MJCAM_CVCAM = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _load_triton_before_software_gl() -> None:
+    """Import triton (when installed) before the first GL context.
+
+    Mesa's llvmpipe loads the system's libLLVM; triton's extension, loaded later (``torch._dynamo`` imports
+    it, e.g. through torchvision or torch.compile), then segfaults on the clashing LLVM symbols. Loaded in
+    the other order both work, so the twin loads triton first. Measured: about 0.5 s, once per process.
+    """
+    if "triton" in sys.modules or importlib.util.find_spec("triton") is None:
+        return
+    try:
+        importlib.import_module("triton")
+    except Exception:  # noqa: BLE001 - a broken triton only matters to torch.compile, not to rendering
+        pass
 
 
 class SimWorld:
@@ -169,6 +187,7 @@ class SimWorld:
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (int(width), int(height))
         if key not in self._renderers:
+            _load_triton_before_software_gl()
             try:
                 self._renderers[key] = mujoco.Renderer(self.model, height=key[1], width=key[0])
             except Exception as exc:  # GLFW/EGL/OSMesa errors have no common base class
