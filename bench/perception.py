@@ -53,7 +53,7 @@ def in_box_points(frame, T):
 _RELEASED: dict = {}
 
 
-def run(obs_list, n_points: int, *, voxel: float = 0.0, stride: int = 1, label: str = ""):
+def run(obs_list, n_points: int, *, voxel: float = 0.0, stride: int = 1, parallel=None, label: str = ""):
     from fp3.perception import PerceptionConfig, clouds_from_observation
     from fp3.perception.released import released_cloud
 
@@ -61,7 +61,7 @@ def run(obs_list, n_points: int, *, voxel: float = 0.0, stride: int = 1, label: 
     t_ours, t_rel, cov_ours, cov_rel, n_in = [], [], [], [], []
     for i, obs in enumerate(obs_list):
         t = time.perf_counter()
-        ours = clouds_from_observation(obs, cfg, seed=i)
+        ours = parallel(obs, seed=i) if parallel is not None else clouds_from_observation(obs, cfg, seed=i)
         t_ours.append(time.perf_counter() - t)
         key = (id(obs), n_points)
         if key not in _RELEASED:  # the baseline is the same for every variant of ours on these frames
@@ -97,6 +97,10 @@ def main() -> None:
     results = []
     sd = record_frames(320, 180, args.ticks)
     results.append(run(sd, args.n_points, label="320x180"))
+    from fp3.perception import ParallelPerception, PerceptionConfig
+
+    with ParallelPerception(PerceptionConfig(n_points=args.n_points), workers=1) as par:
+        results.append(run(sd, args.n_points, parallel=par, label="320x180, ours with views in 2 processes"))
     if args.hd_ticks > 0:
         hd = record_frames(1280, 720, args.hd_ticks)
         results.append(run(hd, args.n_points, label="1280x720"))

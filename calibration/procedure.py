@@ -263,6 +263,17 @@ def calibrate(
     setup = SETUP_OF_ROLE[role]
     if not move_to(env, T_start, move):
         raise NotEnoughViewsError("the arm could not reach the calibration start pose")
+    camera = next((c for c in env.cameras if c.role is role), None)
+    if camera is None:
+        raise NotEnoughViewsError(f"the environment has no {role.value} camera")
+    frame = camera.read()
+    first = BoardDetector(board or BoardConfig(), detect).detect(frame.rgb, frame.K)
+    if not first.ok:
+        where = "on the gripper" if setup is Setup.EYE_TO_HAND else "on the table"
+        raise NotEnoughViewsError(
+            f"the board is not usable in the {role.value} camera ({camera.serial}) at the start pose: {first.reason}. "
+            f"Put the board {where} and the arm where the camera sees all of it, about 0.3-0.6 m away"
+        )
     targets = pose_set(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
     collected = collect(env, role, targets, board=board, detect=detect, move=move)
     pairs = collected.pairs()

@@ -18,6 +18,7 @@ and the safety stop is latched; there is no retry loop that could hide a dead ro
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import logging
 import math
@@ -81,6 +82,9 @@ class FrankaConfig:
         gripper_speed: Robotiq finger speed (m/s) for position commands (DROID: 0.05).
         gripper_force: Robotiq grip force (DROID: 0.1, the server's normalised force).
         gripper_tolerance: a gripper target (in [0, 1]) within this of the last one sent is not sent again.
+        rpc_timeout_s: a call to a server that has not answered after this long is a fault (a pulled cable makes
+            gRPC wait, not fail); the blocking moves of ``home()`` get their duration on top.
+        connect_timeout_s: the same bound for connecting.
         ik: the inverse kinematics settings.
     """
 
@@ -101,6 +105,8 @@ class FrankaConfig:
     gripper_speed: float = 0.05
     gripper_force: float = 0.1
     gripper_tolerance: float = 0.01
+    rpc_timeout_s: float = 1.0
+    connect_timeout_s: float = 10.0
     ik: IKConfig = dataclasses.field(default_factory=IKConfig)
 
     def __post_init__(self) -> None:
@@ -122,7 +128,7 @@ class FrankaConfig:
         if np.any(home < lower) or np.any(home > upper):
             raise ConfigError(f"robot.home_joint_positions {self.home_joint_positions} are outside the Panda's limits")
         for name in ("max_joint_delta_per_tick", "home_joint_speed", "home_min_time_s", "home_tolerance",
-                     "gripper_speed", "gripper_force", "gripper_tolerance"):
+                     "gripper_speed", "gripper_force", "gripper_tolerance", "rpc_timeout_s", "connect_timeout_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"robot.{name} must be a positive number, got {value!r}")
@@ -212,6 +218,9 @@ class FrankaRobot(Robot):
         self._last_gripper_target: float | None = None
         self.last_ik: IKResult | None = None
         self.n_sent = 0
+        # Every SDK call runs on this worker so that a call that never returns is caught by a timeout; after
+        # one, the (stuck) worker is abandoned and a fresh one is made at the next connect.
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
 
     # Faults --------------------------------------------------------------------------------------
 
@@ -231,11 +240,27 @@ class FrankaRobot(Robot):
         if self._fault is not None:
             raise RobotFaultError(f"{self._fault} (the driver sends nothing until it is reconnected)")
 
-    def _robot_call(self, what: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    def _bounded(self, fn: Callable[..., T], args: Any, kwargs: Any, timeout_s: float) -> T:
+        """``fn(*args, **kwargs)`` on the worker thread; ``TimeoutError`` if it has not returned in time."""
+        if self._executor is None:
+            self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="polymetis")
+        future = self._executor.submit(fn, *args, **kwargs)
+        try:
+            return future.result(timeout=timeout_s)
+        except concurrent.futures.TimeoutError:
+            self._executor.shutdown(wait=False)
+            self._executor = None
+            raise TimeoutError(f"no answer within {timeout_s:.1f} s") from None
+
+    def _robot_call(self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None,
+                    **kwargs: Any) -> T:
         self._require_healthy()
         try:
-            return fn(*args, **kwargs)
+            return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
         except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the robot link
+            if "no controller running" in _describe(exc):
+                # The server is up, but the policy is gone (a reflex ended it): say that, not "lost".
+                self._controller_stopped(f" ({_describe(exc)})")
             self._raise_fault(
                 f"lost the Polymetis robot server at {self.config.robot_address} while {what} ({_describe(exc)}). "
                 f"The driver has stopped sending commands. Check on the NUC that launch_robot.py "
@@ -246,10 +271,11 @@ class FrankaRobot(Robot):
             )
             raise AssertionError("unreachable")  # _raise_fault always raises
 
-    def _gripper_call(self, what: str, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    def _gripper_call(self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None,
+                      **kwargs: Any) -> T:
         self._require_healthy()
         try:
-            return fn(*args, **kwargs)
+            return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
         except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the gripper link
             self._raise_fault(
                 f"lost the Robotiq gripper server at {self.config.gripper_address} while {what} ({_describe(exc)}). "
@@ -270,8 +296,9 @@ class FrankaRobot(Robot):
         self._fault = None
         cfg = self.config
         try:
-            self._robot = polymetis.RobotInterface(ip_address=cfg.host, port=cfg.port,
-                                                   enforce_version=cfg.enforce_version)
+            self._robot = self._bounded(polymetis.RobotInterface, (),
+                                        dict(ip_address=cfg.host, port=cfg.port, enforce_version=cfg.enforce_version),
+                                        cfg.connect_timeout_s)
         except Exception as exc:  # noqa: BLE001 - connection refused, timeout, version mismatch
             raise RobotFaultError(
                 f"cannot connect to the Polymetis robot server at {cfg.robot_address} ({_describe(exc)}). Check that "
@@ -280,10 +307,12 @@ class FrankaRobot(Robot):
                 f"unlocked with FCI enabled in Desk, and that this machine's polymetis version equals the NUC's."
             ) from exc
         try:
-            self._gripper = polymetis.GripperInterface(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port)
+            self._gripper = self._bounded(polymetis.GripperInterface, (),
+                                          dict(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port),
+                                          cfg.connect_timeout_s)
             metadata = getattr(self._gripper, "metadata", None)
             max_width = float(getattr(metadata, "max_width", 0.0) or 0.0)
-            self._gripper.get_state()
+            self._bounded(self._gripper.get_state, (), {}, cfg.connect_timeout_s)
         except Exception as exc:  # noqa: BLE001
             self._robot = None
             raise RobotFaultError(
@@ -327,15 +356,19 @@ class FrankaRobot(Robot):
             )
 
     def _disconnect(self) -> None:
+        timeout = self.config.rpc_timeout_s
         try:
             if self._fault is None and not self.read_only and self._robot is not None:
                 # Hand the arm back to Polymetis's default controller, which holds the current pose.
-                if self._robot.is_running_policy():
-                    self._robot.terminate_current_policy(return_log=False)
+                if self._bounded(self._robot.is_running_policy, (), {}, timeout):
+                    self._bounded(self._robot.terminate_current_policy, (), {"return_log": False}, timeout)
         except Exception as exc:  # noqa: BLE001 - disconnecting must not raise over a dead link
             log.warning("while disconnecting from %s: %s", self.config.robot_address, _describe(exc))
         finally:
             self._robot = self._gripper = None
+            if self._executor is not None:
+                self._executor.shutdown(wait=False)
+                self._executor = None
 
     # State ---------------------------------------------------------------------------------------
 
@@ -390,28 +423,29 @@ class FrankaRobot(Robot):
         self.n_sent += 1
         self._command_gripper(action.gripper_position)
 
-    def _controller_stopped(self) -> None:
+    def _controller_stopped(self, detail: str = "") -> None:
         self._raise_fault(
             f"the joint impedance controller on the Polymetis server at {self.config.robot_address} is no longer "
-            f"running: a Franka reflex, a joint or Cartesian limit of the server, or the user stop ended it. The "
+            f"running{detail}: a Franka reflex, a joint or Cartesian limit of the server, or the user stop ended it. The "
             f"driver has stopped sending commands. Look in Desk and the NUC's launch_robot.py log for the reason, "
             f"clear it, then reconnect (which restarts the controller) and home."
         )
 
-    def _command_gripper(self, position: float, *, blocking: bool = False) -> None:
+    def _command_gripper(self, position: float, *, blocking: bool = False, timeout_s: float | None = None) -> None:
         last = self._last_gripper_target
         if last is not None and abs(position - last) < self.config.gripper_tolerance:
             return
         width = gripper_width_from_position(position, self.max_width)
         self._gripper_call("commanding the gripper", self._gripper.goto, width=width,
-                           speed=self.config.gripper_speed, force=self.config.gripper_force, blocking=blocking)
+                           speed=self.config.gripper_speed, force=self.config.gripper_force, blocking=blocking,
+                           _timeout_s=timeout_s)
         self._last_gripper_target = float(position)
 
     def _home(self) -> None:
         self._require_writable("home")
         torch = self._torch
         cfg = self.config
-        self._command_gripper(0.0, blocking=True)
+        self._command_gripper(0.0, blocking=True, timeout_s=cfg.rpc_timeout_s + 5.0)
         q_now = np.asarray(
             self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions, dtype=np.float64
         )
@@ -422,7 +456,8 @@ class FrankaRobot(Robot):
                              return_log=False)
         log.info("homing: %.1f s to %s", time_to_go, np.round(home, 3).tolist())
         self._robot_call("moving home", self._robot.move_to_joint_positions,
-                         torch.tensor(home, dtype=torch.float32), time_to_go=time_to_go)
+                         torch.tensor(home, dtype=torch.float32), time_to_go=time_to_go,
+                         _timeout_s=time_to_go + cfg.rpc_timeout_s + 2.0)
         q_end = np.asarray(
             self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions, dtype=np.float64
         )

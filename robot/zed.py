@@ -63,10 +63,12 @@ class ZedConfig:
 
     Attributes:
         resolution: sensor mode (``HD2K`` 2208x1242@15, ``HD1080`` @30/15, ``HD720`` @60/30/15, ``VGA``).
-        fps: sensor frame rate; 30 keeps frames at most 33 ms old at a 15 Hz control rate while halving the USB
-            and GPU load of DROID's 60 (three ZEDs at HD720@60 fail on some USB controllers).
-        depth_mode: ``NEURAL`` (best edges and fewest holes, the SDK 5 default; most GPU), ``ULTRA``,
-            ``QUALITY``, or ``PERFORMANCE`` (SDK 4.0's default, cheapest).
+        fps: sensor frame rate. DROID records at 60: with the SDK's latency of about 2.5 frames a frame is then
+            40-60 ms old when read, well inside the staleness bound of two 15 Hz ticks (133 ms). At 15 fps (what
+            the released FP3 runner used) every frame arrives about 170 ms old and is marked stale. Lower it if the
+            USB controller cannot carry every camera (three ZEDs at HD720@60 fail on some).
+        depth_mode: ``ULTRA`` (the released FP3's training depth), ``NEURAL`` (fewest holes, most GPU; SDK 5's
+            default), ``QUALITY``, or ``PERFORMANCE`` (SDK 4.0's default, cheapest).
         depth_minimum_distance: closest depth (m) the SDK reports (ZED mini: 0.1 m, ZED 2: about 0.3 m).
         depth_maximum_distance: farthest depth (m), or None for the SDK's default.
         retrieve_size: (width, height) the image and depth are retrieved at, or None for the sensor's size;
@@ -79,8 +81,8 @@ class ZedConfig:
     """
 
     resolution: str = "HD720"
-    fps: int = 30
-    depth_mode: str = "NEURAL"
+    fps: int = 60
+    depth_mode: str = "ULTRA"
     depth_minimum_distance: float = 0.1
     depth_maximum_distance: float | None = None
     retrieve_size: tuple[int, int] | None = None

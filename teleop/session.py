@@ -474,6 +474,9 @@ class CollectionSession:
         ui: the operator's prompts.
         config: where to write and who is operating.
         on_tick: called after each tick with (observation, action, safety report, agent); e.g. the viewer.
+        should_stop: polled after each tick; True ends the session at that safe point with a
+            ``KeyboardInterrupt``, leaving the demo in progress in ``.incomplete`` (a signal handler sets it, so
+            Ctrl-C never lands inside a GL or HDF5 call).
     """
 
     def __init__(
@@ -485,6 +488,7 @@ class CollectionSession:
         ui: SessionUI,
         config: SessionConfig,
         on_tick: Callable[[Observation, Action, SafetyReport, TeleopAgent], None] | None = None,
+        should_stop: Callable[[], bool] | None = None,
     ) -> None:
         self.plan = plan
         self.backend = backend
@@ -492,6 +496,8 @@ class CollectionSession:
         self.ui = ui
         self.config = config
         self.on_tick = on_tick
+        self.should_stop = should_stop
+        self.recording = False  # True while a demo's writer is open
         self.root = Path(config.root)
         self.results: list[DemoResult] = []
         self.progress = {
@@ -511,6 +517,12 @@ class CollectionSession:
                 dest, n = recover_episode(path, success=False)
             except (EpisodeFormatError, OSError, KeyError) as e:
                 self.ui.show(f"could not recover the interrupted demo {path} ({e}); it stays there")
+                continue
+            if n == 0:  # killed before its first step was flushed: nothing worth keeping
+                import shutil
+
+                shutil.rmtree(dest, ignore_errors=True)
+                self.ui.show(f"removed an interrupted demo that had no complete step ({path.name})")
                 continue
             self.ui.show(f"recovered an interrupted demo ({n} steps) as a failure: {dest}")
             out.append(dest)
@@ -609,6 +621,14 @@ class CollectionSession:
         max_steps = max(1, int(round(plan.max_seconds * env.config.control_hz)))
         self.agent.reset()
         writer = RawEpisodeWriter(self.root, metadata=metadata, cameras=cameras, compression=self.config.compression)
+        self.recording = True
+        try:
+            return self._record(env, scene, writer, max_steps)
+        finally:
+            self.recording = False
+
+    def _record(self, env: RobotEnv, scene: Scene, writer: Any, max_steps: int) -> DemoResult:
+        plan = self.plan
         with writer:  # an exception (Ctrl-C, crash) leaves the demo in .incomplete, recoverable, never finished
             end: bool | None = None
             steps = 0
@@ -626,6 +646,8 @@ class CollectionSession:
                 )
                 if self.on_tick is not None:
                     self.on_tick(obs, action, report, self.agent)
+                if self.should_stop is not None and self.should_stop():
+                    raise KeyboardInterrupt
                 end = self.agent.episode_end()
                 if end is not None:
                     break
@@ -633,6 +655,8 @@ class CollectionSession:
                 success, reason = False, f"time limit of {plan.max_seconds:.0f} s"
             else:
                 success, reason = bool(end), "operator" if not isinstance(self.agent, ScriptedPick) else "script"
+            # the review prompt is outside "recording": Ctrl-C there interrupts at once (the demo stays unfinished)
+            self.recording = False
             discard = bool(getattr(self.agent, "discard_requested", False))
             if not discard:
                 discard = self.ui.review(scene, success, steps, reason) == "discard"

@@ -17,3 +17,39 @@ def twin():
 
     with Twin() as t:
         yield t
+
+
+def _guard_sockets() -> None:
+    """Tests talk only to the loopback interface: any other destination fails loudly, naming it."""
+    import ipaddress
+    import socket
+
+    original_connect = socket.socket.connect
+    original_connect_ex = socket.socket.connect_ex
+
+    def check(sock: socket.socket, address: object) -> None:
+        if sock.family not in (socket.AF_INET, socket.AF_INET6):
+            return
+        host = address[0] if isinstance(address, tuple) else address
+        if host in ("localhost",):
+            return
+        try:
+            if ipaddress.ip_address(host).is_loopback:
+                return
+        except ValueError:
+            pass
+        raise ConnectionRefusedError(f"tests may only connect to 127.0.0.1; blocked a connection to {address!r}")
+
+    def connect(self, address):  # type: ignore[no-untyped-def]
+        check(self, address)
+        return original_connect(self, address)
+
+    def connect_ex(self, address):  # type: ignore[no-untyped-def]
+        check(self, address)
+        return original_connect_ex(self, address)
+
+    socket.socket.connect = connect  # type: ignore[method-assign]
+    socket.socket.connect_ex = connect_ex  # type: ignore[method-assign]
+
+
+_guard_sockets()

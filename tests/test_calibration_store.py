@@ -108,6 +108,7 @@ def test_missing_file_says_how_to_make_one(tmp_path):
         CalibrationStore.load(tmp_path / "none.json")
 
 
+@pytest.mark.slow
 def test_robot_env_applies_the_stored_extrinsics_to_every_observation(tmp_path):
     from robot.sim import Twin, TwinConfig
 

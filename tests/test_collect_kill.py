@@ -72,6 +72,7 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
     left = incomplete_episodes(root)
     # the killed demo never looks finished: it is in .incomplete (or, if killed before its first step, absent)
     assert len(left) <= 1
+    n = 0
     if left:
         # it opens and recovers into a failure with the steps flushed before the kill
         copy = tmp_path / "copy" / ".incomplete" / left[0].name
@@ -84,6 +85,8 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
         if n:
             assert _read_all(dest) == n
 
+    if sig != signal.SIGKILL:
+        return  # the resume below is the same after either signal; run it once
     # a rerun recovers the interrupted demo as a failure (not counted) and records the one still missing
     plan = load_plan(plan_file)
     backend = TwinBackend(width=128, height=72)
@@ -93,8 +96,8 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
     assert [r.success for r in results] == [True]
     assert incomplete_episodes(root) == []
     successes, failures = count_episodes(root, "pick_ball")["only"]
-    assert successes == 2 and failures == len(left)
-    if left:
+    assert successes == 2 and failures == (1 if n else 0)
+    if n:
         recovered = [p for p in find_episodes(root, include_failure=True) if "failure" in p.parts]
         with RawEpisode(recovered[0]) as ep:
             assert bool(ep.attrs["fp3_recovered"]) and not ep.success

@@ -13,7 +13,15 @@ from fp3.data.raw import RawEpisode, find_episodes, incomplete_episodes
 from robot.geometry import cartesian_position_from_pose
 from robot.types import CameraRole
 from teleop.plan import parse_plan
-from teleop.session import AutoUI, CollectionSession, ScriptedPick, SessionConfig, TwinBackend, count_episodes
+from teleop.session import (
+    AutoUI,
+    CollectionSession,
+    ConsoleUI,
+    ScriptedPick,
+    SessionConfig,
+    TwinBackend,
+    count_episodes,
+)
 
 PLAN = {
     "task": "pick_ball",
@@ -150,3 +158,56 @@ def test_scripted_2x2_session_writes_4_labelled_episodes_and_resumes(tmp_path):
                               config=SessionConfig(root=tmp_path, operator="Test Operator")).run()
     assert again == [] and backend2.opened == []
     assert "total 4/4" in ui2.lines[-1]
+
+
+@pytest.mark.slow
+def test_quest_session_in_the_twin_records_a_failure_on_b(tmp_path, monkeypatch):
+    """The whole chain with the Quest: fake oculus_reader -> reader thread -> DROID mapping -> safety -> writer."""
+    import sys
+
+    from fakes import oculus_reader as fake_oculus
+    from test_teleop_oculus import recording
+
+    n = 400
+    fake_oculus.load(recording(n, grip=set(range(10, n)), trigger=lambda k: 0.3, b=set(range(150, n))),
+                     auto_advance=True)
+    monkeypatch.setitem(sys.modules, "oculus_reader", fake_oculus)
+    from teleop.oculus import OculusAgent
+
+    plan = parse_plan({"task": "wave", "instruction": "wave the arm", "demos_per_scene": 1, "max_seconds": 30,
+                       "scenes": [{"scene_id": "only", "object_id": "none"}]})
+    backend = TwinBackend(width=96, height=54, realtime=True)  # paced like a human session
+    with OculusAgent() as agent:
+        results = CollectionSession(
+            plan, backend=backend, agent=agent, ui=AutoUI(),
+            config=SessionConfig(root=tmp_path, operator="Op", teleop="oculus", max_attempts_per_scene=1)).run()
+    assert len(results) == 1 and results[0].success is False and results[0].reason == "operator"
+    (path,) = find_episodes(tmp_path, include_failure=True)
+    assert "failure" in path.parts
+    with RawEpisode(path) as ep:
+        assert ep.success is False and ep.attrs["fp3_teleop"] == "oculus"
+        moving = ep.movement_enabled
+        assert moving.any()
+        xyz = ep.cartesian_position[:, :3]
+        assert np.linalg.norm(xyz[-1] - xyz[0]) > 0.01  # the arm followed the controller
+        target = ep.array("action/target_cartesian_position")
+        assert target.shape == (ep.length, 6)
+        assert ep.array("observation/controller_info/controller_on").all()
+
+
+def test_console_ui_keys():
+    import io
+
+    from teleop.plan import Scene
+
+    scene = Scene("s", "o", setup="put the mug down")
+    out = io.StringIO()
+    ui = ConsoleUI(stdin=io.StringIO("\ns\nq\n\nd\nx\n"), stdout=out)
+    assert ui.confirm_scene(scene, 0, 8, 3, 10) == "go"
+    assert "put the mug down" in out.getvalue() and "3/10" in out.getvalue()
+    assert ui.before_demo(scene, 4, 10) == "skip"
+    assert ui.before_demo(scene, 4, 10) == "quit"
+    assert ui.review(scene, True, 40, "operator") == "keep"
+    assert ui.review(scene, True, 40, "operator") == "discard"
+    assert ui.review(scene, False, 40, "operator") == "keep"  # anything else keeps
+    assert ui.before_demo(scene, 4, 10) == "quit"  # end of input: nobody is there

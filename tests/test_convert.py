@@ -45,6 +45,9 @@ def test_twin_episode_converts(twin_episode, tmp_path):
     s = run_convert(root, tmp_path / "out", workers=1, progress=False)
     assert (s.converted, s.skipped, s.failed, s.frames) == (1, 0, [], 5)
     (entry,) = read_manifest(tmp_path / "out" / "manifest.json")
+    from fp3.data.normalize import stats_beside
+
+    stats = stats_beside(tmp_path / "out" / "manifest.json")  # saved with the dataset
     assert entry.lang == "push the red ball" and entry.train
     out = Path(entry.path)
     assert out == tmp_path / "out" / ep_path.relative_to(root) / "trajectory_pcd.h5"
@@ -60,6 +63,9 @@ def test_twin_episode_converts(twin_episode, tmp_path):
         from scipy.spatial.transform import Rotation
 
         np.testing.assert_allclose(f["action/abs_rot_6d"][()], rotation_to_6d(Rotation.from_euler("xyz", c[:, 3:]).as_matrix()))
+        acts = np.c_[f["action/abs_pos"][()], f["action/abs_rot_6d"][()], f["action/gripper_position"][()]]
+        np.testing.assert_allclose(stats.min, acts.min(axis=0))
+        np.testing.assert_allclose(stats.max, acts.max(axis=0))
         assert f["observation/lang_fixed/language_raw"][0] == b"push the red ball"
         assert "language_distilbert" not in f["observation/lang_fixed"]
         assert "raw instruction only" in f.attrs["fp3_language_embedding"]
@@ -112,6 +118,14 @@ def test_shards_split_the_episodes(tmp_path):
 
     merged = read_manifest(merge_manifests(tmp_path / "out"))
     assert len(merged) == 5 and sum(not e.train for e in merged) == 1
+    # the merged statistics are those of the training episodes, computed again from scratch
+    from fp3.data.dataset import FP3Dataset
+    from fp3.data.normalize import stats_beside
+
+    stats = stats_beside(tmp_path / "out" / "manifest.json")
+    fresh = FP3Dataset(tmp_path / "out" / "manifest.json").stats
+    np.testing.assert_allclose(stats.min, fresh.min)
+    np.testing.assert_allclose(stats.max, fresh.max)
     assert parse_shard("3/64") == (3, 64)
     with pytest.raises(ValueError):
         parse_shard("64/64")

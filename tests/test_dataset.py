@@ -41,7 +41,7 @@ def make_files(tmp_path, specs):
     for i, (T, kw) in enumerate(specs):
         p = tmp_path / f"ep{i}" / "trajectory_pcd.h5"
         write_processed(p, episode(T, **kw))
-        entries.append(ManifestEntry(path=f"ep{i}/trajectory_pcd.h5", lang="", train=kw.pop("train", True) if "train" in kw else True))
+        entries.append(ManifestEntry(path=f"ep{i}/trajectory_pcd.h5", lang=""))
     write_manifest(tmp_path / "manifest.json", entries)
     return tmp_path / "manifest.json"
 
@@ -196,3 +196,14 @@ def test_point_dropout_is_a_training_option_only(tmp_path):
             np.testing.assert_array_equal(y[f][changed], np.broadcast_to(x[f][0], (changed.sum(), 6)))
             changed_any |= bool(changed.any())
     assert changed_any
+
+
+def test_files_with_different_point_counts_are_refused(tmp_path):
+    from fp3.data.errors import EpisodeFormatError
+
+    a, b = episode(3), episode(3)
+    b.clouds = {r: c[:, :16] for r, c in b.clouds.items()}
+    write_processed(tmp_path / "a.h5", a)
+    write_processed(tmp_path / "b.h5", b)
+    with pytest.raises(EpisodeFormatError, match=r"b.h5: 16 points per view, but .*a.h5 has 32"):
+        FP3Dataset([str(tmp_path / "a.h5"), str(tmp_path / "b.h5")], split="all")

@@ -6,6 +6,7 @@ import dataclasses
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -274,6 +275,7 @@ def test_controller_death_is_caught_even_without_the_per_tick_check(servers) -> 
     robot_server.stop_controller()
     error = _run_until_fault(robot)  # the server rejects the update
     assert "127.0.0.1:50051" in str(error) and "no controller running" in str(error)
+    assert "no longer running" in str(error) and "lost" not in str(error)
     _assert_dead_and_silent(robot, robot_server, gripper_server)
 
 
@@ -283,6 +285,19 @@ def test_server_raising_mid_run(servers) -> None:  # noqa: ANN001
     robot.connect()
     robot_server.fail_after(7)
     _run_until_fault(robot)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_server_that_stops_answering_is_a_fault_not_a_hang(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot(rpc_timeout_s=0.2)
+    robot.connect()
+    robot_server.hang()
+    t = time.monotonic()
+    error = _run_until_fault(robot)
+    assert time.monotonic() - t < 2.0
+    assert "127.0.0.1:50051" in str(error) and "no answer within 0.2 s" in str(error)
+    robot_server.unhang()
     _assert_dead_and_silent(robot, robot_server, gripper_server)
 
 

@@ -229,3 +229,16 @@ def test_twin_observation_to_two_clouds(twin_obs):
         assert not np.all(c == 0, axis=1).any()  # invalid pixels removed, not zero-filled
     tp = clouds["third_person"]
     assert (np.abs(np.linalg.norm(tp[:, :3] - ball, axis=1) - radius) < 0.004).sum() >= 5  # FPS keeps the ball
+
+
+def test_parallel_perception_gives_the_same_clouds(twin_obs):
+    from fp3.perception import ParallelPerception
+
+    obs = twin_obs[0]
+    cfg = PerceptionConfig(n_points=500)
+    with ParallelPerception(cfg, workers=1) as par:
+        got = par(obs, seed=2)
+    want = clouds_from_observation(obs, cfg, seed=2)
+    assert set(got) == set(want)
+    for role in want:
+        np.testing.assert_array_equal(got[role], want[role])

@@ -140,9 +140,10 @@ WRITER_SCRIPT = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from test_raw_episode import make_obs, make_action, CAMERAS
     from fp3.data.raw import RawEpisodeWriter, EpisodeMetadata
-    w = RawEpisodeWriter({root!r}, metadata=EpisodeMetadata(current_task="killed"), cameras=CAMERAS)
+    w = RawEpisodeWriter({root!r}, metadata=EpisodeMetadata(current_task="killed"), cameras=CAMERAS, compression="lzf")
     for t in range(100000):
         w.add_step(observation=make_obs(t, h=180, w=320), action=make_action(t))
+        w.flush()  # step t is on disk (the background thread wrote it)
         print(t, flush=True)
     """
 )

@@ -4,6 +4,7 @@ Chromium) that the page shows the cloud and the chunk and that a button press re
 from __future__ import annotations
 
 import io
+import os
 import socket
 import time
 
@@ -172,6 +173,10 @@ def test_browser_shows_the_cloud_and_the_chunk_and_the_buttons_reach_the_server(
             time.sleep(1.5)
             shot = np.asarray(Image.open(io.BytesIO(browser.screenshot())).convert("RGB")).astype(int)
             assert shot.shape == empty.shape
+            if os.environ.get("FP3_VIEWER_SHOTS"):  # keep the screenshots for a look
+                out = os.environ["FP3_VIEWER_SHOTS"]
+                Image.fromarray(empty.astype(np.uint8)).save(os.path.join(out, "viewer_empty.png"))
+                Image.fromarray(shot.astype(np.uint8)).save(os.path.join(out, "viewer_scene.png"))
 
             def box(points: np.ndarray, pad: int = 6) -> tuple[slice, slice]:
                 uv = _project(points, client, w, h)

@@ -210,3 +210,12 @@ def test_serial_must_be_digits() -> None:
 def test_missing_pyzed_gives_an_install_hint(no_sdks) -> None:  # noqa: ANN001, F811
     with pytest.raises(MissingDependencyError, match="get_python_api.py"):
         ZedCamera("30000012", CameraRole.WRIST, FAST).connect()
+
+
+def test_a_camera_that_opens_but_never_delivers_fails_connect_and_is_closed(fake_zed) -> None:  # noqa: ANN001, F811
+    device = fake_zed.add_device(30000013)
+    device.drop_next(10_000)
+    cam = ZedCamera("30000013", CameraRole.WRIST, FAST)
+    with pytest.raises(CameraError, match="30000013.*grabs failed in a row"):
+        cam.connect()
+    assert not cam.is_connected and not device.in_use

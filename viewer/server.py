@@ -264,8 +264,8 @@ class LiveViewer:
         @self.server.on_client_connect
         def _(client) -> None:  # noqa: ANN001
             # Look at the table from the front-left, where the third-person camera stands.
-            client.camera.position = (1.45, 0.95, 0.95)
-            client.camera.look_at = (0.4, 0.0, 0.1)
+            client.camera.position = (1.25, 0.8, 0.8)
+            client.camera.look_at = (0.45, 0.0, 0.15)
             client.camera.up_direction = (0.0, 0.0, 1.0)
 
     def _load_robot(self) -> None:

@@ -42,11 +42,18 @@ class Run:
     """Calibrate one camera: the arm moves through poses with the board in view; solve; validate; save."""
 
     robot: Literal["sim", "real"] = "sim"
-    """``sim``: the MuJoCo twin with a rendered board; ``real``: the robot of the site config"""
+    """``sim``: the MuJoCo twin with a rendered board; ``real``: the robot and cameras of ``--config``"""
     camera: Literal["third_person", "wrist"] = "third_person"
     """third_person (board on the gripper, eye-to-hand) or wrist (board on the table, eye-in-hand)"""
-    file: str = "calibration.json"
-    """the site's calibration file (created or updated)"""
+    config: str = ""
+    """real: the site config (TOML); the arm starts from where it is, with the board in view"""
+    file: str = ""
+    """the calibration file to create or update (default: the site config's [calibration] file; sim:
+    calibration.json)"""
+    settle_s: float = 0.5
+    """pause at each pose before the frame is taken (DROID: 0.5 s; it must exceed the camera latency)"""
+    yes: bool = False
+    """real: start moving without asking for confirmation"""
     board: BoardConfig = dataclasses.field(default_factory=BoardConfig)
     """the board"""
     views: int = 24
@@ -76,7 +83,8 @@ class Verify:
     """Check the saved calibration: each cloud against the gripper model, and the two clouds against each other."""
 
     robot: Literal["sim", "real"] = "sim"
-    """``sim`` or ``real``"""
+    """``sim`` (the real robot's check is ``fp3 check-hardware``, which reports calibration age and writes the
+    fused cloud)"""
     file: str = "calibration.json"
     """the site's calibration file"""
     max_age_hours: float = 1.0
@@ -107,15 +115,16 @@ def main(config: Config) -> int:
     cmd = config.command
     if isinstance(cmd, Board):
         return _board(cmd)
+    if isinstance(cmd, Run):
+        return _run_real(cmd) if cmd.robot == "real" else _run_sim(cmd)
     if cmd.robot == "real":
         print(
-            "fp3 calibrate: --robot real needs the Polymetis and ZED drivers and the site config (issue #3), which "
-            "are not built yet; nothing was done. `--robot sim` runs the same procedure on the twin.",
+            "fp3 calibrate verify: --robot real is not built yet (it needs the gripper in view of both cameras and "
+            "the arm moved there); nothing was done. `fp3 check-hardware --config SITE` reports each calibration's "
+            "age and writes the fused cloud of the real cameras to look at.",
             file=sys.stderr,
         )
         return 3
-    if isinstance(cmd, Run):
-        return _run_sim(cmd)
     return _verify_sim(cmd)
 
 
@@ -139,9 +148,8 @@ def _run_sim(cmd: Run) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
-    from calibration.procedure import PoseSetConfig, calibrate
+    from calibration.procedure import MoveConfig, PoseSetConfig, calibrate
     from calibration.solve import SolveConfig
-    from calibration.store import CalibrationStore, entry_from_result
     from calibration.twin_board import GripperBoard, TableBoard, TwinBoardConfig
     from robot.geometry import make_pose, pose_error
     from robot.sim import Twin, TwinConfig
@@ -154,10 +162,11 @@ def _run_sim(cmd: Run) -> int:
     solve = SolveConfig(method=cmd.method, seed=cmd.seed, max_translation_mm=cmd.max_translation_mm,
                         max_rotation_deg=cmd.max_rotation_deg)
     poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
+    move = MoveConfig(settle_ticks=max(1, round(cmd.settle_s * 15.0)))
     with Twin(TwinConfig(width=cmd.width, height=cmd.height), edit_spec=placement.edit) as twin:
         with twin.env(roles=(role,)) as env:
             try:
-                collected, result = calibrate(env, role, start, board=cmd.board, poses=poses, solve=solve)
+                collected, result = calibrate(env, role, start, board=cmd.board, poses=poses, solve=solve, move=move)
             except CalibrationError as exc:
                 print(f"fp3 calibrate: {exc}", file=sys.stderr)
                 return REFUSED
@@ -166,17 +175,88 @@ def _run_sim(cmd: Run) -> int:
     print(result.report())
     dp, dr = pose_error(result.X, true)
     print(f"twin ground truth: error {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
+    return _save(cmd, collected, result, cmd.file or "calibration.json")
+
+
+def _save(cmd: Run, collected, result, file: str) -> int:  # noqa: ANN001
+    from calibration.errors import CalibrationError
+    from calibration.store import CalibrationStore, entry_from_result
+
     try:
         entry = entry_from_result(result, serial=collected.serial, K=collected.K, image_size=collected.image_size,
                                   duration_s=collected.seconds, force=cmd.force)
+        store = CalibrationStore.load_or_empty(file)
     except CalibrationError as exc:
         print(f"fp3 calibrate: {exc}", file=sys.stderr)
         return REFUSED
-    store = CalibrationStore.load_or_empty(cmd.file)
     store.put(entry)
     path = store.save()
-    print(f"saved the {role.value} calibration of {entry.serial} to {path}" + (" (FORCED)" if entry.forced else ""))
+    print(f"saved the {entry.role.value} calibration of {entry.serial} to {path}" + (" (FORCED)" if entry.forced else ""))
     return 0
+
+
+def _run_real(cmd: Run) -> int:
+    """The procedure on the robot and camera named in the site config, from the arm's current pose."""
+    import numpy as np
+
+    from calibration.errors import CalibrationError
+    from calibration.procedure import MoveConfig, PoseSetConfig, calibrate, move_to
+    from calibration.solve import SolveConfig
+    from robot.env import EnvConfig, RobotEnv
+    from robot.errors import RobotError
+    from robot.mounts import CameraMount
+    from robot.site_config import load_site_config
+    from robot.types import CameraRole
+
+    if not cmd.config:
+        print("fp3 calibrate run --robot real: give the site config with --config SITE.toml", file=sys.stderr)
+        return 2
+    role = CameraRole(cmd.camera)
+    try:
+        site = load_site_config(cmd.config)
+    except RobotError as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return 2
+    camera = next((c for c in site.make_cameras() if c.role is role), None)
+    if camera is None:
+        print(f"fp3 calibrate: {site.path} names no {role.value} camera ([[cameras]] with role = "
+              f"\"{role.value}\")", file=sys.stderr)
+        return 2
+    file = cmd.file or (str(site.calibration_file) if site.calibration_file else "")
+    if not file:
+        print(f"fp3 calibrate: {site.path} has no [calibration] file and no --file was given", file=sys.stderr)
+        return 2
+    where = "held by the gripper, facing the camera" if role is CameraRole.THIRD_PERSON else "flat on the table"
+    print(f"calibrating the {role.value} camera {camera.serial}: the board ({cmd.board.describe()}) must be {where} "
+          f"and in view. The arm will move by itself through {cmd.views} poses within "
+          f"{np.rad2deg(cmd.max_rotation):.0f} deg and a few cm of where it is now, inside the safety box.")
+    if not cmd.yes:
+        try:
+            answer = input("start? [y/N] ")
+        except EOFError:
+            answer = ""
+        if answer.strip().lower() not in ("y", "yes"):
+            print("nothing was done")
+            return REFUSED
+    # the camera's pose is what is being found: the env needs a placeholder that no observation uses here
+    env = RobotEnv(robot=site.make_robot(), cameras=[camera],
+                   mounts={role: CameraMount(role, np.eye(4), "uncalibrated: being calibrated")},
+                   config=EnvConfig(control_hz=15.0))
+    solve = SolveConfig(method=cmd.method, seed=cmd.seed, max_translation_mm=cmd.max_translation_mm,
+                        max_rotation_deg=cmd.max_rotation_deg)
+    poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
+    move = MoveConfig(settle_ticks=max(1, round(cmd.settle_s * 15.0)))
+    try:
+        with env:
+            start = env.robot.state().T_base_flange.copy()
+            collected, result = calibrate(env, role, start, board=cmd.board, poses=poses, solve=solve, move=move)
+            move_to(env, start, move)  # back where the operator left it
+    except (CalibrationError, RobotError) as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return REFUSED
+    print(collected.report())
+    print(result.report())
+    return _save(cmd, collected, result, file)
 
 
 def _verify_sim(cmd: Verify) -> int:

@@ -63,6 +63,7 @@ def main(config: Config) -> int:
     import logging
     import signal
     import sys
+    import threading
     from pathlib import Path
 
     from robot.errors import RobotError
@@ -82,11 +83,20 @@ def main(config: Config) -> int:
     # every clip is recorded per step (action/safety_clipped); one log line per tick would bury the prompts
     logging.getLogger("robot.safety").setLevel(logging.WARNING)
 
-    # SIGTERM becomes a KeyboardInterrupt, so a `kill` leaves the same recoverable state as Ctrl-C
-    def _term(signum, frame):  # noqa: ANN001
+    # Ctrl-C and SIGTERM while a demo records only raise a flag, checked after each tick: an exception raised
+    # inside a GL or HDF5 call would come out as some other error. Outside recording (prompts, set-up), or on
+    # a second Ctrl-C, they interrupt at once. Either way the demo in progress stays recoverable in .incomplete.
+    stop_requested = threading.Event()
+    session_ref: list = []
+
+    def _interrupt(signum, frame):  # noqa: ANN001
+        recording = bool(session_ref) and session_ref[0].recording
+        if recording and not stop_requested.is_set():
+            stop_requested.set()
+            return
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, _term)
+    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     stack = []
     try:
         if config.robot == "sim":
@@ -122,12 +132,15 @@ def main(config: Config) -> int:
             config=SessionConfig(root=Path(config.root), operator=operator, teleop=config.teleop,
                                  max_attempts_per_scene=max_attempts),
             on_tick=on_tick,
+            should_stop=stop_requested.is_set,
         )
+        session_ref.append(session)
         print(f"[collect] {plan.task}: {plan.instruction!r}; {len(plan.scenes)} scenes x {plan.demos_per_scene} demos "
               f"into {config.root} ({config.robot}, {config.teleop}, operator {operator})", flush=True)
         try:
             results = session.run()
         except KeyboardInterrupt:
+            signal.signal(signal.SIGINT, signal.SIG_DFL)  # a further Ctrl-C while reporting just ends the process
             session.refresh_progress()
             print("\n[collect] interrupted: every saved episode is intact; the demo in progress (if any) stays in "
                   f"{Path(config.root) / '.incomplete'} and is recovered as a failure on the next run.", flush=True)
@@ -142,13 +155,17 @@ def main(config: Config) -> int:
     except RobotError as e:
         print(f"fp3 collect: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("\n[collect] interrupted before recording started; nothing was written", flush=True)
+        return 130
     finally:
         for close in reversed(stack):
             try:
                 close()
             except Exception as e:  # noqa: BLE001 - do not hide the real outcome
                 print(f"[collect] while closing: {e}", file=sys.stderr)
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _make_agent(config: Config, backend):  # noqa: ANN001, ANN202

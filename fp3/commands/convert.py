@@ -46,7 +46,7 @@ class Config:
     text_encoder: str = ""
     """package.module:function (or :factory()) giving str -> embedding; empty: store the raw instruction only"""
     n_val: int = 5
-    """episodes marked train=false in the manifest (released: 5)"""
+    """episodes marked train=false in the manifest (released: 5); none when there are fewer than 2 x n-val"""
     merge_manifests: bool = False
     """only join the manifest.shard-*.json files in --output into manifest.json, convert nothing"""
     progress: bool = True

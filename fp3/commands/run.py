@@ -7,6 +7,7 @@ and stop episodes and latch an emergency stop. ``--mode sync`` executes 8 action
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import sys
@@ -76,19 +77,10 @@ def main(config: Config) -> int:
     from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError, RunnerConfig, RunSession, ScriptedCirclePolicy
     from robot.errors import RobotError
 
-    if config.robot == "franka":
-        import importlib.util
-
-        if importlib.util.find_spec("robot.franka") is None:
-            print(
-                "fp3 run --robot franka: the real Franka + ZED driver (robot.franka) is not in this tree yet, so "
-                "nothing was done. Use --robot sim to run on the twin.",
-                file=sys.stderr,
-            )
-            return 3
-        print("fp3 run --robot franka: wiring of the real driver into fp3 run is not done yet; nothing was done.", file=sys.stderr)
-        return 3
-
+    if config.robot == "franka" and not config.site_config:
+        print("fp3 run --robot franka needs --site-config site.toml (the robot host, the cameras and their "
+              "calibration file)", file=sys.stderr)
+        return 2
     if not config.scripted and not config.checkpoint:
         print("fp3 run: give --checkpoint PATH (or --scripted to try the loop without a model)", file=sys.stderr)
         return 2
@@ -102,7 +94,7 @@ def main(config: Config) -> int:
         policy = ScriptedCirclePolicy()
     else:
         zero = config.zero_language
-        if not zero and not config.language_cache:
+        if not zero and not config.language_cache and config.robot == "sim":
             zero = True
             print(
                 "WARNING: no --language-cache given: the policy gets a zero language embedding and ignores the "
@@ -125,42 +117,68 @@ def main(config: Config) -> int:
             print(f"fp3 run: could not load checkpoint {config.checkpoint}: {exc}", file=sys.stderr)
             return 2
 
-    from robot.sim import Twin, TwinConfig
-
     viewer = None
-    if config.viewer:
-        from viewer.server import LiveViewer, ViewerConfig
-
-        viewer = LiveViewer(
-            ViewerConfig(host=config.host, port=config.port, point_size_mm=config.point_size_mm, instruction=config.instruction)
-        )
-        viewer.start()
     try:
-        with Twin(TwinConfig(width=config.width, height=config.height, realtime=config.realtime, seed=config.seed)) as twin:
-            with twin.env() as env:
-                session = RunSession(
-                    env,
-                    policy,
-                    runner_config,
-                    viewer=viewer,
-                    record_dir=config.record_dir or None,
-                    record_frames=config.record_frames,
-                    home_on_start=config.home,
+        with contextlib.ExitStack() as stack:
+            env = _franka_env(config) if config.robot == "franka" else _sim_env(config, stack)
+            if env is None:
+                return 2
+            if config.viewer:
+                from viewer.server import LiveViewer, ViewerConfig
+
+                viewer = LiveViewer(
+                    ViewerConfig(host=config.host, port=config.port, point_size_mm=config.point_size_mm,
+                                 instruction=config.instruction)
                 )
-                try:
-                    session.serve(config.instruction, autostart=config.autostart, linger=config.linger)
-                except KeyboardInterrupt:
-                    print("fp3 run: interrupted; holding pose and shutting down", file=sys.stderr)
-                for path in session.recordings:
-                    print(f"recorded: {path}")
-                last = session.results[-1] if session.results else None
-                if last is not None:
-                    print(f"episode: {last.state}, {last.ticks} ticks, {last.chunks} chunks, {last.holds} held ticks"
-                          + (f" ({last.message})" if last.message else ""))
-                return 0 if last is None or last.state in ("done", "stopped") else 1
+                viewer.start()
+            stack.enter_context(env)
+            session = RunSession(
+                env,
+                policy,
+                runner_config,
+                viewer=viewer,
+                record_dir=config.record_dir or None,
+                record_frames=config.record_frames,
+                home_on_start=config.home,
+            )
+            try:
+                session.serve(config.instruction, autostart=config.autostart, linger=config.linger)
+            except KeyboardInterrupt:
+                print("fp3 run: interrupted; holding pose and shutting down", file=sys.stderr)
+            for path in session.recordings:
+                print(f"recorded: {path}")
+            last = session.results[-1] if session.results else None
+            if last is not None:
+                print(f"episode: {last.state}, {last.ticks} ticks, {last.chunks} chunks, {last.holds} held ticks"
+                      + (f" ({last.message})" if last.message else ""))
+            return 0 if last is None or last.state in ("done", "stopped") else 1
     except RobotError as exc:
         print(f"fp3 run: {exc}", file=sys.stderr)
         return 1
     finally:
         if viewer is not None:
             viewer.close()
+
+
+def _sim_env(config: Config, stack: contextlib.ExitStack):  # noqa: ANN202 - robot.env.RobotEnv
+    from robot.sim import Twin, TwinConfig
+
+    twin = stack.enter_context(
+        Twin(TwinConfig(width=config.width, height=config.height, realtime=config.realtime, seed=config.seed))
+    )
+    return twin.env()
+
+
+def _franka_env(config: Config):  # noqa: ANN202 - robot.env.RobotEnv | None
+    """The real robot and cameras of the site config, with the calibration's extrinsics (not connected)."""
+    from robot.env import RobotEnv
+    from robot.site_config import load_site_config
+
+    site = load_site_config(config.site_config)
+    if site.calibration_file is None:
+        print(f"fp3 run: {config.site_config} names no calibration file; run `fp3 calibrate` first", file=sys.stderr)
+        return None
+    from calibration.store import CalibrationStore
+
+    mounts = CalibrationStore.load(site.calibration_file).mounts(serials=site.serials)
+    return RobotEnv(robot=site.make_robot(), cameras=site.make_cameras(), mounts=mounts)

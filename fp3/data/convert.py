@@ -37,6 +37,7 @@ from fp3.data.processed import (
     write_manifest,
     write_processed,
 )
+from fp3.data.normalize import STATS_FILE, NormStats
 from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes
 from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
 
@@ -78,6 +79,7 @@ class ConvertSummary:
     padded_frames: int = 0
     failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
     manifest: str = ""
+    stats: str = ""
     seconds: float = 0.0
 
     def lines(self) -> list[str]:
@@ -90,6 +92,8 @@ class ConvertSummary:
         out += [f"FAILED {p}: {r}" for p, r in self.failed]
         if self.manifest:
             out.append(f"manifest: {self.manifest}")
+        if self.stats:
+            out.append(f"action normalisation statistics (training episodes): {self.stats}")
         return out
 
 
@@ -230,7 +234,7 @@ def run_convert(
         text_encoder: ``str -> (D,)`` embedding (the network's CLIP); each distinct instruction is encoded
             once. ``None``: only the raw instruction is stored, and the file says so.
         n_val: episodes marked ``train: false`` in the manifest (released: 5), chosen by a seeded hash of the
-            whole run's episode list so that shards agree.
+            whole run's episode list so that shards agree; none when the run has fewer than ``2 * n_val``.
     """
     t0 = time.perf_counter()
     inp, outp = Path(input_root), Path(output_root)
@@ -307,12 +311,23 @@ def run_convert(
     name = MANIFEST_FILE if n == 1 else f"manifest.shard-{i}-of-{n}.json"
     write_manifest(outp / name, entries)
     summary.manifest = str(outp / name)
+    train_actions = []
+    for e in entries:
+        if e.train:
+            with ProcessedFile(outp / e.path) as f:
+                ld = f.low_dim()
+            train_actions.append(np.concatenate([ld["abs_pos"], ld["abs_rot_6d"], ld["action_gripper"]], axis=1))
+    if train_actions:
+        stats_name = STATS_FILE if n == 1 else f"norm_stats.shard-{i}-of-{n}.json"
+        NormStats.from_data(train_actions).save(outp / stats_name)
+        summary.stats = str(outp / stats_name)
     summary.seconds = time.perf_counter() - t0
     return summary
 
 
 def merge_manifests(output_root: str | os.PathLike) -> Path:
-    """Join every ``manifest.shard-*.json`` in ``output_root`` into ``manifest.json`` (sorted, no duplicates)."""
+    """Join every ``manifest.shard-*.json`` in ``output_root`` into ``manifest.json`` (sorted, no duplicates),
+    and the shards' ``norm_stats.shard-*.json`` into ``norm_stats.json``."""
     outp = Path(output_root)
     seen: dict[str, ManifestEntry] = {}
     shards = sorted(outp.glob("manifest.shard-*.json"))
@@ -324,6 +339,12 @@ def merge_manifests(output_root: str | os.PathLike) -> Path:
             seen[rel] = ManifestEntry(path=rel, lang=e.lang, train=e.train)
     dest = outp / MANIFEST_FILE
     write_manifest(dest, [seen[k] for k in sorted(seen)])
+    stats = None
+    for p in sorted(outp.glob("norm_stats.shard-*.json")):
+        s = NormStats.load(p)
+        stats = s if stats is None else stats.merge(s)
+    if stats is not None:
+        stats.save(outp / STATS_FILE)
     return dest
 
 

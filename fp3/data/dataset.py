@@ -106,6 +106,7 @@ class FP3Dataset(torch.utils.data.Dataset):
         self.instructions: list[str] = []
         self.lang: list[np.ndarray | None] = []
         self.lengths: list[int] = []
+        self.n_points: dict[str, int] = {}
         for e, p in zip(entries, self.paths):
             with ProcessedFile(p) as f:
                 missing = [r for r in self.config.roles if r not in f.roles]
@@ -117,10 +118,21 @@ class FP3Dataset(torch.utils.data.Dataset):
                 self.instructions.append(f.instruction or e.lang)
                 self.lang.append(f.language_embedding())
                 self.lengths.append(f.length)
+                self.n_points[str(p)] = f.n_points
             for name, arr in (("proprio", self.proprio[-1]), ("actions", self.actions[-1])):
                 bad = np.argwhere(~np.isfinite(arr))
                 if bad.size:
                     raise NonFiniteSampleError(f"{p}: non-finite {name} at step {int(bad[0, 0])}")
+        with_lang = [p for p, e in zip(self.paths, self.lang) if e is not None]
+        if with_lang and len(with_lang) != len(self.paths):
+            without = next(p for p, e in zip(self.paths, self.lang) if e is None)
+            raise EpisodeFormatError(
+                f"{without}: no language embedding, while {with_lang[0]} has one; convert all episodes with the same "
+                "--text-encoder (or none) so that batches agree"
+            )
+        if len(set(self.n_points.values())) > 1:
+            (a, na), (b, nb) = list(self.n_points.items())[0], next((k, v) for k, v in self.n_points.items() if v != list(self.n_points.values())[0])
+            raise EpisodeFormatError(f"{b}: {nb} points per view, but {a} has {na}; convert all episodes with the same --n-points")
         self.stats = stats if stats is not None else NormStats.from_data(self.actions)
         self._starts = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
         self._handles: OrderedDict[int, ProcessedFile] = OrderedDict()

@@ -21,6 +21,8 @@ import numpy.typing as npt
 OUTPUT_MIN = -0.999999
 OUTPUT_MAX = 0.999999
 RANGE_EPS = 1e-4
+#: file name of the statistics written beside a manifest by ``fp3 convert``
+STATS_FILE = "norm_stats.json"
 #: the 10-D action's parts, in order, with their widths (released action_keys)
 ACTION_KEYS: tuple[tuple[str, int], ...] = (("action/abs_pos", 3), ("action/abs_rot_6d", 6), ("action/gripper_position", 1))
 
@@ -49,6 +51,12 @@ class NormStats:
         if not np.all(np.isfinite(allv)):
             raise ValueError("actions hold NaN or inf; cannot compute normalisation statistics")
         return cls(min=allv.min(axis=0), max=allv.max(axis=0))
+
+    def merge(self, other: NormStats) -> NormStats:
+        """Statistics of the union of both data sets (min of mins, max of maxes)."""
+        if self.keys != other.keys:
+            raise ValueError(f"cannot merge statistics of different actions: {self.keys} vs {other.keys}")
+        return NormStats(min=np.minimum(self.min, other.min), max=np.maximum(self.max, other.max), keys=self.keys)
 
     @property
     def ignored(self) -> np.ndarray:
@@ -114,3 +122,9 @@ class NormStats:
             out[key] = {"scale": self.scale[i : i + w][None].astype(np.float32), "offset": self.offset[i : i + w][None].astype(np.float32)}
             i += w
         return out
+
+
+def stats_beside(manifest: str | os.PathLike) -> NormStats | None:
+    """The statistics ``fp3 convert`` wrote beside ``manifest`` (``norm_stats.json``), or None if there are none."""
+    p = Path(manifest).parent / STATS_FILE
+    return NormStats.load(p) if p.is_file() else None

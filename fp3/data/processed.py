@@ -272,9 +272,14 @@ def write_manifest(path: str | os.PathLike, entries: Sequence[ManifestEntry]) ->
 
 
 def split_validation(paths: Sequence[str], *, n_val: int, seed: int = 0) -> set[str]:
-    """A deterministic choice of ``n_val`` validation paths (by a seeded hash, so shards agree)."""
+    """A deterministic choice of ``n_val`` validation paths (by a seeded hash, so shards agree).
+
+    None when there are fewer than ``2 * n_val`` paths: a handful of episodes all go to training.
+    """
+    if n_val <= 0 or len(paths) < 2 * n_val:
+        return set()
     keyed = sorted(paths, key=lambda s: hashlib.sha256(f"{seed}:{s}".encode()).hexdigest())
-    return set(keyed[: max(0, min(n_val, len(paths) - 1 if len(paths) > 1 else 0))])
+    return set(keyed[:n_val])
 
 
 class TextEncoderCache:

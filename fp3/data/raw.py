@@ -17,9 +17,10 @@ camera_intrinsics/<serial>_left (3, 3)``, ``observation/camera_type/<serial>`` (
 estimated_capture} (ms), cameras/<serial>_timestamp_ns, control/{step_start, step_end} (ms)}``; file attributes
 ``user, building, scene_id, current_task, time, robot_serial_number, version_number, success, failure``.
 
-Crash safety: an episode is written under ``<root>/.incomplete/<name>/``; every step is appended to SWMR HDF5
-files and flushed (frames first, then trajectory.h5), so a killed writer leaves files that open read-only and
-hold every step flushed before the kill. ``close(success=...)`` writes the final attributes and renames the
+Crash safety: an episode is written under ``<root>/.incomplete/<name>/``; every step is written to SWMR HDF5
+files and flushed (frames first, then trajectory.h5, then a step counter), so a killed writer leaves files that
+open read-only and hold every step counted before the kill. By default the writes happen in a background thread
+(``add_step`` copies the step and returns; ``flush()`` waits), so a kill loses at most the queued steps. ``close(success=...)`` writes the final attributes and renames the
 folder into ``success/`` or ``failure/``; nothing in ``.incomplete`` is ever listed as an episode.
 :func:`recover_episode` turns an interrupted folder into a finished (by default ``failure/``) episode holding
 its complete steps.
@@ -32,7 +33,9 @@ import datetime
 import json
 import logging
 import os
+import queue
 import shutil
+import threading
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -108,8 +111,15 @@ def _episode_name(now: float) -> str:
     return time.asctime(time.localtime(now)).replace(" ", "_").replace("__", "_")
 
 
+STEPS_KEY = "fp3/steps_written"
+_INITIAL_ROWS = 64
+
+
 class _Appender:
-    """Resizable datasets in one SWMR HDF5 file; :meth:`append` adds one row to each and flushes."""
+    """Datasets in one SWMR HDF5 file, allocated ahead (doubling) so that a step writes rows without resizing.
+
+    Rows past the last written one are unused until :func:`_trim_file` cuts them at close or recovery.
+    """
 
     def __init__(self, path: Path, *, compression: str | None) -> None:
         import h5py
@@ -118,14 +128,14 @@ class _Appender:
         self.file = h5py.File(path, "w", libver="latest")
         self.compression = compression
         self.datasets: dict[str, Any] = {}
-        self.swmr = False
+        self.capacity = _INITIAL_ROWS
 
     def create(self, key: str, example: np.ndarray, *, compress: bool = False) -> None:
         ex = np.asarray(example)
-        chunk_rows = 1 if ex.size > 4096 else 256
+        chunk_rows = 1 if ex.size > 4096 else 64
         self.datasets[key] = self.file.create_dataset(
             key,
-            shape=(0, *ex.shape),
+            shape=(self.capacity, *ex.shape),
             maxshape=(None, *ex.shape),
             dtype=ex.dtype,
             chunks=(chunk_rows, *ex.shape),
@@ -134,19 +144,31 @@ class _Appender:
 
     def start_swmr(self) -> None:
         self.file.swmr_mode = True
-        self.swmr = True
 
-    def append(self, values: Mapping[str, np.ndarray]) -> None:
+    def write_row(self, row: int, values: Mapping[str, np.ndarray]) -> None:
+        if row >= self.capacity:
+            self.capacity *= 2
+            for ds in self.datasets.values():
+                ds.resize(self.capacity, axis=0)
         for key, value in values.items():
-            ds = self.datasets[key]
-            n = ds.shape[0]
-            ds.resize(n + 1, axis=0)
-            ds[n] = value
+            self.datasets[key][row] = value
         self.file.flush()
 
     def close(self) -> None:
         if self.file.id.valid:
             self.file.close()
+
+
+def _trim_file(path: Path, n: int) -> None:
+    """Cut every per-step dataset of a closed writer file to its first ``n`` rows (drops the step counter)."""
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        if STEPS_KEY in f:
+            del f[STEPS_KEY]
+            if "fp3" in f and len(f["fp3"]) == 0:
+                del f["fp3"]
+        f.visititems(lambda name, obj: obj.resize(n, axis=0) if isinstance(obj, h5py.Dataset) and obj.shape[0] != n else None)
 
 
 class RawEpisodeWriter:
@@ -167,7 +189,12 @@ class RawEpisodeWriter:
         root: the data folder holding ``success/`` and ``failure/``.
         metadata: DROID's episode attributes.
         cameras: the cameras to record; frames of other roles are refused.
-        compression: HDF5 filter for the frames (``"lzf"`` is fast enough for 15 Hz; ``None`` for raw).
+        compression: HDF5 filter for the frames (``None``, the default, stores them raw: about 0.8 MB a step
+            for two 320x180 cameras; ``"lzf"`` halves typical images but costs CPU at 15 Hz).
+        background: write in a background thread, so ``add_step`` only copies the step and returns; steps are
+            written and flushed in order, and at most ``max_queue`` steps wait (then ``add_step`` blocks). False
+            writes and flushes inside ``add_step``.
+        max_queue: steps that may wait for the background thread (30 = 2 s at 15 Hz): what a kill can lose.
         now: the episode's start time (seconds since the epoch; default: now). Names the folder.
     """
 
@@ -177,7 +204,9 @@ class RawEpisodeWriter:
         *,
         metadata: EpisodeMetadata,
         cameras: list[CameraSpec],
-        compression: str | None = "lzf",
+        compression: str | None = None,
+        background: bool = True,
+        max_queue: int = 30,
         now: float | None = None,
     ) -> None:
         roles = [c.role for c in cameras]
@@ -206,6 +235,14 @@ class RawEpisodeWriter:
         self._traj = _Appender(path / TRAJECTORY_FILE, compression=None)
         self._frames = {c.serial: _Appender(path / RGBD_DIR / f"{c.serial}.h5", compression=compression) for c in cameras}
         self._write_start_attrs()
+        self._keys: set[str] | None = None
+        self._error: BaseException | None = None
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._queue = queue.Queue(maxsize=max(1, max_queue))
+            self._thread = threading.Thread(target=self._drain, name=f"episode-writer {path.name}", daemon=True)
+            self._thread.start()
 
     def _date(self) -> str:
         return datetime.date.fromtimestamp(self.started).isoformat()
@@ -235,6 +272,8 @@ class RawEpisodeWriter:
     def _require_open(self) -> None:
         if self._state != "open":
             raise EpisodeStateError(f"episode {self.path} is already {self._state}")
+        if self._error is not None:
+            raise EpisodeStateError(f"episode {self.path}: writing a step failed: {self._error!r}") from self._error
 
     def add_step(
         self,
@@ -300,34 +339,80 @@ class RawEpisodeWriter:
         for key, value in (extra or {}).items():
             rows[key] = np.asarray(value)
         rows["observation/timestamp/control/step_end"] = np.int64(time.time_ns() // 1_000_000)
-        if self.n_steps == 0:
-            for s, fr in frames_rows.items():
-                app = self._frames[s]
+        if self._keys is None:
+            self._keys = set(rows)
+        elif self._keys != set(rows):
+            raise ValueError(f"step {self.n_steps}: keys differ from the first step's: {sorted(self._keys ^ set(rows))}")
+        index = self.n_steps
+        self.n_steps += 1
+        if self._queue is None:
+            self._write_step(index, rows, frames_rows)
+        else:
+            self._queue.put((index, rows, frames_rows))
+        return index
+
+    def _write_step(self, index: int, rows: dict[str, np.ndarray], frames_rows: dict[str, dict[str, np.ndarray]]) -> None:
+        if index == 0:
+            for serial, fr in frames_rows.items():
+                app = self._frames[serial]
                 for key, value in fr.items():
                     app.create(key, value, compress=key != "timestamp_ns")
                 app.start_swmr()
             for key, value in rows.items():
                 self._traj.create(key, value)
+            self._traj.create(STEPS_KEY, np.zeros((), np.int64))
+            self._traj.datasets[STEPS_KEY].resize(1, axis=0)
             self._traj.start_swmr()
-        else:
-            missing = set(self._traj.datasets) ^ set(rows)
-            if missing:
-                raise ValueError(f"step {self.n_steps}: keys differ from the first step's: {sorted(missing)}")
-        # frames first: a step counts once its trajectory row (written last) is there
-        for s, fr in frames_rows.items():
-            self._frames[s].append(fr)
-        self._traj.append(rows)
-        self.n_steps += 1
-        return self.n_steps - 1
+        # frames first, then the trajectory row, then the step counter, each flushed: the counter never counts a
+        # step whose data is not on disk
+        for serial, fr in frames_rows.items():
+            self._frames[serial].write_row(index, fr)
+        counter = self._traj.datasets.pop(STEPS_KEY)
+        self._traj.write_row(index, rows)
+        self._traj.datasets[STEPS_KEY] = counter
+        counter[0] = index + 1
+        self._traj.file.flush()
+
+    def _drain(self) -> None:
+        assert self._queue is not None
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    self._write_step(*item)
+            except BaseException as e:  # noqa: BLE001 - surfaced by the next add_step / flush / close
+                self._error = e
+                log.error("episode %s: writing step %s failed: %r", self.path.name, item[0] if item else "?", e)
+            finally:
+                self._queue.task_done()
+
+    def flush(self) -> None:
+        """Wait until every step added so far is written and flushed to disk."""
+        if self._queue is not None:
+            self._queue.join()
+        if self._error is not None:
+            raise EpisodeStateError(f"episode {self.path}: writing a step failed: {self._error!r}") from self._error
+
+    def _stop_thread(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            assert self._queue is not None
+            self._queue.put(None)
+            self._thread.join()
 
     def _close_files(self) -> None:
+        self._stop_thread()
         for app in [self._traj, *self._frames.values()]:
             app.close()
 
     def close(self, *, success: bool) -> Path:
         """Finish the episode: final attributes, then move it into ``success/`` or ``failure/``; returns its path."""
         self._require_open()
+        self.flush()
         self._close_files()
+        for f in [self.path / TRAJECTORY_FILE, *(self.path / RGBD_DIR / f"{c.serial}.h5" for c in self.cameras)]:
+            _trim_file(f, self.n_steps)
         _finalize_attrs(self.path / TRAJECTORY_FILE, success=success)
         dest = _move_to(self.path, self.root / ("success" if success else "failure") / self._date())
         self._state = "closed"
@@ -336,7 +421,8 @@ class RawEpisodeWriter:
 
     def discard(self) -> None:
         """Throw the episode away (nothing is kept)."""
-        self._require_open()
+        if self._state != "open":
+            raise EpisodeStateError(f"episode {self.path} is already {self._state}")
         self._close_files()
         shutil.rmtree(self.path, ignore_errors=True)
         self._state = "discarded"
@@ -393,7 +479,7 @@ def _copy_rows(src_path: Path, dst_path: Path, n: int) -> None:
             dst.attrs[k] = v
 
         def visit(name: str, obj: Any) -> None:
-            if isinstance(obj, h5py.Dataset):
+            if isinstance(obj, h5py.Dataset) and name != STEPS_KEY:
                 if n == 0 or obj.chunks is None:
                     dst.create_dataset(name, shape=(n, *obj.shape[1:]), maxshape=(None, *obj.shape[1:]), dtype=obj.dtype,
                                        chunks=obj.chunks or True)
@@ -409,8 +495,15 @@ def _dataset_lengths(path: Path) -> list[int]:
 
     out: list[int] = []
     with h5py.File(path, "r", swmr=True) as f:
-        f.visititems(lambda name, obj: out.append(obj.shape[0]) if isinstance(obj, h5py.Dataset) else None)
+        f.visititems(lambda name, obj: out.append(obj.shape[0]) if isinstance(obj, h5py.Dataset) and name != STEPS_KEY else None)
     return out
+
+
+def _steps_written(path: Path) -> int | None:
+    import h5py
+
+    with h5py.File(path, "r", swmr=True) as f:
+        return int(f[STEPS_KEY][0]) if STEPS_KEY in f else None
 
 
 def recover_episode(path: str | os.PathLike, *, success: bool = False) -> tuple[Path, int]:
@@ -425,9 +518,11 @@ def recover_episode(path: str | os.PathLike, *, success: bool = False) -> tuple[
     files = [src / TRAJECTORY_FILE, *sorted((src / RGBD_DIR).glob("*.h5"))]
     try:
         lengths = [n for f in files for n in _dataset_lengths(f)]
+        counted = _steps_written(src / TRAJECTORY_FILE)
     except (OSError, KeyError) as e:
         raise EpisodeFormatError(f"{src}: cannot read the interrupted recording: {e}") from e
-    n = min(lengths) if lengths else 0
+    # the counter is written after each step's data; rows past it were allocated ahead, never written
+    n = min([*lengths, counted if counted is not None else 0]) if lengths else 0
     for f in files:
         tmp = f.with_suffix(".recovered.h5")
         _copy_rows(f, tmp, n)

@@ -9,8 +9,8 @@ Three named configs:
   and a ViT-Base-width transformer (768 wide, 12 heads) with 8 fusion-encoder and 12 decoder layers (the
   depths are the ones that land nearest 365M while keeping the release's encoder:decoder ratio close to 3:4).
 * ``tiny``: for CPU work and tests: Uni3D-Ti-width point encoders (``eva02_tiny_patch14_224`` blocks, width
-  192) cut to 2 blocks, 64 groups of 16 points and a narrow mini-PointNet; a 128-wide transformer with 2 + 2
-  layers. One chunk takes a few ms on a 2-core CPU.
+  192) cut to 2 blocks, each cloud thinned to 1024 points, 64 groups of 16 points and a narrow mini-PointNet;
+  a 128-wide transformer with 2 + 2 layers; 3.3M parameters.
 
 Departures from the release are switches on :class:`ModelConfig`; their defaults are what a user expects
 (see the field docstrings and docs/model.md).
@@ -59,6 +59,9 @@ class PointEncoderConfig:
     """stochastic depth of the trunk, rising linearly over the blocks (timm); off in eval mode"""
     point_dropout_max: float = 0.8
     """max ratio of the random point dropout (ratio ~ U(0, max) per cloud; dropped points copy the first point)"""
+    max_points: int | None = None
+    """if set, a cloud with more points is thinned to this many (evenly strided) before grouping; None (the
+    release) uses every point. Only ``tiny`` sets it, to keep CPU inference cheap"""
     fps_skip_near_origin: bool = True
     """as the pointnet2 CUDA FPS kernels do: points with |p|^2 <= 1e-3 m^2 are never picked as centres after the
     first, so the zeroed (cropped / invalid) points at the base origin never become patches"""
@@ -234,6 +237,7 @@ def _tiny() -> ModelConfig:
             embed_dim=192,
             num_group=64,
             group_size=16,
+            max_points=1024,
             pointnet_dims=(32, 64, 128, 128),
             pos_hidden=64,
             drop_path_rate=0.0,

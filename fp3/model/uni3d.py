@@ -166,6 +166,9 @@ class Uni3DPointEncoder(nn.Module):
         if pc.ndim != 3 or pc.shape[-1] != 6:
             raise ValueError(f"point encoder expects (B, N, 6) points, got {tuple(pc.shape)}")
         cfg = self.cfg
+        if cfg.max_points is not None and pc.shape[1] > cfg.max_points:
+            keep = torch.linspace(0, pc.shape[1] - 1, cfg.max_points, device=pc.device).round().long()
+            pc = pc[:, keep]
         if self._augment() and cfg.point_dropout_max > 0:
             pc = random_point_dropout(pc, cfg.point_dropout_max)
         return group_points(pc, cfg.num_group, cfg.group_size, skip_near_origin=cfg.fps_skip_near_origin)

@@ -5,6 +5,7 @@ converter uses; ``PointDropout`` is the training-only augmentation. See docs/dat
 """
 
 from fp3.perception.cloud import (
+    ParallelPerception,
     PerceptionConfig,
     PointDropout,
     ViewCloud,
@@ -24,6 +25,7 @@ from fp3.perception.cloud import (
 )
 
 __all__ = [
+    "ParallelPerception",
     "PerceptionConfig",
     "PointDropout",
     "ViewCloud",

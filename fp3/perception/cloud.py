@@ -337,3 +337,54 @@ class PointDropout:
         drop[0] = False
         c[drop] = c[0]
         return c
+
+
+def _view_job(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, config: PerceptionConfig, seed: int | None) -> ViewCloud:
+    return cloud_from_depth(depth=depth, rgb=rgb, K=K, T_base_cam=T, config=config, seed=seed)
+
+
+class ParallelPerception:
+    """:func:`clouds_from_observation` with the views of a tick computed at the same time in worker processes.
+
+    FPS holds the GIL, so threads do not overlap; a persistent process pool does (the first view runs in the
+    calling process, the others in ``len(views) - 1`` workers). Worth it where cores are free (the robot
+    workstation); on a busy 2-core machine it gains little (bench/perception.py measures it). Use as a context
+    manager, or call :meth:`close`.
+    """
+
+    def __init__(self, config: PerceptionConfig | None = None, *, workers: int = 1) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.config = config or PerceptionConfig()
+        # forkserver: workers never inherit the caller's threads, CUDA context or open files
+        ctx = multiprocessing.get_context("forkserver")
+        self._pool = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx)
+        # start the workers now, not on the first control tick
+        list(self._pool.map(int, range(max(1, workers))))
+
+    def views(self, observation, *, seed: int | None = None) -> dict[str, ViewCloud]:
+        items = [(getattr(r, "value", r), f, observation.T_base_cam[r]) for r, f in observation.frames.items()]
+        futures = [
+            (name, self._pool.submit(_view_job, f.depth, f.rgb, f.K, T, self.config, seed)) for name, f, T in items[1:]
+        ]
+        out = {}
+        if items:
+            name, f, T = items[0]
+            out[str(name)] = cloud_from_depth(depth=f.depth, rgb=f.rgb, K=f.K, T_base_cam=T, config=self.config, seed=seed)
+        for name, fut in futures:
+            out[str(name)] = fut.result()
+        return out
+
+    def __call__(self, observation, *, seed: int | None = None) -> dict[str, F32]:
+        """``{role name: (N, 6) float32}``, the same clouds as :func:`clouds_from_observation`."""
+        return {r: v.points for r, v in self.views(observation, seed=seed).items()}
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> ParallelPerception:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -316,6 +316,17 @@ class Runner:
         span = self._periods[-1] - self._periods[0]
         return (len(self._periods) - 1) / span if span > 0 else 0.0
 
+    def warm_up(self, instruction: str = "") -> float:
+        """Run the policy once on the current observation, untimed by the watchdog (first calls are slow:
+        allocation, compilation, caches); returns the seconds it took. Nothing is sent to the robot."""
+        with self._io_lock:
+            obs = self.env.observe(instruction)
+        t0 = time.perf_counter()
+        self.policy.predict_chunk([obs] * self.config.obs_horizon, instruction)
+        dt = time.perf_counter() - t0
+        log.info("policy warm-up: %.2f s", dt)
+        return dt
+
     # The episode ----------------------------------------------------------------------------------
 
     def run_episode(self, instruction: str = "") -> EpisodeResult:

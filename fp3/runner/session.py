@@ -110,6 +110,9 @@ class RunSession:
         """Run episodes: the first at once if ``autostart``, later ones when Start is pressed; returns on
         :meth:`quit`, or after the first episode when ``linger`` is off (or there is no viewer)."""
         self._instruction = instruction
+        if self.viewer is not None:
+            self._publish_idle()
+        self.runner.warm_up(instruction)
         if autostart:
             self._start.set()
         while not self._quit.is_set():

@@ -13,7 +13,8 @@ enforce_version=True)`` whose constructor fetches the server's metadata (so an a
 The "servers" are in-process :class:`FakeRobotServer` / :class:`FakeGripperServer` objects registered under a
 host and port; no socket is opened. Fault switches: an unregistered address refuses the connection, ``kill()``
 makes every later call fail as a dead gRPC channel does, ``stop_controller()`` ends the running policy as a
-Franka reflex does, ``fail_after(n)`` raises on the n-th next call. Every command that would move hardware is
+Franka reflex does, ``fail_after(n)`` raises on the n-th next call, ``hang()`` makes calls block as over a pulled
+cable. Every command that would move hardware is
 appended to ``server.commands``, so tests can check what was (and was not) sent.
 """
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import threading
 import time
 from typing import Any
 
@@ -101,6 +103,15 @@ class _FaultSwitches:
         self.refuse = False
         self._fail_in = None
         self.calls = []
+        self._answering = threading.Event()
+        self._answering.set()
+
+    def hang(self) -> None:
+        """Calls stop returning (a pulled cable: gRPC waits instead of failing) until :meth:`unhang`, or 5 s."""
+        self._answering.clear()
+
+    def unhang(self) -> None:
+        self._answering.set()
 
     def kill(self) -> None:
         """The server process dies: every later call fails as on a dead gRPC channel."""
@@ -112,6 +123,8 @@ class _FaultSwitches:
 
     def _rpc(self, name: str) -> None:
         self.calls.append(name)
+        if not self._answering.wait(timeout=5.0):
+            raise RpcError(StatusCode.UNAVAILABLE, "Deadline Exceeded")
         if self._fail_in is not None:
             self._fail_in -= 1
             if self._fail_in <= 0:

@@ -8,8 +8,8 @@ real SDK 4.0: a driver that forgets to ask for metres gets millimetres), ``Runti
 ``RecordingParameters``, ``Mat`` (``get_data`` gives BGRA uint8 images and float32 depth), ``Resolution`` and the
 enums.
 
-Cameras are :class:`FakeZedDevice` objects registered by serial with :func:`add_device`. Each sees a flat,
-textured wall ``wall_depth_m`` in front of it (depth is exactly that, in the units asked for, except a few
+Cameras are :class:`FakeZedDevice` objects registered by serial with :func:`add_device`. Each sees a flat
+wall ``wall_depth_m`` in front of it (depth is exactly that, in the units asked for, except a few
 invalid pixels: NaN, +inf and -inf as the SDK reports them), and the left image is a constant colour with a
 known BGR order. ``grab()`` paces itself to the camera's frame rate. Fault switches on the device: ``unplug()``
 (grab returns CAMERA_NOT_DETECTED), ``drop_next(n)`` (n grabs return CORRUPTED_FRAME), ``raise_next(n)`` (n grabs

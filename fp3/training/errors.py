@@ -1,0 +1,27 @@
+"""Errors of the training layer; each message names the file, step or setting at fault."""
+
+from __future__ import annotations
+
+
+class TrainingError(RuntimeError):
+    """Base class of the training layer's errors."""
+
+
+class TrainingDataError(TrainingError, ValueError):
+    """The manifest is empty or unreadable, an episode file is missing, or a batch cannot be formed."""
+
+
+class ActionRangeError(TrainingDataError):
+    """A normalised action lies outside [-1, 1] (the stats do not cover this data); names episode and step."""
+
+
+class NonFiniteLossError(TrainingError):
+    """The loss became NaN or inf; names the step and the samples of the batch, and where the dump is."""
+
+
+class ConfigMismatchError(TrainingError):
+    """The ranks of a distributed run were started with different configs."""
+
+
+class CheckpointStateError(TrainingError):
+    """A training checkpoint (or a LoRA checkpoint and its base) cannot be used as asked."""

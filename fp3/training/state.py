@@ -1,0 +1,149 @@
+"""Training checkpoints: written atomically, found again after any crash, resumed bit-for-bit.
+
+Layout of a run folder::
+
+    <out>/checkpoints/step_00001000/     one complete checkpoint (the rename into this name is the commit)
+        model.safetensors config.json normalization.json extra.json   (full training: a plain, loadable checkpoint)
+        adapter.safetensors adapter.json config.json normalization.json (LoRA: adapters + the base's hash)
+        ema.safetensors                  (when EMA is on)
+        training_state.pt                optimiser, scheduler, step, RNG states of every rank, train config
+    <out>/checkpoints/LATEST             the newest folder's name (for people; the loader scans the folders)
+
+Everything is first written into ``.tmp-step_...`` beside it, flushed to disk, then renamed, so a run killed at
+any moment leaves the previous checkpoint whole, and a half-written one is never mistaken for a checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fp3.training.errors import CheckpointStateError
+
+STATE_FILE = "training_state.pt"
+EMA_FILE = "ema.safetensors"
+_STEP_DIR = re.compile(r"^step_(\d{8,})$")
+
+
+def checkpoint_root(out: str | os.PathLike) -> Path:
+    return Path(out) / "checkpoints"
+
+
+def step_dir_name(step: int) -> str:
+    return f"step_{step:08d}"
+
+
+def _fsync_tree(folder: Path) -> None:
+    for f in folder.iterdir():
+        if f.is_file():
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+        os.fsync(fd)
+        os.close(fd)
+    except OSError:  # some filesystems do not fsync directories
+        pass
+
+
+def commit(tmp: Path, final: Path) -> None:
+    """Move a completely written ``tmp`` folder to ``final`` (replacing an older one of that name)."""
+    _fsync_tree(tmp)
+    if final.exists():
+        old = final.with_name(f".old-{final.name}-{os.getpid()}")
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+    latest = final.parent / "LATEST"
+    lt = final.parent / f".LATEST.tmp-{os.getpid()}"
+    lt.write_text(final.name + "\n")
+    os.replace(lt, latest)
+
+
+def tmp_dir(root: Path, step: int) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    t = root / f".tmp-{step_dir_name(step)}-{os.getpid()}"
+    if t.exists():
+        shutil.rmtree(t)
+    t.mkdir()
+    return t
+
+
+def list_checkpoints(out: str | os.PathLike) -> list[tuple[int, Path]]:
+    """Complete checkpoints of a run, oldest first."""
+    root = checkpoint_root(out)
+    if not root.is_dir():
+        return []
+    found = []
+    for d in root.iterdir():
+        m = _STEP_DIR.match(d.name)
+        if m and d.is_dir() and (d / STATE_FILE).is_file():
+            found.append((int(m.group(1)), d))
+    return sorted(found)
+
+
+def latest_checkpoint(out: str | os.PathLike) -> Path | None:
+    found = list_checkpoints(out)
+    return found[-1][1] if found else None
+
+
+def prune(out: str | os.PathLike, keep_last: int) -> None:
+    """Delete all but the newest ``keep_last`` checkpoints, and leftovers of interrupted writes."""
+    root = checkpoint_root(out)
+    if keep_last > 0:
+        for _, d in list_checkpoints(out)[:-keep_last]:
+            shutil.rmtree(d, ignore_errors=True)
+    for d in root.glob(".tmp-step_*"):
+        if not d.name.endswith(f"-{os.getpid()}"):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------- RNG states
+def rng_state(device: torch.device) -> dict[str, Any]:
+    """This process's RNG states in plain containers (loadable with ``weights_only=True``)."""
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "python": [int(py_state[0]), list(py_state[1]), py_state[2]],
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
+    p = state["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def load_training_state(folder: Path) -> dict[str, Any]:
+    f = folder / STATE_FILE
+    if not f.is_file():
+        raise CheckpointStateError(f"{folder}: no {STATE_FILE}; not a training checkpoint")
+    try:
+        return torch.load(f, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises several types for a damaged file
+        raise CheckpointStateError(f"{f}: cannot be read ({type(e).__name__}: {e})") from e
+
+
+def describe_mismatch(saved: dict[str, Any], now: dict[str, Any]) -> str:
+    keys = sorted(set(saved) | set(now))
+    diffs = [f"{k}: checkpoint {json.dumps(saved.get(k))} vs now {json.dumps(now.get(k))}" for k in keys if saved.get(k) != now.get(k)]
+    return "; ".join(diffs[:6])

@@ -1,0 +1,65 @@
+"""``fp3 calibrate run --robot real`` against the fake Polymetis and ZED SDKs: the plumbing to the real drivers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from fakes.fixtures import fake_polymetis, fake_zed, loopback_only  # noqa: F401 - fixtures
+
+from fp3.cli import main as fp3_main
+
+THIRD, WRIST = 40000001, 40000002
+
+
+def _site(tmp_path: Path) -> Path:
+    path = tmp_path / "site.toml"
+    path.write_text(f"""
+[robot]
+host = "127.0.0.1"
+
+[zed]
+resolution = "VGA"
+fps = 100
+retrieve_size = [168, 94]
+
+[[cameras]]
+serial = "{THIRD}"
+role = "third_person"
+
+[[cameras]]
+serial = "{WRIST}"
+role = "wrist"
+
+[calibration]
+file = "calib.json"
+""")
+    return path
+
+
+def test_real_run_without_the_board_in_view_is_refused_and_saves_nothing(fake_polymetis, fake_zed, tmp_path,  # noqa: F811
+                                                                         capsys):
+    robot = fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    fake_polymetis.register(fake_polymetis.FakeGripperServer())
+    fake_zed.add_device(THIRD, wall_depth_m=1.25)  # a blank wall: no board anywhere
+    fake_zed.add_device(WRIST, model=fake_zed.MODEL.ZED_M, wall_depth_m=1.25)
+    rc = fp3_main(["calibrate", "run", "--robot", "real", "--config", str(_site(tmp_path)), "--camera",
+                   "third_person", "--yes", "--settle-s", "0.07"])
+    captured = capsys.readouterr()
+    assert rc == 1, captured.out + captured.err
+    assert f"third_person camera ({THIRD})" in captured.err and "board is not usable" in captured.err
+    assert "no ChArUco corners" in captured.err
+    assert not (tmp_path / "calib.json").exists()
+    del robot
+
+
+def test_real_run_needs_a_site_config(capsys):
+    assert fp3_main(["calibrate", "run", "--robot", "real"]) == 2
+    assert "--config" in capsys.readouterr().err
+
+
+def test_real_run_asks_before_moving(fake_polymetis, fake_zed, tmp_path, capsys, monkeypatch):  # noqa: F811
+    monkeypatch.setattr("builtins.input", lambda prompt="": "n")
+    rc = fp3_main(["calibrate", "run", "--robot", "real", "--config", str(_site(tmp_path)), "--camera", "wrist"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "will move by itself" in out and "nothing was done" in out
