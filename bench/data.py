@@ -19,9 +19,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _common import print_table  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
+from _common import print_table
 
 
 def make_processed(folder: Path, n_episodes: int, T: int, n_points: int = 4000) -> Path:
@@ -33,8 +32,15 @@ def make_processed(folder: Path, n_episodes: int, T: int, n_points: int = 4000) 
         t = np.arange(T)
         cart = np.c_[0.4 + 0.001 * t, np.zeros(T), np.full(T, 0.3), np.full(T, np.pi), np.zeros(T), 0.01 * t]
         clouds = {r: rng.random((T, n_points, 6), dtype=np.float32) for r in ("wrist", "third_person")}
-        ep = ProcessedEpisode(clouds=clouds, cartesian_position=cart, gripper_position=t / T, action_cartesian_position=cart,
-                              action_gripper_position=t / T, instruction="bench", attrs={"fp3_convert_settings": "{}"})
+        ep = ProcessedEpisode(
+            clouds=clouds,
+            cartesian_position=cart,
+            gripper_position=t / T,
+            action_cartesian_position=cart,
+            action_gripper_position=t / T,
+            instruction="bench",
+            attrs={"fp3_convert_settings": "{}"},
+        )
         p = folder / f"ep{i}" / "trajectory_pcd.h5"
         write_processed(p, ep)
         entries.append(ManifestEntry(path=str(p.relative_to(folder)), lang="bench"))
@@ -60,8 +66,14 @@ def _loader_rate(manifest: Path, workers: int, batches: int) -> float:
     from fp3.data.dataset import FP3Dataset
 
     ds = FP3Dataset(manifest)
-    loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True, num_workers=workers,
-                                         persistent_workers=workers > 0, generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=8,
+        shuffle=True,
+        num_workers=workers,
+        persistent_workers=workers > 0,
+        generator=torch.Generator().manual_seed(0),
+    )
     it = iter(loader)
     next(it)  # start-up (worker spawn) is not counted
     n = 0
@@ -77,10 +89,9 @@ def _loader_rate(manifest: Path, workers: int, batches: int) -> float:
 
 
 def record_twin_episode(root: Path, steps: int) -> Path:
+    from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot import Action
     from robot.sim import Twin, TwinConfig
-
-    from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
 
     twin = Twin(TwinConfig(width=320, height=180))
     cams = [CameraSpec(c.serial, c.role.value) for c in twin.cameras]
@@ -121,16 +132,27 @@ def main() -> None:
             ("DataLoader, 0 workers, batch 8", f"{r0:.1f} samples/s", "1.00x"),
             ("DataLoader, 0 workers, torch.set_num_threads(1)", f"{r0t:.1f} samples/s", f"{r0t / r0:.2f}x"),
             ("DataLoader, 2 workers, batch 8", f"{r2:.1f} samples/s", f"{r2 / r0:.2f}x"),
-            (f"convert, 1 worker, 1 episode x {s1.frames} frames", f"{s1.frames / s1.seconds:.1f} frames/s", "1.00x"),
-            (f"convert, 2 workers, 2 episodes x {s2.frames // 2} frames", f"{s2.frames / s2.seconds:.1f} frames/s",
-             f"{(s2.frames / s2.seconds) / (s1.frames / s1.seconds):.2f}x"),
+            (
+                f"convert, 1 worker, 1 episode x {s1.frames} frames",
+                f"{s1.frames / s1.seconds:.1f} frames/s",
+                "1.00x",
+            ),
+            (
+                f"convert, 2 workers, 2 episodes x {s2.frames // 2} frames",
+                f"{s2.frames / s2.seconds:.1f} frames/s",
+                f"{(s2.frames / s2.seconds) / (s1.frames / s1.seconds):.2f}x",
+            ),
         ]
-        print("data path (medians are rates over the whole timed run; 2 x 4000-point views per sample / frame)")
+        print("data path (each rate is over one timed run; 2 views x 4000 points per sample or frame)")
         print_table(rows, ("what", "rate", "vs first of its kind"))
-        print("note: with 0 workers the batch collation (torch.stack) runs on torch's intra-op threads in this process;"
-              " on a busy 2-core machine one thread is much faster")
-        print(f"headline: DataLoader {r0:.0f} samples/s (0 workers), {r2:.0f} samples/s (2 workers); "
-              f"convert {s1.frames / s1.seconds:.1f} frames/s per worker")
+        print(
+            "note: with 0 workers the batch collation (torch.stack) runs on torch's intra-op threads in this process;"
+            " on a busy 2-core machine one thread is much faster"
+        )
+        print(
+            f"headline: DataLoader {r0:.0f} samples/s (0 workers), {r2:.0f} samples/s (2 workers); "
+            f"convert {s1.frames / s1.seconds:.1f} frames/s per worker"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

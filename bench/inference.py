@@ -103,7 +103,10 @@ def main() -> int:
     ap.add_argument("--skip-large-cpu", action="store_true")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--cpu-only", action="store_true")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     rows: list[tuple[str, str, float, str]] = []
     pcs, proprio, lang = inputs()
 
@@ -111,7 +114,10 @@ def main() -> int:
         rows.append((name, where, ms, note))
         print(f"  {name:<44} {where:<10} {ms:>10.1f} ms  {note}", flush=True)
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads" + (f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ""))
+    import os
+
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, load average {load:.1f} on {os.cpu_count()} cores" + (f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ""))
     print(f"  {'case':<44} {'device':<10} {'median':>13}")
     cpu_tiny = None
     with torch.no_grad():

@@ -17,10 +17,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _common import print_table  # noqa: E402
-
-import numpy as np  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
+import numpy as np
+from _common import print_table
+from scipy.spatial import cKDTree
 
 
 def record_frames(width: int, height: int, ticks: int):
@@ -66,8 +65,12 @@ def run(obs_list, n_points: int, *, voxel: float = 0.0, stride: int = 1, paralle
         key = (id(obs), n_points)
         if key not in _RELEASED:  # the baseline is the same for every variant of ours on these frames
             t = time.perf_counter()
-            rel = {r.value: released_cloud(depth=f.depth, rgb=f.rgb, K=f.K, T_base_cam=obs.T_base_cam[r], n_points=n_points, seed=i)
-                   for r, f in obs.frames.items()}
+            rel = {
+                r.value: released_cloud(
+                    depth=f.depth, rgb=f.rgb, K=f.K, T_base_cam=obs.T_base_cam[r], n_points=n_points, seed=i
+                )
+                for r, f in obs.frames.items()
+            }
             _RELEASED[key] = (rel, time.perf_counter() - t)
         rel, dt = _RELEASED[key]
         t_rel.append(dt)
@@ -107,12 +110,34 @@ def main() -> None:
         results.append(run(hd, args.n_points, stride=2, label="1280x720, ours with pixel_stride 2"))
         results.append(run(hd, args.n_points, stride=4, label="1280x720, ours with pixel_stride 4"))
     rows = [
-        (r["label"], f"{r['ours_ms']:.1f}", f"{r['released_ms']:.1f}", f"{r['released_ms'] / r['ours_ms']:.2f}x",
-         f"{r['cov_ours_mm']:.2f}", f"{r['cov_rel_mm']:.2f}", f"{r['cov_ratio']:.3f}", str(r["in_box"]))
+        (
+            r["label"],
+            f"{r['ours_ms']:.1f}",
+            f"{r['released_ms']:.1f}",
+            f"{r['released_ms'] / r['ours_ms']:.2f}x",
+            f"{r['cov_ours_mm']:.2f}",
+            f"{r['cov_rel_mm']:.2f}",
+            f"{r['cov_ratio']:.3f}",
+            str(r["in_box"]),
+        )
         for r in results
     ]
-    print(f"per control tick: 2 views -> 2 x {args.n_points} points (medians; twin frames; same frames for both)")
-    print_table(rows, ("frames", "ours ms", "released ms", "speed-up", "cov ours mm", "cov released mm", "cov ratio", "in-box pts/view"))
+    print(
+        f"per control tick: 2 views -> 2 x {args.n_points} points (medians; twin frames; same frames for both)"
+    )
+    print_table(
+        rows,
+        (
+            "frames",
+            "ours ms",
+            "released ms",
+            "speed-up",
+            "cov ours mm",
+            "cov released mm",
+            "cov ratio",
+            "in-box pts/view",
+        ),
+    )
     r = results[0]
     print(
         f"headline: 2 views 320x180 -> 2x{args.n_points} points per tick: ours {r['ours_ms']:.1f} ms, released "

@@ -42,7 +42,9 @@ class BoardConfig:
 
     def __post_init__(self) -> None:
         if self.squares_x < 3 or self.squares_y < 3:
-            raise ConfigError(f"board: squares_x and squares_y must be >= 3, got {self.squares_x}x{self.squares_y}")
+            raise ConfigError(
+                f"board: squares_x and squares_y must be >= 3, got {self.squares_x}x{self.squares_y}"
+            )
         if not 0 < self.marker_length < self.square_length:
             raise ConfigError(
                 f"board: need 0 < marker_length ({self.marker_length}) < square_length ({self.square_length}) metres"
@@ -50,11 +52,17 @@ class BoardConfig:
         import cv2
 
         if not hasattr(cv2.aruco, self.dictionary):
-            raise ConfigError(f"board.dictionary: {self.dictionary!r} is not an OpenCV predefined ArUco dictionary")
+            raise ConfigError(
+                f"board.dictionary: {self.dictionary!r} is not an OpenCV predefined ArUco dictionary"
+            )
         n_markers = (self.squares_x * self.squares_y) // 2
-        dict_size = int(self.dictionary.rsplit("_", 1)[-1]) if self.dictionary.rsplit("_", 1)[-1].isdigit() else None
+        dict_size = (
+            int(self.dictionary.rsplit("_", 1)[-1]) if self.dictionary.rsplit("_", 1)[-1].isdigit() else None
+        )
         if dict_size is not None and n_markers > dict_size:
-            raise ConfigError(f"board: {n_markers} markers do not fit in {self.dictionary} ({dict_size} markers)")
+            raise ConfigError(
+                f"board: {n_markers} markers do not fit in {self.dictionary} ({dict_size} markers)"
+            )
 
     @property
     def size(self) -> tuple[float, float]:
@@ -122,7 +130,12 @@ class PrintedBoard:
 
 
 def write_board_pdf(
-    config: BoardConfig, path: str | Path, *, dpi: float = 600.0, margin_mm: float = 8.0, label_mm: float = 10.0
+    config: BoardConfig,
+    path: str | Path,
+    *,
+    dpi: float = 600.0,
+    margin_mm: float = 8.0,
+    label_mm: float = 10.0,
 ) -> PrintedBoard:
     """Write a one-page PDF of the board at exact physical scale (print it at 100 %, "actual size").
 

@@ -57,7 +57,9 @@ class BoardDetection:
         return int(len(self.ids))
 
 
-def _rejected(reason: str, ids=None, image_points=None, object_points=None, reprojection=np.nan) -> BoardDetection:  # noqa: ANN001
+def _rejected(
+    reason: str, ids=None, image_points=None, object_points=None, reprojection=np.nan
+) -> BoardDetection:
     return BoardDetection(
         ok=False,
         reason=reason,
@@ -105,14 +107,23 @@ class BoardDetector:
         points = corners.reshape(-1, 2).astype(np.float32)
         object_points = self._corners[ids]
         if len(ids) < cfg.min_corners:
-            return _rejected(f"{len(ids)} corners < {cfg.min_corners} required", ids, points.astype(float), object_points)
+            return _rejected(
+                f"{len(ids)} corners < {cfg.min_corners} required", ids, points.astype(float), object_points
+            )
         if self.board.checkCharucoCornersCollinear(ids.reshape(-1, 1)):
-            return _rejected("the corners found are collinear (pose is ambiguous)", ids, points.astype(float), object_points)
+            return _rejected(
+                "the corners found are collinear (pose is ambiguous)",
+                ids,
+                points.astype(float),
+                object_points,
+            )
         # Window no larger than a third of the smallest corner spacing, so a corner cannot jump to its neighbour.
         spacing = _min_spacing(points)
         win = int(max(2, min(cfg.subpix_window, spacing / 3)))
         criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
-        points = cv2.cornerSubPix(grey, points.reshape(-1, 1, 2), (win, win), (-1, -1), criteria).reshape(-1, 2)
+        points = cv2.cornerSubPix(grey, points.reshape(-1, 1, 2), (win, win), (-1, -1), criteria).reshape(
+            -1, 2
+        )
         image_points = points.astype(np.float64)
         ok, rvec, tvec = cv2.solvePnP(object_points, image_points, K, dist, flags=cv2.SOLVEPNP_IPPE)
         if not ok:
@@ -123,7 +134,11 @@ class BoardDetector:
         T = make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel())
         if rms > cfg.max_reprojection_px:
             return _rejected(
-                f"reprojection error {rms:.2f} px > {cfg.max_reprojection_px} px", ids, image_points, object_points, rms
+                f"reprojection error {rms:.2f} px > {cfg.max_reprojection_px} px",
+                ids,
+                image_points,
+                object_points,
+                rms,
             )
         if T[2, 3] <= 0:
             return _rejected("board pose behind the camera", ids, image_points, object_points, rms)

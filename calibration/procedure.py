@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from calibration.board import BoardConfig
 from calibration.detect import BoardDetection, BoardDetector, DetectConfig
-from calibration.errors import NotEnoughViewsError
+from calibration.errors import CalibrationError, NotEnoughViewsError
 from calibration.solve import HandEyeResult, Pair, Setup, SolveConfig, solve_hand_eye
 from robot.env import RobotEnv
 from robot.geometry import FloatArray, make_pose, pose_error
@@ -55,7 +55,11 @@ class PoseSetConfig:
 
 
 def pose_set(
-    T_start: FloatArray, *, setup: Setup, config: PoseSetConfig | None = None, safety: SafetyConfig | None = None
+    T_start: FloatArray,
+    *,
+    setup: Setup,
+    config: PoseSetConfig | None = None,
+    safety: SafetyConfig | None = None,
 ) -> list[FloatArray]:
     """``n_views`` flange targets ``T_base_flange`` around ``T_start``, all inside the safety box."""
     config = config or PoseSetConfig()
@@ -111,7 +115,9 @@ class MoveConfig:
     settle_ticks: int = 3
 
 
-def _toward(current: FloatArray, target: FloatArray, max_translation: float, max_rotation: float) -> FloatArray:
+def _toward(
+    current: FloatArray, target: FloatArray, max_translation: float, max_rotation: float
+) -> FloatArray:
     """The pose on the way from ``current`` to ``target`` that one tick may reach (inside the safety bound)."""
     dp = target[:3, 3] - current[:3, 3]
     rel = Rotation.from_matrix(current[:3, :3].T @ target[:3, :3]).as_rotvec()
@@ -133,7 +139,9 @@ def move_to(env: RobotEnv, target: FloatArray, config: MoveConfig | None = None)
     still = 0
     for _ in range(config.max_ticks):
         state = env.robot.state()
-        env.step(Action(T_base_flange=_toward(state.T_base_flange, target, step_t, step_r), gripper_position=0.0))
+        env.step(
+            Action(T_base_flange=_toward(state.T_base_flange, target, step_t, step_r), gripper_position=0.0)
+        )
         state = env.robot.state()
         dp, dr = pose_error(state.T_base_flange, target)
         at_rest = float(np.max(np.abs(state.joint_velocities))) < config.settled_speed
@@ -196,9 +204,14 @@ class Collected:
 
     def pairs(self) -> list[Pair]:
         return [
-            Pair(v.T_base_flange, v.detection.T_cam_board, v.detection.object_points, v.detection.image_points)
+            Pair(
+                v.T_base_flange, v.detection.T_cam_board, v.detection.object_points, v.detection.image_points
+            )
             for v in self.views
-            if v.ok and v.T_base_flange is not None and v.detection is not None and v.detection.T_cam_board is not None
+            if v.ok
+            and v.T_base_flange is not None
+            and v.detection is not None
+            and v.detection.T_cam_board is not None
         ]
 
     def report(self) -> str:
@@ -276,6 +289,8 @@ def calibrate(
         )
     targets = pose_set(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
     collected = collect(env, role, targets, board=board, detect=detect, move=move)
-    pairs = collected.pairs()
-    result = solve_hand_eye(pairs, setup=setup, K=collected.K, config=solve)
+    try:
+        result = solve_hand_eye(collected.pairs(), setup=setup, K=collected.K, config=solve)
+    except CalibrationError as exc:  # say which views were lost, and why
+        raise type(exc)(f"{exc}\n{collected.report()}") from None
     return collected, result

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import logging
 import math
 from collections.abc import Sequence
 
@@ -31,6 +32,8 @@ from scipy.spatial.transform import Rotation
 
 from calibration.errors import DegeneratePosesError, NotEnoughViewsError
 from robot.geometry import FloatArray, invert_pose, make_pose
+
+log = logging.getLogger(__name__)
 
 
 class Setup(str, enum.Enum):
@@ -125,8 +128,10 @@ class Residuals:
         """(translation mm, rotation deg, reprojection px) RMS over the pairs."""
         if self.n == 0:
             return (math.nan, math.nan, math.nan)
-        return tuple(float(np.sqrt(np.mean(np.square(a)))) for a in
-                     (self.translation_mm, self.rotation_deg, self.reprojection_px))  # type: ignore[return-value]
+        return tuple(
+            float(np.sqrt(np.mean(np.square(a))))
+            for a in (self.translation_mm, self.rotation_deg, self.reprojection_px)
+        )  # type: ignore[return-value]
 
     def summary(self) -> dict[str, float]:
         t, r, p = self.rms()
@@ -188,19 +193,26 @@ class HandEyeResult:
     def report(self) -> str:
         """A human-readable account: method comparison, residuals, outliers, verdict."""
         name = "T_base_cam" if self.setup is Setup.EYE_TO_HAND else "T_flange_cam"
-        lines = [f"hand-eye ({self.setup.value}): {self.n_pairs} pairs, {len(self.train)} train / "
-                 f"{len(self.validation)} held out, method {self.method}"]
+        lines = [
+            f"hand-eye ({self.setup.value}): {self.n_pairs} pairs, {len(self.train)} train / "
+            f"{len(self.validation)} held out, method {self.method}"
+        ]
         for m, (t, r) in sorted(self.methods.items(), key=lambda kv: kv[1][0]):
             lines.append(f"  {m:<11s} train RMS {t:8.2f} mm {r:7.3f} deg")
-        for label, res in (("train", self.train_residuals), ("held-out", self.validation_residuals),
-                           ("final fit", self.final_residuals)):
+        for label, res in (
+            ("train", self.train_residuals),
+            ("held-out", self.validation_residuals),
+            ("final fit", self.final_residuals),
+        ):
             t, r, p = res.rms()
             lines.append(f"  {label:<9s} ({res.n:2d} pairs): {t:6.2f} mm  {r:6.3f} deg  {p:5.2f} px RMS")
         for i, why in self.outliers:
             lines.append(f"  rejected pair {i}: {why}")
         xyz = self.X[:3, 3]
         rpy = np.rad2deg(Rotation.from_matrix(self.X[:3, :3]).as_euler("xyz"))
-        lines.append(f"  {name}: xyz {np.round(xyz, 4).tolist()} m, euler xyz {np.round(rpy, 2).tolist()} deg")
+        lines.append(
+            f"  {name}: xyz {np.round(xyz, 4).tolist()} m, euler xyz {np.round(rpy, 2).tolist()} deg"
+        )
         lines.append("  ACCEPTED" if self.accepted else "  REFUSED: " + "; ".join(self.refusals))
         return "\n".join(lines)
 
@@ -231,7 +243,9 @@ def residuals(X: FloatArray, Y: FloatArray, pairs: Sequence[Pair], setup: Setup,
     for pair in pairs:
         F = predicted_flange(X, Y, pair.T_cam_board, setup)
         t_mm.append(1000.0 * float(np.linalg.norm(F[:3, 3] - pair.T_base_flange[:3, 3])))
-        r_deg.append(float(np.rad2deg(Rotation.from_matrix(F[:3, :3].T @ pair.T_base_flange[:3, :3]).magnitude())))
+        r_deg.append(
+            float(np.rad2deg(Rotation.from_matrix(F[:3, :3].T @ pair.T_base_flange[:3, :3]).magnitude()))
+        )
         uv = project(predicted_board(X, Y, pair, setup), pair.object_points, K)
         px.append(float(np.sqrt(np.mean(np.sum((uv - pair.image_points) ** 2, axis=1)))))
     return Residuals(np.array(t_mm), np.array(r_deg), np.array(px))
@@ -281,10 +295,14 @@ def closed_form(pairs: Sequence[Pair], setup: Setup, method: str) -> tuple[Float
         flag = getattr(cv2, f"CALIB_HAND_EYE_{method.upper()}")
         # eye-in-hand: gripper2base = T_base_flange gives T_flange_cam; eye-to-hand: passing T_flange_base
         # instead gives T_base_cam (DROID's trick)
-        A = [_split(p.T_base_flange if setup is Setup.EYE_IN_HAND else invert_pose(p.T_base_flange)) for p in pairs]
+        A = [
+            _split(p.T_base_flange if setup is Setup.EYE_IN_HAND else invert_pose(p.T_base_flange))
+            for p in pairs
+        ]
         B = [_split(p.T_cam_board) for p in pairs]
-        R, t = cv2.calibrateHandEye([a[0] for a in A], [a[1] for a in A], [b[0] for b in B], [b[1] for b in B],
-                                    method=flag)
+        R, t = cv2.calibrateHandEye(
+            [a[0] for a in A], [a[1] for a in A], [b[0] for b in B], [b[1] for b in B], method=flag
+        )
         X = make_pose(R, t.ravel())
         Y = _average_pose([invert_pose(_G(p, setup)) @ X @ p.T_cam_board for p in pairs])
         return X, Y
@@ -343,17 +361,23 @@ def _fit(
     pairs: Sequence[Pair], setup: Setup, K: FloatArray, config: SolveConfig, *, refine_it: bool | None = None
 ) -> tuple[FloatArray, FloatArray, str, dict[str, tuple[float, float]]]:
     """Closed form (the most consistent method when ``auto``), then refinement (when configured)."""
+    import cv2
+
     methods = METHODS if config.method == "auto" else (config.method,)
     scores: dict[str, tuple[float, float]] = {}
     best: tuple[float, str, FloatArray, FloatArray] | None = None
     for m in methods:
         try:
             X, Y = closed_form(pairs, setup, m)
-        except Exception as exc:  # noqa: BLE001 - one failing method must not stop the comparison
+        except (
+            cv2.error,
+            np.linalg.LinAlgError,
+            ValueError,
+        ) as exc:  # one failing method must not stop the rest
             scores[m] = (math.nan, math.nan)
+            log.warning("hand-eye method %s failed: %s", m, exc)
             if len(methods) == 1:
                 raise
-            del exc
             continue
         t, r, _ = residuals(X, Y, pairs, setup, K).rms()
         scores[m] = (t, r)
@@ -376,8 +400,10 @@ def _outliers(res: Residuals, config: SolveConfig) -> npt.NDArray[np.bool_]:
 
 
 def _why(res: Residuals, i: int) -> str:
-    return (f"residual {res.translation_mm[i]:.1f} mm / {res.rotation_deg[i]:.2f} deg / "
-            f"{res.reprojection_px[i]:.1f} px is an outlier")
+    return (
+        f"residual {res.translation_mm[i]:.1f} mm / {res.rotation_deg[i]:.2f} deg / "
+        f"{res.reprojection_px[i]:.1f} px is an outlier"
+    )
 
 
 def solve_hand_eye(
@@ -426,8 +452,12 @@ def solve_hand_eye(
     val_keep = val_idx
     if len(val_idx):
         full = residuals(X, Y, [pairs[i] for i in val_idx], setup, K)
-        t_lim = max(config.outlier_floor_mm, config.outlier_factor * float(np.median(train_res.translation_mm)))
-        r_lim = max(config.outlier_floor_deg, config.outlier_factor * float(np.median(train_res.rotation_deg)))
+        t_lim = max(
+            config.outlier_floor_mm, config.outlier_factor * float(np.median(train_res.translation_mm))
+        )
+        r_lim = max(
+            config.outlier_floor_deg, config.outlier_factor * float(np.median(train_res.rotation_deg))
+        )
         bad = (full.translation_mm > t_lim) | (full.rotation_deg > r_lim)
         outliers += [(int(val_idx[j]), _why(full, j)) for j in np.nonzero(bad)[0]]
         val_keep = val_idx[~bad]
@@ -435,14 +465,18 @@ def solve_hand_eye(
 
     # The saved model uses every inlier.
     inliers = np.sort(np.concatenate([keep, val_keep]))
-    Xf, Yf, method_f, _ = _fit([pairs[i] for i in inliers], setup, K, dataclasses.replace(config, method=method.split("+")[0]))
+    Xf, Yf, method_f, _ = _fit(
+        [pairs[i] for i in inliers], setup, K, dataclasses.replace(config, method=method.split("+")[0])
+    )
     final_res = residuals(Xf, Yf, [pairs[i] for i in inliers], setup, K)
 
     refusals: list[str] = []
     frac = len(outliers) / len(pairs)
     if frac > config.max_outlier_fraction:
-        refusals.append(f"{len(outliers)} of {len(pairs)} pairs are outliers (> {config.max_outlier_fraction:.0%}): "
-                        "views and flange poses disagree (latency? a loose board? wrong intrinsics?)")
+        refusals.append(
+            f"{len(outliers)} of {len(pairs)} pairs are outliers (> {config.max_outlier_fraction:.0%}): "
+            "views and flange poses disagree (latency? a loose board? wrong intrinsics?)"
+        )
     check = val_res if val_res.n else train_res
     label = "held-out" if val_res.n else "training"
     t, r, p = check.rms()

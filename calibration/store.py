@@ -119,8 +119,12 @@ class CalibrationEntry:
                 f"{where}: camera {serial!r}: role {d['role']!r} is not one of {[r.value for r in CameraRole]}"
             ) from None
         T = np.asarray(field("T_parent_cam"), dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rotation(T[:3, :3], atol=1e-5) or \
-                not np.allclose(T[3], [0, 0, 0, 1]):
+        if (
+            T.shape != (4, 4)
+            or not np.all(np.isfinite(T))
+            or not is_rotation(T[:3, :3], atol=1e-5)
+            or not np.allclose(T[3], [0, 0, 0, 1])
+        ):
             raise CalibrationFileError(f"{where}: camera {serial!r}: T_parent_cam is not a 4x4 rigid pose")
         K = np.asarray(d.get("K", np.eye(3)), dtype=np.float64)
         if K.shape != (3, 3):
@@ -128,7 +132,9 @@ class CalibrationEntry:
         try:
             timestamp = float(field("timestamp"))
         except (TypeError, ValueError):
-            raise CalibrationFileError(f"{where}: camera {serial!r}: timestamp must be unix seconds") from None
+            raise CalibrationFileError(
+                f"{where}: camera {serial!r}: timestamp must be unix seconds"
+            ) from None
         size = d.get("image_size", [0, 0])
         return cls(
             serial=serial,
@@ -137,8 +143,10 @@ class CalibrationEntry:
             method=str(d.get("method", "unknown")),
             n_views=int(d.get("n_views", 0)),
             n_inliers=int(d.get("n_inliers", 0)),
-            residuals={k: {kk: float("nan") if vv is None else float(vv) for kk, vv in v.items()}
-                       for k, v in d.get("residuals", {}).items()},
+            residuals={
+                k: {kk: float("nan") if vv is None else float(vv) for kk, vv in v.items()}
+                for k, v in d.get("residuals", {}).items()
+            },
             K=K,
             image_size=(int(size[0]), int(size[1])),
             timestamp=timestamp,
@@ -150,8 +158,10 @@ class CalibrationEntry:
 
 def _finite(residuals: dict[str, dict[str, float]]) -> dict[str, dict[str, float | None]]:
     """JSON has no NaN: empty sets are written as null."""
-    return {k: {kk: (None if isinstance(vv, float) and not math.isfinite(vv) else vv) for kk, vv in v.items()}
-            for k, v in residuals.items()}
+    return {
+        k: {kk: (None if isinstance(vv, float) and not math.isfinite(vv) else vv) for kk, vv in v.items()}
+        for k, v in residuals.items()
+    }
 
 
 def entry_from_result(
@@ -168,7 +178,8 @@ def entry_from_result(
     outside the thresholds, unless ``force``."""
     if not result.accepted and not force:
         raise CalibrationRejectedError(
-            f"calibration of camera {serial} not saved: " + "; ".join(result.refusals)
+            f"calibration of camera {serial} not saved: "
+            + "; ".join(result.refusals)
             + " (re-run with more or better views, or force it)"
         )
     role = CameraRole.THIRD_PERSON if result.setup is Setup.EYE_TO_HAND else CameraRole.WRIST
@@ -196,7 +207,9 @@ def entry_from_result(
 class CalibrationStore:
     """The site's calibration file, in memory. ``load``, ``put`` entries, ``save``; ``mounts`` for ``RobotEnv``."""
 
-    def __init__(self, entries: dict[str, CalibrationEntry] | None = None, *, path: Path | None = None) -> None:
+    def __init__(
+        self, entries: dict[str, CalibrationEntry] | None = None, *, path: Path | None = None
+    ) -> None:
         self.entries: dict[str, CalibrationEntry] = dict(entries or {})
         self.path = path
 
@@ -225,7 +238,12 @@ class CalibrationStore:
     def put(self, entry: CalibrationEntry) -> None:
         """Add or replace the camera's entry; another camera with the same role is replaced too."""
         for serial in [s for s, e in self.entries.items() if e.role is entry.role and s != entry.serial]:
-            log.warning("replacing the %s calibration of camera %s by camera %s", entry.role.value, serial, entry.serial)
+            log.warning(
+                "replacing the %s calibration of camera %s by camera %s",
+                entry.role.value,
+                serial,
+                entry.serial,
+            )
             del self.entries[serial]
         self.entries[entry.serial] = entry
 
@@ -250,7 +268,9 @@ class CalibrationStore:
                 return e
         where = self.path or "the calibration store"
         wanted = f"{role.value} camera" + (f" {serial}" if serial else "")
-        raise CalibrationFileError(f"{where}: no calibration of the {wanted}; run `fp3 calibrate run --camera {role.value}`")
+        raise CalibrationFileError(
+            f"{where}: no calibration of the {wanted}; run `fp3 calibrate run --camera {role.value}`"
+        )
 
     def stale(self, *, max_age_s: float = DEFAULT_MAX_AGE_S, now: float | None = None) -> list[str]:
         """A warning line per entry older than ``max_age_s``."""
@@ -274,7 +294,12 @@ class CalibrationStore:
         for role in roles:
             e = self.entry(role, (serials or {}).get(role))
             if e.age_s(now) > max_age_s:
-                log.warning("the %s calibration (%s) is %.1f h old (> %g h): recalibrate if the camera may have moved",
-                            role.value, e.serial, e.age_s(now) / 3600, max_age_s / 3600)
+                log.warning(
+                    "the %s calibration (%s) is %.1f h old (> %g h): recalibrate if the camera may have moved",
+                    role.value,
+                    e.serial,
+                    e.age_s(now) / 3600,
+                    max_age_s / 3600,
+                )
             out[role] = e.mount(source=f"calibration:{self.path or 'memory'}#{e.serial}")
         return out

@@ -21,6 +21,7 @@ _TEXTURE = "calibration_board"
 #: flange body added by the twin's scene builder (panda_link8)
 FLANGE_BODY = "flange_body"
 
+
 #: The textured box's +z face carries the image with its u axis along the geom's +x and its v axis along
 #: the geom's -y (measured in the twin), so the board frame sits on that face as below.
 def _T_geom_board(width: float, height: float, half_thickness: float) -> FloatArray:
@@ -54,13 +55,17 @@ def _texture(config: TwinBoardConfig) -> tuple[npt.NDArray[np.uint8], float, flo
     return np.repeat(image[..., None], 3, axis=2), w / 2 + margin_m, h / 2 + margin_m
 
 
-def _add_board(spec, parent, T_parent_board: FloatArray, config: TwinBoardConfig) -> None:  # noqa: ANN001
+def _add_board(spec, parent, T_parent_board: FloatArray, config: TwinBoardConfig) -> None:
     import mujoco
     from scipy.spatial.transform import Rotation
 
     rgb, half_w, half_h = _texture(config)
     tex = spec.add_texture(
-        name=_TEXTURE, type=mujoco.mjtTexture.mjTEXTURE_2D, width=rgb.shape[1], height=rgb.shape[0], nchannel=3
+        name=_TEXTURE,
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        width=rgb.shape[1],
+        height=rgb.shape[0],
+        nchannel=3,
     )
     tex.data = rgb.tobytes()
     material = spec.add_material(name=_TEXTURE)
@@ -116,7 +121,7 @@ class GripperBoard:
         centre = self.offset * out + np.array([0.0, 0.0, self.depth])
         return make_pose(R, centre - R @ np.array([w / 2, h / 2, 0.0]))
 
-    def edit(self, spec) -> None:  # noqa: ANN001 - mujoco.MjSpec
+    def edit(self, spec) -> None:
         """The ``edit_spec`` hook: adds the board under the flange body."""
         _add_board(spec, spec.body(FLANGE_BODY), self.T_flange_board, self.config)
 
@@ -149,6 +154,6 @@ class TableBoard:
         centre = np.array([self.centre[0], self.centre[1], self.config.thickness])
         return make_pose(R, centre - R @ np.array([w / 2, h / 2, 0.0]))
 
-    def edit(self, spec) -> None:  # noqa: ANN001 - mujoco.MjSpec
+    def edit(self, spec) -> None:
         """The ``edit_spec`` hook: adds the board on the table, in the world body."""
         _add_board(spec, spec.worldbody, self.T_base_board, self.config)

@@ -30,7 +30,9 @@ F32 = npt.NDArray[np.float32]
 GRIPPER_ROOT_BODY = "base"
 
 
-def frame_cloud(frame: CameraFrame, T_base_cam: FloatArray, *, stride: int = 1, max_depth: float = 3.0) -> F32:
+def frame_cloud(
+    frame: CameraFrame, T_base_cam: FloatArray, *, stride: int = 1, max_depth: float = 3.0
+) -> F32:
     """(N, 6) float32: xyz in the base frame (m) and rgb in [0, 1] of every valid depth pixel (every ``stride``)."""
     depth = frame.depth[::stride, ::stride]
     rgb = frame.rgb[::stride, ::stride]
@@ -45,7 +47,9 @@ def frame_cloud(frame: CameraFrame, T_base_cam: FloatArray, *, stride: int = 1, 
 
 def observation_clouds(observation: Observation, *, stride: int = 1) -> dict[CameraRole, F32]:
     """Each camera's cloud in the base frame, through the extrinsics the observation carries."""
-    return {r: frame_cloud(f, observation.T_base_cam[r], stride=stride) for r, f in observation.frames.items()}
+    return {
+        r: frame_cloud(f, observation.T_base_cam[r], stride=stride) for r, f in observation.frames.items()
+    }
 
 
 class RobotModel:
@@ -106,7 +110,7 @@ class RobotModel:
         return self.points(q_arm, gripper_only=True), self.points(q_arm)
 
 
-def _has_body(model, name: str) -> bool:  # noqa: ANN001
+def _has_body(model, name: str) -> bool:
     try:
         model.body(name)
         return True
@@ -114,7 +118,7 @@ def _has_body(model, name: str) -> bool:  # noqa: ANN001
         return False
 
 
-def _sample_mesh(model, mesh_id: int, spacing: float, rng: np.random.Generator) -> F32:  # noqa: ANN001
+def _sample_mesh(model, mesh_id: int, spacing: float, rng: np.random.Generator) -> F32:
     """Points on a mesh's surface (geom frame) at about one per ``spacing**2`` of area, plus its vertices."""
     va, vn = model.mesh_vertadr[mesh_id], model.mesh_vertnum[mesh_id]
     fa, fn = model.mesh_faceadr[mesh_id], model.mesh_facenum[mesh_id]
@@ -174,8 +178,13 @@ class CloudAgreement:
 
 
 def cloud_agreement(
-    source_xyz: npt.ArrayLike, target_xyz: npt.ArrayLike, *, max_distance: float = 0.02, iterations: int = 30,
-    max_points: int = 20000, seed: int = 0
+    source_xyz: npt.ArrayLike,
+    target_xyz: npt.ArrayLike,
+    *,
+    max_distance: float = 0.02,
+    iterations: int = 30,
+    max_points: int = 20000,
+    seed: int = 0,
 ) -> CloudAgreement:
     """How well two clouds of the same static scene (base frame) overlap, and the ICP correction between them."""
     from scipy.spatial import cKDTree
@@ -212,7 +221,9 @@ def cloud_agreement(
         if np.linalg.norm(step[:3, 3]) < 1e-6:
             break
     return CloudAgreement(
-        int(ok.sum()), median, 1000.0 * float(np.linalg.norm(T[:3, 3])),
+        int(ok.sum()),
+        median,
+        1000.0 * float(np.linalg.norm(T[:3, 3])),
         float(np.rad2deg(Rotation.from_matrix(T[:3, :3]).magnitude())),
     )
 
@@ -230,12 +241,16 @@ class VerifyReport:
     def lines(self) -> list[str]:
         out = []
         for role, g in self.gripper.items():
-            out.append(f"{role.value:>12s} cloud vs gripper model: {g.n_points:6d} points, median {g.median_mm:6.2f} mm, "
-                       f"p90 {g.p90_mm:6.2f} mm")
+            out.append(
+                f"{role.value:>12s} cloud vs gripper model: {g.n_points:6d} points, median {g.median_mm:6.2f} mm, "
+                f"p90 {g.p90_mm:6.2f} mm"
+            )
         if self.cross is not None:
             c = self.cross
-            out.append(f"wrist vs third_person clouds: {c.n_overlap:6d} points overlap, median {c.median_mm:6.2f} mm; "
-                       f"ICP correction {c.icp_translation_mm:.2f} mm / {c.icp_rotation_deg:.3f} deg")
+            out.append(
+                f"wrist vs third_person clouds: {c.n_overlap:6d} points overlap, median {c.median_mm:6.2f} mm; "
+                f"ICP correction {c.icp_translation_mm:.2f} mm / {c.icp_rotation_deg:.3f} deg"
+            )
         return out
 
 
@@ -252,7 +267,9 @@ def verify_observation(
         from scipy.spatial import cKDTree
 
         tree = cKDTree(robot_pts)
-        static = {r: c[~np.isfinite(tree.query(c[:, :3], distance_upper_bound=0.02)[0])] for r, c in clouds.items()}
+        static = {
+            r: c[~np.isfinite(tree.query(c[:, :3], distance_upper_bound=0.02)[0])] for r, c in clouds.items()
+        }
         cross = cloud_agreement(static[CameraRole.WRIST], static[CameraRole.THIRD_PERSON])
     return VerifyReport(gripper, cross), clouds
 

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check-hardware": ("check_hardware", "connect to the robot and cameras named in a site config and report"),
     "info": ("info", "print a model config's parameter count, by component"),
     "convert-checkpoint": ("convert_checkpoint", "convert a released FP3 or Uni3D checkpoint into our format"),
+    "export": ("export", "write a plain checkpoint from a training run (--merge-lora folds LoRA adapters in)"),
 }
 
 

@@ -178,6 +178,9 @@ class OculusAgent:
 
     def act(self, observation: Observation) -> Action:
         """This tick's absolute flange target (base frame) and gripper position."""
+        if self.reader is not None:
+            # read now too: the headset's freshness must not depend on when the reader thread last ran
+            self.poll()
         with self._lock:
             cmd = self.mapping.command(observation.robot, self.clock())
             self.last_command = cmd

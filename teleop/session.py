@@ -402,6 +402,8 @@ class SessionConfig:
     max_attempts_per_scene: stop a scene after this many recorded attempts even if short of its quota
         (0: never; a scripted operator that keeps failing would otherwise loop).
     compression: HDF5 filter for the frames.
+    record_svo: cameras that can record (real ZEDs: ``start_recording``) also write DROID's
+        ``recordings/SVO/<serial>.svo`` into the episode.
     """
 
     root: Path
@@ -410,6 +412,7 @@ class SessionConfig:
     recover_incomplete: bool = True
     max_attempts_per_scene: int = 0
     compression: str | None = "lzf"
+    record_svo: bool = True
 
 
 @dataclasses.dataclass
@@ -622,12 +625,20 @@ class CollectionSession:
         self.agent.reset()
         writer = RawEpisodeWriter(self.root, metadata=metadata, cameras=cameras, compression=self.config.compression)
         self.recording = True
+        svo = [c for c in env.cameras if self.config.record_svo and callable(getattr(c, "start_recording", None))]
         try:
-            return self._record(env, scene, writer, max_steps)
+            try:
+                for camera in svo:
+                    camera.start_recording(writer.svo_path(camera.serial))
+            except BaseException:
+                writer.discard()  # nothing was recorded yet
+                raise
+            return self._record(env, scene, writer, max_steps, svo)
         finally:
             self.recording = False
+            _stop_recordings(svo)
 
-    def _record(self, env: RobotEnv, scene: Scene, writer: Any, max_steps: int) -> DemoResult:
+    def _record(self, env: RobotEnv, scene: Scene, writer: Any, max_steps: int, svo: list[Any]) -> DemoResult:
         plan = self.plan
         with writer:  # an exception (Ctrl-C, crash) leaves the demo in .incomplete, recoverable, never finished
             end: bool | None = None
@@ -655,7 +666,9 @@ class CollectionSession:
                 success, reason = False, f"time limit of {plan.max_seconds:.0f} s"
             else:
                 success, reason = bool(end), "operator" if not isinstance(self.agent, ScriptedPick) else "script"
-            # the review prompt is outside "recording": Ctrl-C there interrupts at once (the demo stays unfinished)
+            # the SVOs are complete before the folder can move; the review prompt is outside "recording", so
+            # Ctrl-C there interrupts at once (the demo stays unfinished)
+            _stop_recordings(svo)
             self.recording = False
             discard = bool(getattr(self.agent, "discard_requested", False))
             if not discard:
@@ -689,3 +702,11 @@ class CollectionSession:
             "action/safety_refused": np.bool_(report.refused is not None),
             "observation/controller_info/controller_on": np.bool_(info.get("controller_on", True)),
         }
+
+
+def _stop_recordings(cameras: list[Any]) -> None:
+    for camera in cameras:
+        try:
+            camera.stop_recording()  # None when it was not (or no longer) recording
+        except Exception:  # noqa: BLE001 - the h5 and RGB-D frames are still good; say so and go on
+            log.exception("camera %s: stopping the SVO recording failed", getattr(camera, "serial", "?"))

@@ -16,7 +16,9 @@ from robot.geometry import make_pose, pose_error
 def _corner_spacing_px(page: np.ndarray, config: BoardConfig) -> float:
     """Median distance (px) between horizontally adjacent ChArUco corners found by OpenCV in ``page``."""
     board = cv2.aruco.CharucoBoard(
-        (config.squares_x, config.squares_y), config.square_length, config.marker_length,
+        (config.squares_x, config.squares_y),
+        config.square_length,
+        config.marker_length,
         cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config.dictionary)),
     )
     small = cv2.resize(page, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
@@ -45,12 +47,19 @@ def test_any_board_size_is_configurable(tmp_path):
     printed = write_board_pdf(config, tmp_path / "b.pdf", dpi=200, margin_mm=5.0, label_mm=10.0)
     width_mm, height_mm = pdf_page_size_mm(tmp_path / "b.pdf")
     assert (width_mm, height_mm) == pytest.approx((290.0, 220.0), abs=0.2)
-    assert _corner_spacing_px(printed.page, config) / (printed.page.shape[1] / width_mm) == pytest.approx(40.0, abs=0.2)
+    assert _corner_spacing_px(printed.page, config) / (printed.page.shape[1] / width_mm) == pytest.approx(
+        40.0, abs=0.2
+    )
 
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(marker_length=0.025), dict(squares_x=2), dict(dictionary="DICT_NOPE"), dict(squares_x=20, squares_y=12)],
+    [
+        dict(marker_length=0.025),
+        dict(squares_x=2),
+        dict(dictionary="DICT_NOPE"),
+        dict(squares_x=20, squares_y=12),
+    ],
 )
 def test_bad_board_definitions_are_refused(kwargs):
     with pytest.raises(ConfigError):
@@ -89,7 +98,9 @@ def test_detected_pose_matches_the_projection(seed):
     config = BoardConfig()
     R = Rotation.from_rotvec(rng.uniform(-0.4, 0.4, 3)).as_matrix()
     # the board frame's origin is its top-left corner: (-0.14, -0.09) centres the board in the view
-    T_true = make_pose(R, [-0.14 + rng.uniform(-0.05, 0.05), -0.09 + rng.uniform(-0.03, 0.03), 0.5 + rng.uniform(0, 0.2)])
+    T_true = make_pose(
+        R, [-0.14 + rng.uniform(-0.05, 0.05), -0.09 + rng.uniform(-0.03, 0.03), 0.5 + rng.uniform(0, 0.2)]
+    )
     det = BoardDetector(config).detect(_render(config, T_true), K)
     assert det.ok, det.reason
     assert det.n_corners >= 100

@@ -58,7 +58,11 @@ def _pairs(setup: Setup, flange_poses, *, noise_px: float = 0.0, seed: int = 0) 
         p = OBJ @ T[:3, :3].T + T[:3, 3]
         assert np.all(p[:, 2] > 0.1), "the board must be in front of the camera"
         uv = p @ K.T
-        uv = uv[:, :2] / uv[:, 2:3] + rng.normal(scale=noise_px, size=(len(p), 2)) if noise_px else uv[:, :2] / uv[:, 2:3]
+        uv = (
+            uv[:, :2] / uv[:, 2:3] + rng.normal(scale=noise_px, size=(len(p), 2))
+            if noise_px
+            else uv[:, :2] / uv[:, 2:3]
+        )
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < SIZE[1])
         if inside.sum() < 20:
             continue
@@ -101,15 +105,19 @@ def test_noisy_views_auto_method_with_refinement(setup):
 
 def test_rotations_about_one_axis_only_are_degenerate():
     start = CASES[Setup.EYE_IN_HAND]["start"]
-    poses = [start @ make_pose(Rotation.from_euler("z", a).as_matrix(), [0.01 * i, 0, 0])
-             for i, a in enumerate(np.linspace(-0.4, 0.4, 12))]
+    poses = [
+        start @ make_pose(Rotation.from_euler("z", a).as_matrix(), [0.01 * i, 0, 0])
+        for i, a in enumerate(np.linspace(-0.4, 0.4, 12))
+    ]
     with pytest.raises(DegeneratePosesError, match="one axis"):
         solve_hand_eye(_pairs(Setup.EYE_IN_HAND, poses), setup=Setup.EYE_IN_HAND, K=K)
 
 
 def test_pure_translations_are_degenerate():
     start = CASES[Setup.EYE_TO_HAND]["start"]
-    poses = [start @ make_pose(np.eye(3), np.random.default_rng(i).uniform(-0.05, 0.05, 3)) for i in range(12)]
+    poses = [
+        start @ make_pose(np.eye(3), np.random.default_rng(i).uniform(-0.05, 0.05, 3)) for i in range(12)
+    ]
     with pytest.raises(DegeneratePosesError, match="barely rotates"):
         solve_hand_eye(_pairs(Setup.EYE_TO_HAND, poses), setup=Setup.EYE_TO_HAND, K=K)
 

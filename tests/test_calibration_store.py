@@ -22,10 +22,24 @@ K = np.array([[640.0, 0, 639.5], [0, 640.0, 359.5], [0, 0, 1]])
 
 def _entry(serial: str, role: CameraRole, T: np.ndarray, timestamp: float | None = None) -> CalibrationEntry:
     return CalibrationEntry(
-        serial=serial, role=role, T_parent_cam=T, method="daniilidis+refine", n_views=24, n_inliers=23,
-        residuals={"validation": {"n": 7, "translation_rms_mm": 0.4, "rotation_rms_deg": 0.05,
-                                  "reprojection_rms_px": 0.2}},
-        K=K, image_size=(1280, 720), timestamp=time.time() if timestamp is None else timestamp, duration_s=80.0,
+        serial=serial,
+        role=role,
+        T_parent_cam=T,
+        method="daniilidis+refine",
+        n_views=24,
+        n_inliers=23,
+        residuals={
+            "validation": {
+                "n": 7,
+                "translation_rms_mm": 0.4,
+                "rotation_rms_deg": 0.05,
+                "reprojection_rms_px": 0.2,
+            }
+        },
+        K=K,
+        image_size=(1280, 720),
+        timestamp=time.time() if timestamp is None else timestamp,
+        duration_s=80.0,
     )
 
 
@@ -57,7 +71,9 @@ def test_mounts_per_role_and_serial(tmp_path):
     mounts = store.mounts(serials={CameraRole.WRIST: "11111111"})
     assert set(mounts) == {CameraRole.THIRD_PERSON, CameraRole.WRIST}
     T_base_flange = make_pose(np.diag([1.0, -1, -1]), [0.4, 0.1, 0.3])
-    np.testing.assert_allclose(mounts[CameraRole.WRIST].T_base_cam(T_base_flange), T_base_flange @ T_FLANGE_WRIST)
+    np.testing.assert_allclose(
+        mounts[CameraRole.WRIST].T_base_cam(T_base_flange), T_base_flange @ T_FLANGE_WRIST
+    )
     np.testing.assert_allclose(mounts[CameraRole.THIRD_PERSON].T_base_cam(T_base_flange), T_BASE_THIRD)
     with pytest.raises(CalibrationFileError, match="wrist camera 999"):
         store.mounts(serials={CameraRole.WRIST: "999"})
@@ -89,10 +105,26 @@ def test_old_calibrations_warn(caplog):
         ("not json", "not readable as JSON"),
         (json.dumps({"cameras": {}}), "'format'"),
         (json.dumps({"format": FORMAT, "cameras": {"1": {"role": "wrist", "timestamp": 0}}}), "T_parent_cam"),
-        (json.dumps({"format": FORMAT, "cameras": {"1": {"role": "top", "T_parent_cam": np.eye(4).tolist(),
-                                                         "timestamp": 0}}}), "role 'top'"),
-        (json.dumps({"format": FORMAT, "cameras": {"1": {"role": "wrist", "T_parent_cam": (2 * np.eye(4)).tolist(),
-                                                         "timestamp": 0}}}), "not a 4x4 rigid pose"),
+        (
+            json.dumps(
+                {
+                    "format": FORMAT,
+                    "cameras": {"1": {"role": "top", "T_parent_cam": np.eye(4).tolist(), "timestamp": 0}},
+                }
+            ),
+            "role 'top'",
+        ),
+        (
+            json.dumps(
+                {
+                    "format": FORMAT,
+                    "cameras": {
+                        "1": {"role": "wrist", "T_parent_cam": (2 * np.eye(4)).tolist(), "timestamp": 0}
+                    },
+                }
+            ),
+            "not a 4x4 rigid pose",
+        ),
     ],
 )
 def test_malformed_files_name_the_file_and_the_field(tmp_path, content, match):
@@ -121,7 +153,9 @@ def test_robot_env_applies_the_stored_extrinsics_to_every_observation(tmp_path):
         for _ in range(2):
             obs = env.observe()
             np.testing.assert_allclose(obs.T_base_cam[CameraRole.THIRD_PERSON], T_BASE_THIRD)
-            np.testing.assert_allclose(obs.T_base_cam[CameraRole.WRIST], obs.robot.T_base_flange @ T_FLANGE_WRIST)
+            np.testing.assert_allclose(
+                obs.T_base_cam[CameraRole.WRIST], obs.robot.T_base_flange @ T_FLANGE_WRIST
+            )
             target = obs.robot.T_base_flange.copy()
             target[2, 3] -= 0.05
             env.step(Action(target, 0.0))

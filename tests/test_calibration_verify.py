@@ -38,13 +38,18 @@ def test_true_extrinsics_put_the_clouds_on_the_gripper_model(twin, model):
     assert len(table) > 100 and abs(float(np.median(table[:, 2]))) < 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("role", list(CameraRole))
 def test_a_1cm_error_shows_in_the_gripper_figure(twin, model, role):
     mounts = twin.true_mounts()
     good = verify_observation(_observe(twin, mounts), model)[0].gripper[role]
     wrong = dict(mounts)
-    wrong[role] = CameraMount(role, mounts[role].T_parent_cam @ make_pose(Rotation.from_rotvec([0, 0, 0.002]).as_matrix(),
-                                                                            [0.01, 0.0, 0.0]), "perturbed")
+    wrong[role] = CameraMount(
+        role,
+        mounts[role].T_parent_cam
+        @ make_pose(Rotation.from_rotvec([0, 0, 0.002]).as_matrix(), [0.01, 0.0, 0.0]),
+        "perturbed",
+    )
     bad = verify_observation(_observe(twin, wrong), model)[0].gripper[role]
     assert bad.p90_mm > 2 * good.p90_mm and bad.p90_mm > 4.0, (good, bad)
 
@@ -75,3 +80,21 @@ def test_frame_cloud_backprojects_with_the_pinhole_model():
     assert cloud.shape == (48 * 64 - 1, 6) and cloud.dtype == np.float32
     # pixel (63, 47): x = (63 - 31.5) / 100 * 2, y = (47 - 23.5) / 100 * 2, z = 2, then +1 m in x
     np.testing.assert_allclose(cloud[-1, :3], [1.0 + 0.63, 0.47, 2.0], atol=1e-6)
+
+
+def test_viewer_serves_the_fused_cloud_on_loopback():
+    import socket
+    import urllib.request
+
+    from calibration.verify import show
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cloud = np.random.default_rng(0).random((100, 6)).astype(np.float32)
+    server = show({CameraRole.WRIST: cloud}, np.zeros((10, 3)), port=port)
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+            assert r.status == 200
+    finally:
+        server.stop()

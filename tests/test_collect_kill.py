@@ -70,8 +70,8 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
     assert "success" in saved[0].parts
     assert _read_all(saved[0]) > 10  # the saved episode is whole
     left = incomplete_episodes(root)
-    # the killed demo never looks finished: it is in .incomplete (or, if killed before its first step, absent)
-    assert len(left) <= 1
+    # the killed demo never looks finished: it is still in .incomplete (killed 0.8 s into a 5 s demo)
+    assert len(left) == 1, output
     n = 0
     if left:
         # it opens and recovers into a failure with the steps flushed before the kill
@@ -82,6 +82,7 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
         shutil.copytree(left[0], copy)
         dest, n = recover_episode(copy, success=False)
         assert "failure" in dest.parts
+        print(f"recovered {n} steps after {signal.Signals(sig).name}")
         if n:
             assert _read_all(dest) == n
 

@@ -103,7 +103,6 @@ def test_collect_cli_with_the_quest_quits_cleanly_at_the_first_prompt(tmp_path, 
 
 
 def _compile(v: TwinVariation) -> mujoco.MjModel:
-    from robot.assets import panda_xml_path  # noqa: F401 - gym-hil's MJCF must be found
     from robot.sim.scene import build_spec
 
     spec = build_spec(twin_scene_config(v))

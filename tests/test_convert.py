@@ -4,6 +4,7 @@ shards split, DROID-layout (SVO-only) episodes convert, and language embeddings 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import h5py
@@ -13,7 +14,7 @@ from test_raw_episode import build_droid_episode, svo_pyzed, write_episode  # no
 
 from fp3.data.convert import ConvertSettings, parse_shard, run_convert
 from fp3.data.processed import ProcessedFile, cloud_key, read_manifest
-from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
+from fp3.data.raw import EpisodeMetadata, RawEpisodeWriter
 from fp3.perception import PerceptionConfig
 
 SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))
@@ -26,9 +27,10 @@ def twin_episode(twin, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("twin_raw")
     twin.reset()
-    cams = [CameraSpec(c.serial, c.role.value) for c in twin.cameras]
     with twin.env() as env:
-        w = RawEpisodeWriter(root, metadata=EpisodeMetadata(current_task="push the red ball", robot_serial_number="sim"), cameras=cams)
+        w = RawEpisodeWriter.for_env(
+            root, env, metadata=EpisodeMetadata(current_task="push the red ball", robot_serial_number="sim")
+        )
         for _ in range(5):
             obs = env.observe()
             action = Action.hold(obs.robot)
@@ -56,13 +58,17 @@ def test_twin_episode_converts(twin_episode, tmp_path):
             d = f[cloud_key(role)]
             assert d.shape == (5, 4000, 6) and d.dtype == np.float16
         tp = f[cloud_key("third_person")][4].astype(np.float32)
-        assert (np.abs(np.linalg.norm(tp[:, :3] - ball, axis=1) - radius) < 0.005).sum() >= 5  # the ball is in the cloud
+        assert (
+            np.abs(np.linalg.norm(tp[:, :3] - ball, axis=1) - radius) < 0.005
+        ).sum() >= 5  # the ball is in the cloud
         assert np.abs(tp[:, :3]).max() <= 1.0 + 1e-3
         assert f["action/abs_pos"].shape == (5, 3) and f["action/gripper_position"].shape == (5, 1)
         c = f["action/cartesian_position"][()]
         from scipy.spatial.transform import Rotation
 
-        np.testing.assert_allclose(f["action/abs_rot_6d"][()], rotation_to_6d(Rotation.from_euler("xyz", c[:, 3:]).as_matrix()))
+        np.testing.assert_allclose(
+            f["action/abs_rot_6d"][()], rotation_to_6d(Rotation.from_euler("xyz", c[:, 3:]).as_matrix())
+        )
         acts = np.c_[f["action/abs_pos"][()], f["action/abs_rot_6d"][()], f["action/gripper_position"][()]]
         np.testing.assert_allclose(stats.min, acts.min(axis=0))
         np.testing.assert_allclose(stats.max, acts.max(axis=0))
@@ -89,12 +95,20 @@ def test_corrupt_input_is_skipped_by_path_and_the_run_resumes(tmp_path, capsys):
     assert not (out / bad.relative_to(raw)).exists() or not any((out / bad.relative_to(raw)).iterdir())
     assert not (out / bad_frames.relative_to(raw) / "trajectory_pcd.h5").exists()
     assert not list(out.rglob(".*.tmp-*"))  # no half-written output
-    assert [Path(e.path) for e in read_manifest(out / "manifest.json")] == [out / good.relative_to(raw) / "trajectory_pcd.h5"]
+    assert [Path(e.path) for e in read_manifest(out / "manifest.json")] == [
+        out / good.relative_to(raw) / "trajectory_pcd.h5"
+    ]
     # resume: the good one is skipped, the bad ones are tried again and reported again
     s2 = run_convert(raw, out, settings=SMALL, workers=1, progress=False)
     assert (s2.converted, s2.skipped, len(s2.failed)) == (0, 1, 2)
     # other settings: converted again
-    s3 = run_convert(raw, out, settings=ConvertSettings(perception=PerceptionConfig(n_points=32)), workers=1, progress=False)
+    s3 = run_convert(
+        raw,
+        out,
+        settings=ConvertSettings(perception=PerceptionConfig(n_points=32)),
+        workers=1,
+        progress=False,
+    )
     assert (s3.converted, s3.skipped) == (1, 0)
     with ProcessedFile(out / good.relative_to(raw) / "trajectory_pcd.h5") as f:
         assert f.n_points == 32 and f.length == 3
@@ -111,7 +125,9 @@ def test_shards_split_the_episodes(tmp_path):
     eps = [write_episode(raw, 2, now=1_700_000_000 + 10 * i) for i in range(5)]
     seen = []
     for i in range(3):
-        s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, shard=(i, 3), progress=False, n_val=1)
+        s = run_convert(
+            raw, tmp_path / "out", settings=SMALL, workers=1, shard=(i, 3), progress=False, n_val=1
+        )
         seen += [Path(e.path) for e in read_manifest(s.manifest)]
     assert sorted(seen) == sorted(tmp_path / "out" / e.relative_to(raw) / "trajectory_pcd.h5" for e in eps)
     from fp3.data.convert import merge_manifests
@@ -131,7 +147,7 @@ def test_shards_split_the_episodes(tmp_path):
         parse_shard("64/64")
 
 
-def test_droid_layout_episode_converts_dropping_idle_steps(tmp_path, svo_pyzed):
+def test_droid_layout_episode_converts_dropping_idle_steps(tmp_path, svo_pyzed):  # noqa: F811 - the fixture
     raw = tmp_path / "droid"
     ep = build_droid_episode(raw / "success/2023-02-16/Thu_Feb_16_16:27:00_2023", n=5, idle=(1,))
     s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
@@ -142,7 +158,9 @@ def test_droid_layout_episode_converts_dropping_idle_steps(tmp_path, svo_pyzed):
         tp = f.clouds("third_person", 0, 4)
         # exterior camera looks straight down from z = 0.9 at a wall 0.8 + 0.01 i away: z = 0.1 - 0.01 i
         np.testing.assert_allclose(tp[1, :, 2], 0.9 - 0.82, atol=2e-3)
-        np.testing.assert_allclose(tp[0, :, 3:], np.broadcast_to([30 / 255, 20 / 255, 10 / 255], (64, 3)), atol=2e-3)
+        np.testing.assert_allclose(
+            tp[0, :, 3:], np.broadcast_to([30 / 255, 20 / 255, 10 / 255], (64, 3)), atol=2e-3
+        )
 
 
 def test_language_embedding_is_encoded_once_per_instruction(tmp_path):
@@ -162,3 +180,44 @@ def test_language_embedding_is_encoded_once_per_instruction(tmp_path):
         with ProcessedFile(e.path) as f:
             np.testing.assert_array_equal(f.language_embedding(), np.full(8, len(e.lang), np.float32))
             assert f._f["observation/lang_fixed/language_distilbert"].shape == (f.length, 8)
+
+
+CRASHING_PYZED = """
+import os
+
+
+class Camera:
+    def open(self, init):
+        os._exit(11)  # what a segfault in the ZED SDK looks like to the pool
+
+
+class InitParameters:
+    def set_from_svo_file(self, path):
+        pass
+
+
+class _Any:
+    def __getattr__(self, name):
+        return name
+
+
+FLIP_MODE = DEPTH_MODE = UNIT = _Any()
+"""
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_fails_only_its_episode(tmp_path, monkeypatch):
+    fake = tmp_path / "fake_sdk" / "pyzed"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("")
+    (fake / "sl.py").write_text(CRASHING_PYZED)
+    monkeypatch.syspath_prepend(str(tmp_path / "fake_sdk"))  # the workers inherit sys.path
+    monkeypatch.delitem(sys.modules, "pyzed", raising=False)
+    monkeypatch.delitem(sys.modules, "pyzed.sl", raising=False)
+    raw = tmp_path / "raw"
+    good = [write_episode(raw, 2, now=1_700_000_000 + 10 * i) for i in range(3)]
+    crasher = build_droid_episode(raw / "success/2023-02-16/Thu_Feb_16_16:27:00_2023", n=3)
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=2, progress=False)
+    assert s.converted == 3
+    assert [p for p, _ in s.failed] == [str(crasher)] and "worker process died" in s.failed[0][1]
+    assert len(read_manifest(tmp_path / "out" / "manifest.json")) == len(good)

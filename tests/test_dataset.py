@@ -14,26 +14,44 @@ from scipy.spatial.transform import Rotation
 from fp3.data.dataset import DatasetConfig, FP3Dataset, window_indices
 from fp3.data.errors import NonFiniteSampleError
 from fp3.data.normalize import NormStats
-from fp3.data.processed import ManifestEntry, ProcessedEpisode, released_rot6d, write_manifest, write_processed
+from fp3.data.processed import (
+    ManifestEntry,
+    ProcessedEpisode,
+    released_rot6d,
+    write_manifest,
+    write_processed,
+)
 from robot.geometry import rotation_from_6d, rotation_to_6d
 
 N = 32
 
 
-def episode(T: int, *, offset: float = 0.0, instruction: str = "fold the towel", nan_at: int | None = None) -> ProcessedEpisode:
+def episode(
+    T: int, *, offset: float = 0.0, instruction: str = "fold the towel", nan_at: int | None = None
+) -> ProcessedEpisode:
     """Step t: flange x = offset + t/100 (so actions name their step), yaw 0.1 t, gripper t/T; clouds hold t."""
     t = np.arange(T, dtype=np.float64)
     cart = np.c_[offset + t / 100, np.full(T, 0.1), np.full(T, 0.3), np.full(T, np.pi), np.zeros(T), 0.1 * t]
     act = cart.copy()
     act[:, 0] += 0.001  # the target leads the state
-    clouds = {r: np.broadcast_to(t[:, None, None], (T, N, 6)).astype(np.float32).copy() for r in ("wrist", "third_person")}
+    clouds = {
+        r: np.broadcast_to(t[:, None, None], (T, N, 6)).astype(np.float32).copy()
+        for r in ("wrist", "third_person")
+    }
     for c in clouds.values():
         c[..., 1] = np.arange(N)  # distinct points within a cloud
     clouds["wrist"][..., 3:] = 0.5
     if nan_at is not None:
         clouds["third_person"][nan_at, 3, 0] = np.nan
-    return ProcessedEpisode(clouds=clouds, cartesian_position=cart, gripper_position=t / T, action_cartesian_position=act,
-                            action_gripper_position=t / T, instruction=instruction, attrs={"fp3_convert_settings": "{}"})
+    return ProcessedEpisode(
+        clouds=clouds,
+        cartesian_position=cart,
+        gripper_position=t / T,
+        action_cartesian_position=act,
+        action_gripper_position=t / T,
+        instruction=instruction,
+        attrs={"fp3_convert_settings": "{}"},
+    )
 
 
 def make_files(tmp_path, specs):
@@ -70,7 +88,9 @@ def test_samples_are_released_windows_with_10d_actions_and_7d_proprio(tmp_path):
     assert steps.tolist() == [0, 1, 2, 3, 4] + [4] * 11  # actions t-1 .. t+14, edge padded
     assert item["actions_raw"].shape == (16, 10)
     R = Rotation.from_euler("xyz", [np.pi, 0, 0.1 * 3]).as_matrix()
-    np.testing.assert_allclose(item["actions_raw"][3, 3:9], R[:2].reshape(6), atol=1e-12)  # rows of R at step t-1+3 = 3
+    np.testing.assert_allclose(
+        item["actions_raw"][3, 3:9], R[:2].reshape(6), atol=1e-12
+    )  # rows of R at step t-1+3 = 3
     np.testing.assert_allclose(item["actions_raw"][:, 9], np.r_[[0, 1, 2, 3, 4], [4] * 11] / 5)
     assert item["proprio"].shape == (2, 7)
     np.testing.assert_allclose(item["proprio"][1], [0.01, 0.1, 0.3, np.pi, 0, 0.1, 0.2], rtol=1e-6)
@@ -149,9 +169,15 @@ def test_a_file_the_released_converter_wrote_loads(tmp_path):
     e = np.c_[np.zeros(T), np.linspace(0, 0.4, T), np.full(T, 1.2)]
     cart = np.c_[np.full((T, 3), 0.4), e]
     p = tmp_path / "trajectory_pcd.h5"
-    with h5py.File(p, "w") as f:  # keys and dtypes as convert_droid.py + add_lang_to_converted_data.py leave them
+    with h5py.File(
+        p, "w"
+    ) as f:  # keys and dtypes as convert_droid.py + add_lang_to_converted_data.py leave them
         for name in ("hand_camera_left_pcd_4000", "varied_camera_2_left_pcd_4000"):
-            f.create_dataset(f"observation/camera/pointcloud/{name}", data=np.zeros((T, n, 6), np.float16), compression="gzip")
+            f.create_dataset(
+                f"observation/camera/pointcloud/{name}",
+                data=np.zeros((T, n, 6), np.float16),
+                compression="gzip",
+            )
         f.create_dataset("observation/robot_state/cartesian_position", data=cart)
         f.create_dataset("observation/robot_state/gripper_position", data=np.zeros(T))
         f.create_dataset("action/cartesian_position", data=cart)
@@ -165,7 +191,9 @@ def test_a_file_the_released_converter_wrote_loads(tmp_path):
     assert item["pointcloud/wrist"].shape == (2, n, 6) and item["lang_emb"].shape == (1024,)
     assert item["instruction"] == "stand up the cup."
     # the rotation is recomputed from cartesian_position with DROID's scipy "xyz" (the released 6D was of another matrix)
-    np.testing.assert_allclose(item["actions_raw"][0, 3:9], rotation_to_6d(Rotation.from_euler("xyz", e[1]).as_matrix()), atol=1e-12)
+    np.testing.assert_allclose(
+        item["actions_raw"][0, 3:9], rotation_to_6d(Rotation.from_euler("xyz", e[1]).as_matrix()), atol=1e-12
+    )
 
 
 def test_dataloader_with_two_workers_matches_serial(tmp_path):

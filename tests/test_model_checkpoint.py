@@ -21,6 +21,15 @@ from fp3.model.normalization import NormStats
 from fp3.model.release_layout import KeyMapError, from_release, merge_lora, to_release
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def tiny() -> FP3Model:
     torch.manual_seed(0)

@@ -12,6 +12,15 @@ import torch
 from fp3.model import FP3Model, ModelConfig, count_parameters, get_config
 from fp3.model.config import ConfigError
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
 REF = Path(__file__).resolve().parents[1] / "shared" / "reference"
 if not REF.is_dir():
     REF = Path("/work/shared/reference")

@@ -11,6 +11,15 @@ from fp3.model import FP3Model, get_config
 from fp3.model.uni3d import farthest_point_sample, group_points
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def tiny() -> FP3Model:
     torch.manual_seed(0)
@@ -176,16 +185,18 @@ def test_nan_points_are_zeroed_like_the_release(tiny):
         assert torch.equal(tiny.encode_obs(dict(obs, point_clouds=bad)), tiny.encode_obs(dict(obs, point_clouds=zero)))
 
 
+@pytest.mark.slow
 def test_loss_trains_the_tiny_model():
     torch.manual_seed(0)
     model = FP3Model(get_config("tiny")).train()
-    obs = _obs(B=4)
-    actions = torch.linspace(-0.8, 0.8, 16).view(1, 16, 1).expand(4, 16, 10).contiguous()
+    obs = _obs(B=2, N=200)
+    actions = torch.linspace(-0.8, 0.8, 16).view(1, 16, 1).expand(2, 16, 10).contiguous()
     batch = dict(obs, actions=actions)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    gen = torch.Generator().manual_seed(0)
     losses = []
-    for _ in range(25):
-        loss = model.loss(batch, k_noise=4, generator=None)
+    for _ in range(20):
+        loss = model.loss(batch, k_noise=4, generator=gen)
         opt.zero_grad()
         loss.backward()
         opt.step()

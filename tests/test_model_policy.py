@@ -14,6 +14,15 @@ from fp3.model.policy import FP3Policy, PolicyInputError, proprio_from_state
 from robot.geometry import rotation_to_6d
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """Stats from a synthetic data set whose poses are real rotations, and a tiny checkpoint."""

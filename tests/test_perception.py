@@ -68,7 +68,11 @@ def test_transform_and_crop_against_scipy_pose():
     p = rng.normal(size=(100, 3)).astype(np.float32)
     out = transform_points(T, p)
     np.testing.assert_allclose(out, (R @ p.T).T + T[:3, 3], atol=1e-5)
-    box = crop_mask(np.array([[0.0, 0, 0], [1.0, 1.0, 1.0], [1.01, 0, 0], [0, -1.2, 0], [-1, -1, -1]]), (-1, -1, -1), (1, 1, 1))
+    box = crop_mask(
+        np.array([[0.0, 0, 0], [1.0, 1.0, 1.0], [1.01, 0, 0], [0, -1.2, 0], [-1, -1, -1]]),
+        (-1, -1, -1),
+        (1, 1, 1),
+    )
     assert box.tolist() == [True, True, False, False, True]
 
 
@@ -110,7 +114,9 @@ def test_fewer_than_n_points_repeat_in_fps_order_and_zero_when_empty():
     np.testing.assert_array_equal(v.points[3:6], v.points[0:3])  # row i is FPS point i mod 3
     np.testing.assert_array_equal(v.points[6:8], v.points[0:2])
     assert len(np.unique(v.points[:3, :3], axis=0)) == 3
-    empty = cloud_from_depth(depth=np.full((4, 4), np.nan, np.float32), rgb=rgb, K=K, T_base_cam=np.eye(4), config=cfg)
+    empty = cloud_from_depth(
+        depth=np.full((4, 4), np.nan, np.float32), rgb=rgb, K=K, T_base_cam=np.eye(4), config=cfg
+    )
     assert empty.n_valid == 0 and empty.padded and not empty.points.any()
 
 
@@ -136,7 +142,9 @@ def test_custom_crop_box_removes_points_outside():
     depth = np.full((20, 20), 1.0, np.float32)
     K = np.array([[10.0, 0, 10], [0, 10.0, 10], [0, 0, 1]])
     cfg = PerceptionConfig(n_points=50, crop_min=(-0.3, -0.3, 0.0), crop_max=(0.3, 0.3, 2.0))
-    v = cloud_from_depth(depth=depth, rgb=np.zeros((20, 20, 3), np.uint8), K=K, T_base_cam=np.eye(4), config=cfg)
+    v = cloud_from_depth(
+        depth=depth, rgb=np.zeros((20, 20, 3), np.uint8), K=K, T_base_cam=np.eye(4), config=cfg
+    )
     # x = (u - 10) / 10 in [-1, 0.9]; inside |x|, |y| <= 0.3 are u, v in 7..13: 7 x 7 = 49 pixels
     assert v.n_in_box == 49 and v.n_valid == 49 and v.padded
     assert np.abs(v.points[:, :2]).max() <= 0.3 + 1e-6
@@ -150,7 +158,9 @@ def test_released_pipeline_zero_fills_invalid_and_cropped_points():
     T[0, 3] = 0.5  # shifts half the remaining points past x = 1
     c = released_cloud(depth=depth, rgb=np.full((20, 20, 3), 255, np.uint8), K=K, T_base_cam=T, n_points=150)
     at_origin = np.all(c[:, :3] == 0, axis=1)
-    assert at_origin.sum() == 1  # invalid and cropped pixels all became one point at the base origin, and FPS took it
+    assert (
+        at_origin.sum() == 1
+    )  # invalid and cropped pixels all became one point at the base origin, and FPS took it
     assert np.abs(c[~at_origin, :3]).max() <= 1.0
 
 
@@ -213,7 +223,9 @@ def test_twin_back_projection_lands_on_table_and_ball(twin_obs):
     dist = np.linalg.norm(pts[red] - ball, axis=1)
     assert np.median(np.abs(dist - radius)) < 0.002 and np.abs(dist - radius).max() < 0.01
     # the table top is z = 0: points near the ball's footprint but on the table
-    near = (np.linalg.norm(pts[:, :2] - ball[:2], axis=1) > 0.06) & (np.linalg.norm(pts[:, :2] - ball[:2], axis=1) < 0.25)
+    near = (np.linalg.norm(pts[:, :2] - ball[:2], axis=1) > 0.06) & (
+        np.linalg.norm(pts[:, :2] - ball[:2], axis=1) < 0.25
+    )
     table = near & (np.abs(pts[:, 2]) < 0.02)
     assert table.sum() > 100
     assert np.median(np.abs(pts[table, 2])) < 0.002
@@ -228,7 +240,9 @@ def test_twin_observation_to_two_clouds(twin_obs):
         assert np.abs(c[:, :3]).max() <= 1.0 and 0 <= c[:, 3:].min() and c[:, 3:].max() <= 1
         assert not np.all(c == 0, axis=1).any()  # invalid pixels removed, not zero-filled
     tp = clouds["third_person"]
-    assert (np.abs(np.linalg.norm(tp[:, :3] - ball, axis=1) - radius) < 0.004).sum() >= 5  # FPS keeps the ball
+    assert (
+        np.abs(np.linalg.norm(tp[:, :3] - ball, axis=1) - radius) < 0.004
+    ).sum() >= 5  # FPS keeps the ball
 
 
 def test_parallel_perception_gives_the_same_clouds(twin_obs):

@@ -52,10 +52,30 @@ def make_obs(t: int, *, h: int = H, w: int = W):
     rgb[..., 0] = t % 256
     rgb[..., 1] = np.arange(w, dtype=np.uint8)[None, :]
     frames = {
-        CameraRole.THIRD_PERSON: CameraFrame("tp01", CameraRole.THIRD_PERSON, rgb, np.full((h, w), 0.5 + 0.01 * t, np.float32), K_SMALL, state.timestamp_ns),
-        CameraRole.WRIST: CameraFrame("wr01", CameraRole.WRIST, rgb, np.full((h, w), 0.2 + 0.01 * t, np.float32), K_SMALL, state.timestamp_ns),
+        CameraRole.THIRD_PERSON: CameraFrame(
+            "tp01",
+            CameraRole.THIRD_PERSON,
+            rgb,
+            np.full((h, w), 0.5 + 0.01 * t, np.float32),
+            K_SMALL,
+            state.timestamp_ns,
+        ),
+        CameraRole.WRIST: CameraFrame(
+            "wr01",
+            CameraRole.WRIST,
+            rgb,
+            np.full((h, w), 0.2 + 0.01 * t, np.float32),
+            K_SMALL,
+            state.timestamp_ns,
+        ),
     }
-    return Observation(state, frames, {CameraRole.THIRD_PERSON: T_TP, CameraRole.WRIST: T @ T_FLANGE_CAM}, state.timestamp_ns, "stack the cups")
+    return Observation(
+        state,
+        frames,
+        {CameraRole.THIRD_PERSON: T_TP, CameraRole.WRIST: T @ T_FLANGE_CAM},
+        state.timestamp_ns,
+        "stack the cups",
+    )
 
 
 def make_action(t: int):
@@ -67,8 +87,21 @@ def make_action(t: int):
 CAMERAS = [CameraSpec("tp01", "third_person"), CameraSpec("wr01", "wrist")]
 
 
-def write_episode(root: Path, n: int, *, success: bool = True, task: str = "stack the cups", idle: tuple[int, ...] = (), now: float | None = None) -> Path:
-    w = RawEpisodeWriter(root, metadata=EpisodeMetadata(current_task=task, scene_id="7", user="tester"), cameras=CAMERAS, now=now)
+def write_episode(
+    root: Path,
+    n: int,
+    *,
+    success: bool = True,
+    task: str = "stack the cups",
+    idle: tuple[int, ...] = (),
+    now: float | None = None,
+) -> Path:
+    w = RawEpisodeWriter(
+        root,
+        metadata=EpisodeMetadata(current_task=task, scene_id="7", user="tester"),
+        cameras=CAMERAS,
+        now=now,
+    )
     for t in range(n):
         w.add_step(observation=make_obs(t), action=make_action(t), movement_enabled=t not in idle)
     return w.close(success=success)
@@ -80,24 +113,43 @@ def test_writer_keys_values_and_placement(tmp_path):
     assert (path / "recordings/RGBD/tp01.h5").is_file() and (path / "recordings/RGBD/wr01.h5").is_file()
     with h5py.File(path / "trajectory.h5", "r") as f:
         for key in [
-            "action/cartesian_position", "action/gripper_position",
-            "observation/robot_state/cartesian_position", "observation/robot_state/gripper_position",
-            "observation/robot_state/joint_positions", "observation/robot_state/joint_velocities",
-            "observation/camera_extrinsics/tp01_left", "observation/camera_extrinsics/wr01_left",
-            "observation/camera_extrinsics/wr01_left_gripper_offset", "observation/camera_intrinsics/tp01_left",
-            "observation/camera_type/tp01", "observation/controller_info/movement_enabled",
-            "observation/timestamp/robot_state/robot_timestamp_seconds", "observation/timestamp/cameras/tp01_frame_received",
+            "action/cartesian_position",
+            "action/gripper_position",
+            "observation/robot_state/cartesian_position",
+            "observation/robot_state/gripper_position",
+            "observation/robot_state/joint_positions",
+            "observation/robot_state/joint_velocities",
+            "observation/camera_extrinsics/tp01_left",
+            "observation/camera_extrinsics/wr01_left",
+            "observation/camera_extrinsics/wr01_left_gripper_offset",
+            "observation/camera_intrinsics/tp01_left",
+            "observation/camera_type/tp01",
+            "observation/controller_info/movement_enabled",
+            "observation/timestamp/robot_state/robot_timestamp_seconds",
+            "observation/timestamp/cameras/tp01_frame_received",
         ]:
             assert key in f and f[key].shape[0] == 6, key
-        assert f.attrs["current_task"] == "stack the cups" and bool(f.attrs["success"]) and not bool(f.attrs["failure"])
+        assert (
+            f.attrs["current_task"] == "stack the cups"
+            and bool(f.attrs["success"])
+            and not bool(f.attrs["failure"])
+        )
         # DROID's cartesian_position: xyz + scipy extrinsic "xyz" Euler
         c = f["observation/robot_state/cartesian_position"][3]
-        np.testing.assert_allclose(Rotation.from_euler("xyz", c[3:]).as_matrix(), flange_pose(3)[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(
+            Rotation.from_euler("xyz", c[3:]).as_matrix(), flange_pose(3)[:3, :3], atol=1e-12
+        )
         np.testing.assert_allclose(c[:3], flange_pose(3)[:3, 3])
         assert f["observation/camera_type/wr01"][0] == 0 and f["observation/camera_type/tp01"][0] == 1
-        np.testing.assert_array_equal(f["observation/controller_info/movement_enabled"][()], [1, 1, 0, 1, 1, 1])
+        np.testing.assert_array_equal(
+            f["observation/controller_info/movement_enabled"][()], [1, 1, 0, 1, 1, 1]
+        )
     with RawEpisode(path) as ep:
-        assert ep.length == 6 and ep.cameras == {"third_person": "tp01", "wrist": "wr01"} and ep.instruction == "stack the cups"
+        assert (
+            ep.length == 6
+            and ep.cameras == {"third_person": "tp01", "wrist": "wr01"}
+            and ep.instruction == "stack the cups"
+        )
         np.testing.assert_allclose(ep.T_base_cam("wrist")[4], flange_pose(4) @ T_FLANGE_CAM, atol=1e-12)
         np.testing.assert_allclose(ep.T_base_cam("third_person")[0], T_TP, atol=1e-12)
         fr = ep.frame("third_person", 5)
@@ -153,7 +205,14 @@ def test_killed_writer_leaves_a_recoverable_episode(tmp_path):
     root = tmp_path / "data"
     script = WRITER_SCRIPT.format(tests=str(REPO / "tests"), root=str(root))
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=REPO,
+    )
     seen = -1
     try:
         while seen < 15:
@@ -188,13 +247,25 @@ def pose6(T: np.ndarray) -> np.ndarray:
     return np.r_[T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_euler("xyz")]
 
 
-def build_droid_episode(folder: Path, n: int = 5, *, idle: tuple[int, ...] = (1,), task: str = "put the marker in the cup") -> Path:
+def build_droid_episode(
+    folder: Path, n: int = 5, *, idle: tuple[int, ...] = (1,), task: str = "put the marker in the cup"
+) -> Path:
     """A raw episode laid out as DROID writes it (keys of reference/droid-stack.md 5.1), frames only as SVO."""
     folder.mkdir(parents=True)
     f = h5py.File(folder / "trajectory.h5", "w")
-    cart = np.stack([np.r_[flange_pose(t)[:3, 3], Rotation.from_matrix(flange_pose(t)[:3, :3]).as_euler("xyz")] for t in range(n + 1)])
+    cart = np.stack(
+        [
+            np.r_[flange_pose(t)[:3, 3], Rotation.from_matrix(flange_pose(t)[:3, :3]).as_euler("xyz")]
+            for t in range(n + 1)
+        ]
+    )
     grip = np.linspace(0, 0.8, n + 1)
-    for key, shape in {"cartesian_velocity": (6,), "joint_position": (7,), "joint_velocity": (7,), "gripper_velocity": ()}.items():
+    for key, shape in {
+        "cartesian_velocity": (6,),
+        "joint_position": (7,),
+        "joint_velocity": (7,),
+        "gripper_velocity": (),
+    }.items():
         f.create_dataset(f"action/{key}", data=np.zeros((n, *shape)))
     f.create_dataset("action/cartesian_position", data=cart[1:])
     f.create_dataset("action/gripper_position", data=grip[1:])
@@ -203,21 +274,44 @@ def build_droid_episode(folder: Path, n: int = 5, *, idle: tuple[int, ...] = (1,
     rs = "observation/robot_state/"
     f.create_dataset(rs + "cartesian_position", data=cart[:-1])
     f.create_dataset(rs + "gripper_position", data=grip[:-1])
-    for key, shape in {"joint_positions": (7,), "joint_velocities": (7,), "joint_torques_computed": (7,), "prev_joint_torques_computed": (7,),
-                       "prev_joint_torques_computed_safened": (7,), "motor_torques_measured": (7,), "prev_controller_latency_ms": ()}.items():
+    for key, shape in {
+        "joint_positions": (7,),
+        "joint_velocities": (7,),
+        "joint_torques_computed": (7,),
+        "prev_joint_torques_computed": (7,),
+        "prev_joint_torques_computed_safened": (7,),
+        "motor_torques_measured": (7,),
+        "prev_controller_latency_ms": (),
+    }.items():
         f.create_dataset(rs + key, data=np.zeros((n, *shape)))
     f.create_dataset(rs + "prev_command_successful", data=np.ones(n, bool))
     tp = np.r_[T_TP[:3, 3], Rotation.from_matrix(T_TP[:3, :3]).as_euler("xyz")]
     for serial in (HAND, EXT1, EXT2):
         for side in ("left", "right"):
             if serial == HAND:
-                ext = np.stack([np.r_[(flange_pose(t) @ T_FLANGE_CAM)[:3, 3], Rotation.from_matrix((flange_pose(t) @ T_FLANGE_CAM)[:3, :3]).as_euler("xyz")] for t in range(n)])
-                f.create_dataset(f"observation/camera_extrinsics/{serial}_{side}_gripper_offset", data=np.tile(pose6(T_FLANGE_CAM), (n, 1)))
+                ext = np.stack(
+                    [
+                        np.r_[
+                            (flange_pose(t) @ T_FLANGE_CAM)[:3, 3],
+                            Rotation.from_matrix((flange_pose(t) @ T_FLANGE_CAM)[:3, :3]).as_euler("xyz"),
+                        ]
+                        for t in range(n)
+                    ]
+                )
+                f.create_dataset(
+                    f"observation/camera_extrinsics/{serial}_{side}_gripper_offset",
+                    data=np.tile(pose6(T_FLANGE_CAM), (n, 1)),
+                )
             else:
                 ext = np.tile(tp + (0 if serial == EXT1 else 0.3), (n, 1))
             f.create_dataset(f"observation/camera_extrinsics/{serial}_{side}", data=ext)
-            f.create_dataset(f"observation/camera_intrinsics/{serial}_{side}",
-                             data=np.tile([[NATIVE_K["fx"], 0, NATIVE_K["cx"]], [0, NATIVE_K["fy"], NATIVE_K["cy"]], [0, 0, 1]], (n, 1, 1)))
+            f.create_dataset(
+                f"observation/camera_intrinsics/{serial}_{side}",
+                data=np.tile(
+                    [[NATIVE_K["fx"], 0, NATIVE_K["cx"]], [0, NATIVE_K["fy"], NATIVE_K["cy"]], [0, 0, 1]],
+                    (n, 1, 1),
+                ),
+            )
         for kind in ("read_start", "read_end", "frame_received", "estimated_capture"):
             f.create_dataset(f"observation/timestamp/cameras/{serial}_{kind}", data=np.arange(n) * 66)
         f.create_dataset(f"observation/camera_type/{serial}", data=np.full(n, 0 if serial == HAND else 1))
@@ -231,9 +325,21 @@ def build_droid_episode(folder: Path, n: int = 5, *, idle: tuple[int, ...] = (1,
     for key in ("robot_timestamp_seconds", "robot_timestamp_nanos", "read_start", "read_end"):
         f.create_dataset(f"observation/timestamp/robot_state/{key}", data=np.arange(n))
     f.create_dataset("observation/timestamp/skip_action", data=np.zeros(n, bool))
-    for k, v in {"user": "Jane Doe", "building": "B1", "scene_id": 4242, "fixed_tasks": "", "new_tasks": "", "current_task": task,
-                 "time": "Thu Feb 16 16:27:00 2023", "robot_serial_number": "panda-123", "version_number": "1.3",
-                 "success": True, "failure": False, "movement_enabled": True, "controller_on": True}.items():
+    for k, v in {
+        "user": "Jane Doe",
+        "building": "B1",
+        "scene_id": 4242,
+        "fixed_tasks": "",
+        "new_tasks": "",
+        "current_task": task,
+        "time": "Thu Feb 16 16:27:00 2023",
+        "robot_serial_number": "panda-123",
+        "version_number": "1.3",
+        "success": True,
+        "failure": False,
+        "movement_enabled": True,
+        "controller_on": True,
+    }.items():
         f.attrs[k] = v
     f.close()
     svo = folder / "recordings" / "SVO"
@@ -323,7 +429,9 @@ def fake_svo_pyzed() -> types.ModuleType:
 
         def retrieve_measure(self, mat, measure, mem, res):
             scale = {sl.UNIT.METER: 1.0, sl.UNIT.MILLIMETER: 1000.0}[self.init.coordinate_units]
-            d = np.full((res.height, res.width), (self.meta["depth_m"] + 0.01 * self.grabbed) * scale, np.float32)
+            d = np.full(
+                (res.height, res.width), (self.meta["depth_m"] + 0.01 * self.grabbed) * scale, np.float32
+            )
             d[0, 0], d[0, 1], d[0, 2] = np.nan, np.inf, -np.inf
             mat.data = d
 
@@ -380,3 +488,27 @@ def test_truncated_trajectory_file_is_a_format_error_naming_the_file(tmp_path):
     (p / "trajectory.h5").write_bytes(data[: len(data) // 3])
     with pytest.raises(EpisodeFormatError, match="trajectory.h5"):
         RawEpisode(p)
+
+
+def test_a_failed_background_write_surfaces_and_foreground_mode_works(tmp_path):
+    w = RawEpisodeWriter(tmp_path, metadata=EpisodeMetadata(), cameras=CAMERAS)
+    w.add_step(observation=make_obs(0), action=make_action(0))
+    w.add_step(
+        observation=make_obs(1, h=H + 1), action=make_action(1)
+    )  # a frame of another size: the write fails
+    with pytest.raises(EpisodeStateError, match="writing a step failed"):
+        w.flush()
+    with pytest.raises(EpisodeStateError):
+        w.close(success=True)
+    assert find_episodes(tmp_path, include_failure=True) == []
+    w.discard()
+    fg = RawEpisodeWriter(
+        tmp_path, metadata=EpisodeMetadata(), cameras=CAMERAS, background=False, compression="lzf"
+    )
+    for t in range(70):  # past the first allocation of 64 rows
+        fg.add_step(observation=make_obs(t), action=make_action(t))
+    with RawEpisode(fg.close(success=True)) as ep:
+        assert ep.length == 70
+        np.testing.assert_allclose(ep.frame("wrist", 69).depth, 0.2 + 0.69, atol=1e-6)
+        with h5py.File(ep.path / "recordings/RGBD/wr01.h5", "r") as f:
+            assert f["depth"].shape[0] == 70

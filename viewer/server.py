@@ -254,6 +254,10 @@ class LiveViewer:
     def _build_scene(self) -> None:
         scene = self.server.scene
         scene.set_up_direction("+z")
+        # No HDRI environment: the browser keeps its canvas nearly transparent until the HDRI is decoded, which
+        # a busy software-GL browser (headless, no GPU) may not get to while the scene streams; the default
+        # lights are enough for a robot and point clouds.
+        scene.configure_environment_map(hdri=None)
         scene.add_grid("/grid", width=1.6, height=1.6, cell_size=0.1, section_size=0.5, position=(0.4, 0.0, 0.0))
         self._flange = scene.add_frame("/flange", axes_length=0.08, axes_radius=0.004, visible=False)
         self._chunk_done = None
@@ -277,7 +281,8 @@ class LiveViewer:
             if mesh.body not in self._bodies:
                 self._bodies[mesh.body] = scene.add_frame(f"/robot/{mesh.body}", show_axes=False)
             scene.add_mesh_simple(
-                f"/robot/{mesh.body}/mesh{i}", mesh.vertices, mesh.faces, color=mesh.rgb, flat_shading=False
+                f"/robot/{mesh.body}/mesh{i}", mesh.vertices, mesh.faces, color=mesh.rgb, flat_shading=False,
+                cast_shadow=False, receive_shadow=False,
             )
         _ = self._robot_model.finger_table
         self._robot_visible(self._robot_box.value)

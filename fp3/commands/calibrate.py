@@ -1,9 +1,9 @@
 """fp3 calibrate: ChArUco hand-eye calibration of the third-person (eye-to-hand) and wrist (eye-in-hand) cameras.
 
-  fp3 calibrate board --out board.pdf                 print this, at 100 %, and fix it to the gripper / table
-  fp3 calibrate run --robot sim --camera third_person  move through poses, solve, validate, save
-  fp3 calibrate run --robot sim --camera wrist
-  fp3 calibrate verify --robot sim                     the clouds against the robot model and each other
+fp3 calibrate board --out board.pdf                 print this, at 100 %, and fix it to the gripper / table
+fp3 calibrate run --robot sim --camera third_person  move through poses, solve, validate, save
+fp3 calibrate run --robot sim --camera wrist
+fp3 calibrate verify --robot sim                     the clouds against the robot model and each other
 """
 
 from __future__ import annotations
@@ -83,10 +83,12 @@ class Verify:
     """Check the saved calibration: each cloud against the gripper model, and the two clouds against each other."""
 
     robot: Literal["sim", "real"] = "sim"
-    """``sim`` (the real robot's check is ``fp3 check-hardware``, which reports calibration age and writes the
-    fused cloud)"""
-    file: str = "calibration.json"
-    """the site's calibration file"""
+    """``sim``: the twin moves the gripper into view; ``real``: the robot of ``--config`` is only read (put the
+    gripper where both cameras see it first; nothing moves)"""
+    config: str = ""
+    """real: the site config (TOML)"""
+    file: str = ""
+    """the calibration file (default: the site config's [calibration] file; sim: calibration.json)"""
     max_age_hours: float = 1.0
     """warn when a calibration is older than this (DROID: 1 h)"""
     width: int = 1280
@@ -117,15 +119,7 @@ def main(config: Config) -> int:
         return _board(cmd)
     if isinstance(cmd, Run):
         return _run_real(cmd) if cmd.robot == "real" else _run_sim(cmd)
-    if cmd.robot == "real":
-        print(
-            "fp3 calibrate verify: --robot real is not built yet (it needs the gripper in view of both cameras and "
-            "the arm moved there); nothing was done. `fp3 check-hardware --config SITE` reports each calibration's "
-            "age and writes the fused cloud of the real cameras to look at.",
-            file=sys.stderr,
-        )
-        return 3
-    return _verify_sim(cmd)
+    return _verify_real(cmd) if cmd.robot == "real" else _verify_sim(cmd)
 
 
 def _board(cmd: Board) -> int:
@@ -134,8 +128,10 @@ def _board(cmd: Board) -> int:
     printed = write_board_pdf(cmd.board, cmd.out, dpi=cmd.dpi, margin_mm=cmd.margin_mm)
     w, h = printed.page_size_mm
     print(f"wrote {printed.path}: {cmd.board.describe()}")
-    print(f"page {w:.1f} x {h:.1f} mm at {printed.dpi:.2f} dpi; print at 100 % and check one square measures "
-          f"{cmd.board.square_length * 1000:g} mm")
+    print(
+        f"page {w:.1f} x {h:.1f} mm at {printed.dpi:.2f} dpi; print at 100 % and check one square measures "
+        f"{cmd.board.square_length * 1000:g} mm"
+    )
     return 0
 
 
@@ -157,16 +153,24 @@ def _run_sim(cmd: Run) -> int:
 
     role = CameraRole(cmd.camera)
     twin_board = TwinBoardConfig(board=cmd.board)
-    placement = GripperBoard(config=twin_board) if role is CameraRole.THIRD_PERSON else TableBoard(config=twin_board)
+    placement = (
+        GripperBoard(config=twin_board) if role is CameraRole.THIRD_PERSON else TableBoard(config=twin_board)
+    )
     start = make_pose(np.diag([1.0, -1.0, -1.0]), cmd.start or _SIM_START[cmd.camera])
-    solve = SolveConfig(method=cmd.method, seed=cmd.seed, max_translation_mm=cmd.max_translation_mm,
-                        max_rotation_deg=cmd.max_rotation_deg)
+    solve = SolveConfig(
+        method=cmd.method,
+        seed=cmd.seed,
+        max_translation_mm=cmd.max_translation_mm,
+        max_rotation_deg=cmd.max_rotation_deg,
+    )
     poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
     move = MoveConfig(settle_ticks=max(1, round(cmd.settle_s * 15.0)))
     with Twin(TwinConfig(width=cmd.width, height=cmd.height), edit_spec=placement.edit) as twin:
         with twin.env(roles=(role,)) as env:
             try:
-                collected, result = calibrate(env, role, start, board=cmd.board, poses=poses, solve=solve, move=move)
+                collected, result = calibrate(
+                    env, role, start, board=cmd.board, poses=poses, solve=solve, move=move
+                )
             except CalibrationError as exc:
                 print(f"fp3 calibrate: {exc}", file=sys.stderr)
                 return REFUSED
@@ -178,20 +182,29 @@ def _run_sim(cmd: Run) -> int:
     return _save(cmd, collected, result, cmd.file or "calibration.json")
 
 
-def _save(cmd: Run, collected, result, file: str) -> int:  # noqa: ANN001
+def _save(cmd: Run, collected, result, file: str) -> int:
     from calibration.errors import CalibrationError
     from calibration.store import CalibrationStore, entry_from_result
 
     try:
-        entry = entry_from_result(result, serial=collected.serial, K=collected.K, image_size=collected.image_size,
-                                  duration_s=collected.seconds, force=cmd.force)
+        entry = entry_from_result(
+            result,
+            serial=collected.serial,
+            K=collected.K,
+            image_size=collected.image_size,
+            duration_s=collected.seconds,
+            force=cmd.force,
+        )
         store = CalibrationStore.load_or_empty(file)
     except CalibrationError as exc:
         print(f"fp3 calibrate: {exc}", file=sys.stderr)
         return REFUSED
     store.put(entry)
     path = store.save()
-    print(f"saved the {entry.role.value} calibration of {entry.serial} to {path}" + (" (FORCED)" if entry.forced else ""))
+    print(
+        f"saved the {entry.role.value} calibration of {entry.serial} to {path}"
+        + (" (FORCED)" if entry.forced else "")
+    )
     return 0
 
 
@@ -219,17 +232,26 @@ def _run_real(cmd: Run) -> int:
         return 2
     camera = next((c for c in site.make_cameras() if c.role is role), None)
     if camera is None:
-        print(f"fp3 calibrate: {site.path} names no {role.value} camera ([[cameras]] with role = "
-              f"\"{role.value}\")", file=sys.stderr)
+        print(
+            f"fp3 calibrate: {site.path} names no {role.value} camera ([[cameras]] with role = "
+            f'"{role.value}")',
+            file=sys.stderr,
+        )
         return 2
     file = cmd.file or (str(site.calibration_file) if site.calibration_file else "")
     if not file:
-        print(f"fp3 calibrate: {site.path} has no [calibration] file and no --file was given", file=sys.stderr)
+        print(
+            f"fp3 calibrate: {site.path} has no [calibration] file and no --file was given", file=sys.stderr
+        )
         return 2
-    where = "held by the gripper, facing the camera" if role is CameraRole.THIRD_PERSON else "flat on the table"
-    print(f"calibrating the {role.value} camera {camera.serial}: the board ({cmd.board.describe()}) must be {where} "
-          f"and in view. The arm will move by itself through {cmd.views} poses within "
-          f"{np.rad2deg(cmd.max_rotation):.0f} deg and a few cm of where it is now, inside the safety box.")
+    where = (
+        "held by the gripper, facing the camera" if role is CameraRole.THIRD_PERSON else "flat on the table"
+    )
+    print(
+        f"calibrating the {role.value} camera {camera.serial}: the board ({cmd.board.describe()}) must be {where} "
+        f"and in view. The arm will move by itself through {cmd.views} poses within "
+        f"{np.rad2deg(cmd.max_rotation):.0f} deg and a few cm of where it is now, inside the safety box."
+    )
     if not cmd.yes:
         try:
             answer = input("start? [y/N] ")
@@ -239,17 +261,26 @@ def _run_real(cmd: Run) -> int:
             print("nothing was done")
             return REFUSED
     # the camera's pose is what is being found: the env needs a placeholder that no observation uses here
-    env = RobotEnv(robot=site.make_robot(), cameras=[camera],
-                   mounts={role: CameraMount(role, np.eye(4), "uncalibrated: being calibrated")},
-                   config=EnvConfig(control_hz=15.0))
-    solve = SolveConfig(method=cmd.method, seed=cmd.seed, max_translation_mm=cmd.max_translation_mm,
-                        max_rotation_deg=cmd.max_rotation_deg)
+    env = RobotEnv(
+        robot=site.make_robot(),
+        cameras=[camera],
+        mounts={role: CameraMount(role, np.eye(4), "uncalibrated: being calibrated")},
+        config=EnvConfig(control_hz=15.0),
+    )
+    solve = SolveConfig(
+        method=cmd.method,
+        seed=cmd.seed,
+        max_translation_mm=cmd.max_translation_mm,
+        max_rotation_deg=cmd.max_rotation_deg,
+    )
     poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
     move = MoveConfig(settle_ticks=max(1, round(cmd.settle_s * 15.0)))
     try:
         with env:
             start = env.robot.state().T_base_flange.copy()
-            collected, result = calibrate(env, role, start, board=cmd.board, poses=poses, solve=solve, move=move)
+            collected, result = calibrate(
+                env, role, start, board=cmd.board, poses=poses, solve=solve, move=move
+            )
             move_to(env, start, move)  # back where the operator left it
     except (CalibrationError, RobotError) as exc:
         print(f"fp3 calibrate: {exc}", file=sys.stderr)
@@ -259,23 +290,98 @@ def _run_real(cmd: Run) -> int:
     return _save(cmd, collected, result, file)
 
 
+def _load_mounts(cmd: Verify, file: str, serials=None):
+    from calibration.store import CalibrationStore
+    from robot.types import CameraRole
+
+    store = CalibrationStore.load(file)
+    for line in store.stale(max_age_s=cmd.max_age_hours * 3600):
+        print(f"warning: {line}")
+    roles = tuple(r for r in CameraRole if any(e.role is r for e in store.entries.values()))
+    if serials is not None:
+        roles = tuple(r for r in roles if r in serials)
+    return store.mounts(roles, serials=serials, max_age_s=cmd.max_age_hours * 3600)
+
+
+def _print_report(report) -> None:
+    for line in report.lines():
+        print(line)
+    for role, g in report.gripper.items():
+        if g.n_points == 0:
+            print(
+                f"note: no {role.value} cloud point lies near the gripper model: is the gripper in that view?"
+            )
+
+
+def _verify_real(cmd: Verify) -> int:
+    """Read the robot and both cameras once (nothing moves) and report the figures."""
+    from calibration.errors import CalibrationError
+    from calibration.verify import RobotModel, show, verify_observation
+    from robot.env import EnvConfig, RobotEnv
+    from robot.errors import RobotError
+    from robot.site_config import load_site_config
+
+    if not cmd.config:
+        print(
+            "fp3 calibrate verify --robot real: give the site config with --config SITE.toml", file=sys.stderr
+        )
+        return 2
+    try:
+        site = load_site_config(cmd.config)
+        file = cmd.file or (str(site.calibration_file) if site.calibration_file else "")
+        if not file:
+            print(
+                f"fp3 calibrate verify: {site.path} has no [calibration] file and no --file", file=sys.stderr
+            )
+            return 2
+        mounts = _load_mounts(cmd, file, serials=site.serials)
+        cameras = [c for c in site.make_cameras() if c.role in mounts]
+        env = RobotEnv(
+            robot=site.make_robot(read_only=True),
+            cameras=cameras,
+            mounts=mounts,
+            config=EnvConfig(control_hz=15.0),
+        )
+        with env:
+            obs = env.observe()
+    except (CalibrationError, RobotError) as exc:
+        print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
+        return REFUSED
+    model = RobotModel()
+    report, clouds = verify_observation(
+        obs, model, stride=2 if max(f.width for f in obs.frames.values()) > 640 else 1
+    )
+    _print_report(report)
+    if cmd.view:
+        _serve(show(clouds, model.points(obs.robot.joint_positions), port=cmd.port), cmd.port)
+    return 0
+
+
+def _serve(server, port: int) -> None:
+    import time
+
+    print(f"viewer on http://127.0.0.1:{port} (Ctrl-C to stop)")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+
+
 def _verify_sim(cmd: Verify) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
     from calibration.procedure import move_to
-    from calibration.store import CalibrationStore
     from calibration.verify import RobotModel, show, verify_observation
     from robot.geometry import make_pose, pose_error
     from robot.sim import Twin, TwinConfig
-    from robot.types import CameraRole
 
     try:
-        store = CalibrationStore.load(cmd.file)
-        for line in store.stale(max_age_s=cmd.max_age_hours * 3600):
-            print(f"warning: {line}")
-        roles = tuple(r for r in CameraRole if any(e.role is r for e in store.entries.values()))
-        mounts = store.mounts(roles, max_age_s=cmd.max_age_hours * 3600)
+        mounts = _load_mounts(cmd, cmd.file or "calibration.json")
+        roles = tuple(mounts)
     except CalibrationError as exc:
         print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
         return REFUSED
@@ -289,19 +395,10 @@ def _verify_sim(cmd: Verify) -> int:
         report, clouds = verify_observation(obs, model, stride=1 if cmd.width <= 640 else 2)
     for role, mount in mounts.items():
         dp, dr = pose_error(mount.T_parent_cam, truth[role].T_parent_cam)
-        print(f"{role.value:>12s} calibration vs twin ground truth: {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
-    for line in report.lines():
-        print(line)
+        print(
+            f"{role.value:>12s} calibration vs twin ground truth: {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg"
+        )
+    _print_report(report)
     if cmd.view:
-        server = show(clouds, model.points(obs.robot.joint_positions), port=cmd.port)
-        print(f"viewer on http://127.0.0.1:{cmd.port} (Ctrl-C to stop)")
-        try:
-            import time
-
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            server.stop()
+        _serve(show(clouds, model.points(obs.robot.joint_positions), port=cmd.port), cmd.port)
     return 0

@@ -73,8 +73,11 @@ def main(config: Config) -> int:
     try:
         shard = parse_shard(config.shard)
         perception = PerceptionConfig(
-            n_points=config.n_points, crop_min=tuple(config.crop_min), crop_max=tuple(config.crop_max),
-            voxel_size=config.voxel_size, seed=config.seed,
+            n_points=config.n_points,
+            crop_min=tuple(config.crop_min),
+            crop_max=tuple(config.crop_max),
+            voxel_size=config.voxel_size,
+            seed=config.seed,
         )
     except ValueError as e:
         print(f"fp3 convert: {e}", file=sys.stderr)
@@ -83,7 +86,10 @@ def main(config: Config) -> int:
     if config.text_encoder:
         encoder = load_text_encoder(config.text_encoder)
     else:
-        print("fp3 convert: no --text-encoder given: storing the raw instruction only (no language embedding)", file=sys.stderr)
+        print(
+            "fp3 convert: no --text-encoder given: storing the raw instruction only (no language embedding)",
+            file=sys.stderr,
+        )
     settings = ConvertSettings(
         perception=perception,
         drop_idle=not config.keep_idle,
@@ -93,8 +99,15 @@ def main(config: Config) -> int:
     )
     try:
         summary = run_convert(
-            config.input, config.output, settings=settings, workers=config.workers, shard=shard,
-            include_failure=config.include_failure, text_encoder=encoder, n_val=config.n_val, progress=config.progress,
+            config.input,
+            config.output,
+            settings=settings,
+            workers=config.workers,
+            shard=shard,
+            include_failure=config.include_failure,
+            text_encoder=encoder,
+            n_val=config.n_val,
+            progress=config.progress,
         )
     except FileNotFoundError as e:
         print(f"fp3 convert: {e}", file=sys.stderr)

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from fp3.data.normalize import STATS_FILE, NormStats
 from fp3.data.processed import (
     ATTR_SETTINGS,
     MANIFEST_FILE,
@@ -37,7 +38,6 @@ from fp3.data.processed import (
     write_manifest,
     write_processed,
 )
-from fp3.data.normalize import STATS_FILE, NormStats
 from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes
 from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
 
@@ -56,7 +56,7 @@ class ConvertSettings:
         text_encoder: a name for the encoder used (recorded; ``""`` when none).
     """
 
-    perception: PerceptionConfig = PerceptionConfig()
+    perception: PerceptionConfig = dataclasses.field(default_factory=PerceptionConfig)
     drop_idle: bool = True
     svo_resolution: tuple[int, int] = (320, 180)
     third_person_serial: str | None = None
@@ -86,8 +86,10 @@ class ConvertSummary:
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
         out = [
             f"episodes planned {self.planned}: converted {self.converted}, skipped (already converted) {self.skipped}, failed {len(self.failed)}",
-            f"frames written {self.frames} ({fps:.1f} frames/s), idle frames dropped {self.idle_dropped}, "
-            f"views with fewer than N points (padded) {self.padded_frames}",
+            (
+                f"frames written {self.frames} ({fps:.1f} frames/s), idle frames dropped {self.idle_dropped}, "
+                f"views with fewer than N points (padded) {self.padded_frames}"
+            ),
         ]
         out += [f"FAILED {p}: {r}" for p, r in self.failed]
         if self.manifest:
@@ -144,13 +146,17 @@ def convert_episode(
     untouched.
     """
     cfg = settings.perception
-    with RawEpisode(episode, svo_resolution=settings.svo_resolution, third_person_serial=settings.third_person_serial) as ep:
+    with RawEpisode(
+        episode, svo_resolution=settings.svo_resolution, third_person_serial=settings.third_person_serial
+    ) as ep:
         roles = [r for r in ("wrist", "third_person") if r in ep.cameras]
         if not roles:
             raise ValueError(f"{ep.file_path}: no wrist or exterior camera recorded")
         keep = np.flatnonzero(ep.movement_enabled) if settings.drop_idle else np.arange(ep.length)
         if keep.size == 0:
-            raise ValueError(f"{ep.file_path}: every one of its {ep.length} steps is idle (movement_enabled false)")
+            raise ValueError(
+                f"{ep.file_path}: every one of its {ep.length} steps is idle (movement_enabled false)"
+            )
         poses = {r: ep.T_base_cam(r) for r in roles}
         clouds = {r: np.empty((keep.size, cfg.n_points, 6), np.float32) for r in roles}
         intr = {r: np.empty((keep.size, 3, 3)) for r in roles}
@@ -158,7 +164,14 @@ def convert_episode(
         for j, t in enumerate(keep):
             for r in roles:
                 fr = ep.frame(r, int(t))
-                view = cloud_from_depth(depth=fr.depth, rgb=fr.rgb, K=fr.K, T_base_cam=poses[r][t], config=cfg, seed=cfg.seed + int(t))
+                view = cloud_from_depth(
+                    depth=fr.depth,
+                    rgb=fr.rgb,
+                    K=fr.K,
+                    T_base_cam=poses[r][t],
+                    config=cfg,
+                    seed=cfg.seed + int(t),
+                )
                 clouds[r][j] = view.points
                 intr[r][j] = fr.K
                 padded += int(view.padded)
@@ -173,7 +186,9 @@ def convert_episode(
             action_cartesian_position=ep.action_cartesian_position[keep],
             action_gripper_position=ep.action_gripper_position[keep],
             instruction=instruction,
-            language_embedding=None if language_embedding is None else np.asarray(language_embedding, np.float32),
+            language_embedding=None
+            if language_embedding is None
+            else np.asarray(language_embedding, np.float32),
             extrinsics=extr,
             intrinsics=intr,
             attrs={
@@ -182,12 +197,19 @@ def convert_episode(
                 "fp3_source_steps": int(ep.length),
                 "fp3_kept_steps": json.dumps(keep.tolist()),
                 "fp3_padded_views": int(padded),
-                "fp3_language_embedding": "given" if language_embedding is not None else "none: raw instruction only",
+                "fp3_language_embedding": "given"
+                if language_embedding is not None
+                else "none: raw instruction only",
                 "success": bool(ep.success) if ep.success is not None else False,
             },
         )
         write_processed(out_path, processed)
-        return {"frames": int(keep.size), "idle_dropped": int(ep.length - keep.size), "padded": padded, "instruction": instruction}
+        return {
+            "frames": int(keep.size),
+            "idle_dropped": int(ep.length - keep.size),
+            "padded": padded,
+            "instruction": instruction,
+        }
 
 
 def _worker(task: tuple[str, str, str, Any]) -> tuple[str, str, dict[str, Any] | None, str]:
@@ -198,6 +220,58 @@ def _worker(task: tuple[str, str, str, Any]) -> tuple[str, str, dict[str, Any] |
         return episode, out, result, ""
     except Exception as e:  # noqa: BLE001 - reported per episode, the run goes on
         return episode, out, None, f"{type(e).__name__}: {e}"
+
+
+#: episodes a worker process converts before it is replaced (the ZED SDK leaks and crashes after about 2000
+#: SVO conversions; DROID's post-processing uses 250)
+TASKS_PER_WORKER = 250
+
+
+def _run_pool(tasks: list, nproc: int, record: Callable[[tuple], None]) -> None:
+    """Run ``tasks`` in worker processes; a worker that dies (a segfault in an SDK, the OOM killer) fails only
+    the episode that killed it, not the run.
+
+    A dead worker breaks the whole pool, and every unfinished task then reports ``BrokenProcessPool`` without
+    saying which one was at fault. Those tasks are run again in a fresh pool; a task caught in two broken pools
+    is a suspect and runs alone in a one-worker pool, where a crash names it.
+    """
+    import multiprocessing
+    from concurrent.futures.process import BrokenProcessPool
+
+    # forkserver: workers neither inherit a text encoder's CUDA context nor open files, and may be recycled
+    ctx = multiprocessing.get_context("forkserver")
+    broken: dict[str, int] = {}
+    pending, suspects = list(tasks), []
+    while pending or suspects:
+        alone = not pending
+        batch = suspects[:1] if alone else pending
+        if alone:
+            suspects = suspects[1:]
+        else:
+            pending = []
+        with ProcessPoolExecutor(
+            max_workers=1 if alone else min(nproc, len(batch)),
+            mp_context=ctx,
+            max_tasks_per_child=TASKS_PER_WORKER,
+        ) as pool:
+            futures = {pool.submit(_worker, task): task for task in batch}
+            for fut in as_completed(futures):
+                task = futures[fut]
+                try:
+                    record(fut.result())
+                except BrokenProcessPool:
+                    if alone:
+                        record(
+                            (
+                                task[0],
+                                task[1],
+                                None,
+                                "the worker process died while converting it (a crash in a library, or out of memory)",
+                            )
+                        )
+                        continue
+                    broken[task[0]] = broken.get(task[0], 0) + 1
+                    (suspects if broken[task[0]] >= 2 else pending).append(task)
 
 
 def _settings_from_json(text: str) -> ConvertSettings:
@@ -240,9 +314,13 @@ def run_convert(
     inp, outp = Path(input_root), Path(output_root)
     if not inp.exists():
         raise FileNotFoundError(f"input folder {inp} does not exist")
-    episodes = [inp] if (inp / TRAJECTORY_FILE).is_file() else find_episodes(inp, include_failure=include_failure)
+    episodes = (
+        [inp] if (inp / TRAJECTORY_FILE).is_file() else find_episodes(inp, include_failure=include_failure)
+    )
     all_outs = [output_path_for(e, inp, outp) for e in episodes]
-    val = split_validation([str(o.relative_to(outp)) for o in all_outs], n_val=n_val, seed=settings.perception.seed)
+    val = split_validation(
+        [str(o.relative_to(outp)) for o in all_outs], n_val=n_val, seed=settings.perception.seed
+    )
     i, n = shard
     mine = [(e, o) for k, (e, o) in enumerate(zip(episodes, all_outs)) if k % n == i]
     summary = ConvertSummary(planned=len(mine))
@@ -264,9 +342,12 @@ def run_convert(
             try:
                 instr_by_episode[e] = _instruction_of(e)
                 embeddings[instr_by_episode[e]] = cache(instr_by_episode[e])
-            except Exception:  # noqa: BLE001 - the worker reports the unreadable file
-                pass
-    tasks = [(str(e), str(o), sj, embeddings.get(instr_by_episode.get(e, ""), None) if text_encoder else None) for e, o in todo]
+            except Exception as err:  # noqa: BLE001 - the worker reports the unreadable file in the summary
+                log.debug("no instruction from %s: %s", e, err)
+    tasks = [
+        (str(e), str(o), sj, embeddings.get(instr_by_episode.get(e, ""), None) if text_encoder else None)
+        for e, o in todo
+    ]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -292,10 +373,7 @@ def run_convert(
         for task in tasks:
             record(_worker(task))
     else:
-        with ProcessPoolExecutor(max_workers=min(nproc, len(tasks))) as pool:
-            futures = [pool.submit(_worker, task) for task in tasks]
-            for fut in as_completed(futures):
-                record(fut.result())
+        _run_pool(tasks, nproc, record)
     if bar is not None:
         bar.close()
     entries = []
@@ -316,7 +394,9 @@ def run_convert(
         if e.train:
             with ProcessedFile(outp / e.path) as f:
                 ld = f.low_dim()
-            train_actions.append(np.concatenate([ld["abs_pos"], ld["abs_rot_6d"], ld["action_gripper"]], axis=1))
+            train_actions.append(
+                np.concatenate([ld["abs_pos"], ld["abs_rot_6d"], ld["action_gripper"]], axis=1)
+            )
     if train_actions:
         stats_name = STATS_FILE if n == 1 else f"norm_stats.shard-{i}-of-{n}.json"
         NormStats.from_data(train_actions).save(outp / stats_name)
@@ -359,4 +439,3 @@ def load_text_encoder(spec: str) -> Callable[[str], npt.ArrayLike]:
         raise ValueError(f"--text-encoder must look like package.module:function, got {spec!r}")
     obj = getattr(importlib.import_module(mod_name), attr)
     return obj() if factory else obj
-

@@ -59,7 +59,9 @@ class DatasetConfig:
     max_open_files: int = 64
 
 
-def window_indices(t: int, length: int, *, obs_horizon: int = 2, pred_horizon: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def window_indices(
+    t: int, length: int, *, obs_horizon: int = 2, pred_horizon: int = 16
+) -> tuple[np.ndarray, np.ndarray]:
     """(observation steps, action steps) of sample ``t`` in an episode of ``length`` steps, edge-padded."""
     first = t - (obs_horizon - 1)
     obs = np.clip(np.arange(first, t + 1), 0, length - 1)
@@ -90,7 +92,9 @@ class FP3Dataset(torch.utils.data.Dataset):
         if isinstance(source, (str, os.PathLike)):
             entries = read_manifest(source)
         else:
-            entries = [e if isinstance(e, ManifestEntry) else ManifestEntry(path=str(e), lang="") for e in source]
+            entries = [
+                e if isinstance(e, ManifestEntry) else ManifestEntry(path=str(e), lang="") for e in source
+            ]
         if split == "train":
             entries = [e for e in entries if e.train]
         elif split == "val":
@@ -113,8 +117,14 @@ class FP3Dataset(torch.utils.data.Dataset):
                 if missing:
                     raise EpisodeFormatError(f"{p}: no cloud for view(s) {missing}")
                 ld = f.low_dim()
-                self.proprio.append(np.concatenate([ld["cartesian_position"], ld["gripper_position"]], axis=1).astype(np.float32))
-                self.actions.append(np.concatenate([ld["abs_pos"], ld["abs_rot_6d"], ld["action_gripper"]], axis=1))
+                self.proprio.append(
+                    np.concatenate([ld["cartesian_position"], ld["gripper_position"]], axis=1).astype(
+                        np.float32
+                    )
+                )
+                self.actions.append(
+                    np.concatenate([ld["abs_pos"], ld["abs_rot_6d"], ld["action_gripper"]], axis=1)
+                )
                 self.instructions.append(f.instruction or e.lang)
                 self.lang.append(f.language_embedding())
                 self.lengths.append(f.length)
@@ -131,8 +141,12 @@ class FP3Dataset(torch.utils.data.Dataset):
                 "--text-encoder (or none) so that batches agree"
             )
         if len(set(self.n_points.values())) > 1:
-            (a, na), (b, nb) = list(self.n_points.items())[0], next((k, v) for k, v in self.n_points.items() if v != list(self.n_points.values())[0])
-            raise EpisodeFormatError(f"{b}: {nb} points per view, but {a} has {na}; convert all episodes with the same --n-points")
+            first, n_first = next(iter(self.n_points.items()))
+            other, n_other = next((k, v) for k, v in self.n_points.items() if v != n_first)
+            raise EpisodeFormatError(
+                f"{other}: {n_other} points per view, but {first} has {n_first}; "
+                "convert all episodes with the same --n-points"
+            )
         self.stats = stats if stats is not None else NormStats.from_data(self.actions)
         self._starts = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
         self._handles: OrderedDict[int, ProcessedFile] = OrderedDict()
@@ -203,8 +217,14 @@ class FP3Dataset(torch.utils.data.Dataset):
             if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.isfinite(value).all():
                 bad = np.argwhere(~np.isfinite(value))
                 if bad.size:
-                    step = int((obs_idx if key.startswith(("pointcloud", "proprio")) else act_idx)[bad[0, 0]]) if value.ndim > 1 else t
-                    raise NonFiniteSampleError(f"{self.paths[ep]}: non-finite {key} at step {step} (sample for t={t})")
+                    step = (
+                        int((obs_idx if key.startswith(("pointcloud", "proprio")) else act_idx)[bad[0, 0]])
+                        if value.ndim > 1
+                        else t
+                    )
+                    raise NonFiniteSampleError(
+                        f"{self.paths[ep]}: non-finite {key} at step {step} (sample for t={t})"
+                    )
         return item
 
     def __getitem__(self, index: int) -> dict[str, Any]:
@@ -223,4 +243,3 @@ class FP3Dataset(torch.utils.data.Dataset):
         for f in self._handles.values():
             f.close()
         self._handles.clear()
-

@@ -24,7 +24,11 @@ RANGE_EPS = 1e-4
 #: file name of the statistics written beside a manifest by ``fp3 convert``
 STATS_FILE = "norm_stats.json"
 #: the 10-D action's parts, in order, with their widths (released action_keys)
-ACTION_KEYS: tuple[tuple[str, int], ...] = (("action/abs_pos", 3), ("action/abs_rot_6d", 6), ("action/gripper_position", 1))
+ACTION_KEYS: tuple[tuple[str, int], ...] = (
+    ("action/abs_pos", 3),
+    ("action/abs_rot_6d", 6),
+    ("action/gripper_position", 1),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +48,11 @@ class NormStats:
     @classmethod
     def from_data(cls, actions: npt.ArrayLike | Sequence[npt.ArrayLike]) -> NormStats:
         """From (T, D) arrays (one per episode, or one stacked array)."""
-        arrs = [np.asarray(a, np.float64) for a in actions] if isinstance(actions, (list, tuple)) else [np.asarray(actions, np.float64)]
+        arrs = (
+            [np.asarray(a, np.float64) for a in actions]
+            if isinstance(actions, (list, tuple))
+            else [np.asarray(actions, np.float64)]
+        )
         allv = np.concatenate([a.reshape(-1, a.shape[-1]) for a in arrs], axis=0)
         if allv.shape[0] == 0:
             raise ValueError("no actions to compute normalisation statistics from")
@@ -56,7 +64,9 @@ class NormStats:
         """Statistics of the union of both data sets (min of mins, max of maxes)."""
         if self.keys != other.keys:
             raise ValueError(f"cannot merge statistics of different actions: {self.keys} vs {other.keys}")
-        return NormStats(min=np.minimum(self.min, other.min), max=np.maximum(self.max, other.max), keys=self.keys)
+        return NormStats(
+            min=np.minimum(self.min, other.min), max=np.maximum(self.max, other.max), keys=self.keys
+        )
 
     @property
     def ignored(self) -> np.ndarray:
@@ -97,8 +107,11 @@ class NormStats:
     @classmethod
     def from_dict(cls, d: dict) -> NormStats:
         try:
-            return cls(min=np.asarray(d["min"], np.float64), max=np.asarray(d["max"], np.float64),
-                       keys=tuple((str(k), int(w)) for k, w in d.get("keys", ACTION_KEYS)))
+            return cls(
+                min=np.asarray(d["min"], np.float64),
+                max=np.asarray(d["max"], np.float64),
+                keys=tuple((str(k), int(w)) for k, w in d.get("keys", ACTION_KEYS)),
+            )
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"not normalisation statistics (need 'min' and 'max'): {e}") from e
 
@@ -119,7 +132,10 @@ class NormStats:
         """The released checkpoint's ``action_normalization_stats``: ``{key: {"scale": (1, w), "offset": (1, w)}}``."""
         out, i = {}, 0
         for key, w in self.keys:
-            out[key] = {"scale": self.scale[i : i + w][None].astype(np.float32), "offset": self.offset[i : i + w][None].astype(np.float32)}
+            out[key] = {
+                "scale": self.scale[i : i + w][None].astype(np.float32),
+                "offset": self.offset[i : i + w][None].astype(np.float32),
+            }
             i += w
         return out
 

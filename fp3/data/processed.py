@@ -51,7 +51,9 @@ def cloud_key(role: str) -> str:
     return f"{CLOUD_GROUP}/{VIEW_NAMES[role]}_pcd_4000"
 
 
-def actions_from_cartesian(cartesian_position: npt.ArrayLike, gripper_position: npt.ArrayLike) -> dict[str, np.ndarray]:
+def actions_from_cartesian(
+    cartesian_position: npt.ArrayLike, gripper_position: npt.ArrayLike
+) -> dict[str, np.ndarray]:
     """DROID's action ``cartesian_position`` (T, 6) + gripper (T,) as the released action keys."""
     from scipy.spatial.transform import Rotation
 
@@ -114,18 +116,37 @@ def write_processed(path: str | os.PathLike, ep: ProcessedEpisode) -> None:
         with h5py.File(tmp, "w") as f:
             for role, c in ep.clouds.items():
                 n = c.shape[1]
-                f.create_dataset(cloud_key(role), data=c.astype(np.float16), compression="gzip", compression_opts=4,
-                                 chunks=(1, n, 6))
-            f.create_dataset("observation/robot_state/cartesian_position", data=ep.cartesian_position.astype(np.float64))
-            f.create_dataset("observation/robot_state/gripper_position", data=ep.gripper_position.astype(np.float64).reshape(T))
+                f.create_dataset(
+                    cloud_key(role),
+                    data=c.astype(np.float16),
+                    compression="gzip",
+                    compression_opts=4,
+                    chunks=(1, n, 6),
+                )
+            f.create_dataset(
+                "observation/robot_state/cartesian_position", data=ep.cartesian_position.astype(np.float64)
+            )
+            f.create_dataset(
+                "observation/robot_state/gripper_position",
+                data=ep.gripper_position.astype(np.float64).reshape(T),
+            )
             for role, e in ep.extrinsics.items():
-                f.create_dataset(f"observation/camera/extrinsics/{VIEW_NAMES[role]}", data=np.asarray(e, np.float64))
+                f.create_dataset(
+                    f"observation/camera/extrinsics/{VIEW_NAMES[role]}", data=np.asarray(e, np.float64)
+                )
             for role, k in ep.intrinsics.items():
-                f.create_dataset(f"observation/camera/intrinsics/{VIEW_NAMES[role]}", data=np.asarray(k, np.float64))
-            for key, value in actions_from_cartesian(ep.action_cartesian_position, ep.action_gripper_position).items():
+                f.create_dataset(
+                    f"observation/camera/intrinsics/{VIEW_NAMES[role]}", data=np.asarray(k, np.float64)
+                )
+            for key, value in actions_from_cartesian(
+                ep.action_cartesian_position, ep.action_gripper_position
+            ).items():
                 f.create_dataset(key, data=value)
             # fixed-length bytes, as the released loader expects (it strips str(b"...")[2:-1])
-            f.create_dataset("observation/lang_fixed/language_raw", data=np.array([ep.instruction.encode()] * T, dtype=np.bytes_))
+            f.create_dataset(
+                "observation/lang_fixed/language_raw",
+                data=np.array([ep.instruction.encode()] * T, dtype=np.bytes_),
+            )
             if ep.language_embedding is not None:
                 emb = np.asarray(ep.language_embedding, np.float32).reshape(1, -1)
                 f.create_dataset("observation/lang_fixed/language_distilbert", data=np.repeat(emb, T, axis=0))
@@ -158,9 +179,15 @@ class ProcessedFile:
         try:
             self.roles = [r for r in VIEW_NAMES if cloud_key(r) in self._f]
             if not self.roles:
-                raise EpisodeFormatError(f"{self.path}: no point clouds under {CLOUD_GROUP} (expected {[cloud_key(r) for r in VIEW_NAMES]})")
-            for key in ("action/abs_pos", "action/gripper_position", "observation/robot_state/cartesian_position",
-                        "observation/robot_state/gripper_position"):
+                raise EpisodeFormatError(
+                    f"{self.path}: no point clouds under {CLOUD_GROUP} (expected {[cloud_key(r) for r in VIEW_NAMES]})"
+                )
+            for key in (
+                "action/abs_pos",
+                "action/gripper_position",
+                "observation/robot_state/cartesian_position",
+                "observation/robot_state/gripper_position",
+            ):
                 if key not in self._f:
                     raise EpisodeFormatError(f"{self.path}: missing key {key!r}")
             self.length = int(self._f["action/abs_pos"].shape[0])
@@ -175,8 +202,12 @@ class ProcessedFile:
         f = self._f
         T = self.length
         out = {
-            "cartesian_position": np.asarray(f["observation/robot_state/cartesian_position"][()], np.float64).reshape(T, 6),
-            "gripper_position": np.asarray(f["observation/robot_state/gripper_position"][()], np.float64).reshape(T, 1),
+            "cartesian_position": np.asarray(
+                f["observation/robot_state/cartesian_position"][()], np.float64
+            ).reshape(T, 6),
+            "gripper_position": np.asarray(
+                f["observation/robot_state/gripper_position"][()], np.float64
+            ).reshape(T, 1),
             "abs_pos": np.asarray(f["action/abs_pos"][()], np.float64).reshape(T, 3),
             "action_gripper": np.asarray(f["action/gripper_position"][()], np.float64).reshape(T, 1),
         }
@@ -258,7 +289,11 @@ def read_manifest(path: str | os.PathLike) -> list[ManifestEntry]:
         ep = Path(os.path.expanduser(item["path"]))
         if not ep.is_absolute():
             ep = p.parent / ep
-        out.append(ManifestEntry(path=str(ep), lang=str(item.get("lang", "") or ""), train=bool(item.get("train", True))))
+        out.append(
+            ManifestEntry(
+                path=str(ep), lang=str(item.get("lang", "") or ""), train=bool(item.get("train", True))
+            )
+        )
     return out
 
 
@@ -295,7 +330,9 @@ class TextEncoderCache:
         return self.cache[text]
 
 
-def embeddings_for(texts: Sequence[str], encoder: Callable[[str], npt.ArrayLike] | None) -> Mapping[str, np.ndarray]:
+def embeddings_for(
+    texts: Sequence[str], encoder: Callable[[str], npt.ArrayLike] | None
+) -> Mapping[str, np.ndarray]:
     if encoder is None:
         return {}
     cache = encoder if isinstance(encoder, TextEncoderCache) else TextEncoderCache(encoder)

@@ -168,7 +168,11 @@ def _trim_file(path: Path, n: int) -> None:
             del f[STEPS_KEY]
             if "fp3" in f and len(f["fp3"]) == 0:
                 del f["fp3"]
-        f.visititems(lambda name, obj: obj.resize(n, axis=0) if isinstance(obj, h5py.Dataset) and obj.shape[0] != n else None)
+        f.visititems(
+            lambda name, obj: (
+                obj.resize(n, axis=0) if isinstance(obj, h5py.Dataset) and obj.shape[0] != n else None
+            )
+        )
 
 
 class RawEpisodeWriter:
@@ -223,7 +227,9 @@ class RawEpisodeWriter:
         base.mkdir(parents=True, exist_ok=True)
         path = base / name
         k = 1
-        while path.exists() or any((self.root / s / self._date() / path.name).exists() for s in ("success", "failure")):
+        while path.exists() or any(
+            (self.root / s / self._date() / path.name).exists() for s in ("success", "failure")
+        ):
             path = base / f"{name}_{k}"
             k += 1
         path.mkdir(parents=True)
@@ -233,7 +239,9 @@ class RawEpisodeWriter:
         self.n_steps = 0
         self._state = "open"
         self._traj = _Appender(path / TRAJECTORY_FILE, compression=None)
-        self._frames = {c.serial: _Appender(path / RGBD_DIR / f"{c.serial}.h5", compression=compression) for c in cameras}
+        self._frames = {
+            c.serial: _Appender(path / RGBD_DIR / f"{c.serial}.h5", compression=compression) for c in cameras
+        }
         self._write_start_attrs()
         self._keys: set[str] | None = None
         self._error: BaseException | None = None
@@ -241,8 +249,18 @@ class RawEpisodeWriter:
         self._thread: threading.Thread | None = None
         if background:
             self._queue = queue.Queue(maxsize=max(1, max_queue))
-            self._thread = threading.Thread(target=self._drain, name=f"episode-writer {path.name}", daemon=True)
+            self._thread = threading.Thread(
+                target=self._drain, name=f"episode-writer {path.name}", daemon=True
+            )
             self._thread.start()
+
+    @classmethod
+    def for_env(
+        cls, root: str | os.PathLike, env, *, metadata: EpisodeMetadata, **kwargs: Any
+    ) -> RawEpisodeWriter:
+        """A writer recording every camera of a ``robot.RobotEnv`` (serials and roles from its cameras)."""
+        cams = [CameraSpec(serial=str(c.serial), role=c.role.value) for c in env.cameras]
+        return cls(root, metadata=metadata, cameras=cams, **kwargs)
 
     def _date(self) -> str:
         return datetime.date.fromtimestamp(self.started).isoformat()
@@ -273,7 +291,9 @@ class RawEpisodeWriter:
         if self._state != "open":
             raise EpisodeStateError(f"episode {self.path} is already {self._state}")
         if self._error is not None:
-            raise EpisodeStateError(f"episode {self.path}: writing a step failed: {self._error!r}") from self._error
+            raise EpisodeStateError(
+                f"episode {self.path}: writing a step failed: {self._error!r}"
+            ) from self._error
 
     def add_step(
         self,
@@ -302,10 +322,15 @@ class RawEpisodeWriter:
         rows["action/gripper_position"] = np.float64(action.gripper_position)
         rows["observation/robot_state/cartesian_position"] = pose_to_droid6(state.T_base_flange)
         rows["observation/robot_state/gripper_position"] = np.float64(state.gripper_position)
-        rows["observation/robot_state/joint_positions"] = np.asarray(state.joint_positions, np.float64)
-        rows["observation/robot_state/joint_velocities"] = np.asarray(state.joint_velocities, np.float64)
-        rows["observation/timestamp/robot_state/robot_timestamp_seconds"] = np.int64(state.timestamp_ns // 1_000_000_000)
-        rows["observation/timestamp/robot_state/robot_timestamp_nanos"] = np.int64(state.timestamp_ns % 1_000_000_000)
+        # copies throughout: the background thread writes later, and drivers may reuse their buffers
+        rows["observation/robot_state/joint_positions"] = np.array(state.joint_positions, np.float64)
+        rows["observation/robot_state/joint_velocities"] = np.array(state.joint_velocities, np.float64)
+        rows["observation/timestamp/robot_state/robot_timestamp_seconds"] = np.int64(
+            state.timestamp_ns // 1_000_000_000
+        )
+        rows["observation/timestamp/robot_state/robot_timestamp_nanos"] = np.int64(
+            state.timestamp_ns % 1_000_000_000
+        )
         rows["observation/controller_info/movement_enabled"] = np.bool_(movement_enabled)
         rows["observation/controller_info/controller_on"] = np.bool_(True)
         rows["observation/controller_info/success"] = np.bool_(False)
@@ -316,7 +341,9 @@ class RawEpisodeWriter:
         frames = {getattr(r, "value", r): f for r, f in observation.frames.items()}
         poses = {getattr(r, "value", r): T for r, T in observation.T_base_cam.items()}
         if set(frames) != set(self._by_role):
-            raise ValueError(f"step {self.n_steps}: frames for roles {sorted(frames)}, episode records {sorted(self._by_role)}")
+            raise ValueError(
+                f"step {self.n_steps}: frames for roles {sorted(frames)}, episode records {sorted(self._by_role)}"
+            )
         T_inv_flange = np.linalg.inv(np.asarray(state.T_base_flange, np.float64))
         for role, cam in self._by_role.items():
             frame = frames[role]
@@ -325,24 +352,32 @@ class RawEpisodeWriter:
             s = cam.serial
             rows[f"observation/camera_extrinsics/{s}_left"] = pose_to_droid6(poses[role])
             if role == "wrist":
-                rows[f"observation/camera_extrinsics/{s}_left_gripper_offset"] = pose_to_droid6(T_inv_flange @ poses[role])
-            rows[f"observation/camera_intrinsics/{s}_left"] = np.asarray(frame.K, np.float64)
+                rows[f"observation/camera_extrinsics/{s}_left_gripper_offset"] = pose_to_droid6(
+                    T_inv_flange @ poses[role]
+                )
+            rows[f"observation/camera_intrinsics/{s}_left"] = np.array(frame.K, np.float64)
             rows[f"observation/camera_type/{s}"] = np.int64(ROLE_TO_CAMERA_TYPE[role])
-            rows[f"observation/timestamp/cameras/{s}_frame_received"] = np.int64(frame.timestamp_ns // 1_000_000)
-            rows[f"observation/timestamp/cameras/{s}_estimated_capture"] = np.int64(frame.timestamp_ns // 1_000_000)
+            rows[f"observation/timestamp/cameras/{s}_frame_received"] = np.int64(
+                frame.timestamp_ns // 1_000_000
+            )
+            rows[f"observation/timestamp/cameras/{s}_estimated_capture"] = np.int64(
+                frame.timestamp_ns // 1_000_000
+            )
             rows[f"observation/timestamp/cameras/{s}_timestamp_ns"] = np.int64(frame.timestamp_ns)
             frames_rows[s] = {
-                "rgb": np.asarray(frame.rgb, np.uint8),
-                "depth": np.asarray(frame.depth, np.float32),
+                "rgb": np.array(frame.rgb, np.uint8),
+                "depth": np.array(frame.depth, np.float32),
                 "timestamp_ns": np.int64(frame.timestamp_ns),
             }
         for key, value in (extra or {}).items():
-            rows[key] = np.asarray(value)
+            rows[key] = np.array(value)
         rows["observation/timestamp/control/step_end"] = np.int64(time.time_ns() // 1_000_000)
         if self._keys is None:
             self._keys = set(rows)
         elif self._keys != set(rows):
-            raise ValueError(f"step {self.n_steps}: keys differ from the first step's: {sorted(self._keys ^ set(rows))}")
+            raise ValueError(
+                f"step {self.n_steps}: keys differ from the first step's: {sorted(self._keys ^ set(rows))}"
+            )
         index = self.n_steps
         self.n_steps += 1
         if self._queue is None:
@@ -351,7 +386,9 @@ class RawEpisodeWriter:
             self._queue.put((index, rows, frames_rows))
         return index
 
-    def _write_step(self, index: int, rows: dict[str, np.ndarray], frames_rows: dict[str, dict[str, np.ndarray]]) -> None:
+    def _write_step(
+        self, index: int, rows: dict[str, np.ndarray], frames_rows: dict[str, dict[str, np.ndarray]]
+    ) -> None:
         if index == 0:
             for serial, fr in frames_rows.items():
                 app = self._frames[serial]
@@ -384,7 +421,9 @@ class RawEpisodeWriter:
                     self._write_step(*item)
             except BaseException as e:  # noqa: BLE001 - surfaced by the next add_step / flush / close
                 self._error = e
-                log.error("episode %s: writing step %s failed: %r", self.path.name, item[0] if item else "?", e)
+                log.error(
+                    "episode %s: writing step %s failed: %r", self.path.name, item[0] if item else "?", e
+                )
             finally:
                 self._queue.task_done()
 
@@ -393,7 +432,9 @@ class RawEpisodeWriter:
         if self._queue is not None:
             self._queue.join()
         if self._error is not None:
-            raise EpisodeStateError(f"episode {self.path}: writing a step failed: {self._error!r}") from self._error
+            raise EpisodeStateError(
+                f"episode {self.path}: writing a step failed: {self._error!r}"
+            ) from self._error
 
     def _stop_thread(self) -> None:
         if self._thread is not None and self._thread.is_alive():
@@ -411,7 +452,10 @@ class RawEpisodeWriter:
         self._require_open()
         self.flush()
         self._close_files()
-        for f in [self.path / TRAJECTORY_FILE, *(self.path / RGBD_DIR / f"{c.serial}.h5" for c in self.cameras)]:
+        for f in [
+            self.path / TRAJECTORY_FILE,
+            *(self.path / RGBD_DIR / f"{c.serial}.h5" for c in self.cameras),
+        ]:
             _trim_file(f, self.n_steps)
         _finalize_attrs(self.path / TRAJECTORY_FILE, success=success)
         dest = _move_to(self.path, self.root / ("success" if success else "failure") / self._date())
@@ -435,7 +479,11 @@ class RawEpisodeWriter:
             # leave it recoverable in .incomplete; never a finished episode
             self._close_files()
             self._state = "abandoned"
-            log.warning("episode %s left unfinished in %s (recover with fp3.data.recover_episode)", self.path.name, self.path.parent)
+            log.warning(
+                "episode %s left unfinished in %s (recover with fp3.data.recover_episode)",
+                self.path.name,
+                self.path.parent,
+            )
 
 
 def _finalize_attrs(path: Path, *, success: bool, extra: Mapping[str, Any] | None = None) -> None:
@@ -446,7 +494,11 @@ def _finalize_attrs(path: Path, *, success: bool, extra: Mapping[str, Any] | Non
         f.attrs["failure"] = not success
         for key, value in (extra or {}).items():
             f.attrs[key] = value
-        n = f["observation/controller_info/success"].shape[0] if "observation/controller_info/success" in f else 0
+        n = (
+            f["observation/controller_info/success"].shape[0]
+            if "observation/controller_info/success" in f
+            else 0
+        )
         if n:
             # DROID marks the outcome on the last step too
             f["observation/controller_info/success"][n - 1] = bool(success)
@@ -481,8 +533,13 @@ def _copy_rows(src_path: Path, dst_path: Path, n: int) -> None:
         def visit(name: str, obj: Any) -> None:
             if isinstance(obj, h5py.Dataset) and name != STEPS_KEY:
                 if n == 0 or obj.chunks is None:
-                    dst.create_dataset(name, shape=(n, *obj.shape[1:]), maxshape=(None, *obj.shape[1:]), dtype=obj.dtype,
-                                       chunks=obj.chunks or True)
+                    dst.create_dataset(
+                        name,
+                        shape=(n, *obj.shape[1:]),
+                        maxshape=(None, *obj.shape[1:]),
+                        dtype=obj.dtype,
+                        chunks=obj.chunks or True,
+                    )
                 else:
                     chunks = (min(obj.chunks[0], n), *obj.chunks[1:])
                     dst.create_dataset(name, data=obj[:n], chunks=chunks, compression=obj.compression)
@@ -495,7 +552,11 @@ def _dataset_lengths(path: Path) -> list[int]:
 
     out: list[int] = []
     with h5py.File(path, "r", swmr=True) as f:
-        f.visititems(lambda name, obj: out.append(obj.shape[0]) if isinstance(obj, h5py.Dataset) and name != STEPS_KEY else None)
+        f.visititems(
+            lambda name, obj: (
+                out.append(obj.shape[0]) if isinstance(obj, h5py.Dataset) and name != STEPS_KEY else None
+            )
+        )
     return out
 
 
@@ -613,10 +674,16 @@ class RawEpisode:
 
     def _read_length(self) -> int:
         n = self._need("action/cartesian_position").shape[0]
-        for key in ("observation/robot_state/cartesian_position", "observation/robot_state/gripper_position", "action/gripper_position"):
+        for key in (
+            "observation/robot_state/cartesian_position",
+            "observation/robot_state/gripper_position",
+            "action/gripper_position",
+        ):
             m = self._need(key).shape[0]
             if m != n:
-                raise EpisodeFormatError(f"{self.file_path}: {key} has {m} rows, action/cartesian_position {n}")
+                raise EpisodeFormatError(
+                    f"{self.file_path}: {key} has {m} rows, action/cartesian_position {n}"
+                )
         return int(n)
 
     def _read_cameras(self, third_person_serial: str | None) -> dict[str, str]:
@@ -627,14 +694,20 @@ class RawEpisode:
         types = self._need("observation/camera_type")
         wrist, exterior = [], []
         for serial in sorted(types.keys()):
-            code = int(np.asarray(types[serial])[0]) if types[serial].shape and types[serial].shape[0] else int(np.asarray(types[serial][()]))
+            code = (
+                int(np.asarray(types[serial])[0])
+                if types[serial].shape and types[serial].shape[0]
+                else int(np.asarray(types[serial][()]))
+            )
             (wrist if code == CAMERA_TYPE_WRIST else exterior).append(serial)
         out = {}
         if wrist:
             out["wrist"] = wrist[0]
         if third_person_serial is not None:
             if third_person_serial not in exterior:
-                raise EpisodeFormatError(f"{self.file_path}: no exterior camera {third_person_serial!r} (have {exterior})")
+                raise EpisodeFormatError(
+                    f"{self.file_path}: no exterior camera {third_person_serial!r} (have {exterior})"
+                )
             out["third_person"] = third_person_serial
         elif exterior:
             out["third_person"] = exterior[0]
@@ -667,7 +740,11 @@ class RawEpisode:
     @property
     def cartesian_position(self) -> np.ndarray:
         """(T, 6) flange pose: xyz + scipy extrinsic Euler xyz."""
-        return self.array("observation/robot_state/cartesian_position").astype(np.float64).reshape(self.length, 6)
+        return (
+            self.array("observation/robot_state/cartesian_position")
+            .astype(np.float64)
+            .reshape(self.length, 6)
+        )
 
     @property
     def gripper_position(self) -> np.ndarray:
@@ -693,7 +770,9 @@ class RawEpisode:
     def T_base_cam(self, role: str) -> np.ndarray:
         """(T, 4, 4) pose of ``role``'s left camera in the base frame, per step."""
         serial = self._serial(role)
-        return droid6_to_pose(self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6))
+        return droid6_to_pose(
+            self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6)
+        )
 
     def intrinsics(self, role: str) -> np.ndarray | None:
         """(T, 3, 3) K of the left camera at its native resolution, or None when the file has none."""
@@ -701,7 +780,9 @@ class RawEpisode:
         if key not in self._f:
             return None
         k = self.array(key).astype(np.float64)
-        return np.broadcast_to(k.reshape(-1, 3, 3), (self.length, 3, 3)) if k.size in (9, self.length * 9) else k
+        return (
+            np.broadcast_to(k.reshape(-1, 3, 3), (self.length, 3, 3)) if k.size in (9, self.length * 9) else k
+        )
 
     def _serial(self, role: str) -> str:
         if role not in self.cameras:
@@ -714,7 +795,9 @@ class RawEpisode:
         serial = self._serial(role)
         if (self.path / RGBD_DIR / f"{serial}.h5").is_file():
             return "rgbd"
-        if (self.path / SVO_DIR / f"{serial}.svo").is_file() or (self.path / SVO_DIR / f"{serial}.svo2").is_file():
+        if (self.path / SVO_DIR / f"{serial}.svo").is_file() or (
+            self.path / SVO_DIR / f"{serial}.svo2"
+        ).is_file():
             return "svo"
         return "none"
 
@@ -740,7 +823,11 @@ class RawEpisode:
             K = self.intrinsics(role)
             if K is None:
                 raise EpisodeFormatError(f"{self.file_path}: no observation/camera_intrinsics/{serial}_left")
-            return RawFrame(rgb=np.asarray(f["rgb"][t]), depth=np.asarray(f["depth"][t], dtype=np.float32), K=np.array(K[t]))
+            return RawFrame(
+                rgb=np.asarray(f["rgb"][t]),
+                depth=np.asarray(f["depth"][t], dtype=np.float32),
+                K=np.array(K[t]),
+            )
         if src == "svo":
             reader = self._svo.get(serial)
             if reader is None:

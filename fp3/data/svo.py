@@ -17,7 +17,7 @@ from fp3.data.errors import EpisodeFormatError
 
 def _import_pyzed():
     try:
-        import pyzed.sl as sl  # noqa: PLC0415 - optional SDK, imported on use only
+        from pyzed import sl
     except ImportError as e:
         from robot.errors import MissingDependencyError
 
@@ -37,7 +37,9 @@ class SvoReader:
         depth_mode: name of a ``pyzed.sl.DEPTH_MODE`` member (the released converter used ULTRA).
     """
 
-    def __init__(self, path: str | os.PathLike, *, resolution: tuple[int, int] = (320, 180), depth_mode: str = "ULTRA") -> None:
+    def __init__(
+        self, path: str | os.PathLike, *, resolution: tuple[int, int] = (320, 180), depth_mode: str = "ULTRA"
+    ) -> None:
         sl = _import_pyzed()
         self.sl = sl
         self.path = str(path)
@@ -57,7 +59,9 @@ class SvoReader:
         left = conf.calibration_parameters.left_cam
         native_w, native_h = int(conf.resolution.width), int(conf.resolution.height)
         sx, sy = self.width / native_w, self.height / native_h
-        self.K = np.array([[left.fx * sx, 0.0, left.cx * sx], [0.0, left.fy * sy, left.cy * sy], [0.0, 0.0, 1.0]])
+        self.K = np.array(
+            [[left.fx * sx, 0.0, left.cx * sx], [0.0, left.fy * sy, left.cy * sy], [0.0, 0.0, 1.0]]
+        )
         self.n_frames = int(self.cam.get_svo_number_of_frames())
         self._image = sl.Mat()
         self._depth = sl.Mat()

@@ -64,7 +64,9 @@ class PerceptionConfig:
         if len(self.crop_min) != 3 or len(self.crop_max) != 3:
             raise ValueError("perception.crop_min and crop_max must have 3 numbers each (x, y, z in metres)")
         if any(lo >= hi for lo, hi in zip(self.crop_min, self.crop_max)):
-            raise ValueError(f"perception.crop_min {self.crop_min} must be below crop_max {self.crop_max} on every axis")
+            raise ValueError(
+                f"perception.crop_min {self.crop_min} must be below crop_max {self.crop_max} on every axis"
+            )
         if self.pixel_stride < 1:
             raise ValueError(f"perception.pixel_stride must be >= 1, got {self.pixel_stride}")
         if self.voxel_size < 0:
@@ -145,7 +147,9 @@ def transform_points(T_base_cam: npt.ArrayLike, points_cam: npt.ArrayLike) -> F3
     return p @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
 
 
-def crop_mask(points: npt.ArrayLike, crop_min: tuple[float, float, float], crop_max: tuple[float, float, float]) -> npt.NDArray[np.bool_]:
+def crop_mask(
+    points: npt.ArrayLike, crop_min: tuple[float, float, float], crop_max: tuple[float, float, float]
+) -> npt.NDArray[np.bool_]:
     """True for points (M, >=3) inside the closed box [crop_min, crop_max] on every axis (base frame, m)."""
     p = np.asarray(points)
     lo = np.asarray(crop_min, dtype=p.dtype)
@@ -252,7 +256,9 @@ def cloud_from_depth(
     keep = crop_mask(pts, cfg.crop_min, cfg.crop_max)
     pts = pts[keep]
     pix = pix[keep]
-    idx = farthest_point_indices(pts, cfg.n_points, seed=cfg.seed if seed is None else seed, h=cfg.fps_h, voxel_size=cfg.voxel_size)
+    idx = farthest_point_indices(
+        pts, cfg.n_points, seed=cfg.seed if seed is None else seed, h=cfg.fps_h, voxel_size=cfg.voxel_size
+    )
     colours = rgb_a.reshape(-1, 3)[pix[idx]]
     if colours.dtype == np.uint8:
         colours = colours.astype(np.float32) * np.float32(1.0 / 255.0)
@@ -268,9 +274,13 @@ def cloud_from_depth(
     )
 
 
-def cloud_from_frame(frame, T_base_cam: npt.ArrayLike, config: PerceptionConfig | None = None, *, seed: int | None = None) -> ViewCloud:
+def cloud_from_frame(
+    frame, T_base_cam: npt.ArrayLike, config: PerceptionConfig | None = None, *, seed: int | None = None
+) -> ViewCloud:
     """:func:`cloud_from_depth` for a ``robot.CameraFrame``."""
-    return cloud_from_depth(depth=frame.depth, rgb=frame.rgb, K=frame.K, T_base_cam=T_base_cam, config=config, seed=seed)
+    return cloud_from_depth(
+        depth=frame.depth, rgb=frame.rgb, K=frame.K, T_base_cam=T_base_cam, config=config, seed=seed
+    )
 
 
 def clouds_from_frames(
@@ -290,7 +300,9 @@ def clouds_from_frames(
     return out
 
 
-def clouds_from_observation(observation, config: PerceptionConfig | None = None, *, seed: int | None = None) -> dict[str, F32]:
+def clouds_from_observation(
+    observation, config: PerceptionConfig | None = None, *, seed: int | None = None
+) -> dict[str, F32]:
     """What the live runner feeds FP3: ``{role name: (N, 6) float32}`` for a ``robot.Observation``."""
     views = clouds_from_frames(observation.frames, observation.T_base_cam, config, seed=seed)
     return {role: v.points for role, v in views.items()}
@@ -339,7 +351,14 @@ class PointDropout:
         return c
 
 
-def _view_job(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, config: PerceptionConfig, seed: int | None) -> ViewCloud:
+def _view_job(
+    depth: np.ndarray,
+    rgb: np.ndarray,
+    K: np.ndarray,
+    T: np.ndarray,
+    config: PerceptionConfig,
+    seed: int | None,
+) -> ViewCloud:
     return cloud_from_depth(depth=depth, rgb=rgb, K=K, T_base_cam=T, config=config, seed=seed)
 
 
@@ -364,14 +383,19 @@ class ParallelPerception:
         list(self._pool.map(int, range(max(1, workers))))
 
     def views(self, observation, *, seed: int | None = None) -> dict[str, ViewCloud]:
-        items = [(getattr(r, "value", r), f, observation.T_base_cam[r]) for r, f in observation.frames.items()]
+        items = [
+            (getattr(r, "value", r), f, observation.T_base_cam[r]) for r, f in observation.frames.items()
+        ]
         futures = [
-            (name, self._pool.submit(_view_job, f.depth, f.rgb, f.K, T, self.config, seed)) for name, f, T in items[1:]
+            (name, self._pool.submit(_view_job, f.depth, f.rgb, f.K, T, self.config, seed))
+            for name, f, T in items[1:]
         ]
         out = {}
         if items:
             name, f, T = items[0]
-            out[str(name)] = cloud_from_depth(depth=f.depth, rgb=f.rgb, K=f.K, T_base_cam=T, config=self.config, seed=seed)
+            out[str(name)] = cloud_from_depth(
+                depth=f.depth, rgb=f.rgb, K=f.K, T_base_cam=T, config=self.config, seed=seed
+            )
         for name, fut in futures:
             out[str(name)] = fut.result()
         return out

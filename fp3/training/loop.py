@@ -241,7 +241,7 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
         else:
             resume_state = tstate.load_training_state(last)
             saved = {k: v for k, v in json.loads(resume_state["train_config"]).items() if k not in RESUME_MAY_CHANGE}
-            now = {k: v for k, v in cfg.identity().items() if k not in RESUME_MAY_CHANGE}
+            now = {k: v for k, v in json.loads(json.dumps(cfg.identity())).items() if k not in RESUME_MAY_CHANGE}
             if saved != now:
                 raise CheckpointStateError(f"{last}: resuming with a different config ({tstate.describe_mismatch(saved, now)})")
             if int(resume_state["world_size"]) != ctx.world_size and ctx.world_size > 1:
@@ -469,6 +469,12 @@ def save_training_checkpoint(
     return final
 
 
+def _reshard(wrapped: nn.Module) -> None:
+    """FSDP2 leaves the root unsharded after a no-grad forward; the optimiser's state dict needs the shards back."""
+    if hasattr(wrapped, "reshard"):
+        wrapped.reshard()
+
+
 def _val_items(n_val: int, n_items: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_val - 1, min(n_items, n_val))})
 
@@ -489,6 +495,7 @@ def validation_loss(wrapped, model, val_ds, cfg: TrainConfig, mc, micro: int, de
             total += float(loss) * len(chunk)
             n += len(chunk)
     finally:
+        _reshard(wrapped)
         model.train()
     return total / max(1, n)
 
@@ -506,6 +513,7 @@ def action_error(wrapped, model, val_ds, cfg: TrainConfig, mc, device, autocast,
         with autocast():
             pred = wrapped(batch, noise, None, sample=True).float().cpu().numpy()
     finally:
+        _reshard(wrapped)
         model.train()
     lo, hi = mc.obs_horizon - 1, mc.obs_horizon - 1 + mc.action_horizon
     p = val_ds.stats.unnormalize(pred)[:, lo:hi]

@@ -1,0 +1,145 @@
+"""LoRA: the release's targets and size, frozen base, small checkpoints that load on their base, merging."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+import torch
+import torch.nn as nn
+
+from fp3.training.config import LoRAConfig, OptimConfig, TrainConfig
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _obs(B=2, N=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"point_clouds": torch.rand(B, 2, 2, N, 6, generator=g), "proprio": torch.rand(B, 2, 7, generator=g),
+            "lang": torch.randn(B, 1024, generator=g)}
+
+
+@pytest.mark.slow
+def test_large_lora_is_the_released_61M_on_every_linear():
+    """reference/fp3-architecture.md 6.2: ~30.8M (denoiser) + ~30.4M (obs encoder) = ~61.2M, 4.7% of 1.30B."""
+    from fp3.model import FP3Model, get_config
+    from fp3.training.lora import apply_lora
+
+    with torch.device("meta"):
+        model = FP3Model(get_config("large"))
+        n_linear = sum(isinstance(m, nn.Linear) for m in model.modules())
+        total = sum(p.numel() for p in model.parameters())
+        targets = apply_lora(model, LoRAConfig())
+    assert len(targets) == n_linear  # every Linear: both Uni3D trunks, the glue, the denoiser
+    trainable = {n: p.numel() for n, p in model.named_parameters() if p.requires_grad}
+    assert all(".lora_A." in n or ".lora_B." in n for n in trainable)
+    n_train = sum(trainable.values())
+    assert abs(n_train - 61.2e6) < 0.2e6
+    assert 0.045 < n_train / total < 0.049
+    # by hand for one Linear: r * (in + out) = 32 * (1024 + 1024) on a Uni3D-L q projection
+    assert trainable["point_encoders.wrist.visual_blocks.0.attn.q_proj.lora_A.default.weight"] == 32 * 1024
+
+
+def test_merged_equals_unmerged_including_timm_fused_qkv():
+    from fp3.model import FP3Model, get_config
+    from fp3.training.lora import apply_lora, merge_lora
+
+    torch.manual_seed(0)
+    model = FP3Model(get_config("tiny"))
+    base_out = None
+    with torch.no_grad():
+        model.eval()
+        noise = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(1))
+        base_out = model.sample(_obs(), noise=noise)
+        targets = apply_lora(model, LoRAConfig())
+        assert "point_encoders.wrist.visual_blocks.0.attn.qkv" in targets
+        for n, p in model.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, 0.05)
+        # an adapter on the fused qkv alone must change the output (it is in the forward path)
+        only_qkv = {n: p.clone() for n, p in model.named_parameters() if "lora_B" in n}
+        for n, p in model.named_parameters():
+            if "lora_B" in n and ".attn.qkv." not in n:
+                p.zero_()
+        qkv_out = model.sample(_obs(), noise=noise)
+        assert (qkv_out - base_out).abs().max() > 1e-4
+        for n, p in model.named_parameters():
+            if n in only_qkv:
+                p.copy_(only_qkv[n])
+        unmerged = model.sample(_obs(), noise=noise)
+        assert (unmerged - base_out).abs().max() > 1e-3
+        merge_lora(model)
+        assert not any("lora" in k or "base_layer" in k for k in model.state_dict())
+        merged = model.sample(_obs(), noise=noise)
+    assert torch.allclose(merged, unmerged, atol=2e-5), (merged - unmerged).abs().max()
+
+
+@pytest.mark.slow
+def test_finetune_trains_only_adapters_and_exports(tmp_path):
+    from fp3.cli import main
+    from fp3.model import FP3Model, get_config
+    from fp3.model.checkpoint import load_checkpoint, save_checkpoint
+    from fp3.training.errors import CheckpointStateError
+    from fp3.training.lora import ADAPTER_META, ADAPTER_WEIGHTS, load_lora_checkpoint, state_dict_hash
+    from fp3.training.loop import run_training
+    from fp3.training.synthetic import write_synthetic_dataset
+
+    manifest = write_synthetic_dataset(tmp_path / "data", n_train=3, n_val=1, length=12, n_points=64)
+    torch.manual_seed(3)
+    base_model = FP3Model(get_config("tiny"))
+    base_dir = save_checkpoint(tmp_path / "base", base_model)
+    base_sd = {k: v.clone() for k, v in base_model.state_dict().items()}
+
+    cfg = TrainConfig(
+        manifest=str(manifest), out=str(tmp_path / "ft"), model="tiny", steps=3, global_batch=2, micro_batch=2,
+        noise_samples=2, optim=OptimConfig(lr=1e-3, warmup_steps=1), num_workers=0, save_every=3, val_every=0,
+        progress=False, tensorboard=False, lora=LoRAConfig(),
+    )
+    r = run_training(cfg, base=str(base_dir))
+    ck = r.checkpoint
+    meta = json.loads((ck / ADAPTER_META).read_text())
+    assert meta["base_sha256"] == state_dict_hash(base_sd)
+    assert not (ck / "model.safetensors").exists()
+    assert os.path.getsize(ck / ADAPTER_WEIGHTS) < 0.4 * os.path.getsize(base_dir / "model.safetensors")
+
+    # the fine-tuned model: every base parameter bit-identical, the adapters moved
+    model, stats, _ = load_lora_checkpoint(ck)
+    assert stats is not None
+    sd = model.state_dict()
+    bn_buffers = ("running_mean", "running_var", "num_batches_tracked")
+    for k, v in base_sd.items():
+        key = k if k in sd else k.rsplit(".", 1)[0] + ".base_layer." + k.rsplit(".", 1)[1]
+        if k.endswith(bn_buffers):
+            continue  # BatchNorm statistics update in train mode, as released; they are saved with the adapters
+        assert torch.equal(sd[key], v), k
+    lora_b = [v for k, v in sd.items() if ".lora_B." in k]
+    assert lora_b and all(v.abs().max() > 0 for v in lora_b)  # B starts at 0 (Gaussian init), so it trained
+
+    # the base moves: the recorded path is a hint, the hash decides
+    moved = tmp_path / "moved_base"
+    (tmp_path / "base").rename(moved)
+    with pytest.raises(CheckpointStateError, match="--base"):
+        load_lora_checkpoint(ck)
+    other = save_checkpoint(tmp_path / "other", FP3Model(get_config("tiny")))
+    with pytest.raises(CheckpointStateError, match="not the same weights"):
+        load_lora_checkpoint(ck, base=other)
+    model, _, _ = load_lora_checkpoint(ck, base=moved)
+
+    # fp3 export --merge-lora: a plain checkpoint whose outputs equal the unmerged model's
+    assert main(["export", "--checkpoint", str(tmp_path / "ft"), "--out", str(tmp_path / "merged"), "--merge-lora",
+                 "--base", str(moved)]) == 0
+    merged, _, extra = load_checkpoint(tmp_path / "merged")
+    assert extra["base_sha256"] == meta["base_sha256"]
+    noise = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        a = model.sample(_obs(), noise=noise)
+        b = merged.sample(_obs(), noise=noise)
+    assert torch.allclose(a, b, atol=2e-5), (a - b).abs().max()
+    assert main(["export", "--checkpoint", str(ck), "--out", str(tmp_path / "x")]) == 1  # needs --merge-lora

@@ -1,0 +1,237 @@
+"""Training: schedule and parameter groups, the sampler, the loss, the loss falling, exact resume, clear errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fp3.training.config import OptimConfig, TrainConfig, accumulation_steps
+from fp3.training.optim import lr_factor, param_groups
+from fp3.training.sampler import GlobalBatchSampler
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # two cores shared with others: one thread is faster here and keeps float sums in a fixed order
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def manifest(tmp_path_factory):
+    from fp3.training.synthetic import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("data"), n_train=4, n_val=1, length=16, n_points=64)
+
+
+def small_config(manifest, out, **kw) -> TrainConfig:
+    base = dict(
+        manifest=str(manifest), out=str(out), model="tiny", steps=4, global_batch=4, micro_batch=2, noise_samples=4,
+        optim=OptimConfig(lr=1e-3, warmup_steps=2), num_workers=0, save_every=2, log_every=1, val_every=0,
+        progress=False, tensorboard=False,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+# ------------------------------------------------------------------------------------------------ pieces
+def test_paper_defaults():
+    c = TrainConfig()
+    assert (c.optim.lr, c.optim.weight_decay, c.optim.grad_clip, c.global_batch, c.optim.schedule) == (1e-4, 0.1, 1.0, 128, "cosine")
+
+
+def test_lr_warmup_then_cosine_by_hand():
+    f = lambda s: lr_factor(s, total_steps=110, warmup_steps=10)  # noqa: E731
+    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
+    assert f(10) == pytest.approx(1.0)
+    assert f(60) == pytest.approx(0.5)  # half way through the cosine: (1 + cos(pi/2)) / 2
+    assert f(35) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.25)))
+    assert f(110) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_no_weight_decay_on_norms_and_biases():
+    from fp3.model import FP3Model, get_config
+
+    model = FP3Model(get_config("tiny"))
+    decay, no_decay = param_groups(model, 0.1)
+    assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
+    nd = set(no_decay["names"])
+    d = set(decay["names"])
+    assert "denoiser.encoder.blocks.0.ln_1.weight" in nd  # LayerNorm
+    assert "point_encoders.wrist.encoder.first_conv.1.weight" in nd  # BatchNorm
+    assert "denoiser.encoder.blocks.0.attn.key.bias" in nd
+    assert "point_encoders.wrist.cls_pos" in nd
+    assert "denoiser.encoder.blocks.0.attn.key.weight" in d
+    assert "point_encoders.wrist.encoder.first_conv.0.weight" in d  # conv kernel
+    assert d.isdisjoint(nd) and len(d) + len(nd) == len(list(model.parameters()))
+
+
+def test_accumulation_makes_up_the_global_batch():
+    assert accumulation_steps(128, 8, 0) == (16, 1)
+    assert accumulation_steps(128, 8, 4) == (4, 4)
+    assert accumulation_steps(128, 1, 16) == (16, 8)
+    with pytest.raises(ValueError, match="micro_batch"):
+        accumulation_steps(128, 8, 3)
+
+
+def test_sampler_gives_the_same_global_batch_on_any_world_size():
+    one = GlobalBatchSampler(10, global_batch=4, world_size=1, seed=3, total_steps=7)
+    two = [GlobalBatchSampler(10, global_batch=4, rank=r, world_size=2, seed=3, total_steps=7) for r in range(2)]
+    for s in range(7):
+        assert one.indices_for_step(s) == two[0].indices_for_step(s) + two[1].indices_for_step(s)
+    stream = list(one)
+    assert sorted(stream[:10]) == list(range(10)) and sorted(stream[10:20]) == list(range(10))  # epochs are permutations
+    resumed = GlobalBatchSampler(10, global_batch=4, world_size=1, seed=3, start_step=3, total_steps=7)
+    assert list(resumed) == stream[12:]
+
+
+def test_item_noise_loss_is_the_models_loss():
+    """Our per-item-noise loss is FP3Model.loss given the same draws (same maths as the model's method)."""
+    from fp3.model import FP3Model, get_config
+    from fp3.training.loss import diffusion_loss
+
+    torch.manual_seed(0)
+    model = FP3Model(get_config("tiny")).eval()
+    B, K = 3, 2
+    batch = {"point_clouds": torch.rand(B, 2, 2, 64, 6), "proprio": torch.rand(B, 2, 7), "lang": torch.randn(B, 1024),
+             "actions": torch.rand(B, 16, 10) * 2 - 1}
+    ref = model.loss(batch, k_noise=K, generator=torch.Generator().manual_seed(5))
+    g = torch.Generator().manual_seed(5)
+    noise = torch.randn((K, B, 16, 10), generator=g)
+    t = torch.randint(0, 100, (B,), generator=g)
+    assert torch.allclose(diffusion_loss(model, batch, noise, t), ref, rtol=1e-6, atol=1e-7)
+
+
+# ------------------------------------------------------------------------------------------------ training
+@pytest.mark.slow
+def test_training_loss_falls_below_half(manifest, tmp_path):
+    from fp3.training.loop import run_training
+
+    cfg = small_config(manifest, tmp_path / "run", steps=20, micro_batch=4, save_every=20, val_every=10, val_batches=1,
+                       action_eval_every=20, action_eval_items=4, tensorboard=True)
+    r = run_training(cfg)
+    assert len(r.losses) == 20 and all(math.isfinite(x) for x in r.losses)
+    start, end = np.mean(r.losses[:2]), np.mean(r.losses[-4:])
+    assert start > 0.8  # epsilon-MSE of an untrained net is about 1 (unit-variance noise)
+    assert end < 0.5 * start, r.losses
+    assert r.val[0]["val/loss"] > r.val[-1]["val/loss"]
+    assert {"val/action_pos_err_mm", "val/action_gripper_err"} <= set(r.val[-1])
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines if "train/loss" in x] == list(range(1, 21))
+    assert any((tmp_path / "run" / "tensorboard").iterdir())
+    # the end checkpoint is a plain checkpoint of our format
+    from fp3.model.checkpoint import load_checkpoint
+
+    model, stats, extra = load_checkpoint(r.checkpoint)
+    assert extra["step"] == 20 and stats is not None and model.cfg.name == "tiny"
+
+
+@pytest.mark.slow
+def test_resume_is_bit_for_bit(manifest, tmp_path):
+    from safetensors.torch import load_file
+
+    from fp3.training.loop import run_training
+    from fp3.training.state import latest_checkpoint
+
+    cfg = small_config(manifest, tmp_path / "a", ema=True)
+    full = run_training(cfg)
+    b = dataclasses.replace(cfg, out=str(tmp_path / "b"))
+    first = run_training(b, stop_after=2)
+    # a run killed while writing its next checkpoint leaves a half-written temporary folder behind
+    junk = tmp_path / "b" / "checkpoints" / ".tmp-step_00000003-99999"
+    junk.mkdir()
+    (junk / "model.safetensors").write_bytes(b"half")
+    assert latest_checkpoint(tmp_path / "b").name == "step_00000002"
+    second = run_training(dataclasses.replace(b, resume=True))
+    assert first.losses + second.losses == full.losses  # exact equality, not a tolerance
+    wa = load_file(str(full.checkpoint / "model.safetensors"))
+    wb = load_file(str(second.checkpoint / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    ea = load_file(str(full.checkpoint / "ema.safetensors"))
+    eb = load_file(str(second.checkpoint / "ema.safetensors"))
+    assert all(torch.equal(ea[k], eb[k]) for k in ea)
+    assert not junk.exists()  # cleaned up by the next save
+
+
+@pytest.mark.slow
+def test_resume_refuses_a_changed_config(manifest, tmp_path):
+    from fp3.training.errors import CheckpointStateError
+    from fp3.training.loop import run_training
+
+    cfg = small_config(manifest, tmp_path / "run", steps=2)
+    run_training(cfg, stop_after=2)
+    with pytest.raises(CheckpointStateError, match="global_batch"):
+        run_training(dataclasses.replace(cfg, resume=True, global_batch=2, micro_batch=1, steps=4))
+
+
+# ------------------------------------------------------------------------------------------------ errors
+def test_empty_manifest_and_missing_file_are_clear(tmp_path):
+    from fp3.training.data import check_manifest
+    from fp3.training.errors import TrainingDataError
+
+    m = tmp_path / "manifest.json"
+    m.write_text("[]")
+    with pytest.raises(TrainingDataError, match="lists no episodes"):
+        check_manifest(m)
+    m.write_text(json.dumps([{"path": "gone/trajectory_pcd.h5", "lang": "x", "train": True}]))
+    with pytest.raises(TrainingDataError, match="missing: .*gone/trajectory_pcd.h5"):
+        check_manifest(m)
+    with pytest.raises(TrainingDataError, match="no such file"):
+        check_manifest(tmp_path / "nope.json")
+
+
+def test_cli_reports_an_empty_manifest_without_a_traceback(tmp_path, capsys):
+    from fp3.cli import main
+
+    m = tmp_path / "manifest.json"
+    m.write_text("[]")
+    assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 1
+    err = capsys.readouterr().err
+    assert "lists no episodes" in err and "Traceback" not in err
+
+
+def test_action_outside_the_normalisation_range_names_file_and_step(manifest):
+    from fp3.data.dataset import FP3Dataset
+    from fp3.data.normalize import NormStats
+    from fp3.training.data import check_action_range
+    from fp3.training.errors import ActionRangeError
+
+    ds = FP3Dataset(manifest, split="train")
+    check_action_range(ds)  # its own stats cover it
+    acts = np.concatenate(ds.actions)
+    narrow = NormStats(min=acts.min(0), max=acts.max(0) - np.r_[0.01, np.zeros(9)])  # x max 1 cm short
+    ds2 = FP3Dataset(manifest, split="train", stats=narrow)
+    with pytest.raises(ActionRangeError, match=r"trajectory_pcd\.h5: action dimension 0 at step \d+"):
+        check_action_range(ds2)
+
+
+@pytest.mark.slow
+def test_nan_loss_stops_saves_and_names_the_batch(manifest, tmp_path, monkeypatch):
+    from fp3.training import loop
+    from fp3.training.errors import NonFiniteLossError
+
+    real = loop.LossModule.forward
+    calls = {"n": 0}
+
+    def poisoned(self, batch, noise, timesteps, *, sample=False):
+        calls["n"] += 1
+        out = real(self, batch, noise, timesteps, sample=sample)
+        return out * float("nan") if calls["n"] >= 3 else out  # step 2 (two micro-batches a step)
+
+    monkeypatch.setattr(loop.LossModule, "forward", poisoned)
+    cfg = small_config(manifest, tmp_path / "run", steps=4, save_every=1)
+    with pytest.raises(NonFiniteLossError, match=r"step 2: the loss is nan.*trajectory_pcd\.h5@\d+") as e:
+        loop.run_training(cfg)
+    dbg = tmp_path / "run" / "debug" / "nonfinite_step_00000002"
+    assert (dbg / "batch_rank0.pt").is_file() and (dbg / "weights" / "model.safetensors").is_file()
+    assert str(dbg) in str(e.value)
+    from fp3.training.state import latest_checkpoint
+
+    assert latest_checkpoint(tmp_path / "run").name == "step_00000001"  # the last good one is intact
