@@ -58,6 +58,10 @@ def run(obs_list, n_points: int, *, voxel: float = 0.0, stride: int = 1, paralle
 
     cfg = PerceptionConfig(n_points=n_points, voxel_size=voxel, pixel_stride=stride)
     t_ours, t_rel, cov_ours, cov_rel, n_in = [], [], [], [], []
+    # warm-up (imports, caches, worker start) is not timed
+    (parallel(obs_list[0]) if parallel is not None else clouds_from_observation(obs_list[0], cfg))
+    f0 = next(iter(obs_list[0].frames.values()))
+    released_cloud(depth=f0.depth, rgb=f0.rgb, K=f0.K, T_base_cam=np.eye(4), n_points=n_points)
     for i, obs in enumerate(obs_list):
         t = time.perf_counter()
         ours = parallel(obs, seed=i) if parallel is not None else clouds_from_observation(obs, cfg, seed=i)

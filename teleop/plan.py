@@ -183,7 +183,10 @@ _SCENE_KEYS = {"scene_id", "object_id", "setup", "twin"}
 
 def load_plan(path: str | Path) -> CollectionPlan:
     """Read a plan from TOML; every problem names the file and the field."""
-    import tomllib
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10: the same parser as the tomli package
+        import tomli as tomllib
 
     p = Path(path)
     try:
