@@ -125,6 +125,20 @@ def test_sync_executes_exactly_indices_1_to_8_of_each_chunk() -> None:
     assert all(r.report.ok for r in runner.records)
 
 
+def test_chunk_agent_plays_the_same_indices_through_run_episode() -> None:
+    from fp3.runner import ChunkAgent
+    from robot.env import run_episode
+
+    env = make_env()
+    policy = CodedPolicy()
+    agent = ChunkAgent(policy)
+    with env:
+        agent.reset()
+        assert run_episode(env, agent, max_steps=24) == 24
+    assert [decode(a) for a in env.robot.sent] == list(range(1, 9)) * 3
+    assert [c[0] // TICK_NS for c in policy.calls] == [0, 8, 16]
+
+
 def test_async_always_executes_the_newest_chunk_and_never_jumps() -> None:
     env = make_env(step_sleep=0.015)
     policy = CodedPolicy(latency=0.02, offset=0.03)  # each chunk 3 cm off the last: a jump to smooth out

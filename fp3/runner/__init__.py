@@ -4,6 +4,7 @@
 the recorder; ``fp3 run`` builds both. See docs/viewer.md.
 """
 
+from fp3.runner.agent import ChunkAgent
 from fp3.runner.chunk import ActionChunk, ChunkError, ChunkPolicy, PlannedChunk
 from fp3.runner.loop import EpisodeResult, Runner, RunnerConfig, TickRecord
 from fp3.runner.policies import CircleConfig, FP3ChunkPolicy, PolicyUnavailableError, ScriptedCirclePolicy
@@ -12,6 +13,7 @@ from fp3.runner.session import RunSession
 
 __all__ = [
     "ActionChunk",
+    "ChunkAgent",
     "ChunkError",
     "ChunkPolicy",
     "CircleConfig",
