@@ -58,9 +58,6 @@ class SimWorld:
         self.flange_site = model.site(FLANGE_SITE).id
         self._time_offset_ns = 0
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        # Renderers must be closed before interpreter exit, or their GL teardown raises in __del__.
-        self_ref = weakref.ref(self)
-        atexit.register(lambda: (w := self_ref()) is not None and w.close())
         self.reset()
 
     # State ---------------------------------------------------------------------------------------
@@ -188,6 +185,7 @@ class SimWorld:
         key = (int(width), int(height))
         if key not in self._renderers:
             _load_triton_before_software_gl()
+            first = not self._renderers
             try:
                 self._renderers[key] = mujoco.Renderer(self.model, height=key[1], width=key[0])
             except Exception as exc:  # GLFW/EGL/OSMesa errors have no common base class
@@ -196,4 +194,9 @@ class SimWorld:
                     f"{exc}. On a machine without a display set MUJOCO_GL=egl (or MUJOCO_GL=osmesa after "
                     "`apt-get install libosmesa6`) before mujoco is first imported."
                 ) from exc
+            if first:
+                # Close before mujoco's own exit hook terminates the EGL display (registered when the first
+                # context was made; atexit runs last-registered first), or GL teardown raises in __del__.
+                self_ref = weakref.ref(self)
+                atexit.register(lambda: (w := self_ref()) is not None and w.close())
         return self._renderers[key]
