@@ -88,11 +88,15 @@ def run(policy, mode: str, ticks: int, width: int, height: int) -> dict[str, flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--ticks", type=int, default=150, help="control ticks per mode (15 Hz: 150 is 10 s)")
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--height", type=int, default=180)
-    parser.add_argument("--device", default=None, help="torch device of the policy (default: cuda if available)")
+    parser.add_argument(
+        "--device", default=None, help="torch device of the policy (default: cuda if available)"
+    )
     args = parser.parse_args()
 
     import torch
@@ -104,23 +108,53 @@ def main() -> None:
         ckpt = tiny_checkpoint(Path(tmp) / "tiny")
         tiny = FP3ChunkPolicy.from_checkpoint(ckpt, device=device, zero_language=True, seed=0)
         results = {
-            "baseline (no-cost policy), sync": run(ScriptedCirclePolicy(), "sync", args.ticks, args.width, args.height),
+            "baseline (no-cost policy), sync": run(
+                ScriptedCirclePolicy(), "sync", args.ticks, args.width, args.height
+            ),
             "tiny FP3, sync": run(tiny, "sync", args.ticks, args.width, args.height),
             "tiny FP3, async": run(tiny, "async", args.ticks, args.width, args.height),
         }
     rows = []
     for name, r in results.items():
-        rows.append((
-            name, f"{r['hz']:.1f}", f"{r['period_p50']:.1f} / {r['period_p99']:.1f}",
-            f"{r['jitter_p50']:.1f} / {r['jitter_p99']:.1f}", f"{r['work_p50']:.1f}", f"{r['inference_p50']:.0f}",
-            str(r["chunks"]), str(r["holds"]), f"{r['viewer_hz']:.1f}", str(r["dropped"]),
-        ))
-    print(f"twin {args.width}x{args.height}, 2 cameras, real time at 15 Hz, {args.ticks} ticks per row, policy on {device}")
-    print_table(rows, ("loop", "Hz", "period ms p50/p99", "jitter ms p50/p99", "tick work ms p50",
-                       "inference ms p50", "chunks", "held ticks", "viewer Hz", "viewer dropped"))
+        rows.append(
+            (
+                name,
+                f"{r['hz']:.1f}",
+                f"{r['period_p50']:.1f} / {r['period_p99']:.1f}",
+                f"{r['jitter_p50']:.1f} / {r['jitter_p99']:.1f}",
+                f"{r['work_p50']:.1f}",
+                f"{r['inference_p50']:.0f}",
+                str(r["chunks"]),
+                str(r["holds"]),
+                f"{r['viewer_hz']:.1f}",
+                str(r["dropped"]),
+            )
+        )
+    print(
+        f"twin {args.width}x{args.height}, 2 cameras, real time at 15 Hz, {args.ticks} ticks per row, "
+        f"policy on {device}"
+    )
+    print_table(
+        rows,
+        (
+            "loop",
+            "Hz",
+            "period ms p50/p99",
+            "jitter ms p50/p99",
+            "tick work ms p50",
+            "inference ms p50",
+            "chunks",
+            "held ticks",
+            "viewer Hz",
+            "viewer dropped",
+        ),
+    )
     sync, asyn = results["tiny FP3, sync"], results["tiny FP3, async"]
     base = results["baseline (no-cost policy), sync"]
-    print(f"async / sync control rate: {asyn['hz'] / sync['hz']:.2f}x; sync / baseline: {sync['hz'] / base['hz']:.2f}x")
+    print(
+        f"async / sync control rate: {asyn['hz'] / sync['hz']:.2f}x; "
+        f"sync / baseline: {sync['hz'] / base['hz']:.2f}x"
+    )
     print(
         f"headline: tiny FP3 on the twin ({device}): async {asyn['hz']:.1f} Hz vs sync {sync['hz']:.1f} Hz "
         f"({asyn['hz'] / sync['hz']:.2f}x), inference p50 {asyn['inference_p50']:.0f} ms, "

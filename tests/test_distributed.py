@@ -12,11 +12,35 @@ import pytest
 import torch
 
 ARGS = [
-    "--model", "tiny", "--steps", "3", "--global-batch", "4", "--micro-batch", "2", "--noise-samples", "4",
-    "--optim.lr", "1e-3", "--optim.warmup-steps", "1", "--num-workers", "0", "--save-every", "3", "--log-every", "1",
-    "--val-every", "0", "--no-progress", "--no-tensorboard",
+    "--model",
+    "tiny",
+    "--steps",
+    "3",
+    "--global-batch",
+    "4",
+    "--micro-batch",
+    "2",
+    "--noise-samples",
+    "4",
+    "--optim.lr",
+    "1e-3",
+    "--optim.warmup-steps",
+    "1",
+    "--optim.schedule",
+    "constant",
+    "--num-workers",
+    "0",
+    "--save-every",
+    "3",
+    "--log-every",
+    "1",
+    "--val-every",
+    "0",
+    "--no-progress",
+    "--no-tensorboard",
     # the point/patch dropout draws from each process's RNG; off, so the curves can be compared exactly
-    "--model-overrides", json.dumps({"point_encoder": {"patch_dropout": 0.0, "point_dropout_max": 0.0}}),
+    "--model-overrides",
+    json.dumps({"point_encoder": {"patch_dropout": 0.0, "point_dropout_max": 0.0}}),
 ]
 
 
@@ -31,9 +55,21 @@ def _env() -> dict[str, str]:
 
 
 def _torchrun(nproc: int, target: list[str], *, timeout: int = 240) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", str(nproc),
-           "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), *target]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=_env())
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes",
+        "1",
+        "--nproc-per-node",
+        str(nproc),
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(_free_port()),
+        *target,
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=_env(), check=False)
 
 
 def _losses(run_dir) -> list[float]:
@@ -48,8 +84,24 @@ def reference(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("dist")
     manifest = write_synthetic_dataset(root / "data", n_train=3, n_val=1, length=12, n_points=64)
-    proc = subprocess.run([sys.executable, "-m", "fp3.cli", "train", *ARGS, "--manifest", str(manifest), "--out", str(root / "one")],
-                          capture_output=True, text=True, timeout=240, env=_env())
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fp3.cli",
+            "train",
+            *ARGS,
+            "--manifest",
+            str(manifest),
+            "--out",
+            str(root / "one"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=_env(),
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return manifest, root, _losses(root / "one")
 
@@ -59,8 +111,28 @@ def reference(tmp_path_factory):
 def test_two_processes_match_one(reference, mode):
     manifest, root, one = reference
     out = root / f"two_{mode}"
-    proc = _torchrun(2, ["-m", "fp3.cli", "train", *ARGS, "--manifest", str(manifest), "--out", str(out), "--distributed", mode])
+    cmd = [
+        "-m",
+        "fp3.cli",
+        "train",
+        *ARGS,
+        "--manifest",
+        str(manifest),
+        "--out",
+        str(out),
+        "--distributed",
+        mode,
+    ]
+    if mode == "fsdp":
+        # stopped after step 2 and resumed: the sharded optimiser state goes through the checkpoint
+        # (constant lr after warm-up, so changing --steps on resume changes nothing else)
+        first = _torchrun(2, [*cmd, "--steps", "2", "--save-every", "2"])
+        assert first.returncode == 0, first.stderr[-4000:]
+        cmd += ["--resume"]
+    proc = _torchrun(2, cmd)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    if mode == "fsdp":
+        assert "resumed from" in proc.stderr and "step_00000002" in proc.stderr
     two = _losses(out)
     assert len(one) == len(two) == 3
     assert one[0] > one[-1]  # it trained
@@ -72,7 +144,10 @@ def test_two_processes_match_one(reference, mode):
 
     w1 = load_file(str(root / "one" / "checkpoints" / "step_00000003" / "model.safetensors"))
     w2 = load_file(str(out / "checkpoints" / "step_00000003" / "model.safetensors"))
-    assert max(float((w1[k].float() - w2[k].float()).abs().max()) for k in w1) < 1e-5
+    # parameters agree; BatchNorm running statistics do not have to (each process sees its own micro-batches)
+    params = [k for k in w1 if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert len(params) > 100
+    assert max(float((w1[k] - w2[k]).abs().max()) for k in params) < 1e-5
 
 
 MISMATCH_SCRIPT = """
@@ -105,5 +180,5 @@ def test_world_size_one_needs_no_process_group():
     from fp3.training.distributed import DistContext
 
     ctx = DistContext.from_env()
-    assert (ctx.world_size, ctx.rank, ctx.active) == (int(os.environ.get("WORLD_SIZE", 1)), 0, False)
+    assert (ctx.world_size, ctx.rank, ctx.active) == (int(os.environ.get("WORLD_SIZE", "1")), 0, False)
     assert float(ctx.mean(torch.tensor(2.5))) == 2.5

@@ -7,7 +7,7 @@ import os
 
 import pytest
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fp3.training.config import LoRAConfig, OptimConfig, TrainConfig
 
@@ -22,8 +22,11 @@ def _one_thread():
 
 def _obs(B=2, N=64, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {"point_clouds": torch.rand(B, 2, 2, N, 6, generator=g), "proprio": torch.rand(B, 2, 7, generator=g),
-            "lang": torch.randn(B, 1024, generator=g)}
+    return {
+        "point_clouds": torch.rand(B, 2, 2, N, 6, generator=g),
+        "proprio": torch.rand(B, 2, 7, generator=g),
+        "lang": torch.randn(B, 1024, generator=g),
+    }
 
 
 @pytest.mark.slow
@@ -87,8 +90,8 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
     from fp3.model import FP3Model, get_config
     from fp3.model.checkpoint import load_checkpoint, save_checkpoint
     from fp3.training.errors import CheckpointStateError
-    from fp3.training.lora import ADAPTER_META, ADAPTER_WEIGHTS, load_lora_checkpoint, state_dict_hash
     from fp3.training.loop import run_training
+    from fp3.training.lora import ADAPTER_META, ADAPTER_WEIGHTS, load_lora_checkpoint, state_dict_hash
     from fp3.training.synthetic import write_synthetic_dataset
 
     manifest = write_synthetic_dataset(tmp_path / "data", n_train=3, n_val=1, length=12, n_points=64)
@@ -98,9 +101,20 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
     base_sd = {k: v.clone() for k, v in base_model.state_dict().items()}
 
     cfg = TrainConfig(
-        manifest=str(manifest), out=str(tmp_path / "ft"), model="tiny", steps=3, global_batch=2, micro_batch=2,
-        noise_samples=2, optim=OptimConfig(lr=1e-3, warmup_steps=1), num_workers=0, save_every=3, val_every=0,
-        progress=False, tensorboard=False, lora=LoRAConfig(),
+        manifest=str(manifest),
+        out=str(tmp_path / "ft"),
+        model="tiny",
+        steps=3,
+        global_batch=2,
+        micro_batch=2,
+        noise_samples=2,
+        optim=OptimConfig(lr=1e-3, warmup_steps=1),
+        num_workers=0,
+        save_every=3,
+        val_every=0,
+        progress=False,
+        tensorboard=False,
+        lora=LoRAConfig(),
     )
     r = run_training(cfg, base=str(base_dir))
     ck = r.checkpoint
@@ -133,8 +147,21 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
     model, _, _ = load_lora_checkpoint(ck, base=moved)
 
     # fp3 export --merge-lora: a plain checkpoint whose outputs equal the unmerged model's
-    assert main(["export", "--checkpoint", str(tmp_path / "ft"), "--out", str(tmp_path / "merged"), "--merge-lora",
-                 "--base", str(moved)]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "--checkpoint",
+                str(tmp_path / "ft"),
+                "--out",
+                str(tmp_path / "merged"),
+                "--merge-lora",
+                "--base",
+                str(moved),
+            ]
+        )
+        == 0
+    )
     merged, _, extra = load_checkpoint(tmp_path / "merged")
     assert extra["base_sha256"] == meta["base_sha256"]
     noise = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(2))
@@ -143,3 +170,52 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
         b = merged.sample(_obs(), noise=noise)
     assert torch.allclose(a, b, atol=2e-5), (a - b).abs().max()
     assert main(["export", "--checkpoint", str(ck), "--out", str(tmp_path / "x")]) == 1  # needs --merge-lora
+
+
+@pytest.mark.slow
+def test_cli_finetune_from_uni3d_initialised_encoders(tmp_path):
+    """No FP3 base: the Uni3D-initialised model is written to <out>/base and the adapters name it by hash."""
+    from fp3.cli import main
+    from fp3.model import FP3Model, get_config
+    from fp3.model.checkpoint import load_checkpoint
+    from fp3.training.lora import ADAPTER_META, state_dict_hash
+    from fp3.training.state import latest_checkpoint
+    from fp3.training.synthetic import write_synthetic_dataset
+
+    manifest = write_synthetic_dataset(tmp_path / "data", n_train=2, n_val=1, length=8, n_points=64)
+    torch.manual_seed(11)
+    donor = FP3Model(get_config("tiny")).point_encoders["wrist"]
+    # Uni3D's key layout (DeepSpeed "module"): point_encoder.<ours>, with visual_* as point_encoder.visual.*
+    uni = {
+        "point_encoder." + (("visual." + k[len("visual_") :]) if k.startswith("visual_") else k): v.clone()
+        for k, v in donor.state_dict().items()
+    }
+    torch.save({"module": uni}, tmp_path / "uni3d.pt")
+    args = ["--manifest", str(manifest), "--out", str(tmp_path / "ft"), "--model", "tiny", "--steps", "1"]
+    args += ["--global-batch", "2", "--noise-samples", "2", "--num-workers", "0", "--val-every", "0"]
+    args += ["--no-progress", "--no-tensorboard", "--init-uni3d", str(tmp_path / "uni3d.pt")]
+    assert main(["finetune", *args]) == 0
+    base, _, _ = load_checkpoint(tmp_path / "ft" / "base")
+    for view in ("wrist", "third_person"):
+        enc = base.point_encoders[view].state_dict()
+        assert all(torch.equal(enc[k], v) for k, v in donor.state_dict().items())
+    meta = json.loads((latest_checkpoint(tmp_path / "ft") / ADAPTER_META).read_text())
+    assert meta["base_sha256"] == state_dict_hash(base)
+
+
+def test_content_hash_does_not_depend_on_the_file_layout(tmp_path):
+    """The same weights in our folder and in the released .pth layout hash the same; other weights do not."""
+    from fp3.model import FP3Model, get_config
+    from fp3.model.checkpoint import save_checkpoint, save_release_checkpoint
+    from fp3.training.lora import load_base, state_dict_hash
+
+    torch.manual_seed(4)
+    model = FP3Model(get_config("tiny"))
+    ours, _, layout_ours = load_base(save_checkpoint(tmp_path / "ours", model))
+    save_release_checkpoint(tmp_path / "released.pth", model)
+    released, _, layout_rel = load_base(tmp_path / "released.pth", config=get_config("tiny"))
+    assert (layout_ours, layout_rel) == ("ours", "release")
+    assert state_dict_hash(ours) == state_dict_hash(released) == state_dict_hash(model)
+    with torch.no_grad():
+        next(model.parameters()).view(-1)[0] += 1e-6
+    assert state_dict_hash(model) != state_dict_hash(ours)

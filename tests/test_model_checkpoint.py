@@ -46,7 +46,11 @@ def tiny() -> FP3Model:
 @pytest.fixture(scope="module")
 def obs() -> dict:
     g = torch.Generator().manual_seed(0)
-    return {"point_clouds": torch.rand(2, 2, 2, 200, 6, generator=g), "proprio": torch.rand(2, 2, 7, generator=g), "lang": torch.randn(2, 1024, generator=g)}
+    return {
+        "point_clouds": torch.rand(2, 2, 2, 200, 6, generator=g),
+        "proprio": torch.rand(2, 2, 7, generator=g),
+        "lang": torch.randn(2, 1024, generator=g),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +108,10 @@ def test_release_layout_round_trip_gives_identical_outputs(tmp_path, tiny, obs, 
     rel = to_release(tiny)
     assert all(k.startswith(("policy.obs_encoder.nets.obs.", "policy.noise_pred_net.")) for k in rel)
     assert "policy.noise_pred_net.decoder.blocks.1.adaLN_zero.modulation.1.weight" in rel
-    assert "policy.obs_encoder.nets.obs.obs_nets.camera/pointcloud/hand_camera_left_pcd_4000.visual_blocks.0.attn.qkv.weight" in rel
+    assert (
+        "policy.obs_encoder.nets.obs.obs_nets.camera/pointcloud/hand_camera_left_pcd_4000.visual_blocks.0.attn.qkv.weight"
+        in rel
+    )
     path = save_release_checkpoint(tmp_path / "fp3.pth", tiny, stats)
     model, s2, _ = load_release_checkpoint(path, config=tiny.cfg)
     noise = torch.randn(2, 16, 10)
@@ -134,7 +141,10 @@ def test_lora_checkpoint_merges_like_peft(tiny, obs):
 
     den = copy.deepcopy(tiny.denoiser)
     names = [n for n, m in den.named_modules() if isinstance(m, torch.nn.Linear)]
-    peft_den = get_peft_model(den, LoraConfig(r=32, lora_alpha=16, lora_dropout=0.0, target_modules=names, init_lora_weights="gaussian"))
+    peft_den = get_peft_model(
+        den,
+        LoraConfig(r=32, lora_alpha=16, lora_dropout=0.0, target_modules=names, init_lora_weights="gaussian"),
+    )
     torch.manual_seed(5)
     for n, p in peft_den.named_parameters():
         if "lora_B" in n:
@@ -153,7 +163,9 @@ def test_lora_checkpoint_merges_like_peft(tiny, obs):
     with torch.no_grad():
         ctx = tiny.context(obs)
         x, t = torch.randn(2, 16, 10), torch.tensor([3, 70])
-        torch.testing.assert_close(model.denoiser.denoise(x, t, ctx), peft_den.denoise(x, t, ctx), atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(
+            model.denoiser.denoise(x, t, ctx), peft_den.denoise(x, t, ctx), atol=1e-5, rtol=1e-4
+        )
     with pytest.raises(KeyMapError, match="partner"):
         merge_lora({"a.lora_A.default.weight": torch.zeros(2, 3), "a.base_layer.weight": torch.zeros(4, 3)})
 
@@ -198,7 +210,10 @@ def test_uni3d_unknown_or_missing_keys_are_listed(tmp_path, tiny):
     enc = tiny.point_encoders["wrist"]
     model = FP3Model(tiny.cfg)
     with pytest.raises(CheckpointError, match="point_encoder.visual.blocks.0.attn.mystery"):
-        load_uni3d_into(model, _uni3d_file(tmp_path, enc, extra={"point_encoder.visual.blocks.0.attn.mystery": torch.zeros(2)}))
+        load_uni3d_into(
+            model,
+            _uni3d_file(tmp_path, enc, extra={"point_encoder.visual.blocks.0.attn.mystery": torch.zeros(2)}),
+        )
     with pytest.raises(CheckpointError, match="trans2embed.bias"):
         load_uni3d_into(model, _uni3d_file(tmp_path, enc, drop="point_encoder.trans2embed.bias"))
 
@@ -214,6 +229,6 @@ def test_convert_checkpoint_command(tmp_path, tiny, obs, stats):
     assert torch.equal(model.sample(obs, noise=noise), tiny.sample(obs, noise=noise))
     uni = _uni3d_file(tmp_path, tiny.point_encoders["wrist"])
     assert main(Config(input=str(uni), output=str(tmp_path / "out2"), model="tiny")) == 0
-    model2, s3, extra2 = load_checkpoint(tmp_path / "out2")
+    _, s3, extra2 = load_checkpoint(tmp_path / "out2")
     assert s3 is None and extra2["layout"] == "uni3d"
     assert main(Config(input=str(tmp_path / "nope.pth"), output=str(tmp_path / "x"), model="tiny")) == 2

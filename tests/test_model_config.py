@@ -21,6 +21,7 @@ def _one_torch_thread():
     yield
     torch.set_num_threads(n)
 
+
 REF = Path(__file__).resolve().parents[1] / "shared" / "reference"
 if not REF.is_dir():
     REF = Path("/work/shared/reference")
@@ -59,9 +60,14 @@ def test_large_keys_and_shapes_equal_the_released_state_dict(large_meta):
 
     released = _tsv("fp3-release-state-dict.tsv")
     ours = {k: tuple(v.shape) for k, v in to_release(large_meta).items()}
-    assert set(ours) == set(released), (sorted(set(ours) - set(released))[:5], sorted(set(released) - set(ours))[:5])
+    assert set(ours) == set(released), (
+        sorted(set(ours) - set(released))[:5],
+        sorted(set(released) - set(ours))[:5],
+    )
     assert ours == released
-    n_params = sum(torch.Size(s).numel() for k, s in released.items() if "running_" not in k and "num_batches" not in k)
+    n_params = sum(
+        torch.Size(s).numel() for k, s in released.items() if "running_" not in k and "num_batches" not in k
+    )
     assert n_params == 1_302_338_186
 
 
@@ -102,7 +108,11 @@ def test_config_round_trips_through_json_and_rejects_unknown_fields():
 
 def test_release_defaults_are_the_released_values():
     cfg = get_config("large")
-    assert (cfg.num_train_timesteps, cfg.num_inference_steps, cfg.beta_schedule) == (100, 10, "squaredcos_cap_v2")
+    assert (cfg.num_train_timesteps, cfg.num_inference_steps, cfg.beta_schedule) == (
+        100,
+        10,
+        "squaredcos_cap_v2",
+    )
     assert cfg.noise_samples == 8 and cfg.clip_sample and cfg.prediction_type == "epsilon"
     assert (cfg.obs_horizon, cfg.pred_horizon, cfg.action_horizon) == (2, 16, 8)
     assert cfg.num_obs_tokens == 7
@@ -117,3 +127,37 @@ def test_info_command_prints_counts(capsys):
     assert main(Config(model="large")) == 0
     out = capsys.readouterr().out
     assert "1,302,338,186" in out and "point_encoder[wrist]" in out
+
+
+@pytest.mark.parametrize("listing", ["fp3-release-state-dict.tsv", "fp3-release-lora-keys.tsv"])
+def test_a_released_layout_state_dict_loads_with_every_key_mapped(large_meta, listing):
+    from fp3.model.release_layout import from_release
+
+    keys = _tsv(listing)
+    sd = {
+        k: torch.empty(s, device="meta", dtype=torch.int64 if "num_batches" in k else torch.float32)
+        for k, s in keys.items()
+    }
+    ours = from_release(large_meta, sd)
+    want = large_meta.state_dict()
+    assert set(ours) == set(want)
+    assert all(tuple(ours[k].shape) == tuple(v.shape) for k, v in want.items())
+
+
+def test_uni3d_l_names_map_onto_the_large_encoder(large_meta):
+    """Uni3D-L's names (FP3's recipe in reverse) built from the released keys map strictly onto our encoder."""
+    from fp3.model.checkpoint import map_uni3d
+
+    prefix = "policy.obs_encoder.nets.obs.obs_nets.camera/pointcloud/hand_camera_left_pcd_4000."
+    sd = {}
+    for k, s in _tsv("fp3-release-state-dict.tsv").items():
+        if k.startswith(prefix):
+            rest = k[len(prefix) :]
+            rest = "visual." + rest[len("visual_") :] if rest.startswith("visual_") else rest
+            sd["point_encoder." + rest] = torch.empty(s, device="meta", dtype=torch.float16)
+    sd["point_encoder.visual.head.weight"] = torch.empty(1000, 1024, device="meta", dtype=torch.float16)
+    sd["logit_scale"] = torch.empty((), device="meta")
+    mapped, ignored = map_uni3d(sd, large_meta.point_encoders["wrist"])
+    assert ignored == ["logit_scale", "point_encoder.visual.head.weight"]
+    assert set(mapped) == set(large_meta.point_encoders["wrist"].state_dict())
+    assert "visual_blocks.23.mlp.fc1_g.weight" in mapped and mapped["cls_pos"].dtype == torch.float32

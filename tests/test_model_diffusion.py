@@ -40,7 +40,11 @@ def test_loss_shares_one_timestep_and_condition_across_k_noises(monkeypatch):
     torch.manual_seed(0)
     model = FP3Model(get_config("tiny")).eval()
     B, K = 3, 5
-    obs = {"point_clouds": torch.rand(B, 2, 2, 200, 6), "proprio": torch.rand(B, 2, 7), "lang": torch.randn(B, 1024)}
+    obs = {
+        "point_clouds": torch.rand(B, 2, 2, 200, 6),
+        "proprio": torch.rand(B, 2, 7),
+        "lang": torch.randn(B, 1024),
+    }
     batch = dict(obs, actions=torch.rand(B, 16, 10) * 2 - 1)
     seen = {}
     real = model.denoiser.forward

@@ -17,6 +17,7 @@ def _one_torch_thread():
     yield
     torch.set_num_threads(n)
 
+
 TINY_CLIP = {
     "embed_dim": 1024,
     "vision_cfg": {"image_size": 32, "layers": 1, "width": 64, "patch_size": 16, "head_width": 32},
@@ -61,14 +62,18 @@ def test_cache_computes_each_string_once(tmp_path, clip_files):
     from fp3.model.language import EmbeddingCache
 
     cfg_path, weights, _ = clip_files
-    cache = EmbeddingCache(tmp_path / "lang", model_name="fp3-test-clip", pretrained=None, weights=weights, config_file=cfg_path)
+    cache = EmbeddingCache(
+        tmp_path / "lang", model_name="fp3-test-clip", pretrained=None, weights=weights, config_file=cfg_path
+    )
     a = cache.get("open the drawer")
     b = cache.get("open the drawer")
     c = cache.get("close the drawer")
     assert cache.computed == 2
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     # a fresh cache on the same folder needs no encoder at all
-    warm = EmbeddingCache(tmp_path / "lang", model_name="fp3-test-clip", pretrained=None, weights=tmp_path / "absent.bin")
+    warm = EmbeddingCache(
+        tmp_path / "lang", model_name="fp3-test-clip", pretrained=None, weights=tmp_path / "absent.bin"
+    )
     assert np.array_equal(warm.get("open the drawer"), a) and warm.computed == 0
 
 

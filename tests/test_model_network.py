@@ -30,7 +30,11 @@ def _obs(B: int = 2, N: int = 300, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
     pcs = torch.rand(B, 2, 2, N, 6, generator=g)
     pcs[..., :3] = pcs[..., :3] * 2 - 1
-    return {"point_clouds": pcs, "proprio": torch.rand(B, 2, 7, generator=g), "lang": torch.randn(B, 1024, generator=g)}
+    return {
+        "point_clouds": pcs,
+        "proprio": torch.rand(B, 2, 7, generator=g),
+        "lang": torch.randn(B, 1024, generator=g),
+    }
 
 
 def _fps_reference(xyz: np.ndarray, n: int) -> list[int]:
@@ -131,7 +135,7 @@ def test_adaln_modulation_is_shift_plus_ln_times_scale():
     x, c = torch.randn(2, 16, cfg.width), torch.randn(2, 1, cfg.width)
     m = blk.adaLN_zero.modulation[1](torch.nn.functional.silu(c))
     s1, sc1, g1, s2, sc2, g2 = m.chunk(6, -1)
-    ln = lambda v, w: torch.nn.functional.layer_norm(v, (cfg.width,), w, None, 1e-5)  # noqa: E731
+    ln = lambda v, w: torch.nn.functional.layer_norm(v, (cfg.width,), w, None, 1e-5)
     h = x + g1 * blk.attn(s1 + ln(x, blk.ln_1.weight) * sc1)
     want = h + g2 * blk.mlp(s2 + ln(h, blk.ln_2.weight) * sc2)
     torch.testing.assert_close(blk(x, c), want)
@@ -182,7 +186,9 @@ def test_nan_points_are_zeroed_like_the_release(tiny):
     zero = obs["point_clouds"].clone()
     zero[0, 0, 0, :10] = 0.0
     with torch.no_grad():
-        assert torch.equal(tiny.encode_obs(dict(obs, point_clouds=bad)), tiny.encode_obs(dict(obs, point_clouds=zero)))
+        assert torch.equal(
+            tiny.encode_obs(dict(obs, point_clouds=bad)), tiny.encode_obs(dict(obs, point_clouds=zero))
+        )
 
 
 @pytest.mark.slow

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 import pytest
 import torch
@@ -28,7 +30,14 @@ def trained(tmp_path_factory):
     """Stats from a synthetic data set whose poses are real rotations, and a tiny checkpoint."""
     rng = np.random.default_rng(0)
     R = Rotation.random(300, random_state=1).as_matrix()
-    actions = np.concatenate([rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.6], (300, 3)), rotation_to_6d(R), rng.uniform(0, 1, (300, 1))], axis=1)
+    actions = np.concatenate(
+        [
+            rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.6], (300, 3)),
+            rotation_to_6d(R),
+            rng.uniform(0, 1, (300, 1)),
+        ],
+        axis=1,
+    )
     stats = NormStats.from_data(actions, rng.uniform(-1, 1, (300, 7)))
     torch.manual_seed(0)
     model = FP3Model(get_config("tiny"))
@@ -38,7 +47,12 @@ def trained(tmp_path_factory):
 
 def _inputs(seed=0, n=1000):
     rng = np.random.default_rng(seed)
-    pcs = {v: np.concatenate([rng.uniform(-1, 1, (2, n, 3)), rng.uniform(0, 1, (2, n, 3))], -1).astype(np.float32) for v in ("wrist", "third_person")}
+    pcs = {
+        v: np.concatenate([rng.uniform(-1, 1, (2, n, 3)), rng.uniform(0, 1, (2, n, 3))], -1).astype(
+            np.float32
+        )
+        for v in ("wrist", "third_person")
+    }
     return pcs, rng.uniform(-1, 1, (2, 7)), rng.standard_normal(1024).astype(np.float32)
 
 
@@ -79,7 +93,7 @@ def test_predict_with_an_instruction_uses_the_cache(trained, tmp_path):
     pcs, proprio, lang = _inputs()
 
     class FakeCache:
-        calls: list[str] = []
+        calls: ClassVar[list[str]] = []
 
         def get(self, text):
             self.calls.append(text)
@@ -111,3 +125,22 @@ def test_proprio_from_state_is_cartesian_position_then_gripper():
     R = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
     state = RobotState(np.zeros(7), np.zeros(7), make_pose(R, [0.5, 0.1, 0.3]), 0.4, 0)
     np.testing.assert_allclose(proprio_from_state(state), [0.5, 0.1, 0.3, 0.1, -0.2, 0.3, 0.4], atol=1e-12)
+
+
+def test_bf16_autocast_stays_close_and_keeps_grouping_in_fp32(trained):
+    """The GPU path's autocast, exercised on the CPU: same neighbours, chunk within bf16 error of fp32."""
+    from fp3.model.uni3d import group_points
+
+    d, _ = trained
+    pcs, proprio, lang = _inputs()
+    fp32 = FP3Policy.from_checkpoint(d, device="cpu", bf16=False)
+    bf16 = FP3Policy.from_checkpoint(d, device="cpu", bf16=True)
+    a = fp32.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=2)
+    b = bf16.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=2)
+    assert 0 < np.abs(a - b).max() < 0.05
+    pc = torch.from_numpy(pcs["wrist"])
+    c1, g1 = group_points(pc, 64, 16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        c2, g2 = group_points(pc, 64, 16)
+    assert g2.dtype == torch.float32 and torch.equal(c1, c2)
+    assert torch.equal(g1.sort(dim=2).values, g2.sort(dim=2).values)

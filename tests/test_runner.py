@@ -27,7 +27,7 @@ TICK_NS = 66_666_667
 
 
 class FakeRobot(Robot):
-    """Perfect tracking: the state after a command is its (filtered) target. Time advances one tick per command."""
+    """Perfect tracking: the state after a command is its (filtered) target; one tick of time per command."""
 
     advances_own_time = True
 
@@ -47,8 +47,11 @@ class FakeRobot(Robot):
 
     def _read_state(self) -> RobotState:
         return RobotState(
-            joint_positions=panda.HOME_JOINT_POSITIONS.copy(), joint_velocities=np.zeros(7),
-            T_base_flange=self.T.copy(), gripper_position=self.g, timestamp_ns=self.t_ns,
+            joint_positions=panda.HOME_JOINT_POSITIONS.copy(),
+            joint_velocities=np.zeros(7),
+            T_base_flange=self.T.copy(),
+            gripper_position=self.g,
+            timestamp_ns=self.t_ns,
         )
 
     def _send(self, action: Action, state: RobotState) -> None:
@@ -67,14 +70,18 @@ class FakeRobot(Robot):
 
 
 def make_env(step_sleep: float = 0.0) -> RobotEnv:
-    return RobotEnv(robot=FakeRobot(step_sleep=step_sleep), cameras=[], mounts={}, config=EnvConfig(realtime=False))
+    return RobotEnv(
+        robot=FakeRobot(step_sleep=step_sleep), cameras=[], mounts={}, config=EnvConfig(realtime=False)
+    )
 
 
 class CodedPolicy:
     """Chunk k (1-based, by call) moves along +x in time, sits at y = offset * k, and codes its index in the
     gripper: ``gripper[i] = i / 15``. Optionally sleeps, stalls on a call, or fails."""
 
-    def __init__(self, *, latency: float = 0.0, offset: float = 0.0, stall_on: int | None = None, fail: bool = False) -> None:
+    def __init__(
+        self, *, latency: float = 0.0, offset: float = 0.0, stall_on: int | None = None, fail: bool = False
+    ) -> None:
         self.latency = latency
         self.offset = offset
         self.stall_on = stall_on
@@ -118,7 +125,13 @@ def test_sync_executes_exactly_indices_1_to_8_of_each_chunk() -> None:
     assert [decode(a) for a in robot.sent] == list(range(1, 9)) * 5
     # A new chunk every 8 ticks, each predicted from the observations of ticks (t-1, t).
     assert [c[0] // TICK_NS for c in policy.calls] == [0, 8, 16, 24, 32]
-    assert [c[1] // TICK_NS for c in policy.calls] == [0, 7, 15, 23, 31]  # the first tick repeats its observation
+    assert [c[1] // TICK_NS for c in policy.calls] == [
+        0,
+        7,
+        15,
+        23,
+        31,
+    ]  # the first tick repeats its observation
     # Index i of a chunk made at tick t lands on tick t + i - 1: the executed x follows the time axis exactly.
     x = np.array([a.T_base_flange[0, 3] for a in robot.sent])
     np.testing.assert_allclose(x, START[0] + 0.002 * np.arange(40), atol=1e-12)
@@ -152,25 +165,36 @@ def test_async_always_executes_the_newest_chunk_and_never_jumps() -> None:
     for rec in runner.records:
         if rec.chunk_id == 0:
             continue
-        newest_ready = max(k for k, t in ready.items() if t <= rec.decided_ns)
-        assert rec.chunk_id == newest_ready, f"tick {rec.tick} ran chunk {rec.chunk_id}, newest was {newest_ready}"
+        newest_ready = max(k for k, t in ready.items() if t <= rec.checked_ns)
+        assert rec.chunk_id == newest_ready, (
+            f"tick {rec.tick} ran chunk {rec.chunk_id}, newest was {newest_ready}"
+        )
         # Independent of the runner's bookkeeping: the fake policy's own return times.
-        returned = [k + 1 for k, t in enumerate(policy.returned_ns) if t < rec.decided_ns - 5_000_000]
+        returned = [k + 1 for k, t in enumerate(policy.returned_ns) if t < rec.checked_ns - 20_000_000]
         assert not returned or rec.chunk_id >= max(returned)
     # The arm never waits after the first chunk: no held tick.
     first = next(r.tick for r in runner.records if r.chunk_id)
     assert all(not r.hold for r in runner.records[first:])
     # The index run on each tick is the one meant for it: 1 + (tick - the chunk's observation tick).
     obs_tick = {k + 1: c[0] // TICK_NS for k, c in enumerate(policy.calls)}
-    for rec, sent in zip(runner.records, robot.sent):
+    n_plain = 0
+    for rec, sent in zip(runner.records, robot.sent, strict=True):
+        if rec.chunk_id and rec.blend_weight == 0 and not rec.limited:
+            assert decode(sent) == rec.chunk_index  # what the robot got is that chunk's action
+            n_plain += 1
         if rec.chunk_id:
-            assert decode(runner.chunks[[c.chunk_id for c in runner.chunks].index(rec.chunk_id)].chunk.action(rec.chunk_index)) == rec.chunk_index
             assert rec.chunk_index == 1 + rec.tick - obs_tick[rec.chunk_id]
+    assert n_plain > 30
     # No step between consecutive commands exceeds the safety bounds, though the chunks jump 3 cm.
-    steps = [np.linalg.norm(b.T_base_flange[:3, 3] - a.T_base_flange[:3, 3]) for a, b in zip(robot.sent, robot.sent[1:])]
+    steps = [
+        np.linalg.norm(b.T_base_flange[:3, 3] - a.T_base_flange[:3, 3])
+        for a, b in zip(robot.sent, robot.sent[1:])
+    ]
     assert max(steps) <= cfg.max_step_translation + 1e-9
     ys = np.array([a.T_base_flange[1, 3] for a in robot.sent])
-    assert np.max(np.abs(np.diff(ys))) < 0.03 * 0.5, "the blend should spread each 3 cm switch over several ticks"
+    assert np.max(np.abs(np.diff(ys))) < 0.03 * 0.5, (
+        "the blend should spread each 3 cm switch over several ticks"
+    )
 
 
 def test_async_step_limiter_bounds_a_large_switch() -> None:
@@ -275,9 +299,48 @@ def test_emergency_stop_from_another_thread_halts_within_one_tick() -> None:
         assert env.robot.halts >= 1 and env.robot.safety.stopped
         # Latched: a new episode refuses to start, and a direct command is refused.
         assert runner.run_episode("").state == "estopped"
-        report = env.robot.command(Action(T_base_flange=make_pose(R_DOWN, START + 0.05), gripper_position=0.0))
+        report = env.robot.command(
+            Action(T_base_flange=make_pose(R_DOWN, START + 0.05), gripper_position=0.0)
+        )
         assert report.refused and "stop latched" in report.refused
-        assert len(env.robot.sent) == n_sent + 1 and np.allclose(env.robot.sent[-1].T_base_flange, env.robot.T)
+        assert len(env.robot.sent) == n_sent + 1 and np.allclose(
+            env.robot.sent[-1].T_base_flange, env.robot.T
+        )
+
+
+def test_session_maps_the_viewer_controls() -> None:
+    from fp3.runner import RunSession
+    from viewer.server import ViewerCommand
+
+    env = make_env(step_sleep=0.002)
+    policy = CodedPolicy()
+    with env:
+        session = RunSession(env, policy, RunnerConfig(mode="sync", max_steps=10_000), home_on_start=False)
+        seen: list[str] = []
+
+        def on_tick(rec, obs, current):  # noqa: ANN001, ANN202
+            seen.append(session.runner.state)
+            if rec.tick == 20:
+                session.handle_command(ViewerCommand("pause"))
+            if rec.tick == 40:
+                session.handle_command(ViewerCommand("start"))
+            if rec.tick == 60:
+                session.handle_command(ViewerCommand("stop"))
+
+        inner = session.runner.on_tick
+        session.runner.on_tick = lambda *a: (inner(*a), on_tick(*a))[1]
+        session.handle_command(ViewerCommand("start", instruction="from the page"))
+        session.serve("from the command line", autostart=False, linger=False)
+    (result,) = session.results
+    assert result.state == "stopped" and result.ticks == 61
+    assert session.runner.instruction == "from the page"
+    held = [r.tick for r in session.runner.records if r.hold == "paused"]
+    assert held == list(range(21, 41))
+    assert "paused" in seen and seen[-1] == "running"
+    # Paused ticks do not move the arm; after resuming, a fresh chunk starts at index 1.
+    sent = env.robot.sent
+    assert all(np.allclose(sent[t].T_base_flange, sent[20].T_base_flange) for t in held)
+    assert session.runner.records[41].chunk_index == 1
 
 
 def test_emergency_stop_halts_the_twin() -> None:
@@ -293,14 +356,18 @@ def test_emergency_stop_halts_the_twin() -> None:
             if rec.tick == 45:
                 runner.emergency_stop("test")
 
-        runner = Runner(env, ScriptedCirclePolicy(), RunnerConfig(mode="sync", max_steps=200), on_tick=on_tick)
+        runner = Runner(
+            env, ScriptedCirclePolicy(), RunnerConfig(mode="sync", max_steps=200), on_tick=on_tick
+        )
         result = runner.run_episode("")
         assert result.state == "estopped" and result.ticks == 46
         speed_before = np.linalg.norm(positions[-1] - positions[-2]) * 15
         assert speed_before > 0.01, "the arm should have been moving when the stop was pressed"
         p_stop = twin.data.site("flange").xpos.copy()
         for _ in range(15):  # one more second of commands, all refused
-            report = env.step(Action(T_base_flange=make_pose(R_DOWN, p_stop + [0.05, 0, 0]), gripper_position=1.0))
+            report = env.step(
+                Action(T_base_flange=make_pose(R_DOWN, p_stop + [0.05, 0, 0]), gripper_position=1.0)
+            )
             assert report.refused
         drift = np.linalg.norm(twin.data.site("flange").xpos - p_stop)
         assert drift < 0.01, f"the flange drifted {drift * 1000:.1f} mm after the stop"

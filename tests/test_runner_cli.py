@@ -25,18 +25,30 @@ def test_run_without_checkpoint_says_what_to_do(capsys: pytest.CaptureFixture[st
 
     assert main(Config()) == 2
     assert "--checkpoint" in capsys.readouterr().err
+    assert main(Config(checkpoint="/nonexistent/ckpt")) == 2
+    assert "no such file" in capsys.readouterr().err
     assert main(Config(robot="franka", scripted=True)) == 2
     assert "--site-config" in capsys.readouterr().err
 
 
-def test_fp3_run_scripted_prints_the_url_and_records_exact_sync_indices(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_fp3_run_scripted_prints_the_url_and_records_exact_sync_indices(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from fp3.commands.run import Config, main
     from fp3.runner import read_rollout
 
     port = free_port()
     config = Config(
-        scripted=True, instruction="trace a circle", max_steps=24, port=port, linger=False, realtime=False,
-        width=64, height=36, record_dir=str(tmp_path), home=False,
+        scripted=True,
+        instruction="trace a circle",
+        max_steps=24,
+        port=port,
+        linger=False,
+        realtime=False,
+        width=64,
+        height=36,
+        record_dir=str(tmp_path),
+        home=False,
     )
     assert main(config) == 0
     out = capsys.readouterr().out
@@ -46,20 +58,29 @@ def test_fp3_run_scripted_prints_the_url_and_records_exact_sync_indices(tmp_path
     data = read_rollout(folder)
     np.testing.assert_array_equal(data["policy/chunk_index"], list(range(1, 9)) * 3)
     np.testing.assert_array_equal(data["policy/chunk_id"], np.repeat([1, 2, 3], 8))
-    assert data["policy/chunks/T_base_flange"].shape == (3, 16, 4, 4)
-    np.testing.assert_array_equal(data["policy/chunks/obs_tick"], [0, 8, 16])
-    # What was executed on tick t is index 1 + t - 8k of chunk k, as recorded (no clipping on a smooth circle).
+    np.testing.assert_array_equal(data["policy/chunk_obs_step"], np.repeat([0, 8, 16], 8))
+    chunks = data["policy/chunk_T_base_flange"]
+    assert chunks.shape == (24, 16, 4, 4)
+    # What ran on tick t is index 1 + t - 8k of chunk k, as recorded (no clipping on a smooth circle).
     from robot.geometry import cartesian_position_from_pose
 
-    chunks = data["policy/chunks/T_base_flange"]
-    expected = np.stack([cartesian_position_from_pose(chunks[t // 8, 1 + t % 8]) for t in range(24)])
+    expected = np.stack([cartesian_position_from_pose(chunks[t, 1 + t % 8]) for t in range(24)])
     np.testing.assert_allclose(data["action/target_cartesian_position"], expected, atol=1e-9)
+    np.testing.assert_allclose(data["action/cartesian_position"], expected, atol=1e-9)  # nothing clipped
+    # The shared raw-episode reader (fp3 convert's) reads the rollout like a demonstration.
+    from fp3.data.raw import RawEpisode
+
+    episode = RawEpisode(folder)
+    assert episode.instruction == "trace a circle" and episode.length == 24
+    np.testing.assert_allclose(episode.action_cartesian_position, expected, atol=1e-9)
     assert data["observation/robot_state/joint_positions"].shape == (24, 7)
     import h5py
 
-    for serial_file in (folder / "recordings" / "frames").glob("*.h5"):
-        with h5py.File(serial_file) as f:
-            assert f["rgb"].shape == (24, 36, 64, 3) and f["depth"].dtype == np.float16
+    frame_files = sorted((folder / "recordings" / "RGBD").glob("*.h5"))
+    assert len(frame_files) == 2
+    for path in frame_files:
+        with h5py.File(path) as f:
+            assert f["rgb"].shape == (24, 36, 64, 3)
 
 
 def _tiny_checkpoint(path: Path) -> Path:
@@ -90,8 +111,16 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
 
     ckpt = _tiny_checkpoint(tmp_path / "tiny")
     config = Config(
-        checkpoint=str(ckpt), instruction="pick up the ball", max_steps=16, viewer=False, realtime=False,
-        width=96, height=54, record_dir=str(tmp_path / "rec"), record_frames=False, device="cpu",
+        checkpoint=str(ckpt),
+        instruction="pick up the ball",
+        max_steps=16,
+        viewer=False,
+        realtime=False,
+        width=96,
+        height=54,
+        record_dir=str(tmp_path / "rec"),
+        record_frames=False,
+        device="cpu",
         inference_timeout_s=30.0,
     )
     assert main(config) == 0, capsys.readouterr().err
@@ -99,7 +128,7 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
     (folder,) = (tmp_path / "rec" / "failure").glob("*/*")
     data = read_rollout(folder)
     np.testing.assert_array_equal(data["policy/chunk_index"], list(range(1, 9)) * 2)
-    T = data["policy/chunks/T_base_flange"]
+    T = data["policy/chunk_T_base_flange"][[0, 8]]
     assert T.shape == (2, 16, 4, 4) and np.all(np.isfinite(T))
     # The network's targets are un-normalised into the stats' box.
     assert np.all((T[:, :, 0, 3] > 0.35 - 1e-3) & (T[:, :, 0, 3] < 0.6 + 1e-3))
@@ -108,7 +137,7 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
 @pytest.mark.browser
 @pytest.mark.slow
 def test_browser_shows_the_live_loop(tmp_path: Path) -> None:
-    """The same wiring as ``fp3 run --robot sim``: the page shows the clouds and a chunk of the running loop."""
+    """The wiring of ``fp3 run --robot sim``: the page shows the clouds and a chunk of the running loop."""
     from PIL import Image
 
     from fp3.runner import RunnerConfig, RunSession, ScriptedCirclePolicy
@@ -121,13 +150,21 @@ def test_browser_shows_the_live_loop(tmp_path: Path) -> None:
     viewer = LiveViewer(ViewerConfig(port=free_port()))
     viewer.start()
     with Twin(TwinConfig(width=160, height=90, realtime=True)) as twin, twin.env() as env:
-        session = RunSession(env, ScriptedCirclePolicy(), RunnerConfig(mode="async", max_steps=100_000), viewer=viewer, home_on_start=False)
+        session = RunSession(
+            env,
+            ScriptedCirclePolicy(),
+            RunnerConfig(mode="async", max_steps=100_000),
+            viewer=viewer,
+            home_on_start=False,
+        )
         loop = threading.Thread(target=session.serve, args=("trace a circle",), kwargs={"linger": False})
         loop.start()
         try:
             with HeadlessBrowser(viewer.url) as browser:
                 deadline = time.monotonic() + 60
-                while (viewer.chunks_applied < 3 or viewer.clouds_applied < 3 or not viewer.server.get_clients()) and time.monotonic() < deadline:
+                while (
+                    viewer.chunks_applied < 3 or viewer.clouds_applied < 3 or not viewer.server.get_clients()
+                ) and time.monotonic() < deadline:
                     time.sleep(0.1)
                 assert viewer.chunks_applied >= 3 and viewer.clouds_applied >= 3
                 viewer.wait_until_ready()
@@ -136,17 +173,18 @@ def test_browser_shows_the_live_loop(tmp_path: Path) -> None:
                 if os.environ.get("FP3_VIEWER_SHOTS"):  # keep the screenshot for a look
                     Path(os.environ["FP3_VIEWER_SHOTS"], "viewer_live_loop.png").write_bytes(png)
                 shot = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-                browser.click_button("Stop")
+                browser.click_button("EMERGENCY STOP")
                 loop.join(timeout=30)
-                assert not loop.is_alive(), "Stop in the page must end the episode"
+                assert not loop.is_alive(), "the page's emergency stop must end the episode"
+                assert env.robot.safety.stopped
         finally:
             session.quit()
             loop.join(timeout=30)
             viewer.close()
-    assert session.results and session.results[-1].state == "stopped"
+    assert session.results and session.results[-1].state == "estopped"
     h, w = shot.shape[:2]
     scene = shot[:, : w - 360]  # left of the control panel
-    # The table cloud (brown), the robot (grey/white is background-like, so count colour) and the chunk colours.
+    # Coloured pixels: the table cloud (brown) and the chunk (the robot is grey, like the background).
     r, g, b = scene[..., 0], scene[..., 1], scene[..., 2]
     saturated = (np.max(scene, -1) - np.min(scene, -1)) > 60
     assert saturated.mean() > 0.02, f"only {saturated.mean():.3%} coloured pixels: no cloud?"

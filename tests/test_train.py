@@ -28,15 +28,28 @@ def _one_thread():
 def manifest(tmp_path_factory):
     from fp3.training.synthetic import write_synthetic_dataset
 
-    return write_synthetic_dataset(tmp_path_factory.mktemp("data"), n_train=4, n_val=1, length=16, n_points=64)
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("data"), n_train=4, n_val=1, length=16, n_points=64
+    )
 
 
 def small_config(manifest, out, **kw) -> TrainConfig:
-    base = dict(
-        manifest=str(manifest), out=str(out), model="tiny", steps=4, global_batch=4, micro_batch=2, noise_samples=4,
-        optim=OptimConfig(lr=1e-3, warmup_steps=2), num_workers=0, save_every=2, log_every=1, val_every=0,
-        progress=False, tensorboard=False,
-    )
+    base = {
+        "manifest": str(manifest),
+        "out": str(out),
+        "model": "tiny",
+        "steps": 4,
+        "global_batch": 4,
+        "micro_batch": 2,
+        "noise_samples": 4,
+        "optim": OptimConfig(lr=1e-3, warmup_steps=2),
+        "num_workers": 0,
+        "save_every": 2,
+        "log_every": 1,
+        "val_every": 0,
+        "progress": False,
+        "tensorboard": False,
+    }
     base.update(kw)
     return TrainConfig(**base)
 
@@ -44,11 +57,17 @@ def small_config(manifest, out, **kw) -> TrainConfig:
 # ------------------------------------------------------------------------------------------------ pieces
 def test_paper_defaults():
     c = TrainConfig()
-    assert (c.optim.lr, c.optim.weight_decay, c.optim.grad_clip, c.global_batch, c.optim.schedule) == (1e-4, 0.1, 1.0, 128, "cosine")
+    assert (c.optim.lr, c.optim.weight_decay, c.optim.grad_clip, c.global_batch, c.optim.schedule) == (
+        1e-4,
+        0.1,
+        1.0,
+        128,
+        "cosine",
+    )
 
 
 def test_lr_warmup_then_cosine_by_hand():
-    f = lambda s: lr_factor(s, total_steps=110, warmup_steps=10)  # noqa: E731
+    f = lambda s: lr_factor(s, total_steps=110, warmup_steps=10)
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
     assert f(10) == pytest.approx(1.0)
     assert f(60) == pytest.approx(0.5)  # half way through the cosine: (1 + cos(pi/2)) / 2
@@ -83,11 +102,15 @@ def test_accumulation_makes_up_the_global_batch():
 
 def test_sampler_gives_the_same_global_batch_on_any_world_size():
     one = GlobalBatchSampler(10, global_batch=4, world_size=1, seed=3, total_steps=7)
-    two = [GlobalBatchSampler(10, global_batch=4, rank=r, world_size=2, seed=3, total_steps=7) for r in range(2)]
+    two = [
+        GlobalBatchSampler(10, global_batch=4, rank=r, world_size=2, seed=3, total_steps=7) for r in range(2)
+    ]
     for s in range(7):
         assert one.indices_for_step(s) == two[0].indices_for_step(s) + two[1].indices_for_step(s)
     stream = list(one)
-    assert sorted(stream[:10]) == list(range(10)) and sorted(stream[10:20]) == list(range(10))  # epochs are permutations
+    assert sorted(stream[:10]) == list(range(10)) and sorted(stream[10:20]) == list(
+        range(10)
+    )  # epochs are permutations
     resumed = GlobalBatchSampler(10, global_batch=4, world_size=1, seed=3, start_step=3, total_steps=7)
     assert list(resumed) == stream[12:]
 
@@ -100,8 +123,12 @@ def test_item_noise_loss_is_the_models_loss():
     torch.manual_seed(0)
     model = FP3Model(get_config("tiny")).eval()
     B, K = 3, 2
-    batch = {"point_clouds": torch.rand(B, 2, 2, 64, 6), "proprio": torch.rand(B, 2, 7), "lang": torch.randn(B, 1024),
-             "actions": torch.rand(B, 16, 10) * 2 - 1}
+    batch = {
+        "point_clouds": torch.rand(B, 2, 2, 64, 6),
+        "proprio": torch.rand(B, 2, 7),
+        "lang": torch.randn(B, 1024),
+        "actions": torch.rand(B, 16, 10) * 2 - 1,
+    }
     ref = model.loss(batch, k_noise=K, generator=torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(5)
     noise = torch.randn((K, B, 16, 10), generator=g)
@@ -114,8 +141,18 @@ def test_item_noise_loss_is_the_models_loss():
 def test_training_loss_falls_below_half(manifest, tmp_path):
     from fp3.training.loop import run_training
 
-    cfg = small_config(manifest, tmp_path / "run", steps=20, micro_batch=4, save_every=20, val_every=10, val_batches=1,
-                       action_eval_every=20, action_eval_items=4, tensorboard=True)
+    cfg = small_config(
+        manifest,
+        tmp_path / "run",
+        steps=20,
+        micro_batch=4,
+        save_every=20,
+        val_every=10,
+        val_batches=1,
+        action_eval_every=20,
+        action_eval_items=4,
+        tensorboard=True,
+    )
     r = run_training(cfg)
     assert len(r.losses) == 20 and all(math.isfinite(x) for x in r.losses)
     start, end = np.mean(r.losses[:2]), np.mean(r.losses[-4:])
@@ -158,6 +195,19 @@ def test_resume_is_bit_for_bit(manifest, tmp_path):
     eb = load_file(str(second.checkpoint / "ema.safetensors"))
     assert all(torch.equal(ea[k], eb[k]) for k in ea)
     assert not junk.exists()  # cleaned up by the next save
+
+    # fp3 export --use-ema writes the averaged weights as a plain checkpoint
+    from fp3.cli import main
+    from fp3.model.checkpoint import load_checkpoint
+
+    assert (
+        main(["export", "--checkpoint", str(tmp_path / "a"), "--out", str(tmp_path / "ema"), "--use-ema"])
+        == 0
+    )
+    exported, _, _ = load_checkpoint(tmp_path / "ema")
+    params = dict(exported.named_parameters())
+    assert all(torch.equal(params[k], v) for k, v in ea.items())
+    assert any(not torch.equal(ea[k], wa[k]) for k in ea)  # the average is not the last weights
 
 
 @pytest.mark.slow

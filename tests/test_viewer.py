@@ -43,7 +43,9 @@ def test_cluster_vertices_merges_within_a_cell() -> None:
     f = np.array([[0, 1, 2], [1, 3, 2], [1, 3, 4]])
     nv, nf = cluster_vertices(v, f, 0.01)
     assert len(nv) == 4 and len(nf) == 2
-    np.testing.assert_allclose(sorted(map(tuple, nv)), sorted(map(tuple, [v[0], v[1], v[2], (v[3] + v[4]) / 2])))
+    np.testing.assert_allclose(
+        sorted(map(tuple, nv)), sorted(map(tuple, [v[0], v[1], v[2], (v[3] + v[4]) / 2]))
+    )
 
 
 def test_exposure_warning_only_off_loopback() -> None:
@@ -163,10 +165,16 @@ def test_browser_shows_the_cloud_and_the_chunk_and_the_buttons_reach_the_server(
             g = np.linspace(-0.15, 0.15, 60)
             xy = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
             patch = np.concatenate([xy + [0.45, -0.15], np.full((len(xy), 1), 0.01)], axis=1)
-            cloud = np.concatenate([patch, np.tile([1.0, 0.0, 0.0], (len(patch), 1))], axis=1).astype(np.float32)
+            cloud = np.concatenate([patch, np.tile([1.0, 0.0, 0.0], (len(patch), 1))], axis=1).astype(
+                np.float32
+            )
             p_chunk = np.stack([np.full(16, 0.45), np.linspace(0.05, 0.35, 16), np.full(16, 0.25)], axis=1)
-            chunk = ChunkView(np.stack([make_pose(np.eye(3), p) for p in p_chunk]), np.linspace(0, 1, 16), executed=4)
-            viewer.publish(ViewerFrame(clouds={"third_person": cloud}, chunk=chunk, status=ViewerStatus(state="running")))
+            chunk = ChunkView(
+                np.stack([make_pose(np.eye(3), p) for p in p_chunk]), np.linspace(0, 1, 16), executed=4
+            )
+            viewer.publish(
+                ViewerFrame(clouds={"third_person": cloud}, chunk=chunk, status=ViewerStatus(state="running"))
+            )
             deadline = time.monotonic() + 10
             while (viewer.clouds_applied < 1 or viewer.chunks_applied < 1) and time.monotonic() < deadline:
                 time.sleep(0.05)

@@ -1,6 +1,7 @@
-"""Drive Debian's headless Chromium over the DevTools protocol: load a page, click a button, take a screenshot.
+"""Drive Debian's headless Chromium over the DevTools protocol: load a page, click, take a screenshot.
 
-Used by the viewer's tests and by anyone checking a viewer without a display. Chromium runs with the flags that
+Used by the viewer's tests and by anyone checking a viewer without a display. Chromium runs with the flags
+that
 work on a GPU-less machine (software WebGL) and a fresh profile; nothing but 127.0.0.1 is contacted.
 """
 

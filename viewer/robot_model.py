@@ -74,7 +74,11 @@ class RobotModel:
         groups: dict[tuple[int, tuple[int, int, int]], list[tuple[np.ndarray, np.ndarray]]] = {}
         for g in range(m.ngeom):
             b = int(m.geom_bodyid[g])
-            if b not in self.body_ids or m.geom_group[g] != VISUAL_GROUP or m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+            if (
+                b not in self.body_ids
+                or m.geom_group[g] != VISUAL_GROUP
+                or m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH
+            ):
                 continue
             mesh = int(m.geom_dataid[g])
             v0, nv = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
@@ -124,7 +128,7 @@ class RobotModel:
         return np.maximum.accumulate(measured), table
 
     def body_poses(self, q_arm: npt.ArrayLike, gripper_position: float) -> dict[str, FloatArray]:
-        """Each robot body's pose (4x4, base frame) for arm joints ``q_arm`` (7, rad) and a gripper in [0, 1]."""
+        """Each robot body's pose (4x4, base frame) for arm joints ``q_arm`` (7, rad), gripper in [0, 1]."""
         q = np.asarray(q_arm, dtype=np.float64)
         if q.shape != (7,) or not np.all(np.isfinite(q)):
             raise ValueError(f"q_arm must be 7 finite joint positions (rad), got {q}")

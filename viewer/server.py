@@ -163,7 +163,9 @@ class LiveViewer:
         on_command: called (in viser's thread) for each control pressed; must return quickly.
     """
 
-    def __init__(self, config: ViewerConfig | None = None, *, on_command: Callable[[ViewerCommand], None] | None = None) -> None:
+    def __init__(
+        self, config: ViewerConfig | None = None, *, on_command: Callable[[ViewerCommand], None] | None = None
+    ) -> None:
         self.config = config or ViewerConfig()
         self.on_command = on_command
         self.queue: LatestQueue[ViewerFrame] = LatestQueue(maxlen=2)
@@ -254,11 +256,14 @@ class LiveViewer:
     def _build_scene(self) -> None:
         scene = self.server.scene
         scene.set_up_direction("+z")
-        # No HDRI environment: the browser keeps its canvas nearly transparent until the HDRI is decoded, which
+        # No HDRI environment: the browser keeps its canvas nearly transparent until the HDRI is decoded,
+        # which
         # a busy software-GL browser (headless, no GPU) may not get to while the scene streams; the default
         # lights are enough for a robot and point clouds.
         scene.configure_environment_map(hdri=None)
-        scene.add_grid("/grid", width=1.6, height=1.6, cell_size=0.1, section_size=0.5, position=(0.4, 0.0, 0.0))
+        scene.add_grid(
+            "/grid", width=1.6, height=1.6, cell_size=0.1, section_size=0.5, position=(0.4, 0.0, 0.0)
+        )
         self._flange = scene.add_frame("/flange", axes_length=0.08, axes_radius=0.004, visible=False)
         self._chunk_done = None
         self._chunk_todo = None
@@ -281,8 +286,13 @@ class LiveViewer:
             if mesh.body not in self._bodies:
                 self._bodies[mesh.body] = scene.add_frame(f"/robot/{mesh.body}", show_axes=False)
             scene.add_mesh_simple(
-                f"/robot/{mesh.body}/mesh{i}", mesh.vertices, mesh.faces, color=mesh.rgb, flat_shading=False,
-                cast_shadow=False, receive_shadow=False,
+                f"/robot/{mesh.body}/mesh{i}",
+                mesh.vertices,
+                mesh.faces,
+                color=mesh.rgb,
+                flat_shading=False,
+                cast_shadow=False,
+                receive_shadow=False,
             )
         _ = self._robot_model.finger_table
         self._robot_visible(self._robot_box.value)
@@ -301,7 +311,9 @@ class LiveViewer:
             self._pause_btn = gui.add_button("Pause", hint="hold the pose; Start resumes")
             self._stop_btn = gui.add_button("Stop", hint="end the episode and hold the pose")
             self._estop_btn = gui.add_button(
-                "EMERGENCY STOP", color="red", hint="latch the robot's stop: every command is refused until restart"
+                "EMERGENCY STOP",
+                color="red",
+                hint="latch the robot's stop: every command is refused until restart",
             )
             self._readout = gui.add_markdown(self._status_markdown(ViewerStatus()))
         with gui.add_folder("Display"):
@@ -309,7 +321,10 @@ class LiveViewer:
                 role.value: gui.add_checkbox(f"{role.value} cloud", True) for role in CameraRole
             }
             self._colour = gui.add_dropdown(
-                "Colour", ("true", "tint"), initial_value=self.config.colour_mode, hint="true colour or one tint per camera"
+                "Colour",
+                ("true", "tint"),
+                initial_value=self.config.colour_mode,
+                hint="true colour or one tint per camera",
             )
             self._point_size = gui.add_slider("Point size (mm)", 0.5, 10.0, 0.5, self.config.point_size_mm)
             self._robot_box = gui.add_checkbox("Robot", self.config.draw_robot)
@@ -529,19 +544,27 @@ class LiveViewer:
         gcol[:k] = EXECUTED_RGB
         if self._chunk_grip is None:
             self._chunk_grip = scene.add_point_cloud(
-                "/chunk/gripper", p.astype(np.float32), gcol, point_size=0.012, point_shape="circle",
-                precision="float32", visible=visible,
+                "/chunk/gripper",
+                p.astype(np.float32),
+                gcol,
+                point_size=0.012,
+                point_shape="circle",
+                precision="float32",
+                visible=visible,
             )
         else:
             self._chunk_grip.points = p.astype(np.float32)
             self._chunk_grip.colors = gcol
-        self._gripper_text = f"gripper command: next {float(g[min(k, n - 1), 0]):.2f}, end {float(g[-1, 0]):.2f}"
+        self._gripper_text = (
+            f"gripper command: next {float(g[min(k, n - 1), 0]):.2f}, end {float(g[-1, 0]):.2f}"
+        )
         self.chunks_applied += 1
 
     def _status_markdown(self, status: ViewerStatus) -> str:
         lines = [
             f"**State:** {status.state}" + (f" ({status.mode})" if status.mode else ""),
-            f"control {status.control_hz:.1f} Hz · inference {status.inference_ms:.0f} ms · clouds {self.cloud_hz:.1f} Hz",
+            f"control {status.control_hz:.1f} Hz · inference {status.inference_ms:.0f} ms · "
+            f"clouds {self.cloud_hz:.1f} Hz",
             f"tick {status.tick}",
         ]
         gripper = getattr(self, "_gripper_text", "")
@@ -557,7 +580,8 @@ def exposure_warning(host: str, port: int) -> str | None:
     if host in ("127.0.0.1", "localhost", "::1"):
         return None
     return (
-        f"the viewer listens on {host}:{port}: anyone who can reach this port sees the cameras and can press the "
+        f"the viewer listens on {host}:{port}: anyone who can reach this port sees the cameras and can press "
+        "the "
         "robot's controls (Start, Stop). Bind 127.0.0.1 (the default) unless you need remote viewing."
     )
 

@@ -52,12 +52,16 @@ def main(config: Config) -> int:
             obj = _torch_load(config.input, allow_pickle=config.allow_pickle)
             kind = "release" if isinstance(obj, dict) and "model" in obj else "uni3d"
         if kind == "release":
-            model, stats, info = load_release_checkpoint(config.input, config=cfg, use_ema=config.ema, allow_pickle=config.allow_pickle)
+            model, stats, info = load_release_checkpoint(
+                config.input, config=cfg, use_ema=config.ema, allow_pickle=config.allow_pickle
+            )
             ignored: list[str] = []
         else:
             torch.manual_seed(config.seed)
             model = FP3Model(cfg)
-            ignored = load_uni3d_into(model, obj if obj is not None else config.input, allow_pickle=config.allow_pickle)
+            ignored = load_uni3d_into(
+                model, obj if obj is not None else config.input, allow_pickle=config.allow_pickle
+            )
             stats = None
             info = {"source": config.input, "layout": "uni3d", "seed": config.seed}
     except (CheckpointError, ConfigError) as e:
@@ -67,5 +71,7 @@ def main(config: Config) -> int:
     n = sum(p.numel() for p in model.parameters())
     print(f"wrote {out} ({cfg.name}, {n:,} parameters, {'with' if stats else 'without'} normalisation stats)")
     if ignored:
-        print(f"ignored {len(ignored)} Uni3D tensors FP3 does not use: {', '.join(ignored[:8])}{' ...' if len(ignored) > 8 else ''}")
+        print(
+            f"ignored {len(ignored)} Uni3D tensors FP3 does not use: {', '.join(ignored[:8])}{' ...' if len(ignored) > 8 else ''}"
+        )
     return 0

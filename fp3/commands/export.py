@@ -54,8 +54,12 @@ def export(config: Config) -> str:
     extra = {"exported_from": str(src.resolve())}
     if tlora.is_adapter_checkpoint(src):
         if not config.merge_lora:
-            raise CheckpointStateError(f"{src} is a LoRA checkpoint: pass --merge-lora to fold the adapters into its base")
-        model, stats, meta = tlora.load_lora_checkpoint(src, base=config.base or None, allow_pickle=config.allow_pickle)
+            raise CheckpointStateError(
+                f"{src} is a LoRA checkpoint: pass --merge-lora to fold the adapters into its base"
+            )
+        model, stats, meta = tlora.load_lora_checkpoint(
+            src, base=config.base or None, allow_pickle=config.allow_pickle
+        )
         if config.use_ema:
             _copy_ema(model, load_file(str(ema_file)))
         tlora.merge_lora(model)

@@ -22,7 +22,7 @@ class Config(TrainConfig):
     """pre-trained checkpoint: our folder or the released FP3 .pth (empty: a fresh or --init-uni3d model)"""
     use_lora: bool = True
     """train LoRA adapters (as released); False fine-tunes every parameter"""
-    lora: LoRAConfig = LoRAConfig()
+    lora: LoRAConfig = dataclasses.field(default_factory=LoRAConfig)
     """LoRA settings (release values)"""
     out: str = "runs/fp3-finetune"
     """run folder"""

@@ -31,8 +31,10 @@ def main(config: Config) -> int:
         model = FP3Model(cfg)
     counts = count_parameters(model)
     width = max(len(k) for k in counts)
-    print(f"model {cfg.name}: {len(cfg.views)} views {list(cfg.views)}, width {cfg.width}, "
-          f"{cfg.n_enc_layers} fusion + {cfg.n_dec_layers} decoder layers, point trunk {cfg.point_encoder.timm_model}")
+    print(
+        f"model {cfg.name}: {len(cfg.views)} views {list(cfg.views)}, width {cfg.width}, "
+        f"{cfg.n_enc_layers} fusion + {cfg.n_dec_layers} decoder layers, point trunk {cfg.point_encoder.timm_model}"
+    )
     for k, v in counts.items():
         if k == "total":
             print("-" * (width + 16))

@@ -11,6 +11,7 @@ import contextlib
 import dataclasses
 import logging
 import sys
+from pathlib import Path
 from typing import Literal
 
 log = logging.getLogger("fp3.run")
@@ -74,22 +75,38 @@ class Config:
 
 
 def main(config: Config) -> int:
-    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError, RunnerConfig, RunSession, ScriptedCirclePolicy
+    from fp3.runner import (
+        FP3ChunkPolicy,
+        PolicyUnavailableError,
+        RunnerConfig,
+        RunSession,
+        ScriptedCirclePolicy,
+    )
     from robot.errors import RobotError
 
     if config.robot == "franka" and not config.site_config:
-        print("fp3 run --robot franka needs --site-config site.toml (the robot host, the cameras and their "
-              "calibration file)", file=sys.stderr)
+        print(
+            "fp3 run --robot franka needs --site-config site.toml (the robot host, the cameras and their "
+            "calibration file)",
+            file=sys.stderr,
+        )
         return 2
     if not config.scripted and not config.checkpoint:
-        print("fp3 run: give --checkpoint PATH (or --scripted to try the loop without a model)", file=sys.stderr)
+        print(
+            "fp3 run: give --checkpoint PATH (or --scripted to try the loop without a model)", file=sys.stderr
+        )
         return 2
     try:
-        runner_config = RunnerConfig(mode=config.mode, max_steps=config.max_steps, inference_timeout_s=config.inference_timeout_s)
+        runner_config = RunnerConfig(
+            mode=config.mode, max_steps=config.max_steps, inference_timeout_s=config.inference_timeout_s
+        )
     except ValueError as exc:
         print(f"fp3 run: {exc}", file=sys.stderr)
         return 2
 
+    if not config.scripted and not Path(config.checkpoint).exists():
+        print(f"fp3 run: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
+        return 2
     if config.scripted:
         policy = ScriptedCirclePolicy()
     else:
@@ -97,7 +114,8 @@ def main(config: Config) -> int:
         if not zero and not config.language_cache and config.robot == "sim":
             zero = True
             print(
-                "WARNING: no --language-cache given: the policy gets a zero language embedding and ignores the "
+                "WARNING: no --language-cache given: the policy gets a zero language embedding and ignores "
+                "the "
                 "instruction (fine for a random or language-free checkpoint; not for a trained one).",
                 file=sys.stderr,
             )
@@ -127,8 +145,12 @@ def main(config: Config) -> int:
                 from viewer.server import LiveViewer, ViewerConfig
 
                 viewer = LiveViewer(
-                    ViewerConfig(host=config.host, port=config.port, point_size_mm=config.point_size_mm,
-                                 instruction=config.instruction)
+                    ViewerConfig(
+                        host=config.host,
+                        port=config.port,
+                        point_size_mm=config.point_size_mm,
+                        instruction=config.instruction,
+                    )
                 )
                 viewer.start()
             stack.enter_context(env)
@@ -140,6 +162,7 @@ def main(config: Config) -> int:
                 record_dir=config.record_dir or None,
                 record_frames=config.record_frames,
                 home_on_start=config.home,
+                robot_serial="sim" if config.robot == "sim" else f"panda-{config.site_config}",
             )
             try:
                 session.serve(config.instruction, autostart=config.autostart, linger=config.linger)
@@ -149,8 +172,10 @@ def main(config: Config) -> int:
                 print(f"recorded: {path}")
             last = session.results[-1] if session.results else None
             if last is not None:
-                print(f"episode: {last.state}, {last.ticks} ticks, {last.chunks} chunks, {last.holds} held ticks"
-                      + (f" ({last.message})" if last.message else ""))
+                print(
+                    f"episode: {last.state}, {last.ticks} ticks, {last.chunks} chunks, "
+                    f"{last.holds} held ticks" + (f" ({last.message})" if last.message else "")
+                )
             return 0 if last is None or last.state in ("done", "stopped") else 1
     except RobotError as exc:
         print(f"fp3 run: {exc}", file=sys.stderr)
@@ -176,7 +201,10 @@ def _franka_env(config: Config):  # noqa: ANN202 - robot.env.RobotEnv | None
 
     site = load_site_config(config.site_config)
     if site.calibration_file is None:
-        print(f"fp3 run: {config.site_config} names no calibration file; run `fp3 calibrate` first", file=sys.stderr)
+        print(
+            f"fp3 run: {config.site_config} names no calibration file; run `fp3 calibrate` first",
+            file=sys.stderr,
+        )
         return None
     from calibration.store import CalibrationStore
 

@@ -49,13 +49,19 @@ def run(config, *, command: str) -> int:
         print(f"fp3 {command}: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"fp3 {command}: interrupted; the last complete checkpoint in {config.out}/checkpoints is intact "
-              "(continue with --resume)", file=sys.stderr)
+        print(
+            f"fp3 {command}: interrupted; the last complete checkpoint in {config.out}/checkpoints is intact "
+            "(continue with --resume)",
+            file=sys.stderr,
+        )
         return 130
     if result.losses and os.environ.get("RANK", "0") == "0":
         logging.getLogger("fp3.train").info(
-            "done: step %d, last loss %.4f, %.1f samples/s, checkpoint %s", result.step, result.losses[-1],
-            result.samples_per_s, result.checkpoint,
+            "done: step %d, last loss %.4f, %.1f samples/s, checkpoint %s",
+            result.step,
+            result.losses[-1],
+            result.samples_per_s,
+            result.checkpoint,
         )
     return 0
 

@@ -6,5 +6,6 @@
 
 from fp3.model.config import ModelConfig, PointEncoderConfig, get_config
 from fp3.model.model import FP3Model, count_parameters
+from fp3.model.normalization import NormStats
 
-__all__ = ["FP3Model", "ModelConfig", "PointEncoderConfig", "count_parameters", "get_config"]
+__all__ = ["FP3Model", "ModelConfig", "NormStats", "PointEncoderConfig", "count_parameters", "get_config"]

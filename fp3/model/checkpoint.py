@@ -68,7 +68,9 @@ def _checkpoint_dir(path: str | Path) -> Path:
     if p.is_file() and p.name == WEIGHTS:
         p = p.parent
     if not p.is_dir():
-        raise CheckpointError(f"checkpoint {p}: not a folder (our checkpoints are folders with {WEIGHTS} and {CONFIG})")
+        raise CheckpointError(
+            f"checkpoint {p}: not a folder (our checkpoints are folders with {WEIGHTS} and {CONFIG})"
+        )
     for name in (WEIGHTS, CONFIG):
         if not (p / name).is_file():
             raise CheckpointError(f"checkpoint {p}: missing {name}")
@@ -112,7 +114,11 @@ def _load_strict(model: torch.nn.Module, sd: Mapping[str, torch.Tensor], source:
     ours = model.state_dict()
     missing = sorted(set(ours) - set(sd))
     unexpected = sorted(set(sd) - set(ours))
-    shapes = [f"{k}: file {tuple(sd[k].shape)} vs model {tuple(v.shape)}" for k, v in ours.items() if k in sd and sd[k].shape != v.shape]
+    shapes = [
+        f"{k}: file {tuple(sd[k].shape)} vs model {tuple(v.shape)}"
+        for k, v in ours.items()
+        if k in sd and sd[k].shape != v.shape
+    ]
     if missing or unexpected or shapes:
         raise CheckpointError(_listing(f"{source} does not match the model", missing, unexpected, shapes))
     model.load_state_dict({k: v.to(ours[k].dtype) for k, v in sd.items()}, strict=True, assign=True)
@@ -121,7 +127,11 @@ def _load_strict(model: torch.nn.Module, sd: Mapping[str, torch.Tensor], source:
 
 def _listing(title: str, missing: list[str], unexpected: list[str], shapes: list[str]) -> str:
     lines = [title + ":"]
-    for name, items in (("missing from the file", missing), ("not in the model", unexpected), ("shape mismatch", shapes)):
+    for name, items in (
+        ("missing from the file", missing),
+        ("not in the model", unexpected),
+        ("shape mismatch", shapes),
+    ):
         if items:
             lines.append(f"  {name} ({len(items)}):")
             lines += [f"    {x}" for x in items[:50]]
@@ -146,7 +156,7 @@ def _torch_load(path: str | Path, *, allow_pickle: bool) -> Any:
     try:
         with torch.serialization.safe_globals(safe):
             return torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - the weights-only unpickler raises several types
+    except Exception as e:
         if not allow_pickle:
             raise CheckpointError(
                 f"{p}: cannot be read as plain tensors ({type(e).__name__}: {str(e).splitlines()[0][:200]}). "
@@ -163,7 +173,9 @@ UNI3D_UNUSED_VISUAL = ("patch_embed", "pos_embed", "cls_token", "head", "rope", 
 UNI3D_UNUSED_TOP = ("logit_scale",)
 
 
-def uni3d_state_dict(source: str | Path | Mapping[str, Any], *, allow_pickle: bool = False) -> dict[str, torch.Tensor]:
+def uni3d_state_dict(
+    source: str | Path | Mapping[str, Any], *, allow_pickle: bool = False
+) -> dict[str, torch.Tensor]:
     """The raw ``module`` state dict of a Uni3D ``model.pt`` (DeepSpeed model states), or of a dict given."""
     obj = _torch_load(source, allow_pickle=allow_pickle) if isinstance(source, (str, Path)) else source
     if isinstance(obj, Mapping) and "module" in obj:
@@ -171,11 +183,15 @@ def uni3d_state_dict(source: str | Path | Mapping[str, Any], *, allow_pickle: bo
     elif isinstance(obj, Mapping) and "state_dict" in obj:
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):
-        raise CheckpointError(f"Uni3D checkpoint {source}: expected a dict with 'module', got {type(obj).__name__}")
-    return {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+        raise CheckpointError(
+            f"Uni3D checkpoint {source}: expected a dict with 'module', got {type(obj).__name__}"
+        )
+    return {(k.removeprefix("module.")): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
 
 
-def map_uni3d(sd: Mapping[str, torch.Tensor], encoder: Uni3DPointEncoder, *, source: str = "Uni3D checkpoint") -> tuple[dict[str, torch.Tensor], list[str]]:
+def map_uni3d(
+    sd: Mapping[str, torch.Tensor], encoder: Uni3DPointEncoder, *, source: str = "Uni3D checkpoint"
+) -> tuple[dict[str, torch.Tensor], list[str]]:
     """Uni3D keys -> our encoder's keys (FP3's recipe: drop ``point_encoder.``, ``visual.`` -> ``visual_``).
 
     Returns (state dict for ``encoder``, the keys deliberately ignored). Every other key must map; every encoder
@@ -204,21 +220,40 @@ def map_uni3d(sd: Mapping[str, torch.Tensor], encoder: Uni3DPointEncoder, *, sou
             continue
         out[k2] = v
     missing = sorted(set(ours) - set(out))
-    shapes = [f"{k}: file {tuple(v.shape)} vs encoder {tuple(ours[k].shape)}" for k, v in out.items() if v.shape != ours[k].shape]
+    shapes = [
+        f"{k}: file {tuple(v.shape)} vs encoder {tuple(ours[k].shape)}"
+        for k, v in out.items()
+        if v.shape != ours[k].shape
+    ]
     if missing or unknown or shapes:
-        raise CheckpointError(_listing(f"{source} does not fit the {encoder.cfg.timm_model} point encoder", missing, sorted(unknown), shapes))
+        raise CheckpointError(
+            _listing(
+                f"{source} does not fit the {encoder.cfg.timm_model} point encoder",
+                missing,
+                sorted(unknown),
+                shapes,
+            )
+        )
     # Uni3D trained in DeepSpeed fp16: cast to the encoder's dtypes (fp32), buffers keep int64 counters
     return {k: v.to(ours[k].dtype) for k, v in out.items()}, sorted(ignored)
 
 
-def load_uni3d_into(model: FP3Model, source: str | Path | Mapping[str, Any], *, views: tuple[str, ...] | None = None, allow_pickle: bool = False) -> list[str]:
+def load_uni3d_into(
+    model: FP3Model,
+    source: str | Path | Mapping[str, Any],
+    *,
+    views: tuple[str, ...] | None = None,
+    allow_pickle: bool = False,
+) -> list[str]:
     """Load a Uni3D checkpoint into each (or the named) view encoder of ``model``, strictly; returns ignored keys."""
     sd = uni3d_state_dict(source, allow_pickle=allow_pickle)
     names = list(model.point_encoders.keys()) if views is None else list(views)
     ignored: list[str] = []
     for name in names:
         enc = model.point_encoders[name]
-        mapped, ignored = map_uni3d(sd, enc, source=str(source) if isinstance(source, (str, Path)) else "Uni3D state dict")
+        mapped, ignored = map_uni3d(
+            sd, enc, source=str(source) if isinstance(source, (str, Path)) else "Uni3D state dict"
+        )
         enc.load_state_dict(mapped, strict=True)
     return ignored
 
@@ -236,7 +271,12 @@ def _release_config(ckpt: Mapping[str, Any], base: ModelConfig) -> ModelConfig:
     changes: dict[str, Any] = {}
     ddim = algo.get("ddim") or {}
     if ddim.get("enabled"):
-        for ours, theirs in (("num_train_timesteps", "num_train_timesteps"), ("num_inference_steps", "num_inference_timesteps"), ("beta_schedule", "beta_schedule"), ("clip_sample", "clip_sample")):
+        for ours, theirs in (
+            ("num_train_timesteps", "num_train_timesteps"),
+            ("num_inference_steps", "num_inference_timesteps"),
+            ("beta_schedule", "beta_schedule"),
+            ("clip_sample", "clip_sample"),
+        ):
             if theirs in ddim:
                 changes[ours] = ddim[theirs]
     if "noise_samples" in algo:
@@ -277,7 +317,11 @@ def load_release_checkpoint(
         raise CheckpointError(f"{path}: {e}") from None
     model.load_state_dict(sd, strict=True, assign=True)
     model.materialize_nonpersistent_buffers()
-    stats = NormStats.from_release(ckpt["action_normalization_stats"], source=str(path)) if ckpt.get("action_normalization_stats") else None
+    stats = (
+        NormStats.from_release(ckpt["action_normalization_stats"], source=str(path))
+        if ckpt.get("action_normalization_stats")
+        else None
+    )
     info = {"source": str(path), "layout": "release", "part": part, "algo_name": ckpt.get("algo_name")}
     return model.to(device).eval(), stats, info
 
@@ -289,7 +333,20 @@ def save_release_checkpoint(path: str | Path, model: FP3Model, stats: NormStats 
     ckpt = {
         "model": {"nets": to_release(model), "ema": None},
         "algo_name": "mdt",
-        "config": json.dumps({"algo": {"ddim": {"enabled": True, "num_train_timesteps": model.cfg.num_train_timesteps, "num_inference_timesteps": model.cfg.num_inference_steps, "beta_schedule": model.cfg.beta_schedule, "clip_sample": model.cfg.clip_sample}, "noise_samples": model.cfg.noise_samples}}),
+        "config": json.dumps(
+            {
+                "algo": {
+                    "ddim": {
+                        "enabled": True,
+                        "num_train_timesteps": model.cfg.num_train_timesteps,
+                        "num_inference_timesteps": model.cfg.num_inference_steps,
+                        "beta_schedule": model.cfg.beta_schedule,
+                        "clip_sample": model.cfg.clip_sample,
+                    },
+                    "noise_samples": model.cfg.noise_samples,
+                }
+            }
+        ),
         "action_normalization_stats": None
         if stats is None
         else {k: {kk: np.asarray(vv) for kk, vv in v.items()} for k, v in stats.to_release().items()},

@@ -146,15 +146,21 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.width % self.n_heads:
-            raise ConfigError(f"model config {self.name!r}: width {self.width} is not divisible by n_heads {self.n_heads}")
+            raise ConfigError(
+                f"model config {self.name!r}: width {self.width} is not divisible by n_heads {self.n_heads}"
+            )
         if not self.views:
             raise ConfigError(f"model config {self.name!r}: views is empty")
         if len(set(self.views)) != len(self.views):
             raise ConfigError(f"model config {self.name!r}: views has duplicates: {self.views}")
         if not 0 < self.action_horizon <= self.pred_horizon - self.obs_horizon + 1:
-            raise ConfigError(f"model config {self.name!r}: action_horizon {self.action_horizon} does not fit the chunk")
+            raise ConfigError(
+                f"model config {self.name!r}: action_horizon {self.action_horizon} does not fit the chunk"
+            )
         if self.num_inference_steps < 1 or self.num_inference_steps > self.num_train_timesteps:
-            raise ConfigError(f"model config {self.name!r}: num_inference_steps must be in 1..num_train_timesteps")
+            raise ConfigError(
+                f"model config {self.name!r}: num_inference_steps must be in 1..num_train_timesteps"
+            )
         if self.prediction_type != "epsilon":
             raise ConfigError(f"model config {self.name!r}: only prediction_type 'epsilon' is implemented")
 

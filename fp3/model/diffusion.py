@@ -57,7 +57,9 @@ class DDIMSampler:
             x0 = x0.clamp(-1.0, 1.0)
         return sp * x0 + s1p * eps
 
-    def run(self, denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    def run(
+        self, denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor
+    ) -> torch.Tensor:
         """Denoise ``x`` (pure noise) to a clean sample; ``denoise(x, t)`` returns the predicted noise."""
         for i, t in enumerate(self.timesteps):
             tt = torch.full((x.shape[0],), t, device=x.device, dtype=torch.long)

@@ -72,7 +72,7 @@ def _read_weights(path: Path) -> dict[str, Any]:
     sd = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(sd, dict) and "state_dict" in sd:
         sd = sd["state_dict"]
-    return {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in sd.items()}
+    return {(k.removeprefix("module.")): v for k, v in sd.items()}
 
 
 class TextEncoder:
@@ -95,18 +95,32 @@ class TextEncoder:
         _register_config(config_file)
         cfg = open_clip.get_model_config(model_name)
         if cfg is None:
-            raise LanguageModelError(f"unknown open_clip model {model_name!r} (give its JSON with config_file)")
+            raise LanguageModelError(
+                f"unknown open_clip model {model_name!r} (give its JSON with config_file)"
+            )
         text_cfg = dict(cfg["text_cfg"])
         if text_cfg.get("hf_model_name"):
-            raise LanguageModelError(f"open_clip model {model_name!r} has a Hugging Face text tower; not supported here")
-        path = Path(weights) if weights is not None else find_weights(model_name, pretrained, cache_dir=cache_dir)
+            raise LanguageModelError(
+                f"open_clip model {model_name!r} has a Hugging Face text tower; not supported here"
+            )
+        path = (
+            Path(weights)
+            if weights is not None
+            else find_weights(model_name, pretrained, cache_dir=cache_dir)
+        )
         sd = _read_weights(path)
         custom = bool(cfg.get("custom_text")) or any(k.startswith("text.") for k in sd)
         tower = _build_text_tower(cfg["embed_dim"], text_cfg, quick_gelu=bool(cfg.get("quick_gelu", False)))
         if custom:
             text_sd = {k[len("text.") :]: v for k, v in sd.items() if k.startswith("text.")}
         else:
-            parts = ("token_embedding.", "positional_embedding", "transformer.", "ln_final.", "text_projection")
+            parts = (
+                "token_embedding.",
+                "positional_embedding",
+                "transformer.",
+                "ln_final.",
+                "text_projection",
+            )
             text_sd = {k: v for k, v in sd.items() if k.startswith(parts)}
         ours = tower.state_dict()
         missing = sorted(set(ours) - set(text_sd))
@@ -167,7 +181,9 @@ class EmbeddingCache:
     @property
     def encoder(self) -> TextEncoder:
         if self._encoder is None:
-            self._encoder = TextEncoder(self.model_name, self.pretrained, weights=self._weights, config_file=self._config_file)
+            self._encoder = TextEncoder(
+                self.model_name, self.pretrained, weights=self._weights, config_file=self._config_file
+            )
         return self._encoder
 
     def get(self, text: str) -> np.ndarray:

@@ -18,8 +18,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 from fp3.model.config import ModelConfig
 from fp3.model.diffusion import DDIMSampler, make_scheduler
@@ -41,7 +41,9 @@ class FP3Model(nn.Module):
             {n: Uni3DPointEncoder(pe, augment_at_inference=cfg.augment_at_inference) for n in names}
         )
         D = cfg.width
-        self.state_emb = nn.Sequential(nn.Linear(cfg.proprio_dim, cfg.state_hidden), nn.Mish(), nn.Linear(cfg.state_hidden, D))
+        self.state_emb = nn.Sequential(
+            nn.Linear(cfg.proprio_dim, cfg.state_hidden), nn.Mish(), nn.Linear(cfg.state_hidden, D)
+        )
         self.camera_emb = nn.Linear(pe.embed_dim, D)
         self.lang_emb = nn.Linear(cfg.lang_dim, D)
         self.denoiser = Denoiser(cfg)
@@ -58,7 +60,9 @@ class FP3Model(nn.Module):
                 if buf is None or not buf.is_meta:
                     continue
                 if name != "k_bias":
-                    raise RuntimeError(f"non-persistent buffer {mod_name}.{name} has no known value to rebuild")
+                    raise RuntimeError(
+                        f"non-persistent buffer {mod_name}.{name} has no known value to rebuild"
+                    )
                 mod._buffers[name] = torch.zeros(buf.shape, dtype=buf.dtype, device=device)
 
     # ----------------------------------------------------------------------------------------------- encoding
@@ -67,14 +71,23 @@ class FP3Model(nn.Module):
         if isinstance(point_clouds, Mapping):
             missing = [v for v in cfg.views if v not in point_clouds]
             if missing:
-                raise KeyError(f"point_clouds lacks view(s) {missing}; the model's views are {list(cfg.views)}")
+                raise KeyError(
+                    f"point_clouds lacks view(s) {missing}; the model's views are {list(cfg.views)}"
+                )
             pcs = [torch.as_tensor(point_clouds[v]) for v in cfg.views]
             if len({p.shape for p in pcs}) != 1:
-                raise ValueError(f"point clouds of all views must have one shape, got {[tuple(p.shape) for p in pcs]}")
+                raise ValueError(
+                    f"point clouds of all views must have one shape, got {[tuple(p.shape) for p in pcs]}"
+                )
             pcs = torch.stack(pcs, dim=2)
         else:
             pcs = point_clouds
-        if pcs.ndim != 5 or pcs.shape[1] != cfg.obs_horizon or pcs.shape[2] != len(cfg.views) or pcs.shape[-1] != 6:
+        if (
+            pcs.ndim != 5
+            or pcs.shape[1] != cfg.obs_horizon
+            or pcs.shape[2] != len(cfg.views)
+            or pcs.shape[-1] != 6
+        ):
             raise ValueError(
                 f"point_clouds must be (B, To={cfg.obs_horizon}, V={len(cfg.views)}, N, 6), got {tuple(pcs.shape)}"
             )
@@ -111,7 +124,9 @@ class FP3Model(nn.Module):
         proprio = torch.nan_to_num(torch.as_tensor(obs["proprio"]).float(), nan=0.0, posinf=0.0, neginf=0.0)
         lang = torch.nan_to_num(torch.as_tensor(obs["lang"]).float(), nan=0.0, posinf=0.0, neginf=0.0)
         if proprio.ndim != 3 or proprio.shape[1:] != (cfg.obs_horizon, cfg.proprio_dim):
-            raise ValueError(f"proprio must be (B, {cfg.obs_horizon}, {cfg.proprio_dim}), got {tuple(proprio.shape)}")
+            raise ValueError(
+                f"proprio must be (B, {cfg.obs_horizon}, {cfg.proprio_dim}), got {tuple(proprio.shape)}"
+            )
         if lang.ndim != 2 or lang.shape[1] != cfg.lang_dim:
             raise ValueError(f"lang must be (B, {cfg.lang_dim}), got {tuple(lang.shape)}")
         cams = self.encode_points(obs["point_clouds"])
@@ -142,7 +157,9 @@ class FP3Model(nn.Module):
         actions = torch.as_tensor(batch["actions"]).float()
         cfg = self.cfg
         if actions.ndim != 3 or actions.shape[1:] != (cfg.pred_horizon, cfg.action_dim):
-            raise ValueError(f"actions must be (B, {cfg.pred_horizon}, {cfg.action_dim}), got {tuple(actions.shape)}")
+            raise ValueError(
+                f"actions must be (B, {cfg.pred_horizon}, {cfg.action_dim}), got {tuple(actions.shape)}"
+            )
         actions = torch.nan_to_num(actions, nan=0.0, posinf=0.0, neginf=0.0)
         tokens = self.encode_obs(batch)
         B = actions.shape[0]

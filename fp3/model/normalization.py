@@ -40,7 +40,9 @@ def _tuple(x: npt.ArrayLike, n: int, name: str) -> tuple[float, ...]:
     return tuple(float(v) for v in a)
 
 
-def _scale_offset(lo_in: np.ndarray, hi_in: np.ndarray, bound: float, eps: float) -> tuple[np.ndarray, np.ndarray]:
+def _scale_offset(
+    lo_in: np.ndarray, hi_in: np.ndarray, bound: float, eps: float
+) -> tuple[np.ndarray, np.ndarray]:
     rng = hi_in - lo_in
     ignore = rng < eps
     rng = np.where(ignore, 2 * bound, rng)
@@ -81,7 +83,9 @@ class NormStats:
     def proprio_scale_offset(self) -> tuple[np.ndarray, np.ndarray]:
         if self.proprio_min is None:
             raise StatsError("normalisation stats have no proprio min/max")
-        return _scale_offset(np.array(self.proprio_min), np.array(self.proprio_max), self.bound, self.range_eps)
+        return _scale_offset(
+            np.array(self.proprio_min), np.array(self.proprio_max), self.bound, self.range_eps
+        )
 
     def normalize_action(self, a: npt.ArrayLike) -> np.ndarray:
         s, o = self.action_scale_offset()
@@ -129,7 +133,9 @@ class NormStats:
                 scale = np.asarray(entry["scale"], dtype=np.float64).reshape(-1)
                 offset = np.asarray(entry["offset"], dtype=np.float64).reshape(-1)
             except (KeyError, TypeError) as e:
-                raise StatsError(f"{source}: action_normalization_stats[{key!r}] needs 'scale' and 'offset'") from e
+                raise StatsError(
+                    f"{source}: action_normalization_stats[{key!r}] needs 'scale' and 'offset'"
+                ) from e
             if scale.shape != (n,) or offset.shape != (n,):
                 raise StatsError(f"{source}: action_normalization_stats[{key!r}] must have {n} numbers")
             mins += list(offset - scale * RELEASE_BOUND)
@@ -142,7 +148,10 @@ class NormStats:
         out = {}
         i = 0
         for key, n in RELEASE_ACTION_KEYS:
-            out[key] = {"scale": s[i : i + n].reshape(1, n).astype(np.float32), "offset": o[i : i + n].reshape(1, n).astype(np.float32)}
+            out[key] = {
+                "scale": s[i : i + n].reshape(1, n).astype(np.float32),
+                "offset": o[i : i + n].reshape(1, n).astype(np.float32),
+            }
             i += n
         return out
 

@@ -54,7 +54,9 @@ class ActionChunk:
 
 def proprio_from_state(state: Any) -> np.ndarray:
     """(7,) proprio of a :class:`robot.types.RobotState`: ``cartesian_position`` (6) then gripper position."""
-    return np.concatenate([np.asarray(state.cartesian_position, dtype=np.float64), [float(state.gripper_position)]])
+    return np.concatenate(
+        [np.asarray(state.cartesian_position, dtype=np.float64), [float(state.gripper_position)]]
+    )
 
 
 def actions_to_robot(actions: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +86,9 @@ class FP3Policy:
         cuda_graph: bool = False,
     ) -> None:
         if stats is None:
-            raise ValueError("FP3Policy needs the action normalisation stats (this checkpoint has none: train it first)")
+            raise ValueError(
+                "FP3Policy needs the action normalisation stats (this checkpoint has none: train it first)"
+            )
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
@@ -114,7 +118,11 @@ class FP3Policy:
         """From our checkpoint folder, or a released FP3 ``.pth`` (recognised by being a file, not a folder)."""
         from fp3.model.checkpoint import load_checkpoint, load_release_checkpoint
 
-        dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        dev = (
+            torch.device(device)
+            if device is not None
+            else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        )
         p = Path(path)
         if p.is_file() and p.suffix != ".safetensors":
             model, stats, _ = load_release_checkpoint(p, allow_pickle=allow_pickle, device=dev)
@@ -128,19 +136,27 @@ class FP3Policy:
         return cls(model, stats, device=dev, language=language, **kwargs)
 
     # ------------------------------------------------------------------------------------------ inputs
-    def _inputs(self, point_clouds, proprio, instruction, lang_embedding) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _inputs(
+        self, point_clouds, proprio, instruction, lang_embedding
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.cfg
         missing = [v for v in cfg.views if v not in point_clouds]
         if missing:
-            raise PolicyInputError(f"point_clouds lacks view(s) {missing}; this policy's views are {list(cfg.views)}")
+            raise PolicyInputError(
+                f"point_clouds lacks view(s) {missing}; this policy's views are {list(cfg.views)}"
+            )
         pcs = []
         for v in cfg.views:
             a = np.asarray(point_clouds[v], dtype=np.float32)
             if a.ndim != 3 or a.shape[0] != cfg.obs_horizon or a.shape[2] != 6:
-                raise PolicyInputError(f"point_clouds[{v!r}] must be ({cfg.obs_horizon}, N, 6), got {a.shape}")
+                raise PolicyInputError(
+                    f"point_clouds[{v!r}] must be ({cfg.obs_horizon}, N, 6), got {a.shape}"
+                )
             pcs.append(a)
         if len({a.shape for a in pcs}) != 1:
-            raise PolicyInputError(f"all views need the same number of points, got {[a.shape[1] for a in pcs]}")
+            raise PolicyInputError(
+                f"all views need the same number of points, got {[a.shape[1] for a in pcs]}"
+            )
         pc = torch.from_numpy(np.stack(pcs, axis=1)[None]).to(self.device)
         pr = np.asarray(proprio, dtype=np.float64)
         if pr.shape != (cfg.obs_horizon, cfg.proprio_dim):
@@ -151,7 +167,9 @@ class FP3Policy:
             if instruction is None:
                 raise PolicyInputError("give the instruction (a string) or its lang_embedding")
             if self.language is None:
-                raise PolicyInputError("this policy has no language cache: build it with language_cache=... or pass lang_embedding")
+                raise PolicyInputError(
+                    "this policy has no language cache: build it with language_cache=... or pass lang_embedding"
+                )
             lang_embedding = self.language.get(instruction)
         le = np.asarray(lang_embedding, dtype=np.float32).reshape(-1)
         if le.shape != (cfg.lang_dim,):
@@ -163,7 +181,9 @@ class FP3Policy:
         )
 
     # ------------------------------------------------------------------------------------------ running
-    def _run(self, pc: torch.Tensor, proprio: torch.Tensor, lang: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    def _run(
+        self, pc: torch.Tensor, proprio: torch.Tensor, lang: torch.Tensor, noise: torch.Tensor
+    ) -> torch.Tensor:
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             context = self.model.context({"point_clouds": pc, "proprio": proprio, "lang": lang})
             sampler = self.model.sampler(self.num_inference_steps)
@@ -204,7 +224,9 @@ class FP3Policy:
         gen = None
         if seed is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
-        noise = torch.randn((1, self.cfg.pred_horizon, self.cfg.action_dim), device=self.device, generator=gen)
+        noise = torch.randn(
+            (1, self.cfg.pred_horizon, self.cfg.action_dim), device=self.device, generator=gen
+        )
         out = self._run_graph(pc, pr, le, noise) if self.cuda_graph else self._run(pc, pr, le, noise)
         return out[0].float().cpu().numpy()
 
@@ -219,7 +241,11 @@ class FP3Policy:
     ) -> ActionChunk:
         """The 16-step chunk in robot units (see the module doc for the inputs)."""
         norm = self.predict_normalized(
-            point_clouds=point_clouds, proprio=proprio, instruction=instruction, lang_embedding=lang_embedding, seed=seed
+            point_clouds=point_clouds,
+            proprio=proprio,
+            instruction=instruction,
+            lang_embedding=lang_embedding,
+            seed=seed,
         )
         T, grip = actions_to_robot(self.stats.unnormalize_action(norm))
         return ActionChunk(

@@ -44,11 +44,15 @@ def our_to_release_name(key: str, cfg: ModelConfig) -> str:
     if key.startswith("point_encoders."):
         view, rest = key[len("point_encoders.") :].split(".", 1)
         if view == SHARED_VIEW:
-            raise KeyMapError("the released layout has one encoder per view; a shared-encoder model has no map")
+            raise KeyMapError(
+                "the released layout has one encoder per view; a shared-encoder model has no map"
+            )
         try:
             rkey = RELEASE_VIEW_KEYS[view]
         except KeyError:
-            raise KeyMapError(f"view {view!r} has no released name (known: {sorted(RELEASE_VIEW_KEYS)})") from None
+            raise KeyMapError(
+                f"view {view!r} has no released name (known: {sorted(RELEASE_VIEW_KEYS)})"
+            ) from None
         return f"{OBS}obs_nets.{rkey}.{rest}"
     for glue in ("state_emb.", "camera_emb.", "lang_emb."):
         if key.startswith(glue):
@@ -74,7 +78,9 @@ def is_lora_layout(sd: Mapping[str, torch.Tensor]) -> bool:
     return any(".lora_A." in k or ".base_layer." in k for k in sd)
 
 
-def merge_lora(sd: Mapping[str, torch.Tensor], *, alpha: float = RELEASE_LORA_ALPHA) -> dict[str, torch.Tensor]:
+def merge_lora(
+    sd: Mapping[str, torch.Tensor], *, alpha: float = RELEASE_LORA_ALPHA
+) -> dict[str, torch.Tensor]:
     """Fold peft LoRA adapters into plain weights and strip peft's names (``base_model.model.``, ``base_layer``)."""
     out: dict[str, torch.Tensor] = {}
     lora_a: dict[str, torch.Tensor] = {}
@@ -132,7 +138,11 @@ def from_release(
         out[k] = v.to(ours[k].dtype)
     if missing or unexpected or shapes:
         lines = ["the released FP3 state dict does not match this model's layout:"]
-        for title, items in (("missing from the checkpoint", missing), ("not in the model", unexpected), ("shape mismatch", shapes)):
+        for title, items in (
+            ("missing from the checkpoint", missing),
+            ("not in the model", unexpected),
+            ("shape mismatch", shapes),
+        ):
             if items:
                 lines.append(f"  {title} ({len(items)}):")
                 lines += [f"    {x}" for x in items[:50]]

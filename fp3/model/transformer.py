@@ -21,8 +21,8 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 from fp3.model.config import ModelConfig
 
@@ -30,7 +30,9 @@ from fp3.model.config import ModelConfig
 class Attention(nn.Module):
     """Multi-head self-attention with the release's key names (``key``, ``query``, ``value``, ``c_proj``)."""
 
-    def __init__(self, dim: int, n_heads: int, attn_pdrop: float, resid_pdrop: float, *, causal: bool) -> None:
+    def __init__(
+        self, dim: int, n_heads: int, attn_pdrop: float, resid_pdrop: float, *, causal: bool
+    ) -> None:
         super().__init__()
         self.key = nn.Linear(dim, dim)
         self.query = nn.Linear(dim, dim)
@@ -156,7 +158,9 @@ class Denoiser(nn.Module):
             SinusoidalPosEmb(D), nn.Linear(D, 4 * D), nn.Mish(), nn.Linear(4 * D, D)
         )
         self.action_emb = nn.Linear(cfg.action_dim, D)
-        self.action_pred = nn.Sequential(nn.Linear(D, cfg.mlp_size), nn.GELU(), nn.Linear(cfg.mlp_size, cfg.action_dim))
+        self.action_pred = nn.Sequential(
+            nn.Linear(D, cfg.mlp_size), nn.GELU(), nn.Linear(cfg.mlp_size, cfg.action_dim)
+        )
         self.encoder = TransformerEncoder(cfg)
         self.decoder = TransformerFiLMDecoder(cfg)
 

@@ -14,7 +14,7 @@ its state-dict keys and Uni3D's (after FP3's ``visual.`` -> ``visual_`` rename) 
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fp3.model.config import ConfigError, PointEncoderConfig
 

@@ -24,7 +24,9 @@ class ChunkAgent:
         instruction: passed to the policy when the observation carries none.
     """
 
-    def __init__(self, policy: ChunkPolicy, config: RunnerConfig | None = None, *, instruction: str = "") -> None:
+    def __init__(
+        self, policy: ChunkPolicy, config: RunnerConfig | None = None, *, instruction: str = ""
+    ) -> None:
         self.policy = policy
         self.config = config or RunnerConfig()
         self.instruction = instruction
@@ -47,7 +49,9 @@ class ChunkAgent:
         else:
             self._history.append(observation)
         if self._chunk is None or self._step >= cfg.action_horizon:
-            self._chunk = self.policy.predict_chunk(list(self._history), observation.instruction or self.instruction)
+            self._chunk = self.policy.predict_chunk(
+                list(self._history), observation.instruction or self.instruction
+            )
             self.chunks.append(self._chunk)
             self._step = 0
         action = self._chunk.action(cfg.first_index + self._step)

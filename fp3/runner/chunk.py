@@ -53,11 +53,16 @@ class ActionChunk:
 
     def action(self, index: int) -> Action:
         """The chunk's ``index``-th action."""
-        return Action(T_base_flange=np.array(self.T_base_flange[index], dtype=np.float64), gripper_position=float(self.gripper[index]))
+        return Action(
+            T_base_flange=np.array(self.T_base_flange[index], dtype=np.float64),
+            gripper_position=float(self.gripper[index]),
+        )
 
     def is_well_formed(self, atol: float = 1e-3) -> bool:
         """Whether every pose is a proper rigid transform."""
-        return all(is_rotation(T[:3, :3], atol=atol) and np.allclose(T[3], [0, 0, 0, 1]) for T in self.T_base_flange)
+        return all(
+            is_rotation(T[:3, :3], atol=atol) and np.allclose(T[3], [0, 0, 0, 1]) for T in self.T_base_flange
+        )
 
 
 @runtime_checkable
@@ -84,7 +89,8 @@ class PlannedChunk:
     Attributes:
         chunk: the policy's output.
         chunk_id: counts up from 1 within a run, in the order the chunks were requested.
-        obs_tick: the tick of the newest observation it was predicted from (its index ``To - 1`` is for that tick).
+        obs_tick: the tick of the newest observation it was predicted from (its index ``To - 1`` is for
+            that tick).
         inference_s: wall time the policy took.
         ready_ns: ``time.monotonic_ns()`` when it became available to the loop.
     """

@@ -50,7 +50,8 @@ class RunnerConfig:
     """How chunks are executed (defaults: the released FP3's).
 
     Attributes:
-        mode: ``sync`` (wait for each chunk, execute 8) or ``async`` (predict the next chunk while this one runs).
+        mode: ``sync`` (wait for each chunk, execute 8) or ``async`` (predict the next chunk while this one
+            runs).
         obs_horizon: observations per prediction (To = 2: ticks t-1 and t).
         pred_horizon: actions per chunk (Tp = 16).
         action_horizon: actions executed per chunk (Ta = 8, indices To-1 .. To-1+Ta-1).
@@ -122,6 +123,8 @@ class TickRecord:
         blend_weight: async: the weight of the old chunk's offset in this action (0 outside a blend).
         limited: whether the step limiter clipped the action.
         decided_ns: ``time.monotonic_ns()`` when the action was chosen.
+        checked_ns: ``time.monotonic_ns()`` when the loop last took the policy's results before choosing it:
+            every chunk ready before this instant was available to this tick.
     """
 
     tick: int
@@ -134,6 +137,7 @@ class TickRecord:
     blend_weight: float
     limited: bool
     decided_ns: int
+    checked_ns: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,6 +180,8 @@ class _InferenceWorker:
         self._busy = False
         self._closed = False
         self.latest_ready_id = 0
+        # When the loop last took results (under the lock): any result posted before it was taken.
+        self.last_checked_ns = 0
         self._thread = threading.Thread(target=self._run, name="fp3-inference", daemon=True)
         self._thread.start()
 
@@ -184,7 +190,9 @@ class _InferenceWorker:
         with self._cond:
             return self._busy
 
-    def submit(self, history: Sequence[Observation], instruction: str, *, obs_tick: int, chunk_id: int) -> bool:
+    def submit(
+        self, history: Sequence[Observation], instruction: str, *, obs_tick: int, chunk_id: int
+    ) -> bool:
         with self._cond:
             if self._busy:
                 return False
@@ -196,6 +204,7 @@ class _InferenceWorker:
     def take(self) -> _Result | None:
         with self._cond:
             result, self._result = self._result, None
+            self.last_checked_ns = time.monotonic_ns()
             return result
 
     def wait(self, timeout: float, abort: Callable[[], bool]) -> _Result | None:
@@ -208,6 +217,7 @@ class _InferenceWorker:
                     break
                 self._cond.wait(min(remaining, 0.01))
             result, self._result = self._result, None
+            self.last_checked_ns = time.monotonic_ns()
             return result
 
     def close(self) -> None:
@@ -384,9 +394,16 @@ class Runner:
                     result = worker.take()
                     if cfg.mode == "sync":
                         if result is not None and result.chunk is not None and result.obs_tick != tick:
-                            log.warning("chunk %d arrived %d ticks late; discarded", result.chunk_id, tick - result.obs_tick)
+                            log.warning(
+                                "chunk %d arrived %d ticks late; discarded",
+                                result.chunk_id,
+                                tick - result.obs_tick,
+                            )
                             result = None
-                        need = current is None or current.index_for(tick, cfg.obs_horizon) > cfg.last_executed_index
+                        need = (
+                            current is None
+                            or current.index_for(tick, cfg.obs_horizon) > cfg.last_executed_index
+                        )
                         if need:
                             current = None
                             if result is None and worker.submit(
@@ -398,7 +415,9 @@ class Runner:
                                 result = None  # answered a request from an earlier tick: stale
                     else:
                         if current is None and result is None and not worker.busy:
-                            if worker.submit(list(history), instruction, obs_tick=tick, chunk_id=self._next_chunk_id):
+                            if worker.submit(
+                                list(history), instruction, obs_tick=tick, chunk_id=self._next_chunk_id
+                            ):
                                 self._next_chunk_id += 1
                                 if not self.chunks:
                                     # The first chunk of an episode: the arm is at rest, so waiting is safe.
@@ -406,11 +425,14 @@ class Runner:
                     if result is not None:
                         if result.error is not None:
                             failures += 1
-                            self.message = f"inference failed ({type(result.error).__name__}: {result.error}); holding pose"
+                            what = f"{type(result.error).__name__}: {result.error}"
+                            self.message = f"inference failed ({what}); holding pose"
                             log.error("inference failed (%d in a row): %r", failures, result.error)
                             if failures >= cfg.max_consecutive_failures:
                                 end_state = "error"
-                                end_message = f"{failures} inference failures in a row; last: {result.error!r}"
+                                end_message = (
+                                    f"{failures} inference failures in a row; last: {result.error!r}"
+                                )
                         else:
                             failures = 0
                             planned = PlannedChunk(
@@ -437,7 +459,9 @@ class Runner:
                         if current.index_for(tick, cfg.obs_horizon) + lead > cfg.last_executed_index and (
                             worker.latest_ready_id == current.chunk_id
                         ):
-                            if worker.submit(list(history), instruction, obs_tick=tick, chunk_id=self._next_chunk_id):
+                            if worker.submit(
+                                list(history), instruction, obs_tick=tick, chunk_id=self._next_chunk_id
+                            ):
                                 self._next_chunk_id += 1
 
                 chunk_id, index, weight = 0, -1, 0.0
@@ -473,7 +497,10 @@ class Runner:
                 sent, limited = self._limit_step(requested, prev_sent)
                 with self._io_lock:
                     if self._estop.is_set():
-                        end_state, end_message = "estopped", self.env.robot.safety.stop_reason or "emergency stop"
+                        end_state, end_message = (
+                            "estopped",
+                            self.env.robot.safety.stop_reason or "emergency stop",
+                        )
                         break
                     report = self.env.step(sent)
                 prev_sent = report.action
@@ -488,6 +515,7 @@ class Runner:
                     blend_weight=weight,
                     limited=limited,
                     decided_ns=decided_ns,
+                    checked_ns=worker.last_checked_ns,
                 )
                 self.records.append(record)
                 if self.on_tick is not None and self.on_tick(record, obs, current):
@@ -510,7 +538,8 @@ class Runner:
     def _blend_offset(
         self, old: PlannedChunk | None, new: PlannedChunk, tick: int, prev_sent: Action
     ) -> tuple[np.ndarray, np.ndarray, float, int] | None:
-        """The (translation, rotation vector, gripper) offset from the new chunk's target to the old one at ``tick``."""
+        """The (translation, rotation vector, gripper) offset from the new chunk's target to the old one at
+        ``tick``, and the tick the blend starts."""
         cfg = self.config
         i_new = new.index_for(tick, cfg.obs_horizon)
         if not 0 <= i_new < new.chunk.horizon:
@@ -526,7 +555,9 @@ class Runner:
         dg = float(target.gripper_position) - float(new.chunk.gripper[i_new])
         return dp, rotvec, dg, tick
 
-    def _apply_blend(self, action: Action, blend: tuple[np.ndarray, np.ndarray, float, int], tick: int) -> tuple[Action, float]:
+    def _apply_blend(
+        self, action: Action, blend: tuple[np.ndarray, np.ndarray, float, int], tick: int
+    ) -> tuple[Action, float]:
         dp, rotvec, dg, start = blend
         B = self.config.blend_ticks
         k = tick - start
@@ -559,6 +590,9 @@ class Runner:
             limited = True
         if not limited:
             return action, False
-        log.info("step limiter: command moved back within %.3f m / %.2f rad of the last one",
-                 cfg.max_step_translation, cfg.max_step_rotation)
+        log.info(
+            "step limiter: command moved back within %.3f m / %.2f rad of the last one",
+            cfg.max_step_translation,
+            cfg.max_step_rotation,
+        )
         return Action(T_base_flange=T, gripper_position=action.gripper_position), True

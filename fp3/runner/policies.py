@@ -38,7 +38,14 @@ class FP3ChunkPolicy:
         seed: seeds the diffusion noise of each chunk (chunk k uses ``seed + k``); None draws fresh noise.
     """
 
-    def __init__(self, policy: Any, *, lang_embedding: np.ndarray | None = None, perception: Any = None, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        *,
+        lang_embedding: np.ndarray | None = None,
+        perception: Any = None,
+        seed: int | None = None,
+    ) -> None:
         from fp3.perception import PerceptionConfig, clouds_from_observation
 
         self.policy = policy
@@ -71,14 +78,17 @@ class FP3ChunkPolicy:
         p = Path(path)
         if not p.exists():
             raise PolicyUnavailableError(f"checkpoint {p}: no such file or folder")
-        policy = FP3Policy.from_checkpoint(p, device=device, language_cache=language_cache, clip_weights=clip_weights)
+        policy = FP3Policy.from_checkpoint(
+            p, device=device, language_cache=language_cache, clip_weights=clip_weights
+        )
         lang = None
         if zero_language:
             lang = np.zeros(int(policy.cfg.lang_dim), dtype=np.float32)
         elif language_cache is None:
             raise PolicyUnavailableError(
                 "no way to embed the instruction: give --language-cache DIR (a CLIP embedding cache, with "
-                "--clip-weights FILE to fill it), or --zero-language for a checkpoint trained without language"
+                "--clip-weights FILE to fill it), or --zero-language for a checkpoint trained without "
+                "language"
             )
         return cls(policy, lang_embedding=lang, seed=seed)
 
@@ -95,7 +105,9 @@ class FP3ChunkPolicy:
         per_obs = [self._obs_clouds(o) for o in history]
         missing = [v for v in self.views if v not in per_obs[-1]]
         if missing:
-            raise ValueError(f"the observation has no camera for view(s) {missing}; the policy needs {list(self.views)}")
+            raise ValueError(
+                f"the observation has no camera for view(s) {missing}; the policy needs {list(self.views)}"
+            )
         clouds = {v: np.stack([c[v] for c in per_obs]) for v in self.views}
         proprio = np.stack([proprio_from_state(o.robot) for o in history])
         seed = None if self.seed is None else self.seed + self._calls

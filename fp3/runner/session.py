@@ -32,6 +32,7 @@ class RunSession:
         record_dir: record each rollout under this folder (raw episode layout); None records nothing.
         record_frames: with ``record_dir``, also store the camera frames.
         home_on_start: home the robot before each episode.
+        robot_serial: recorded as DROID's ``robot_serial_number``.
     """
 
     def __init__(
@@ -44,15 +45,17 @@ class RunSession:
         record_dir: str | Path | None = None,
         record_frames: bool = True,
         home_on_start: bool = True,
+        robot_serial: str = "",
     ) -> None:
         self.env = env
-        self.runner = Runner(env, policy, config, on_tick=self._on_tick, on_chunk=self._on_chunk)
+        self.runner = Runner(env, policy, config, on_tick=self._on_tick)
         self.viewer = viewer
         if viewer is not None:
             viewer.on_command = self.handle_command
         self.record_dir = None if record_dir is None else Path(record_dir)
         self.record_frames = record_frames
         self.home_on_start = home_on_start
+        self.robot_serial = robot_serial
         self.results: list[EpisodeResult] = []
         self.recordings: list[Path] = []
         self._start = threading.Event()
@@ -93,7 +96,13 @@ class RunSession:
                 self.env.reset()
         if self.record_dir is not None:
             self._recorder = RolloutRecorder(
-                self.record_dir, task=instruction, mode=self.runner.config.mode, record_frames=self.record_frames
+                self.record_dir,
+                cameras=[(str(c.serial), c.role.value) for c in self.env.cameras],
+                task=instruction,
+                mode=self.runner.config.mode,
+                robot_serial=self.robot_serial,
+                record_frames=self.record_frames,
+                pred_horizon=self.runner.config.pred_horizon,
             )
         try:
             result = self.runner.run_episode(instruction)
@@ -102,14 +111,21 @@ class RunSession:
                 self.recordings.append(self._recorder.close())
                 self._recorder = None
         self.results.append(result)
-        log.info("episode: %s after %d ticks, %d chunks, %d held ticks", result.state, result.ticks, result.chunks, result.holds)
+        log.info(
+            "episode: %s after %d ticks, %d chunks, %d held ticks",
+            result.state,
+            result.ticks,
+            result.chunks,
+            result.holds,
+        )
         self._publish_idle()
         return result
 
     def serve(self, instruction: str, *, autostart: bool = True, linger: bool = True) -> None:
         """Run episodes: the first at once if ``autostart``, later ones when Start is pressed; returns on
         :meth:`quit`, or after the first episode when ``linger`` is off (or there is no viewer)."""
-        self._instruction = instruction
+        if not self._start.is_set():  # a Start pressed already carries the page's instruction
+            self._instruction = instruction
         if self.viewer is not None:
             self._publish_idle()
         self.runner.warm_up(instruction)
@@ -129,18 +145,16 @@ class RunSession:
 
     # Hooks ---------------------------------------------------------------------------------------
 
-    def _on_chunk(self, planned: PlannedChunk) -> None:
-        if self._recorder is not None:
-            self._recorder.add_chunk(
-                planned.chunk.T_base_flange, planned.chunk.gripper, chunk_id=planned.chunk_id,
-                obs_tick=planned.obs_tick, inference_s=planned.inference_s,
-            )
-
     def _on_tick(self, record: TickRecord, obs: Observation, current: PlannedChunk | None) -> None:
         if self._recorder is not None:
             self._recorder.add_tick(
-                obs, record.report.action, record.requested, chunk_id=record.chunk_id,
-                chunk_index=record.chunk_index, hold=record.hold,
+                obs,
+                sent=record.report.action,
+                requested=record.requested,
+                chunk=current,
+                chunk_id=record.chunk_id,
+                chunk_index=record.chunk_index,
+                hold=record.hold,
             )
         if self.viewer is not None:
             from viewer.server import ChunkView, ViewerFrame
@@ -150,18 +164,28 @@ class RunSession:
             if current is not None:
                 cfg = self.runner.config
                 executed = current.index_for(record.tick, cfg.obs_horizon) + (0 if record.hold else 1)
-                chunk_view = ChunkView(current.chunk.T_base_flange, current.chunk.gripper, executed, current.chunk_id)
+                chunk_view = ChunkView(
+                    current.chunk.T_base_flange, current.chunk.gripper, executed, current.chunk_id
+                )
                 if current.obs_tick == record.tick or record.tick - current.obs_tick <= 1:
                     clouds = current.chunk.clouds
-            self.viewer.publish(ViewerFrame(observation=obs, clouds=clouds, chunk=chunk_view, status=self._status(record.tick)))
+            self.viewer.publish(
+                ViewerFrame(
+                    observation=obs, clouds=clouds, chunk=chunk_view, status=self._status(record.tick)
+                )
+            )
 
     def _status(self, tick: int):  # noqa: ANN202 - viewer.server.ViewerStatus
         from viewer.server import ViewerStatus
 
         r = self.runner
         return ViewerStatus(
-            state=r.state, control_hz=r.control_hz, inference_ms=1000.0 * r.last_inference_s, tick=tick,
-            message=r.message, mode=r.config.mode,
+            state=r.state,
+            control_hz=r.control_hz,
+            inference_ms=1000.0 * r.last_inference_s,
+            tick=tick,
+            message=r.message,
+            mode=r.config.mode,
         )
 
     def _publish_idle(self) -> None:
@@ -175,10 +199,17 @@ class RunSession:
         except Exception:  # noqa: BLE001 - the viewer just misses a frame
             log.exception("could not observe between episodes")
             return
-        state = "estopped" if self.env.robot.safety.stopped else ("idle" if self.runner.state == "running" else self.runner.state)
+        state = (
+            "estopped"
+            if self.env.robot.safety.stopped
+            else ("idle" if self.runner.state == "running" else self.runner.state)
+        )
         from viewer.server import ViewerStatus
 
         self.viewer.publish(
-            ViewerFrame(observation=obs, status=ViewerStatus(state=state, message=self.runner.message, mode=self.runner.config.mode))
+            ViewerFrame(
+                observation=obs,
+                status=ViewerStatus(state=state, message=self.runner.message, mode=self.runner.config.mode),
+            )
         )
         time.sleep(0)  # let the viewer thread run

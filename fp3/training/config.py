@@ -160,16 +160,29 @@ class TrainConfig:
     def identity(self) -> dict[str, Any]:
         """The settings that must agree across ranks and across a resume (bookkeeping fields dropped)."""
         d = self.to_dict()
-        for k in ("resume", "progress", "num_workers", "tensorboard", "wandb_project", "device", "out", "keep_last"):
+        for k in (
+            "resume",
+            "progress",
+            "num_workers",
+            "tensorboard",
+            "wandb_project",
+            "device",
+            "out",
+            "keep_last",
+        ):
             d.pop(k, None)
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
-        d["optim"] = OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("optim", {}).items()})
+        d["optim"] = OptimConfig(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("optim", {}).items()}
+        )
         if d.get("lora") is not None:
-            d["lora"] = LoRAConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["lora"].items()})
+            d["lora"] = LoRAConfig(
+                **{k: tuple(v) if isinstance(v, list) else v for k, v in d["lora"].items()}
+            )
         return cls(**d)
 
 

@@ -25,7 +25,9 @@ def check_manifest(path: str | os.PathLike) -> tuple[int, int]:
 
     p = Path(path)
     if not str(path):
-        raise TrainingDataError("no manifest given (--manifest PATH, the manifest.json that `fp3 convert` writes)")
+        raise TrainingDataError(
+            "no manifest given (--manifest PATH, the manifest.json that `fp3 convert` writes)"
+        )
     if not p.is_file():
         raise TrainingDataError(f"manifest {p}: no such file")
     try:
@@ -37,7 +39,9 @@ def check_manifest(path: str | os.PathLike) -> tuple[int, int]:
     missing = [e.path for e in entries if not Path(e.path).is_file()]
     if missing:
         more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
-        raise TrainingDataError(f"manifest {p}: {len(missing)} episode file(s) missing: {', '.join(missing[:3])}{more}")
+        raise TrainingDataError(
+            f"manifest {p}: {len(missing)} episode file(s) missing: {', '.join(missing[:3])}{more}"
+        )
     n_train = sum(e.train for e in entries)
     if n_train == 0:
         raise TrainingDataError(f"manifest {p}: no entry has train true (all {len(entries)} are held out)")
@@ -51,7 +55,9 @@ def model_stats(data_stats: Any):
 
     if isinstance(data_stats, ModelStats):
         return data_stats
-    return ModelStats(action_min=np.asarray(data_stats.min).tolist(), action_max=np.asarray(data_stats.max).tolist())
+    return ModelStats(
+        action_min=np.asarray(data_stats.min).tolist(), action_max=np.asarray(data_stats.max).tolist()
+    )
 
 
 def data_stats(model_stats_: Any):
@@ -60,7 +66,10 @@ def data_stats(model_stats_: Any):
 
     if isinstance(model_stats_, DataStats):
         return model_stats_
-    return DataStats(min=np.asarray(model_stats_.action_min, np.float64), max=np.asarray(model_stats_.action_max, np.float64))
+    return DataStats(
+        min=np.asarray(model_stats_.action_min, np.float64),
+        max=np.asarray(model_stats_.action_max, np.float64),
+    )
 
 
 def check_action_range(dataset: Any, *, tol: float = 1e-6) -> None:
@@ -78,22 +87,33 @@ def check_action_range(dataset: Any, *, tol: float = 1e-6) -> None:
             )
 
 
-def make_collate(views: Sequence[str]):
-    """A DataLoader ``collate_fn`` turning dataset items into the model's batch dict (plus ``episode``/``step``)."""
-    views = tuple(views)
+class Collate:
+    """A DataLoader ``collate_fn`` turning dataset items into the model's batch dict (plus ``episode``/``step``).
 
-    def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    A class, not a closure, so it pickles for DataLoader workers started with ``spawn``.
+    """
+
+    def __init__(self, views: Sequence[str]) -> None:
+        self.views = tuple(views)
+
+    def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
         if any("lang_emb" not in it for it in items):
             raise TrainingDataError(
                 "episode(s) without a language embedding (observation/lang_fixed/language_distilbert): re-run "
                 "`fp3 convert` with a text encoder so each file stores its instruction's CLIP embedding"
             )
         try:
-            pcs = torch.stack([torch.stack([it[f"pointcloud/{v}"] for v in views], dim=1) for it in items])
+            pcs = torch.stack(
+                [torch.stack([it[f"pointcloud/{v}"] for v in self.views], dim=1) for it in items]
+            )
         except KeyError as e:
-            raise TrainingDataError(f"a sample lacks the point cloud {e.args[0]!r}; the model's views are {list(views)}") from None
+            raise TrainingDataError(
+                f"a sample lacks the point cloud {e.args[0]!r}; the model's views are {list(self.views)}"
+            ) from None
         except RuntimeError as e:
-            raise TrainingDataError(f"point clouds of different sizes in one batch ({e}); convert all episodes with one N") from None
+            raise TrainingDataError(
+                f"point clouds of different sizes in one batch ({e}); convert all episodes with one N"
+            ) from None
         return {
             "point_clouds": pcs,
             "proprio": torch.stack([it["proprio"] for it in items]),
@@ -103,11 +123,15 @@ def make_collate(views: Sequence[str]):
             "step": [int(it["step"]) for it in items],
         }
 
-    return collate
+
+def make_collate(views: Sequence[str]) -> Collate:
+    return Collate(views)
 
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+    return {
+        k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()
+    }
 
 
 def describe_items(dataset: Any, batch: dict[str, Any], limit: int = 8) -> str:

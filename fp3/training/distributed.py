@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-import torch.nn as nn
+from torch import nn
 
 from fp3.training.errors import ConfigMismatchError
 
@@ -91,8 +91,12 @@ def check_config_agreement(ctx: DistContext, config: dict[str, Any]) -> None:
     if bad:
         r = bad[0]
         fields = sorted(k for k in set(ref) | set(gathered[r]) if ref.get(k) != gathered[r].get(k))
-        detail = ", ".join(f"{k}: rank 0 {ref.get(k)!r} vs rank {r} {gathered[r].get(k)!r}" for k in fields[:6])
-        raise ConfigMismatchError(f"ranks {bad} were started with a config different from rank 0's ({detail}); start every rank with the same arguments")
+        detail = ", ".join(
+            f"{k}: rank 0 {ref.get(k)!r} vs rank {r} {gathered[r].get(k)!r}" for k in fields[:6]
+        )
+        raise ConfigMismatchError(
+            f"ranks {bad} were started with a config different from rank 0's ({detail}); start every rank with the same arguments"
+        )
 
 
 def shard_fsdp(module: nn.Module, *, mesh: Any = None) -> nn.Module:
@@ -101,10 +105,10 @@ def shard_fsdp(module: nn.Module, *, mesh: Any = None) -> nn.Module:
     Units are modules whose ``forward`` is called (FSDP gathers parameters in forward hooks); the small rest
     (mini-PointNets, embeddings, heads) is gathered with the root.
     """
+    from timm.models.eva import EvaBlock
     from torch.distributed.fsdp import fully_shard
 
     from fp3.model.transformer import Block
-    from timm.models.eva import EvaBlock
 
     for m in module.modules():
         if isinstance(m, (Block, EvaBlock)):

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fp3.training.config import TrainConfig, accumulation_steps
 from fp3.training.distributed import DistContext, check_config_agreement, shard_fsdp
@@ -31,7 +31,16 @@ log = logging.getLogger(__name__)
 #: stream positions at and above this are reserved for validation noise (never reached by training)
 VAL_POSITION_BASE = 1 << 50
 #: config fields that may change when resuming (they do not change what a step computes)
-RESUME_MAY_CHANGE = ("steps", "save_every", "log_every", "val_every", "val_batches", "action_eval_every", "action_eval_items", "max_grad_norm_warn")
+RESUME_MAY_CHANGE = (
+    "steps",
+    "save_every",
+    "log_every",
+    "val_every",
+    "val_batches",
+    "action_eval_every",
+    "action_eval_items",
+    "max_grad_norm_warn",
+)
 
 
 @dataclasses.dataclass
@@ -101,12 +110,14 @@ class _Logger:
         if not enabled:
             return
         out.mkdir(parents=True, exist_ok=True)
-        self.jsonl = open(out / "metrics.jsonl", "a")
+        self.jsonl = open(out / "metrics.jsonl", "a")  # noqa: SIM115 - open for the whole run, closed in close()
         if cfg.tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
-                log.warning("tensorboard is not installed (pip install tensorboard); scalars go to metrics.jsonl only")
+                log.warning(
+                    "tensorboard is not installed (pip install tensorboard); scalars go to metrics.jsonl only"
+                )
             else:
                 self.tb = SummaryWriter(str(out / "tensorboard"))
         if cfg.wandb_project:
@@ -159,7 +170,9 @@ def run_training(
         ctx.close()
 
 
-def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, stop_after: int | None) -> RunResult:
+def _run(
+    cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, stop_after: int | None
+) -> RunResult:
     from fp3.data.dataset import DatasetConfig, FP3Dataset
     from fp3.model.checkpoint import load_uni3d_into, save_checkpoint
     from fp3.model.model import FP3Model
@@ -173,7 +186,9 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
     autocast = autocast_for(cfg, device)
     micro, accum = accumulation_steps(cfg.global_batch, ctx.world_size, cfg.micro_batch)
     if cfg.distributed == "fsdp" and cfg.ema:
-        raise TrainingError("EMA with FSDP is not implemented (the averages would be sharded); use DDP or turn EMA off")
+        raise TrainingError(
+            "EMA with FSDP is not implemented (the averages would be sharded); use DDP or turn EMA off"
+        )
     check_config_agreement(ctx, {**cfg.identity(), "base": base, "world_size": ctx.world_size})
 
     # ---------------------------------------------------------------------------------- data
@@ -184,7 +199,13 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
     base_stats = None
     base_layout = ""
     if base:
-        base_model, base_stats, base_layout = tlora.load_base(base, allow_pickle=allow_pickle)
+        # a released .pth carries no architecture: it is read with --model's config (large by default)
+        hint = (
+            resolve_model_config(cfg)
+            if Path(base).is_file() and Path(base).suffix != ".safetensors"
+            else None
+        )
+        base_model, base_stats, base_layout = tlora.load_base(base, config=hint, allow_pickle=allow_pickle)
         mc = resolve_model_config(cfg, base_model.cfg)
         if mc == base_model.cfg:
             model = base_model
@@ -220,7 +241,9 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
             base_dir = out / "base"
             if ctx.is_main and not (base_dir / "model.safetensors").is_file():
                 t = tstate.tmp_dir(out, 0)
-                save_checkpoint(t, model, mstats, extra={"note": "initial weights of a LoRA run without a base"})
+                save_checkpoint(
+                    t, model, mstats, extra={"note": "initial weights of a LoRA run without a base"}
+                )
                 tstate.commit(t, base_dir)
                 (out / "LATEST").unlink(missing_ok=True)
             ctx.barrier()
@@ -228,7 +251,11 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
         base_hash = tlora.state_dict_hash(model)
         targets = tlora.apply_lora(model, cfg.lora)
         lora_meta = tlora.AdapterMeta(
-            base_sha256=base_hash, base_hint=base_hint, base_layout=base_layout, lora=dataclasses.asdict(cfg.lora), targets=targets
+            base_sha256=base_hash,
+            base_hint=base_hint,
+            base_layout=base_layout,
+            lora=dataclasses.asdict(cfg.lora),
+            targets=targets,
         )
 
     # ---------------------------------------------------------------------------------- resume
@@ -240,16 +267,30 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
             log.info("--resume: no checkpoint in %s yet; starting at step 0", out)
         else:
             resume_state = tstate.load_training_state(last)
-            saved = {k: v for k, v in json.loads(resume_state["train_config"]).items() if k not in RESUME_MAY_CHANGE}
-            now = {k: v for k, v in json.loads(json.dumps(cfg.identity())).items() if k not in RESUME_MAY_CHANGE}
+            saved = {
+                k: v
+                for k, v in json.loads(resume_state["train_config"]).items()
+                if k not in RESUME_MAY_CHANGE
+            }
+            now = {
+                k: v for k, v in json.loads(json.dumps(cfg.identity())).items() if k not in RESUME_MAY_CHANGE
+            }
             if saved != now:
-                raise CheckpointStateError(f"{last}: resuming with a different config ({tstate.describe_mismatch(saved, now)})")
+                raise CheckpointStateError(
+                    f"{last}: resuming with a different config ({tstate.describe_mismatch(saved, now)})"
+                )
             if int(resume_state["world_size"]) != ctx.world_size and ctx.world_size > 1:
-                log.warning("resuming a %s-process run on %s processes: same batches, RNG of rank 0 reused", resume_state["world_size"], ctx.world_size)
+                log.warning(
+                    "resuming a %s-process run on %s processes: same batches, RNG of rank 0 reused",
+                    resume_state["world_size"],
+                    ctx.world_size,
+                )
             from safetensors.torch import load_file
 
             if cfg.lora is not None:
-                tlora.load_adapter_state(model, load_file(str(last / tlora.ADAPTER_WEIGHTS)), source=str(last))
+                tlora.load_adapter_state(
+                    model, load_file(str(last / tlora.ADAPTER_WEIGHTS)), source=str(last)
+                )
             else:
                 model.load_state_dict(load_file(str(last / "model.safetensors")), strict=True)
             start_step = int(resume_state["step"])
@@ -267,16 +308,27 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
     else:
         wrapped = loss_module
 
-    optimizer = build_optimizer(wrapped.module.model if isinstance(wrapped, nn.parallel.DistributedDataParallel) else model, cfg.optim)
+    optimizer = build_optimizer(
+        wrapped.module.model if isinstance(wrapped, nn.parallel.DistributedDataParallel) else model, cfg.optim
+    )
     scheduler = build_scheduler(optimizer, cfg.optim, cfg.steps)
     ema = EMA(model, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.ema else None
     if resume_state is not None:
         _load_optimizer(optimizer, resume_state["optimizer"], wrapped, cfg)
         scheduler.load_state_dict(resume_state["scheduler"])
+        # recompute the current lr from this run's schedule (``steps`` may have changed; same value otherwise)
+        for group, base_lr, lam in zip(optimizer.param_groups, scheduler.base_lrs, scheduler.lr_lambdas):
+            group["lr"] = base_lr * lam(scheduler.last_epoch)
+        scheduler._last_lr = [g["lr"] for g in optimizer.param_groups]
         if ema is not None:
             from safetensors.torch import load_file
 
-            ema.load_state_dict({"shadow": load_file(str(last / tstate.EMA_FILE)), "updates": int(resume_state["ema_updates"])})
+            ema.load_state_dict(
+                {
+                    "shadow": load_file(str(last / tstate.EMA_FILE)),
+                    "updates": int(resume_state["ema_updates"]),
+                }
+            )
         rngs = resume_state["rng"]
         tstate.set_rng_state(rngs[ctx.rank] if ctx.rank < len(rngs) else rngs[0], device)
     else:
@@ -289,13 +341,23 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
     from fp3.training.sampler import GlobalBatchSampler
 
     sampler = GlobalBatchSampler(
-        len(train_ds), global_batch=cfg.global_batch, rank=ctx.rank, world_size=ctx.world_size, seed=cfg.seed,
-        start_step=start_step, total_steps=cfg.steps,
+        len(train_ds),
+        global_batch=cfg.global_batch,
+        rank=ctx.rank,
+        world_size=ctx.world_size,
+        seed=cfg.seed,
+        start_step=start_step,
+        total_steps=cfg.steps,
     )
     collate = tdata.make_collate(mc.views)
     loader = DataLoader(
-        train_ds, batch_size=micro, sampler=sampler, collate_fn=collate, num_workers=cfg.num_workers,
-        pin_memory=device.type == "cuda", drop_last=False,
+        train_ds,
+        batch_size=micro,
+        sampler=sampler,
+        collate_fn=collate,
+        num_workers=cfg.num_workers,
+        pin_memory=device.type == "cuda",
+        drop_last=False,
         # its own generator: worker seeds must not draw from the global RNG (that would break exact resume)
         generator=torch.Generator().manual_seed(cfg.seed + start_step),
     )
@@ -307,7 +369,13 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
     if ctx.is_main and cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=start_step, desc="fp3 finetune" if cfg.lora else "fp3 train", unit="step", dynamic_ncols=True)
+        bar = tqdm(
+            total=cfg.steps,
+            initial=start_step,
+            desc="fp3 finetune" if cfg.lora else "fp3 train",
+            unit="step",
+            dynamic_ncols=True,
+        )
     losses: list[float] = []
     vals: list[dict[str, float]] = []
     last_ckpt: Path | None = None
@@ -326,11 +394,20 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
                 batch = next(it)
                 batches.append(batch)
                 pos = positions[a * micro : (a + 1) * micro]
-                noise, t = item_noise(pos, seed=cfg.seed, k=K, pred_horizon=mc.pred_horizon, action_dim=mc.action_dim, num_train_timesteps=mc.num_train_timesteps)
+                noise, t = item_noise(
+                    pos,
+                    seed=cfg.seed,
+                    k=K,
+                    pred_horizon=mc.pred_horizon,
+                    action_dim=mc.action_dim,
+                    num_train_timesteps=mc.num_train_timesteps,
+                )
                 acts = batch["actions"]
                 if bool((acts.abs() > 1.0 + 1e-6).any()):
                     i = int((acts.abs() > 1.0 + 1e-6).flatten(1).any(1).nonzero()[0, 0])
-                    raise ActionRangeError(f"step {step}: the normalised action of {train_ds.paths[batch['episode'][i]]}@{batch['step'][i]} is outside [-1, 1]")
+                    raise ActionRangeError(
+                        f"step {step}: the normalised action of {train_ds.paths[batch['episode'][i]]}@{batch['step'][i]} is outside [-1, 1]"
+                    )
                 b = tdata.to_device(batch, device)
                 sync = contextlib.nullcontext()
                 if a < accum - 1 and hasattr(wrapped, "no_sync"):
@@ -347,7 +424,9 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
             step_loss = float(ctx.mean(loss_sum / accum))
             if not math.isfinite(step_loss):
                 raise _non_finite(step, step_loss, batches, train_ds, model, mstats, out, ctx)
-            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf"))
+            gnorm = torch.nn.utils.clip_grad_norm_(
+                params, cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
+            )
             gnorm = float(gnorm.full_tensor() if hasattr(gnorm, "full_tensor") else gnorm)
             if cfg.max_grad_norm_warn and gnorm > cfg.max_grad_norm_warn and ctx.is_main:
                 log.warning("step %d: gradient norm %.3g before clipping", step + 1, gnorm)
@@ -361,14 +440,28 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
             n_window += cfg.global_batch
             if bar is not None:
                 rate = n_window / max(1e-9, time.perf_counter() - t_window)
-                bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", samples_s=f"{rate:.1f}", refresh=False)
+                bar.set_postfix(
+                    loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", samples_s=f"{rate:.1f}", refresh=False
+                )
                 bar.update(1)
             if done % cfg.log_every == 0 or done == end_step:
                 rate = n_window / max(1e-9, time.perf_counter() - t_window)
-                logger.scalars(done, {"train/loss": step_loss, "train/lr": lr, "train/grad_norm": gnorm, "train/samples_per_s": rate})
+                logger.scalars(
+                    done,
+                    {
+                        "train/loss": step_loss,
+                        "train/lr": lr,
+                        "train/grad_norm": gnorm,
+                        "train/samples_per_s": rate,
+                    },
+                )
                 t_window, n_window = time.perf_counter(), 0
             if val_ds is not None and cfg.val_every and done % cfg.val_every == 0:
-                v = {"val/loss": validation_loss(wrapped, model, val_ds, cfg, mc, micro, device, autocast, collate)}
+                v = {
+                    "val/loss": validation_loss(
+                        wrapped, model, val_ds, cfg, mc, micro, device, autocast, collate
+                    )
+                }
                 if cfg.action_eval_every and done % cfg.action_eval_every == 0:
                     v.update(action_error(wrapped, model, val_ds, cfg, mc, device, autocast, collate))
                 vals.append({"step": done, **v})
@@ -377,8 +470,18 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
                     log.info("step %d: %s", done, ", ".join(f"{k} {x:.4g}" for k, x in v.items()))
             if done % cfg.save_every == 0 or done == cfg.steps or done == end_step:
                 last_ckpt = save_training_checkpoint(
-                    out, done, cfg=cfg, ctx=ctx, model=model, wrapped=wrapped, optimizer=optimizer, scheduler=scheduler,
-                    ema=ema, stats=mstats, lora_meta=lora_meta, device=device,
+                    out,
+                    done,
+                    cfg=cfg,
+                    ctx=ctx,
+                    model=model,
+                    wrapped=wrapped,
+                    optimizer=optimizer,
+                    scheduler=scheduler,
+                    ema=ema,
+                    stats=mstats,
+                    lora_meta=lora_meta,
+                    device=device,
                 )
     finally:
         if bar is not None:
@@ -387,7 +490,11 @@ def _run(cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, s
     elapsed = time.perf_counter() - t_start
     n_steps = len(losses)
     return RunResult(
-        step=start_step + n_steps, losses=losses, checkpoint=last_ckpt, out=out, val=vals,
+        step=start_step + n_steps,
+        losses=losses,
+        checkpoint=last_ckpt,
+        out=out,
+        val=vals,
         samples_per_s=n_steps * cfg.global_batch / elapsed if elapsed > 0 else 0.0,
     )
 
@@ -397,11 +504,15 @@ def _optimizer_state(optimizer: torch.optim.Optimizer, wrapped: nn.Module, cfg: 
     if cfg.distributed == "fsdp" and torch.distributed.is_initialized():
         from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
 
-        return get_optimizer_state_dict(wrapped, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+        return get_optimizer_state_dict(
+            wrapped, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True)
+        )
     return optimizer.state_dict()
 
 
-def _load_optimizer(optimizer: torch.optim.Optimizer, state: dict, wrapped: nn.Module, cfg: TrainConfig) -> None:
+def _load_optimizer(
+    optimizer: torch.optim.Optimizer, state: dict, wrapped: nn.Module, cfg: TrainConfig
+) -> None:
     if cfg.distributed == "fsdp" and torch.distributed.is_initialized():
         from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
 
@@ -423,8 +534,19 @@ def _model_state(model: nn.Module, wrapped: nn.Module, cfg: TrainConfig) -> dict
 
 
 def save_training_checkpoint(
-    out: Path, step: int, *, cfg: TrainConfig, ctx: DistContext, model: nn.Module, wrapped: nn.Module,
-    optimizer: torch.optim.Optimizer, scheduler: Any, ema: Any, stats: Any, lora_meta: Any, device: torch.device,
+    out: Path,
+    step: int,
+    *,
+    cfg: TrainConfig,
+    ctx: DistContext,
+    model: nn.Module,
+    wrapped: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    ema: Any,
+    stats: Any,
+    lora_meta: Any,
+    device: torch.device,
 ) -> Path:
     """Write the checkpoint of ``step`` atomically (rank 0 writes; every rank gathers state and its RNG)."""
     from safetensors.torch import save_file
@@ -445,7 +567,9 @@ def save_training_checkpoint(
             save_file(full_sd, str(tmp / WEIGHTS), metadata={"format": "fp3", "config": model.cfg.name})  # type: ignore[union-attr]
             (tmp / CONFIG).write_text(model.cfg.to_json())  # type: ignore[union-attr]
             (tmp / STATS).write_text(json.dumps(stats.to_dict(), indent=2))
-            (tmp / EXTRA).write_text(json.dumps({"step": step, "train_config": cfg.to_dict()}, indent=2, default=str))
+            (tmp / EXTRA).write_text(
+                json.dumps({"step": step, "train_config": cfg.to_dict()}, indent=2, default=str)
+            )
         else:
             tlora.save_adapter(tmp, model, dataclasses.replace(lora_meta, step=step), stats=stats)
         if ema is not None:
@@ -476,11 +600,13 @@ def _reshard(wrapped: nn.Module) -> None:
 
 
 def _val_items(n_val: int, n_items: int) -> list[int]:
-    return sorted({int(round(x)) for x in np.linspace(0, n_val - 1, min(n_items, n_val))})
+    return sorted({round(x) for x in np.linspace(0, n_val - 1, min(n_items, n_val))})
 
 
 @torch.no_grad()
-def validation_loss(wrapped, model, val_ds, cfg: TrainConfig, mc, micro: int, device, autocast, collate) -> float:
+def validation_loss(
+    wrapped, model, val_ds, cfg: TrainConfig, mc, micro: int, device, autocast, collate
+) -> float:
     """Mean loss over fixed held-out windows with fixed noise (eval mode: no dropout or augmentation)."""
     idx = _val_items(len(val_ds), cfg.val_batches * micro)
     model.eval()
@@ -489,7 +615,14 @@ def validation_loss(wrapped, model, val_ds, cfg: TrainConfig, mc, micro: int, de
         for s in range(0, len(idx), micro):
             chunk = idx[s : s + micro]
             batch = tdata_to(collate([val_ds[i] for i in chunk]), device)
-            noise, t = item_noise([VAL_POSITION_BASE + i for i in chunk], seed=cfg.seed, k=mc.noise_samples, pred_horizon=mc.pred_horizon, action_dim=mc.action_dim, num_train_timesteps=mc.num_train_timesteps)
+            noise, t = item_noise(
+                [VAL_POSITION_BASE + i for i in chunk],
+                seed=cfg.seed,
+                k=mc.noise_samples,
+                pred_horizon=mc.pred_horizon,
+                action_dim=mc.action_dim,
+                num_train_timesteps=mc.num_train_timesteps,
+            )
             with autocast():
                 loss = wrapped(batch, noise.to(device), t.to(device))
             total += float(loss) * len(chunk)
@@ -531,16 +664,23 @@ def tdata_to(batch, device):
     return to_device(batch, device)
 
 
-def _non_finite(step, value, batches, train_ds, model, stats, out: Path, ctx: DistContext) -> NonFiniteLossError:
+def _non_finite(
+    step, value, batches, train_ds, model, stats, out: Path, ctx: DistContext
+) -> NonFiniteLossError:
     """Save the batch (and, on rank 0, the weights before this step) under <out>/debug and build the error."""
     from fp3.model.checkpoint import save_checkpoint
     from fp3.training.data import describe_items
 
     dbg = out / "debug" / f"nonfinite_step_{step + 1:08d}"
     dbg.mkdir(parents=True, exist_ok=True)
-    torch.save({"step": step + 1, "loss": value, "batches": [{k: v for k, v in b.items()} for b in batches]}, dbg / f"batch_rank{ctx.rank}.pt")
+    torch.save(
+        {"step": step + 1, "loss": value, "batches": [{k: v for k, v in b.items()} for b in batches]},
+        dbg / f"batch_rank{ctx.rank}.pt",
+    )
     if ctx.is_main:
-        save_checkpoint(dbg / "weights", model, stats, extra={"note": f"weights before the step whose loss was {value}"})  # type: ignore[arg-type]
+        save_checkpoint(
+            dbg / "weights", model, stats, extra={"note": f"weights before the step whose loss was {value}"}
+        )  # type: ignore[arg-type]
     items = "; ".join(describe_items(train_ds, b) for b in batches)
     return NonFiniteLossError(
         f"step {step + 1}: the loss is {value} (not finite); stopped. The batch on rank {ctx.rank} was: {items}. "

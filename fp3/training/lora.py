@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fp3.training.config import LoRAConfig
 from fp3.training.errors import CheckpointStateError
@@ -53,7 +53,9 @@ def lora_target_names(model: nn.Module, cfg: LoRAConfig) -> list[str]:
     """Full names of every nn.Linear under the configured prefixes."""
     prefixes = tuple(cfg.targets)
     names = [
-        n for n, m in model.named_modules() if isinstance(m, nn.Linear) and any(n == p or n.startswith(p + ".") for p in prefixes)
+        n
+        for n, m in model.named_modules()
+        if isinstance(m, nn.Linear) and any(n == p or n.startswith(p + ".") for p in prefixes)
     ]
     if not names:
         raise ValueError(f"lora.targets {list(prefixes)} name no nn.Linear of the model")
@@ -67,7 +69,11 @@ def apply_lora(model: nn.Module, cfg: LoRAConfig) -> list[str]:
     targets = lora_target_names(model, cfg)
     for _, mod in model.named_modules():
         # timm EVA fused qkv: route the projection through the (wrapped) Linear, see the module docstring
-        if getattr(mod, "qkv", None) is not None and getattr(mod, "q_bias", None) is not None and hasattr(mod, "qkv_bias_separate"):
+        if (
+            getattr(mod, "qkv", None) is not None
+            and getattr(mod, "q_bias", None) is not None
+            and hasattr(mod, "qkv_bias_separate")
+        ):
             mod.qkv_bias_separate = True
     lc = LoraConfig(
         r=cfg.rank,
@@ -112,7 +118,9 @@ def load_adapter_state(model: nn.Module, sd: Mapping[str, torch.Tensor], *, sour
     unknown = sorted(set(sd) - set(own))
     shapes = [k for k in sd if k in own and own[k].shape != sd[k].shape]
     if unknown or shapes:
-        raise CheckpointStateError(f"{source}: {len(unknown)} tensor(s) not in the model (e.g. {unknown[:3]}), shape mismatch: {shapes[:3]}")
+        raise CheckpointStateError(
+            f"{source}: {len(unknown)} tensor(s) not in the model (e.g. {unknown[:3]}), shape mismatch: {shapes[:3]}"
+        )
     lora_keys = [k for k in own if ".lora_" in k]
     absent = [k for k in lora_keys if k not in sd]
     if absent:
@@ -164,7 +172,11 @@ def save_adapter(folder: Path, model: nn.Module, meta: AdapterMeta, *, stats: An
     from safetensors.torch import save_file
 
     folder.mkdir(parents=True, exist_ok=True)
-    save_file(adapter_state(model), str(folder / ADAPTER_WEIGHTS), metadata={"format": "fp3-lora", "base_sha256": meta.base_sha256})
+    save_file(
+        adapter_state(model),
+        str(folder / ADAPTER_WEIGHTS),
+        metadata={"format": "fp3-lora", "base_sha256": meta.base_sha256},
+    )
     (folder / ADAPTER_META).write_text(meta.to_json())
     (folder / "config.json").write_text(model.cfg.to_json())  # type: ignore[union-attr]
     if stats is not None:
@@ -189,7 +201,9 @@ def load_base(path: str | Path, *, config: Any = None, allow_pickle: bool = Fals
     raise CheckpointStateError(f"base checkpoint {p}: no such file or folder")
 
 
-def load_lora_checkpoint(path: str | Path, *, base: str | Path | None = None, allow_pickle: bool = False, device: str = "cpu"):
+def load_lora_checkpoint(
+    path: str | Path, *, base: str | Path | None = None, allow_pickle: bool = False, device: str = "cpu"
+):
     """(LoRA-injected model in eval mode, stats, meta) from a LoRA checkpoint and its base.
 
     ``base`` defaults to the recorded hint; the base's content hash must equal the recorded one.
@@ -208,7 +222,10 @@ def load_lora_checkpoint(path: str | Path, *, base: str | Path | None = None, al
             f"{p}: its base checkpoint (sha256 {meta.base_sha256[:16]}...) is not at {base_path}; give its current "
             "location with --base PATH"
         )
-    model, _, _ = load_base(base_path, allow_pickle=allow_pickle)
+    from fp3.model.config import ModelConfig
+
+    saved_cfg = ModelConfig.from_json((p / "config.json").read_text(), source=str(p / "config.json"))
+    model, _, _ = load_base(base_path, config=saved_cfg, allow_pickle=allow_pickle)
     got = state_dict_hash(model)
     if got != meta.base_sha256:
         raise CheckpointStateError(

@@ -14,14 +14,20 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 from fp3.model.model import FP3Model
 
 
 def item_noise(
-    positions: Sequence[int] | np.ndarray, *, seed: int, k: int, pred_horizon: int, action_dim: int, num_train_timesteps: int
+    positions: Sequence[int] | np.ndarray,
+    *,
+    seed: int,
+    k: int,
+    pred_horizon: int,
+    action_dim: int,
+    num_train_timesteps: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(noise (K, B, Tp, A), timesteps (B,)) on CPU, item b's drawn from a generator seeded by (seed, position b)."""
     noises, ts = [], []
@@ -33,7 +39,9 @@ def item_noise(
     return torch.stack(noises, dim=1), torch.cat(ts)
 
 
-def diffusion_loss(model: FP3Model, batch: Mapping[str, torch.Tensor], noise: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+def diffusion_loss(
+    model: FP3Model, batch: Mapping[str, torch.Tensor], noise: torch.Tensor, timesteps: torch.Tensor
+) -> torch.Tensor:
     """Epsilon-MSE of ``batch`` with the given noise (K, B, Tp, A) and timesteps (B,), as :meth:`FP3Model.loss`."""
     actions = torch.nan_to_num(torch.as_tensor(batch["actions"]).float(), nan=0.0, posinf=0.0, neginf=0.0)
     K, B = noise.shape[:2]
@@ -57,7 +65,12 @@ class LossModule(nn.Module):
         self.model = model
 
     def forward(  # type: ignore[override]
-        self, batch: Mapping[str, torch.Tensor], noise: torch.Tensor, timesteps: torch.Tensor | None, *, sample: bool = False
+        self,
+        batch: Mapping[str, torch.Tensor],
+        noise: torch.Tensor,
+        timesteps: torch.Tensor | None,
+        *,
+        sample: bool = False,
     ) -> torch.Tensor:
         if sample:
             return self.model.sample(batch, noise=noise)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fp3.training.config import OptimConfig
 
@@ -50,7 +50,9 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps)
 
 
-def lr_factor(step: int, *, total_steps: int, warmup_steps: int, schedule: str = "cosine", min_ratio: float = 0.0) -> float:
+def lr_factor(
+    step: int, *, total_steps: int, warmup_steps: int, schedule: str = "cosine", min_ratio: float = 0.0
+) -> float:
     """The multiplier of the peak lr at optimiser step ``step`` (0-based): linear warm-up, then cosine to ``min_ratio``."""
     if warmup_steps > 0 and step < warmup_steps:
         return (step + 1) / warmup_steps
@@ -63,11 +65,15 @@ def lr_factor(step: int, *, total_steps: int, warmup_steps: int, schedule: str =
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+def build_scheduler(
+    optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int
+) -> torch.optim.lr_scheduler.LambdaLR:
     warm = min(cfg.warmup_steps, max(0, total_steps - 1))
     return torch.optim.lr_scheduler.LambdaLR(
         optimizer,
-        lambda s: lr_factor(s, total_steps=total_steps, warmup_steps=warm, schedule=cfg.schedule, min_ratio=cfg.min_lr_ratio),
+        lambda s: lr_factor(
+            s, total_steps=total_steps, warmup_steps=warm, schedule=cfg.schedule, min_ratio=cfg.min_lr_ratio
+        ),
     )
 
 

@@ -115,7 +115,13 @@ def rng_state(device: torch.device) -> dict[str, Any]:
     py_state = random.getstate()
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": [np_state[0], torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "numpy": [
+            np_state[0],
+            torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            int(np_state[2]),
+            int(np_state[3]),
+            float(np_state[4]),
+        ],
         "python": [int(py_state[0]), list(py_state[1]), py_state[2]],
     }
     if device.type == "cuda":
@@ -139,11 +145,15 @@ def load_training_state(folder: Path) -> dict[str, Any]:
         raise CheckpointStateError(f"{folder}: no {STATE_FILE}; not a training checkpoint")
     try:
         return torch.load(f, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises several types for a damaged file
+    except Exception as e:
         raise CheckpointStateError(f"{f}: cannot be read ({type(e).__name__}: {e})") from e
 
 
 def describe_mismatch(saved: dict[str, Any], now: dict[str, Any]) -> str:
     keys = sorted(set(saved) | set(now))
-    diffs = [f"{k}: checkpoint {json.dumps(saved.get(k))} vs now {json.dumps(now.get(k))}" for k in keys if saved.get(k) != now.get(k)]
+    diffs = [
+        f"{k}: checkpoint {json.dumps(saved.get(k))} vs now {json.dumps(now.get(k))}"
+        for k in keys
+        if saved.get(k) != now.get(k)
+    ]
     return "; ".join(diffs[:6])

@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 
-def synthetic_episode(rng: np.random.Generator, *, length: int, n_points: int, lang: np.ndarray, instruction: str):
+def synthetic_episode(
+    rng: np.random.Generator, *, length: int, n_points: int, lang: np.ndarray, instruction: str
+):
     from fp3.data.processed import ProcessedEpisode
 
     block = np.array([rng.uniform(0.35, 0.65), rng.uniform(-0.25, 0.25), 0.05])
@@ -22,17 +24,29 @@ def synthetic_episode(rng: np.random.Generator, *, length: int, n_points: int, l
     goal = block + np.array([0.0, 0.0, 0.12])
     s = np.linspace(0.0, 1.0, length + 1)[:, None]
     pos = start + s * (goal - start)  # (T+1, 3) flange positions
-    euler = np.tile(np.array([np.pi, 0.0, 0.0]), (length + 1, 1)) + np.stack([np.zeros(length + 1), 0.2 * s[:, 0], 0.3 * s[:, 0]], 1)
+    euler = np.tile(np.array([np.pi, 0.0, 0.0]), (length + 1, 1)) + np.stack(
+        [np.zeros(length + 1), 0.2 * s[:, 0], 0.3 * s[:, 0]], 1
+    )
     grip = np.clip((s[:, 0] - 0.7) / 0.3, 0.0, 1.0)
     cart = np.concatenate([pos, euler], axis=1)
 
     n_block = n_points // 4
-    table = np.concatenate([rng.uniform([0.2, -0.4, 0.0], [0.8, 0.4, 0.0], (n_points - n_block, 3)), np.full((n_points - n_block, 3), 0.5)], 1)
-    cube = np.concatenate([block + rng.uniform(-0.03, 0.03, (n_block, 3)), np.tile([0.9, 0.1, 0.1], (n_block, 1))], 1)
+    table = np.concatenate(
+        [
+            rng.uniform([0.2, -0.4, 0.0], [0.8, 0.4, 0.0], (n_points - n_block, 3)),
+            np.full((n_points - n_block, 3), 0.5),
+        ],
+        1,
+    )
+    cube = np.concatenate(
+        [block + rng.uniform(-0.03, 0.03, (n_block, 3)), np.tile([0.9, 0.1, 0.1], (n_block, 1))], 1
+    )
     cloud = np.concatenate([table, cube], 0).astype(np.float32)
     clouds = {}
     for role in ("wrist", "third_person"):
-        per_t = np.repeat(cloud[None], length, 0) + np.concatenate([rng.normal(0, 0.002, (length, n_points, 3)), np.zeros((length, n_points, 3))], 2)
+        per_t = np.repeat(cloud[None], length, 0) + np.concatenate(
+            [rng.normal(0, 0.002, (length, n_points, 3)), np.zeros((length, n_points, 3))], 2
+        )
         clouds[role] = per_t.astype(np.float32)
     return ProcessedEpisode(
         clouds=clouds,
@@ -46,7 +60,14 @@ def synthetic_episode(rng: np.random.Generator, *, length: int, n_points: int, l
 
 
 def write_synthetic_dataset(
-    folder: str | Path, *, n_train: int = 4, n_val: int = 1, length: int = 24, n_points: int = 96, lang_dim: int = 1024, seed: int = 0
+    folder: str | Path,
+    *,
+    n_train: int = 4,
+    n_val: int = 1,
+    length: int = 24,
+    n_points: int = 96,
+    lang_dim: int = 1024,
+    seed: int = 0,
 ) -> Path:
     """Write ``n_train + n_val`` episodes and their manifest under ``folder``; returns the manifest path."""
     from fp3.data.processed import ManifestEntry, write_manifest, write_processed
@@ -56,10 +77,14 @@ def write_synthetic_dataset(
     lang = rng.normal(0, 1, lang_dim).astype(np.float32)
     entries = []
     for i in range(n_train + n_val):
-        ep = synthetic_episode(rng, length=length, n_points=n_points, lang=lang, instruction="pick up the red block")
+        ep = synthetic_episode(
+            rng, length=length, n_points=n_points, lang=lang, instruction="pick up the red block"
+        )
         path = root / f"ep{i:03d}" / "trajectory_pcd.h5"
         write_processed(path, ep)
-        entries.append(ManifestEntry(path=str(path.relative_to(root)), lang=ep.instruction, train=i < n_train))
+        entries.append(
+            ManifestEntry(path=str(path.relative_to(root)), lang=ep.instruction, train=i < n_train)
+        )
     manifest = root / "manifest.json"
     write_manifest(manifest, entries)
     return manifest

@@ -1,0 +1,184 @@
+"""Benchmark of an FP3 training step: samples per second, peak memory, and the paper's run time extrapolated.
+
+Run: python bench/train.py [--quick]
+
+A "sample" is one dataset window (To = 2 frames of two 4000-point clouds, a 16-step chunk) noised K = 8 times,
+as in pre-training. Each row times the whole optimiser step the loop runs (per-item noise, forward, backward,
+gradient clipping, AdamW) on in-memory batches, so data loading is not included. Rows:
+
+* ``tiny`` on this CPU in fp32, and the baseline measured in the same run: ``FP3Model.loss`` + ``backward`` +
+  AdamW alone (the ratio is the loop's overhead);
+* with a CUDA GPU: ``base`` and ``large`` in bf16 autocast (and ``large`` in fp32 as the baseline), per GPU, with
+  the peak memory, and the hours the paper's 3M steps at batch 128 would take on 8 such GPUs (perfect scaling
+  assumed, so a lower bound), printed beside the paper's 48 h on 8 A800s.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numpy as np
+import torch
+from _common import print_table
+
+PAPER_STEPS = 3_000_000
+PAPER_BATCH = 128
+PAPER_GPUS = 8
+PAPER_HOURS = 48.0
+N_POINTS = 4000
+K = 8
+
+
+def make_batch(cfg, B: int, device: torch.device) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(B, cfg.obs_horizon, len(cfg.views), N_POINTS, 3, generator=g) * 2 - 1
+    rgb = torch.rand(B, cfg.obs_horizon, len(cfg.views), N_POINTS, 3, generator=g)
+    return {
+        "point_clouds": torch.cat([xyz, rgb], -1).to(device),
+        "proprio": torch.rand(B, cfg.obs_horizon, cfg.proprio_dim, generator=g).to(device),
+        "lang": torch.randn(B, cfg.lang_dim, generator=g).to(device),
+        "actions": (torch.rand(B, cfg.pred_horizon, cfg.action_dim, generator=g) * 2 - 1).to(device),
+    }
+
+
+def time_steps(steps, sync, *, repeats: int, warmup: int) -> list[float]:
+    """Median seconds of each step function, timed in alternation (so load changes hit all of them alike)."""
+    for _ in range(warmup):
+        for step in steps:
+            step()
+    sync()
+    times: list[list[float]] = [[] for _ in steps]
+    for _ in range(repeats):
+        for i, step in enumerate(steps):
+            t = time.perf_counter()
+            step()
+            sync()
+            times[i].append(time.perf_counter() - t)
+    return [float(np.median(t)) for t in times]
+
+
+def bench(
+    name: str, device: torch.device, *, micro: int, precision: str, repeats: int, baseline: bool = False
+):
+    """(samples/s of the loop's step, samples/s of the baseline or None, peak GiB or None) for ``micro`` items."""
+    from fp3.model import FP3Model, get_config
+    from fp3.training.config import OptimConfig
+    from fp3.training.loss import LossModule, item_noise
+    from fp3.training.optim import build_optimizer
+
+    cfg = get_config(name)
+    torch.manual_seed(0)
+    model = FP3Model(cfg).to(device).train()
+    lm = LossModule(model)
+    opt = build_optimizer(model, OptimConfig())
+    params = [p for p in model.parameters() if p.requires_grad]
+    batch = make_batch(cfg, micro, device)
+    cast = (
+        (lambda: torch.autocast("cuda", dtype=torch.bfloat16))
+        if precision == "bf16"
+        else __import__("contextlib").nullcontext
+    )
+    pos = [0]
+
+    def ours() -> None:
+        noise, t = item_noise(
+            range(pos[0], pos[0] + micro),
+            seed=1,
+            k=K,
+            pred_horizon=cfg.pred_horizon,
+            action_dim=cfg.action_dim,
+            num_train_timesteps=cfg.num_train_timesteps,
+        )
+        pos[0] += micro
+        opt.zero_grad(set_to_none=True)
+        with cast():
+            loss = lm(batch, noise.to(device), t.to(device))
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+
+    def plain() -> None:
+        opt.zero_grad(set_to_none=True)
+        with cast():
+            loss = model.loss(batch, k_noise=K)
+        loss.backward()
+        opt.step()
+
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    dts = time_steps([ours, plain] if baseline else [ours], sync, repeats=repeats, warmup=2)
+    peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None
+    return micro / dts[0], (micro / dts[1] if baseline else None), peak
+
+
+def fit_micro(name: str, device: torch.device, precision: str, sizes=(32, 16, 8, 4, 2)):
+    for m in sizes:
+        try:
+            sps, _, peak = bench(name, device, micro=m, precision=precision, repeats=5)
+            result = (sps, peak)
+        except torch.OutOfMemoryError:
+            result = None
+        torch.cuda.empty_cache()  # the model of that try is gone once bench() returned
+        if result is not None:
+            return m, result
+    raise RuntimeError(f"{name}: even micro-batch {sizes[-1]} does not fit")
+
+
+def hours_for_paper(samples_per_s_per_gpu: float) -> float:
+    return PAPER_STEPS * PAPER_BATCH / (PAPER_GPUS * samples_per_s_per_gpu) / 3600.0
+
+
+def main() -> None:
+    quick = "--quick" in sys.argv
+    rows = []
+    cpu = torch.device("cpu")
+    reps = 3 if quick else 7
+    ours, plain, _ = bench("tiny", cpu, micro=4, precision="fp32", repeats=reps, baseline=True)
+    rows.append(("tiny", "cpu", "fp32", "4", f"{ours:.2f}", f"{ours / plain:.2f}", "-", "-"))
+    rows.append(
+        ("tiny (baseline: FP3Model.loss + AdamW)", "cpu", "fp32", "4", f"{plain:.2f}", "1.00", "-", "-")
+    )
+    headline = f"tiny on CPU: {ours:.2f} samples/s per training step (fp32, micro-batch 4, K {K}); no CUDA GPU, base/large not measured"
+    if torch.cuda.is_available():
+        gpu = torch.device("cuda", 0)
+        gname = torch.cuda.get_device_name(0)
+        results = {}
+        for name, prec in (("base", "bf16"), ("large", "bf16"), ("large", "fp32")):
+            micro, (sps, peak) = fit_micro(name, gpu, prec)
+            results[(name, prec)] = sps
+            rows.append(
+                (
+                    name,
+                    gname,
+                    prec,
+                    str(micro),
+                    f"{sps:.1f}",
+                    "",
+                    f"{peak:.1f}",
+                    f"{hours_for_paper(sps):.0f}",
+                )
+            )
+        base_fp32 = results[("large", "fp32")]
+        rows = [
+            r if r[0] not in ("base", "large") else (*r[:5], f"{float(r[4]) / base_fp32:.2f}", *r[6:])
+            for r in rows
+        ]
+        h = hours_for_paper(results[("large", "bf16")])
+        headline = (
+            f"large bf16 on {gname}: {results[('large', 'bf16')]:.1f} samples/s per GPU -> the paper's 3M steps x "
+            f"batch 128 on 8 such GPUs: {h:.0f} h (paper: {PAPER_HOURS:.0f} h on 8 A800)"
+        )
+    print_table(
+        rows,
+        ("model", "device", "precision", "micro", "samples/s", "ratio", "peak GiB", "h for 3M x 128 on 8"),
+    )
+    print("ratio: tiny vs the baseline in the same run; GPU rows vs large fp32 in the same run")
+    print(headline)
+
+
+if __name__ == "__main__":
+    main()
