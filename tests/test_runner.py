@@ -275,6 +275,20 @@ def test_repeated_inference_failures_hold_then_end_the_episode() -> None:
     assert all(np.allclose(a.T_base_flange, start) for a in env.robot.sent), "the arm must not move"
 
 
+def test_a_too_short_chunk_is_a_failure_not_a_crash() -> None:
+    class Short(CodedPolicy):
+        def predict_chunk(self, history, instruction):  # noqa: ANN001, ANN202
+            full = super().predict_chunk(history, instruction)
+            return ActionChunk(T_base_flange=full.T_base_flange[:5], gripper=full.gripper[:5])
+
+    env = make_env()
+    with env:
+        runner = Runner(env, Short(), RunnerConfig(mode="sync", max_steps=20))
+        result = runner.run_episode("")
+    assert result.state == "error" and "returned 5 actions" in result.message
+    assert all(r.hold for r in runner.records)
+
+
 def test_emergency_stop_from_another_thread_halts_within_one_tick() -> None:
     env = make_env(step_sleep=0.01)
     policy = CodedPolicy()
@@ -287,8 +301,10 @@ def test_emergency_stop_from_another_thread_halts_within_one_tick() -> None:
 
     with env:
         runner = Runner(env, policy, RunnerConfig(mode="sync", max_steps=500))
-        threading.Thread(target=press).start()
+        presser = threading.Thread(target=press)
+        presser.start()
         result = runner.run_episode("")
+        presser.join(timeout=5)
         assert result.state == "estopped"
         after = [r for r in runner.records if r.decided_ns > stamp[0]]
         assert len(after) <= 1

@@ -188,6 +188,8 @@ def test_resume_is_bit_for_bit(manifest, tmp_path):
     assert latest_checkpoint(tmp_path / "b").name == "step_00000002"
     second = run_training(dataclasses.replace(b, resume=True))
     assert first.losses + second.losses == full.losses  # exact equality, not a tolerance
+    logged = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["train/loss"] for x in logged] == full.losses  # one curve, no repeated steps
     wa = load_file(str(full.checkpoint / "model.safetensors"))
     wb = load_file(str(second.checkpoint / "model.safetensors"))
     assert all(torch.equal(wa[k], wb[k]) for k in wa)

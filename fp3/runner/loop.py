@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fp3.runner.chunk import ActionChunk, ChunkPolicy, PlannedChunk
+from fp3.runner.chunk import ActionChunk, ChunkError, ChunkPolicy, PlannedChunk
 from robot.env import RobotEnv
 from robot.errors import ConfigError
 from robot.safety import SafetyReport
@@ -422,6 +422,14 @@ class Runner:
                                 if not self.chunks:
                                     # The first chunk of an episode: the arm is at rest, so waiting is safe.
                                     result = worker.wait(cfg.inference_timeout_s, self._interrupted)
+                    if result is not None and result.chunk is not None:
+                        need_len = cfg.last_executed_index + 1
+                        if result.chunk.horizon < need_len:
+                            result.error = ChunkError(
+                                f"the policy returned {result.chunk.horizon} actions; this runner needs at "
+                                f"least {need_len} (obs_horizon - 1 + action_horizon)"
+                            )
+                            result.chunk = None
                     if result is not None:
                         if result.error is not None:
                             failures += 1
@@ -469,6 +477,7 @@ class Runner:
                 if not hold and current is not None:
                     index = current.index_for(tick, cfg.obs_horizon)
                     limit = cfg.last_executed_index if cfg.mode == "sync" else cfg.pred_horizon - 1
+                    limit = min(limit, current.chunk.horizon - 1)
                     if index < cfg.first_index or index > limit:
                         hold = "chunk exhausted: the next chunk is late"
                 if not hold and current is None:

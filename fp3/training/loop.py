@@ -100,16 +100,28 @@ def autocast_for(cfg: TrainConfig, device: torch.device):
     return contextlib.nullcontext
 
 
+def _line_step(line: str) -> int:
+    try:
+        return int(json.loads(line).get("step", 0))
+    except (ValueError, AttributeError):
+        return 0
+
+
 class _Logger:
     """Rank-0 sinks: metrics.jsonl always, TensorBoard and wandb when asked."""
 
-    def __init__(self, cfg: TrainConfig, out: Path, enabled: bool) -> None:
+    def __init__(self, cfg: TrainConfig, out: Path, enabled: bool, start_step: int = 0) -> None:
         self.enabled = enabled
         self.tb = None
         self.wandb = None
         if not enabled:
             return
         out.mkdir(parents=True, exist_ok=True)
+        metrics = out / "metrics.jsonl"
+        if metrics.is_file():
+            # a resumed run repeats the steps after its checkpoint: drop their old lines so the curve is one run
+            kept = [x for x in metrics.read_text().splitlines() if x.strip() and _line_step(x) <= start_step]
+            metrics.write_text("".join(k + "\n" for k in kept))
         self.jsonl = open(out / "metrics.jsonl", "a")  # noqa: SIM115 - open for the whole run, closed in close()
         if cfg.tensorboard:
             try:
@@ -363,7 +375,7 @@ def _run(
     )
     K = mc.noise_samples
     params = [p for p in wrapped.parameters() if p.requires_grad]
-    logger = _Logger(cfg, out, ctx.is_main)
+    logger = _Logger(cfg, out, ctx.is_main, start_step)
     end_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
     bar = None
     if ctx.is_main and cfg.progress:
