@@ -19,8 +19,14 @@ class Config:
     """how many scripted picks to run"""
     seed: int = 0
     """seeds the ball's placement"""
-    realtime: bool = False
-    """pace the loop to wall time (15 Hz); otherwise sim time runs as fast as the machine allows"""
+    realtime: bool | None = None
+    """pace the loop to wall time (15 Hz); default: yes with the viewer, no when headless"""
+    host: str = "127.0.0.1"
+    """viewer interface to bind (0.0.0.0 exposes it to the network, with a warning)"""
+    port: int = 8080
+    """viewer port"""
+    linger: float = 0.0
+    """seconds to keep the viewer open after the last episode"""
 
 
 def main(config: Config) -> int:
@@ -31,11 +37,17 @@ def main(config: Config) -> int:
     from robot.sim import Twin, TwinConfig
     from teleop.scripted import Waypoint, WaypointAgent
 
+    realtime = (not config.headless) if config.realtime is None else config.realtime
+    viewer = None
     if not config.headless:
-        print("[demo] the live browser viewer arrives with issue #7; running headless for now")
+        from viewer.server import LiveViewer, ViewerConfig, ViewerFrame, ViewerStatus
+
+        viewer = LiveViewer(ViewerConfig(host=config.host, port=config.port))
+        viewer.start()
+        print("[demo] open the URL above in a browser to watch the clouds and the robot")
     rng = np.random.default_rng(config.seed)
     t0 = time.perf_counter()
-    twin = Twin(TwinConfig(realtime=config.realtime))
+    twin = Twin(TwinConfig(realtime=realtime))
     print(f"[demo] built the twin in {time.perf_counter() - t0:.1f} s: Panda + Robotiq 2F-85, cameras "
           f"{', '.join(f'{c.role.value} ({c.serial}, {c.config.width}x{c.config.height})' for c in twin.cameras)}")
     R_down = np.diag([1.0, -1.0, -1.0])
@@ -70,6 +82,11 @@ def main(config: Config) -> int:
 
             def on_step(step, obs, action, report):
                 nonlocal last_phase, clipped, refused
+                if viewer is not None:
+                    stats = env.stats()
+                    viewer.publish(ViewerFrame(observation=obs, status=ViewerStatus(
+                        state="running", control_hz=stats.achieved_hz, tick=step,
+                        message=f"episode {episode}: {agent.phase}", mode="scripted")))
                 clipped += bool(report.clipped)
                 refused += report.refused is not None
                 if agent.phase != last_phase:
@@ -90,4 +107,9 @@ def main(config: Config) -> int:
                   f"safety clipped {clipped} and refused {refused} commands")
         print(f"[demo] loop timing: {env.stats()}")
     print(f"[demo] success: {successes}/{config.episodes} picks")
+    if viewer is not None:
+        if config.linger > 0:
+            print(f"[demo] the viewer stays open for {config.linger:.0f} s")
+            time.sleep(config.linger)
+        viewer.close()
     return 0 if successes == config.episodes else 1
