@@ -7,7 +7,11 @@ from its own threads, the small thread-safe API of :class:`BrowserTeleop`:
 - ``set_gripper(position)`` when the slider moves ([0, 1], 0 open);
 - ``end_episode(success)`` for the Success / Failure buttons, ``discard()`` for Discard;
 - ``set_enabled(flag)`` for a "move" toggle (off: the robot holds still, like releasing the Quest's grip);
-- ``gizmo_pose()`` / ``revision`` to put the gizmo back on the flange after each reset.
+- ``reanchor()`` for a "gizmo to gripper" button: drop the goal, hold, and put the gizmo back on the flange;
+- ``gizmo_pose()`` / ``revision`` to put the gizmo back on the flange after each reset or re-anchor, and
+  ``gripper_target()`` / ``enabled`` to put the slider and the toggle back where the agent is.
+
+``viewer.server.LiveViewer.attach_teleop`` builds those widgets; ``fp3 collect --teleop browser`` wires it all.
 
 The control loop calls :meth:`BrowserTeleop.act` once per tick. The robot does not jump to the gizmo: each
 tick moves toward it with DROID's gains and per-tick limits (:func:`teleop.mapping.droid_step`), so dragging
@@ -45,7 +49,10 @@ class BrowserTeleop:
         self._discard = False
         self._held: Action | None = None
         self._last_flange: FloatArray | None = None
-        self.revision = 0  # bumps when the gizmo should be re-placed (reset)
+        self._step_goal: FloatArray | None = None  # the goal and gripper goal the last act() used
+        self._step_gripper_goal: float | None = None
+        self.revision = 0  # bumps when the gizmo should be re-placed (reset, re-anchor)
+        self.resets = 0  # demos started (reset() calls)
         self.last_movement_enabled = False
 
     # Called by the viewer (any thread) ------------------------------------------------------------
@@ -85,6 +92,27 @@ class BrowserTeleop:
             if self._end is None:
                 self._end = False
 
+    def reanchor(self) -> None:
+        """Drop the goal (the robot holds where it is) and ask the viewer to put the gizmo back on the flange.
+
+        For a gizmo dragged somewhere the robot cannot follow (outside the safety box, into the table).
+        """
+        with self._lock:
+            self._goal = None
+            self._held = None
+            self.revision += 1
+
+    def gripper_target(self) -> float | None:
+        """Where the slider should be: the slider's goal if set, else the last commanded gripper position."""
+        with self._lock:
+            return self._gripper_goal if self._gripper_goal is not None else self._gripper_cmd
+
+    @property
+    def enabled(self) -> bool:
+        """The "move" toggle's state (not whether the robot moved on the last tick: see movement_enabled)."""
+        with self._lock:
+            return self._enabled
+
     def gizmo_pose(self) -> FloatArray | None:
         """Where the gizmo should be: the goal if one was set, else the flange pose of the last tick."""
         with self._lock:
@@ -104,6 +132,7 @@ class BrowserTeleop:
             self._held = None
             self._last_flange = None
             self.revision += 1
+            self.resets += 1
 
     def act(self, observation: Observation) -> Action:
         """One tick toward the gizmo (base frame), or hold while there is no goal or motion is off."""
@@ -117,6 +146,8 @@ class BrowserTeleop:
             if self._gripper_goal is not None:
                 self._gripper_cmd = droid_gripper_step(self._gripper_cmd, self._gripper_goal, cfg)
             gripper = self._gripper_cmd
+            self._step_goal = goal if enabled else None
+            self._step_gripper_goal = self._gripper_goal
             if goal is None or not enabled:
                 if self._held is None:
                     self._held = Action.hold(state)
@@ -128,10 +159,25 @@ class BrowserTeleop:
         self.last_movement_enabled = True
         return Action(T_base_flange=T_cmd, gripper_position=gripper)
 
+    def step_info(self) -> dict[str, object]:
+        """What the session records beside the last act(): the gizmo goal it steered toward (None while
+        holding) as ``action/target_cartesian_position``, and the slider's goal."""
+        with self._lock:
+            goal = None if self._step_goal is None else self._step_goal.copy()
+            return {"target_T_base_flange": goal, "target_gripper_position": self._step_gripper_goal,
+                    "controller_on": True}
+
     def episode_end(self) -> bool | None:
         """True after Success, False after Failure or Discard, None while the episode goes on."""
         with self._lock:
             return self._end
+
+    @property
+    def labelled_by_operator(self) -> bool:
+        """True once a Success / Failure / Discard button ended the episode: that press is the operator's
+        review, so the session keeps (or discards) the demo without asking again."""
+        with self._lock:
+            return self._end is not None
 
     @property
     def discard_requested(self) -> bool:

@@ -261,6 +261,7 @@ class TwinBackend:
     def __init__(self, *, width: int = 320, height: int = 180, seed: int = 0, realtime: bool = False) -> None:
         self.width, self.height, self.seed, self.realtime = width, height, seed, realtime
         self.twin: Any = None
+        self.env: RobotEnv | None = None  # the open scene's environment (None between scenes)
         self._scene_index = 0
         self.object_start: FloatArray | None = None
 
@@ -275,9 +276,11 @@ class TwinBackend:
             self.twin = twin
             try:
                 with twin.env() as env:
+                    self.env = env
                     yield env
             finally:
                 self.twin = None
+                self.env = None
 
     def prepare_demo(self, env: RobotEnv, scene: Scene, attempt: int) -> dict[str, Any]:
         """Teleport to home, draw the object (and container) placement from the scene's ranges, settle, home."""
@@ -671,7 +674,9 @@ class CollectionSession:
             _stop_recordings(svo)
             self.recording = False
             discard = bool(getattr(self.agent, "discard_requested", False))
-            if not discard:
+            # a browser's Success / Failure button is the operator's review already (Discard is beside it)
+            reviewed = end is not None and bool(getattr(self.agent, "labelled_by_operator", False))
+            if not discard and not reviewed:
                 discard = self.ui.review(scene, success, steps, reason) == "discard"
             if discard:
                 writer.discard()

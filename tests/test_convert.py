@@ -70,8 +70,8 @@ def test_twin_episode_converts(twin_episode, tmp_path):
             f["action/abs_rot_6d"][()], rotation_to_6d(Rotation.from_euler("xyz", c[:, 3:]).as_matrix())
         )
         acts = np.c_[f["action/abs_pos"][()], f["action/abs_rot_6d"][()], f["action/gripper_position"][()]]
-        np.testing.assert_allclose(stats.min, acts.min(axis=0))
-        np.testing.assert_allclose(stats.max, acts.max(axis=0))
+        np.testing.assert_allclose(stats.action_min, acts.min(axis=0))
+        np.testing.assert_allclose(stats.action_max, acts.max(axis=0))
         assert f["observation/lang_fixed/language_raw"][0] == b"push the red ball"
         assert "language_distilbert" not in f["observation/lang_fixed"]
         assert "raw instruction only" in f.attrs["fp3_language_embedding"]
@@ -140,8 +140,8 @@ def test_shards_split_the_episodes(tmp_path):
 
     stats = stats_beside(tmp_path / "out" / "manifest.json")
     fresh = FP3Dataset(tmp_path / "out" / "manifest.json").stats
-    np.testing.assert_allclose(stats.min, fresh.min)
-    np.testing.assert_allclose(stats.max, fresh.max)
+    np.testing.assert_allclose(stats.action_min, fresh.action_min)
+    np.testing.assert_allclose(stats.action_max, fresh.action_max)
     assert parse_shard("3/64") == (3, 64)
     with pytest.raises(ValueError):
         parse_shard("64/64")

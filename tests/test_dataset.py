@@ -126,8 +126,8 @@ def test_min_max_normalisation_round_trip_and_released_formula(tmp_path):
     a[:, 4] = 0.25  # constant: left unscaled
     a[:, 5] = 0.25 + np.linspace(0, 5e-5, 100)  # range under 1e-4: left unscaled
     s = NormStats.from_data([a[:60], a[60:]])
-    y = s.normalize(a)
-    np.testing.assert_allclose(s.unnormalize(y), a, atol=1e-12)
+    y = s.normalize_action(a)
+    np.testing.assert_allclose(s.unnormalize_action(y), a, atol=1e-12)
     k = [0, 1, 2, 3, 6, 7, 8, 9]
     np.testing.assert_allclose(y[:, k].min(axis=0), -0.999999)
     np.testing.assert_allclose(y[:, k].max(axis=0), 0.999999)
@@ -140,8 +140,8 @@ def test_min_max_normalisation_round_trip_and_released_formula(tmp_path):
     assert s.scale[0] == pytest.approx(sc) and s.offset[0] == pytest.approx(lo + sc * 0.999999)
     s.save(tmp_path / "stats.json")
     s2 = NormStats.load(tmp_path / "stats.json")
-    np.testing.assert_allclose(s2.normalize(a), y)
-    rel = s.to_released()
+    np.testing.assert_allclose(s2.normalize_action(a), y)
+    rel = s.to_release()
     assert list(rel) == ["action/abs_pos", "action/abs_rot_6d", "action/gripper_position"]
     assert rel["action/abs_rot_6d"]["scale"].shape == (1, 6)
 
@@ -235,3 +235,49 @@ def test_files_with_different_point_counts_are_refused(tmp_path):
     write_processed(tmp_path / "b.h5", b)
     with pytest.raises(EpisodeFormatError, match=r"b.h5: 16 points per view, but .*a.h5 has 32"):
         FP3Dataset([str(tmp_path / "a.h5"), str(tmp_path / "b.h5")], split="all")
+
+
+def test_manifest_errors_name_the_manifest_split_and_missing_paths(tmp_path):
+    from fp3.data.dataset import select_entries
+    from fp3.data.errors import EmptySplitError, ManifestError, MissingEpisodeError
+
+    m = tmp_path / "manifest.json"
+    m.write_text("[]")
+    with pytest.raises(EmptySplitError, match=r"manifest .*manifest.json lists no episodes"):
+        FP3Dataset(m)
+    write_processed(tmp_path / "a.h5", episode(4))
+    m.write_text(json.dumps([{"path": "a.h5", "lang": "x", "train": True}]))
+    with pytest.raises(EmptySplitError, match=r"manifest.json: no episodes for split 'val': all 1 are train"):
+        FP3Dataset(m, split="val")
+    m.write_text(json.dumps([{"path": "a.h5", "lang": "x", "train": False}]))
+    with pytest.raises(EmptySplitError, match=r"no entry has train true \(all 1 are held out\)"):
+        FP3Dataset(m, split="train")
+    entries = [{"path": "a.h5", "lang": "x"}] + [
+        {"path": f"gone/{i}/trajectory_pcd.h5", "lang": "x"} for i in range(5)
+    ]
+    m.write_text(json.dumps(entries))
+    with pytest.raises(
+        MissingEpisodeError,
+        match=r"manifest.json: 5 episode file\(s\) of split 'train' missing: "
+        r".*gone/0/trajectory_pcd.h5.*\(and 2 more\)",
+    ) as e:
+        FP3Dataset(m)
+    assert str(tmp_path / "a.h5") not in str(e.value)  # only the missing ones are named
+    with pytest.raises(ManifestError, match="no such file"):
+        FP3Dataset(tmp_path / "nope.json")
+    with pytest.raises(ManifestError, match="no manifest given"):
+        select_entries("")
+    assert [x.path for x in select_entries([tmp_path / "a.h5"])] == [str(tmp_path / "a.h5")]
+
+
+def test_stats_files_of_the_earlier_data_format_still_load(tmp_path):
+    """norm_stats.json written before the two NormStats classes became one ({format: fp3-minmax-1, min, max})."""
+    lo, hi = np.zeros(10), np.r_[np.ones(9), 0.0]
+    (tmp_path / "old.json").write_text(
+        json.dumps({"format": "fp3-minmax-1", "min": lo.tolist(), "max": hi.tolist()})
+    )
+    s = NormStats.load(tmp_path / "old.json")
+    assert s == NormStats(action_min=lo, action_max=hi)
+    np.testing.assert_allclose(
+        s.normalize_action(hi), np.r_[np.full(9, 0.999999), 0.0]
+    )  # gripper: range 0, unscaled

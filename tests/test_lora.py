@@ -50,7 +50,7 @@ def test_large_lora_is_the_released_61M_on_every_linear():
     assert trainable["point_encoders.wrist.visual_blocks.0.attn.q_proj.lora_A.default.weight"] == 32 * 1024
 
 
-def test_merged_equals_unmerged_including_timm_fused_qkv():
+def test_merged_equals_unmerged_including_the_tiny_trunks_attention():
     from fp3.model import FP3Model, get_config
     from fp3.training.lora import apply_lora, merge_lora
 
@@ -62,14 +62,16 @@ def test_merged_equals_unmerged_including_timm_fused_qkv():
         noise = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(1))
         base_out = model.sample(_obs(), noise=noise)
         targets = apply_lora(model, LoRAConfig())
-        assert "point_encoders.wrist.visual_blocks.0.attn.qkv" in targets
+        # the tiny (EVA02-Ti) trunk is built with separate q/k/v, so each projection is a wrapped Linear
+        qkv = [f"point_encoders.wrist.visual_blocks.0.attn.{x}_proj" for x in "qkv"]
+        assert set(qkv) <= set(targets)
         for n, p in model.named_parameters():
             if "lora_B" in n:
                 p.normal_(0, 0.05)
-        # an adapter on the fused qkv alone must change the output (it is in the forward path)
+        # adapters on the q/k/v projections alone must change the output (they are in the forward path)
         only_qkv = {n: p.clone() for n, p in model.named_parameters() if "lora_B" in n}
         for n, p in model.named_parameters():
-            if "lora_B" in n and ".attn.qkv." not in n:
+            if "lora_B" in n and not any(f".attn.{x}_proj." in n for x in "qkv"):
                 p.zero_()
         qkv_out = model.sample(_obs(), noise=noise)
         assert (qkv_out - base_out).abs().max() > 1e-4
@@ -219,3 +221,25 @@ def test_content_hash_does_not_depend_on_the_file_layout(tmp_path):
     with torch.no_grad():
         next(model.parameters()).view(-1)[0] += 1e-6
     assert state_dict_hash(model) != state_dict_hash(ours)
+
+
+def test_checkpoint_loaders_read_a_lora_folders_stats_and_config(tmp_path):
+    """fp3.model.checkpoint.load_stats / load_config take a LoRA folder (no model.safetensors) too."""
+    from fp3.data.normalize import NormStats
+    from fp3.model import FP3Model, get_config
+    from fp3.model.checkpoint import CheckpointError, load_checkpoint, load_config, load_stats
+    from fp3.training.lora import AdapterMeta, apply_lora, save_adapter
+
+    model = FP3Model(get_config("tiny"))
+    targets = apply_lora(model, LoRAConfig())
+    stats = NormStats(action_min=[-1.0] * 9 + [0.0], action_max=[1.0] * 9 + [0.5])
+    meta = AdapterMeta(base_sha256="0" * 64, base_hint="", base_layout="ours", lora={}, targets=targets)
+    save_adapter(tmp_path / "ft", model, meta, stats=stats)
+    assert not (tmp_path / "ft" / "model.safetensors").exists()
+    assert load_stats(tmp_path / "ft") == stats
+    assert load_stats(tmp_path / "ft" / "adapter.safetensors") == stats
+    assert load_config(tmp_path / "ft") == model.cfg
+    with pytest.raises(CheckpointError, match="missing model.safetensors"):
+        load_checkpoint(tmp_path / "ft")
+    save_adapter(tmp_path / "bare", model, meta)
+    assert load_stats(tmp_path / "bare") is None

@@ -109,7 +109,7 @@ def test_release_layout_round_trip_gives_identical_outputs(tmp_path, tiny, obs, 
     assert all(k.startswith(("policy.obs_encoder.nets.obs.", "policy.noise_pred_net.")) for k in rel)
     assert "policy.noise_pred_net.decoder.blocks.1.adaLN_zero.modulation.1.weight" in rel
     assert (
-        "policy.obs_encoder.nets.obs.obs_nets.camera/pointcloud/hand_camera_left_pcd_4000.visual_blocks.0.attn.qkv.weight"
+        "policy.obs_encoder.nets.obs.obs_nets.camera/pointcloud/hand_camera_left_pcd_4000.visual_blocks.0.attn.q_proj.weight"
         in rel
     )
     path = save_release_checkpoint(tmp_path / "fp3.pth", tiny, stats)
@@ -232,3 +232,29 @@ def test_convert_checkpoint_command(tmp_path, tiny, obs, stats):
     _, s3, extra2 = load_checkpoint(tmp_path / "out2")
     assert s3 is None and extra2["layout"] == "uni3d"
     assert main(Config(input=str(tmp_path / "nope.pth"), output=str(tmp_path / "x"), model="tiny")) == 2
+
+
+def test_fused_qkv_uni3d_checkpoint_loads_with_timms_outputs(tmp_path, tiny):
+    """A Uni3D-Ti/S model.pt saved from timm's fused-qkv EVA loads into our separate q/k/v encoder, which then
+    computes what timm's fused attention computes (timm itself is the reference)."""
+    import timm
+
+    pe = tiny.cfg.point_encoder
+    torch.manual_seed(13)
+    fused = timm.create_model(pe.timm_model, pretrained=False, depth=pe.depth, drop_path_rate=0.0)
+    assert fused.blocks[0].attn.qkv is not None  # timm's default layout for this model is fused
+    donor = FP3Model(tiny.cfg).point_encoders["wrist"]
+    donor.visual_blocks = fused.blocks
+    with torch.no_grad():
+        for blk in fused.blocks:  # non-zero q/v biases, so their placement is checked too
+            blk.attn.q_bias.normal_()
+            blk.attn.v_bias.normal_()
+        for p in donor.parameters():  # the file is fp16: compare against the fp16-rounded weights
+            p.copy_(p.half().float())
+    path = _uni3d_file(tmp_path, donor)
+    model = FP3Model(tiny.cfg).eval()
+    load_uni3d_into(model, path)
+    assert model.point_encoders["wrist"].visual_blocks[0].attn.qkv is None
+    pc = torch.rand(2, 300, 6, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        torch.testing.assert_close(model.point_encoders["wrist"](pc), donor.eval()(pc), atol=1e-5, rtol=1e-4)

@@ -117,3 +117,32 @@ def test_viewer_threads_and_the_loop_can_share_it():
         stop.set()
         th.join()
     assert not errors
+
+
+def test_reanchor_step_info_and_the_operators_label():
+    bt = BrowserTeleop()
+    goal = make_pose(HOME[:3, :3], [0.6, 0.1, 0.3])
+    bt.set_target(goal)
+    a = bt.act(obs_at(HOME))
+    info = bt.step_info()
+    assert np.array_equal(info["target_T_base_flange"], goal) and info["target_gripper_position"] is None
+    assert bt.gripper_target() == 0.0  # no slider yet: the commanded (measured) gripper
+    T = a.T_base_flange
+    rev = bt.revision
+    bt.reanchor()  # "gizmo to gripper": no goal, the gizmo goes back on the flange of the last tick
+    assert bt.revision == rev + 1 and np.array_equal(bt.gizmo_pose(), HOME)
+    held = bt.act(obs_at(T))
+    assert np.array_equal(held.T_base_flange, T) and not bt.movement_enabled
+    assert bt.step_info()["target_T_base_flange"] is None
+    bt.set_gripper(0.6)
+    assert bt.gripper_target() == pytest.approx(0.6)
+    bt.set_enabled(False)
+    assert bt.enabled is False
+    bt.set_target(goal)
+    bt.act(obs_at(T))
+    assert bt.step_info()["target_T_base_flange"] is None  # clutch off: no goal steered toward
+    assert not bt.labelled_by_operator
+    bt.end_episode(True)
+    assert bt.labelled_by_operator
+    bt.reset()
+    assert not bt.labelled_by_operator

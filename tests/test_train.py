@@ -115,10 +115,11 @@ def test_sampler_gives_the_same_global_batch_on_any_world_size():
     assert list(resumed) == stream[12:]
 
 
-def test_item_noise_loss_is_the_models_loss():
-    """Our per-item-noise loss is FP3Model.loss given the same draws (same maths as the model's method)."""
+def test_explicit_noise_loss_is_the_hand_computed_epsilon_mse():
+    """FP3Model.loss(noise=, timesteps=) (what the training loop calls) against the DDPM forward process by hand,
+    x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps, and against its own generator path with the same draws."""
     from fp3.model import FP3Model, get_config
-    from fp3.training.loss import diffusion_loss
+    from fp3.training.loss import LossModule, item_noise
 
     torch.manual_seed(0)
     model = FP3Model(get_config("tiny")).eval()
@@ -129,11 +130,28 @@ def test_item_noise_loss_is_the_models_loss():
         "lang": torch.randn(B, 1024),
         "actions": torch.rand(B, 16, 10) * 2 - 1,
     }
+    noise, t = item_noise([4, 9, 2], seed=1, k=K, pred_horizon=16, action_dim=10, num_train_timesteps=100)
+    got = LossModule(model)(batch, noise, t).detach()
+    with torch.no_grad():
+        abar = model.scheduler.alphas_cumprod.double()[t].view(B, 1, 1)
+        x0 = batch["actions"].double()
+        tokens = model.encode_obs(batch)
+        total = 0.0
+        for k in range(K):
+            xt = (abar.sqrt() * x0 + (1 - abar).sqrt() * noise[k].double()).float()
+            pred = model.denoiser(xt, t, tokens)
+            total += float(((pred.double() - noise[k].double()) ** 2).mean())
+    assert float(got) == pytest.approx(total / K, rel=1e-5)
+    # the generator path draws noise then timesteps; given the same draws it is the same loss
     ref = model.loss(batch, k_noise=K, generator=torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(5)
-    noise = torch.randn((K, B, 16, 10), generator=g)
-    t = torch.randint(0, 100, (B,), generator=g)
-    assert torch.allclose(diffusion_loss(model, batch, noise, t), ref, rtol=1e-6, atol=1e-7)
+    noise2 = torch.randn((K, B, 16, 10), generator=g)
+    t2 = torch.randint(0, 100, (B,), generator=g)
+    assert torch.allclose(model.loss(batch, noise=noise2, timesteps=t2), ref, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="noise must be"):
+        model.loss(batch, noise=noise2[:, :2], timesteps=t2)
+    with pytest.raises(ValueError, match="timesteps must lie"):
+        model.loss(batch, noise=noise2, timesteps=t2 + 100)
 
 
 # ------------------------------------------------------------------------------------------------ training
@@ -224,21 +242,6 @@ def test_resume_refuses_a_changed_config(manifest, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ errors
-def test_empty_manifest_and_missing_file_are_clear(tmp_path):
-    from fp3.training.data import check_manifest
-    from fp3.training.errors import TrainingDataError
-
-    m = tmp_path / "manifest.json"
-    m.write_text("[]")
-    with pytest.raises(TrainingDataError, match="lists no episodes"):
-        check_manifest(m)
-    m.write_text(json.dumps([{"path": "gone/trajectory_pcd.h5", "lang": "x", "train": True}]))
-    with pytest.raises(TrainingDataError, match="missing: .*gone/trajectory_pcd.h5"):
-        check_manifest(m)
-    with pytest.raises(TrainingDataError, match="no such file"):
-        check_manifest(tmp_path / "nope.json")
-
-
 def test_cli_reports_an_empty_manifest_without_a_traceback(tmp_path, capsys):
     from fp3.cli import main
 
@@ -247,6 +250,10 @@ def test_cli_reports_an_empty_manifest_without_a_traceback(tmp_path, capsys):
     assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 1
     err = capsys.readouterr().err
     assert "lists no episodes" in err and "Traceback" not in err
+    m.write_text(json.dumps([{"path": "gone/trajectory_pcd.h5", "lang": "x", "train": True}]))
+    assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 1
+    err = capsys.readouterr().err
+    assert "missing: " in err and "gone/trajectory_pcd.h5" in err and "Traceback" not in err
 
 
 def test_action_outside_the_normalisation_range_names_file_and_step(manifest):
@@ -258,7 +265,9 @@ def test_action_outside_the_normalisation_range_names_file_and_step(manifest):
     ds = FP3Dataset(manifest, split="train")
     check_action_range(ds)  # its own stats cover it
     acts = np.concatenate(ds.actions)
-    narrow = NormStats(min=acts.min(0), max=acts.max(0) - np.r_[0.01, np.zeros(9)])  # x max 1 cm short
+    narrow = NormStats(
+        action_min=acts.min(0), action_max=acts.max(0) - np.r_[0.01, np.zeros(9)]
+    )  # x max 1 cm short
     ds2 = FP3Dataset(manifest, split="train", stats=narrow)
     with pytest.raises(ActionRangeError, match=r"trajectory_pcd\.h5: action dimension 0 at step \d+"):
         check_action_range(ds2)

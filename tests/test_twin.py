@@ -45,14 +45,23 @@ def test_cartesian_control_reaches_target_within_2mm_1deg_in_2s(twin, target_ind
     assert dp < 0.002 and dr < np.deg2rad(1.0)
 
 
-def test_ik_agrees_with_mujoco_forward_kinematics(twin):
-    twin.reset()
-    q_random = np.random.default_rng(0).uniform(-0.5, 0.5, 7) + twin.world.q_arm
-    T = twin.robot.ik.forward(q_random)
-    result = twin.robot.ik.solve(T, q_init=twin.world.q_arm)
-    assert result.converged
-    dp, dr = pose_error(twin.robot.ik.forward(result.q), T)
-    assert dp < 1e-4 and dr < 1e-3
+def test_twin_ik_solutions_put_mujocos_flange_on_the_target(twin):
+    """The IK (pytorch-kinematics on the MJCF) checked against MuJoCo's own forward kinematics."""
+    import mujoco
+
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        twin.reset()
+        q_random = np.clip(rng.uniform(-0.5, 0.5, 7) + twin.world.q_arm, twin.robot.ik.q_min, twin.robot.ik.q_max)
+        twin.reset(q_random)
+        T_target = twin.world.T_base_flange()  # MuJoCo's flange pose at q_random
+        twin.reset()
+        result = twin.robot.ik.inverse(T_target, twin.world.q_arm)
+        assert result.converged
+        twin.world.data.qpos[twin.world.arm_qadr] = result.q
+        mujoco.mj_kinematics(twin.model, twin.world.data)
+        dp, dr = pose_error(twin.world.T_base_flange(), T_target)
+        assert dp < 2e-4 and dr < 2e-3
 
 
 def _backproject(depth: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -67,7 +76,7 @@ def _look_at_ball_pose(twin: Twin) -> None:
     """Move the arm so the wrist camera sees the ball near the image centre and the table around it."""
     ball = twin.data.body("ball").xpos.copy()
     target = make_pose(R_DOWN, [ball[0] - 0.12, ball[1] + 0.04, 0.38])
-    result = twin.robot.ik.solve(target, q_init=twin.world.q_arm)
+    result = twin.robot.ik.inverse(target, twin.world.q_arm)
     twin.reset(result.q)
 
 

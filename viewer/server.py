@@ -8,7 +8,10 @@ What it shows, all in the robot's base frame (x forward, y left, z up, metres):
 - the predicted action chunk: the flange positions as a curve coloured by time, the part already executed in
   grey, small flange frames, and the gripper command as coloured dots (green open, magenta closed);
 - controls (instruction, Start, Pause, Stop, E-STOP) and readouts (control rate, inference time, cloud rate,
-  episode state, watchdog message).
+  episode state, watchdog message);
+- with a teleoperator attached (:meth:`LiveViewer.attach_teleop`, ``fp3 collect --teleop browser``): a
+  transform gizmo on the flange target, a gripper slider, a "Move" toggle and Success / Failure / Discard
+  buttons in place of Start / Pause / Stop.
 
 The control loop hands over :class:`ViewerFrame` objects with :meth:`LiveViewer.publish`, which never blocks:
 frames go through a :class:`~viewer.queue.LatestQueue` and the viewer thread draws only the newest. All
@@ -24,7 +27,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -53,6 +56,52 @@ _TIME_STOPS = np.array([[250, 220, 30], [250, 130, 20], [220, 40, 40], [120, 30,
 POLICY_CLOUD_HOLD_S = 2.0
 
 CommandKind = Literal["start", "pause", "stop", "estop"]
+
+#: The scene name of the teleop gizmo.
+GIZMO_NAME = "/teleop/target"
+
+
+class TeleopControls(Protocol):
+    """What the viewer's teleop widgets drive (``teleop.browser.BrowserTeleop``); every method is thread-safe.
+
+    Poses are 4x4 flange poses ``T_base_flange`` in the base frame (metres); the gripper is in [0, 1], 0 open.
+    """
+
+    revision: int  # bumps whenever the gizmo should be put back on gizmo_pose() (reset, re-anchor)
+
+    def set_target(self, T_base_flange: npt.ArrayLike) -> None: ...
+
+    def set_gripper(self, position: float) -> None: ...
+
+    def set_enabled(self, enabled: bool) -> None: ...
+
+    def end_episode(self, success: bool) -> None: ...
+
+    def discard(self) -> None: ...
+
+    def gizmo_pose(self) -> FloatArray | None: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class TeleopWidgets:
+    """The viser handles of the teleop widgets (for tests and for code that drives the page server-side).
+
+    Attributes:
+        gizmo: the transform controls (``/teleop/target``), at the flange target in the base frame.
+        gripper: the gripper slider, [0, 1].
+        move: the "Move" checkbox (the clutch).
+        reanchor: "Gizmo to gripper": drop the goal and put the gizmo back on the flange (None when the
+            teleoperator has no ``reanchor``).
+        success, failure, discard: the episode buttons.
+    """
+
+    gizmo: object
+    gripper: object
+    move: object
+    reanchor: object | None
+    success: object
+    failure: object
+    discard: object
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,6 +237,11 @@ class LiveViewer:
         self.clouds_applied = 0
         self.chunks_applied = 0
         self.commands: list[ViewerCommand] = []
+        self._teleop: TeleopControls | None = None
+        self.teleop_widgets: TeleopWidgets | None = None
+        self._teleop_revision: int | None = None
+        self._syncing_teleop = False
+        self.teleop_syncs = 0  # times the gizmo was put back on the teleoperator's gizmo_pose()
 
     # Lifecycle ------------------------------------------------------------------------------------
 
@@ -209,6 +263,8 @@ class LiveViewer:
         self.server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
         self._build_scene()
         self._build_gui()
+        if self._teleop is not None:
+            self._build_teleop(self._teleop)
         self._running.set()
         self._thread = threading.Thread(target=self._run, name="fp3-viewer", daemon=True)
         self._thread.start()
@@ -236,6 +292,34 @@ class LiveViewer:
     def publish(self, frame: ViewerFrame) -> None:
         """Hand a frame to the viewer. Never blocks; a stale frame waiting to be drawn is dropped."""
         self.queue.put(frame)
+
+    def attach_teleop(self, teleop: TeleopControls) -> None:
+        """Add the browser-teleop widgets, wired to ``teleop``; call before :meth:`start`.
+
+        The gizmo (``/teleop/target``) is the flange target ``T_base_flange`` in the base frame: each drag
+        calls ``teleop.set_target(T)``. Whenever ``teleop.revision`` changes (a reset before each demo, a
+        re-anchor) the viewer thread puts the gizmo back on ``teleop.gizmo_pose()`` (and the slider and the
+        toggle on the agent's state); until the first pose is known the gizmo is hidden. The gripper slider
+        calls ``set_gripper``, "Move" ``set_enabled``, Success / Failure ``end_episode(True / False)``, Discard
+        ``discard()``, and "Gizmo to gripper" ``reanchor()`` when the teleoperator has one. Start / Pause /
+        Stop are left out (the teleoperator drives the episode); E-STOP stays and goes to ``on_command``.
+
+        All callbacks run in viser's threads and only hand values to ``teleop`` (which is thread-safe); the
+        control loop is never blocked by the page.
+        """
+        if self.server is not None:
+            raise RuntimeError("LiveViewer.attach_teleop must be called before start()")
+        missing = [
+            name
+            for name in ("set_target", "set_gripper", "set_enabled", "end_episode", "discard", "gizmo_pose")
+            if not callable(getattr(teleop, name, None))
+        ]
+        if missing or not hasattr(teleop, "revision"):
+            raise TypeError(
+                f"attach_teleop: {type(teleop).__name__} lacks {', '.join(missing) or 'revision'} "
+                "(see viewer.server.TeleopControls)"
+            )
+        self._teleop = teleop
 
     def wait_until_ready(self, timeout: float = 30.0) -> bool:
         """Block until the robot meshes are in the scene (they load in the viewer thread)."""
@@ -305,11 +389,16 @@ class LiveViewer:
 
     def _build_gui(self) -> None:
         gui = self.server.gui
+        teleop = self._teleop is not None
+        run_buttons: list[tuple[CommandKind, object]] = []
         with gui.add_folder("Episode"):
-            self._instruction = gui.add_text("Instruction", self.config.instruction)
-            self._start_btn = gui.add_button("Start", color="green", hint="start (or resume) the episode")
-            self._pause_btn = gui.add_button("Pause", hint="hold the pose; Start resumes")
-            self._stop_btn = gui.add_button("Stop", hint="end the episode and hold the pose")
+            # with a teleoperator the instruction comes from the collection plan: shown, not edited
+            self._instruction = gui.add_text("Instruction", self.config.instruction, disabled=teleop)
+            if not teleop:
+                self._start_btn = gui.add_button("Start", color="green", hint="start (or resume) the episode")
+                self._pause_btn = gui.add_button("Pause", hint="hold the pose; Start resumes")
+                self._stop_btn = gui.add_button("Stop", hint="end the episode and hold the pose")
+                run_buttons = [("start", self._start_btn), ("pause", self._pause_btn), ("stop", self._stop_btn)]
             self._estop_btn = gui.add_button(
                 "EMERGENCY STOP",
                 color="red",
@@ -330,12 +419,7 @@ class LiveViewer:
             self._robot_box = gui.add_checkbox("Robot", self.config.draw_robot)
             self._chunk_box = gui.add_checkbox("Action chunk", True)
 
-        for kind, button in (
-            ("start", self._start_btn),
-            ("pause", self._pause_btn),
-            ("stop", self._stop_btn),
-            ("estop", self._estop_btn),
-        ):
+        for kind, button in (*run_buttons, ("estop", self._estop_btn)):
             button.on_click(self._make_handler(kind))
 
         for role, box in self._camera_boxes.items():
@@ -359,6 +443,90 @@ class LiveViewer:
             for handle in (self._chunk_done, self._chunk_todo, self._chunk_axes, self._chunk_grip):
                 if handle is not None:
                     handle.visible = self._chunk_box.value
+
+    def _build_teleop(self, teleop: TeleopControls) -> None:
+        from viser import TransformControlsEvent
+
+        scene, gui = self.server.scene, self.server.gui
+        # Drawn over the robot (no depth test) so it can be grabbed inside the gripper; hidden until the
+        # viewer thread has put it on the flange (the first tick of a demo).
+        gizmo = scene.add_transform_controls(
+            GIZMO_NAME, scale=0.3, line_width=3.0, depth_test=False, visible=False
+        )
+        reanchor = getattr(teleop, "reanchor", None)
+        with gui.add_folder("Teleop"):
+            gui.add_markdown(
+                "Drag the gizmo: the gripper follows it (at most 7.5 cm and 0.15 rad per tick, through the "
+                "safety box). **Move** off holds the robot still."
+            )
+            move = gui.add_checkbox("Move", bool(getattr(teleop, "enabled", True)), hint="the clutch")
+            gripper = gui.add_slider("Gripper", 0.0, 1.0, 0.01, 0.0, hint="0 open, 1 closed")
+            reanchor_btn = None
+            if callable(reanchor):
+                reanchor_btn = gui.add_button(
+                    "Gizmo to gripper", hint="drop the goal (the robot holds) and put the gizmo on the flange"
+                )
+            success = gui.add_button("Success", color="green", hint="end the demo: success")
+            failure = gui.add_button("Failure", color="orange", hint="end the demo: failure")
+            discard = gui.add_button("Discard", color="gray", hint="end the demo and throw it away")
+
+        # async: awaited on viser's event loop in arrival order, so a fast drag never lands an older pose last
+        @gizmo.on_update
+        async def _(event: TransformControlsEvent) -> None:
+            try:
+                teleop.set_target(_pose_from_wxyz_xyz(event.target.wxyz, event.target.position))
+            except Exception:  # noqa: BLE001 - a bad pose must not kill viser's loop; the robot holds
+                log.exception("viewer: the gizmo pose was refused")
+
+        # Sync callbacks run in a thread pool (possibly out of order): read the handle, which viser has
+        # already set to the newest value, rather than the event. Server-side assignments (the re-sync
+        # below) call them at once in the assigning thread, which _syncing_teleop marks.
+        @gripper.on_update
+        def _(_event: object) -> None:
+            if not self._syncing_teleop:
+                _guard(teleop.set_gripper, float(gripper.value), "gripper slider")
+
+        @move.on_update
+        def _(_event: object) -> None:
+            if not self._syncing_teleop:
+                _guard(teleop.set_enabled, bool(move.value), "move toggle")
+
+        if reanchor_btn is not None:
+            reanchor_btn.on_click(lambda _e: _guard(reanchor, None, "gizmo to gripper"))
+        success.on_click(lambda _e: _guard(teleop.end_episode, True, "success"))
+        failure.on_click(lambda _e: _guard(teleop.end_episode, False, "failure"))
+        discard.on_click(lambda _e: _guard(teleop.discard, None, "discard"))
+        self.teleop_widgets = TeleopWidgets(gizmo, gripper, move, reanchor_btn, success, failure, discard)
+
+    def _sync_teleop(self) -> None:
+        """Put the gizmo (and the slider, the toggle) back where the teleoperator is, once per revision."""
+        teleop, widgets = self._teleop, self.teleop_widgets
+        if teleop is None or widgets is None:
+            return
+        revision = teleop.revision  # read before the pose: a reset in between shows up next time
+        if revision == self._teleop_revision:
+            return
+        T = teleop.gizmo_pose()
+        if T is None:
+            return  # reset, and the loop has not ticked since: the flange pose is not known yet
+        wxyz, xyz = _wxyz_xyz(T)
+        gizmo = widgets.gizmo
+        with self.server.atomic():
+            gizmo.wxyz, gizmo.position = wxyz, xyz
+            gizmo.visible = True
+        target = getattr(teleop, "gripper_target", None)
+        g = target() if callable(target) else None
+        self._syncing_teleop = True
+        try:
+            if g is not None:
+                widgets.gripper.value = float(min(max(g, 0.0), 1.0))
+            enabled = getattr(teleop, "enabled", None)
+            if isinstance(enabled, bool):
+                widgets.move.value = enabled
+        finally:
+            self._syncing_teleop = False
+        self._teleop_revision = revision
+        self.teleop_syncs += 1
 
     def _make_handler(self, kind: CommandKind) -> Callable[[object], None]:
         def handler(_event: object) -> None:
@@ -393,7 +561,12 @@ class LiveViewer:
         min_dt = 1.0 / self.config.max_update_hz
         last = 0.0
         while self._running.is_set():
-            frame = self.queue.get_latest(timeout=0.25)
+            frame = self.queue.get_latest(timeout=0.1 if self._teleop is not None else 0.25)
+            if self._teleop is not None:
+                try:
+                    self._sync_teleop()
+                except Exception:  # noqa: BLE001 - the viewer keeps drawing; the gizmo stays where it is
+                    log.exception("viewer: could not re-place the teleop gizmo")
             if frame is None:
                 continue
             wait = last + min_dt - time.monotonic()
@@ -584,6 +757,23 @@ def exposure_warning(host: str, port: int) -> str | None:
         "the "
         "robot's controls (Start, Stop). Bind 127.0.0.1 (the default) unless you need remote viewing."
     )
+
+
+def _guard(fn: Callable[..., object], arg: object, what: str) -> None:
+    """Call a teleop method from viser's thread; a failure is logged, never raised into viser."""
+    try:
+        fn() if arg is None else fn(arg)
+    except Exception:  # noqa: BLE001
+        log.exception("viewer: the %s handler failed", what)
+
+
+def _pose_from_wxyz_xyz(wxyz: npt.ArrayLike, xyz: npt.ArrayLike) -> FloatArray:
+    """The 4x4 pose of a viser node (quaternion w, x, y, z and position, metres); the quaternion is normalised."""
+    w, x, y, z = np.asarray(wxyz, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    T[:3, 3] = np.asarray(xyz, dtype=np.float64)
+    return T
 
 
 def _wxyz_xyz(T: FloatArray) -> tuple[np.ndarray, np.ndarray]:

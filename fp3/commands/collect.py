@@ -11,13 +11,14 @@ Examples::
 
     fp3 collect --robot sim --teleop scripted --plan examples/plan.example.toml --root data/raw
     fp3 collect --robot sim --teleop oculus --plan plan.toml --operator "Ada Lovelace"
+    fp3 collect --robot sim --teleop browser --plan plan.toml      # no headset: the viewer's gizmo (URL printed)
     fp3 collect --robot franka --site site.toml --teleop oculus --plan plan.toml --operator "Ada Lovelace"
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +56,9 @@ class Config:
     viewer: bool = False
     """show the session in the live browser viewer (always on for --teleop browser)"""
     viewer_port: int = 8080
-    """the viewer's port (bound to 127.0.0.1)"""
+    """the viewer's port (viser takes the next free one if it is taken; the printed URL is the real one)"""
+    viewer_host: str = "127.0.0.1"
+    """the viewer's interface; 0.0.0.0 exposes it (and its robot controls) to the network, with a warning"""
 
 
 def main(config: Config) -> int:
@@ -68,7 +71,7 @@ def main(config: Config) -> int:
 
     from robot.errors import RobotError
     from teleop.plan import PlanError, load_plan
-    from teleop.session import AutoUI, CollectionSession, ConsoleUI, ScriptedPick, SessionConfig, TwinBackend
+    from teleop.session import AutoUI, CollectionSession, ConsoleUI, SessionConfig, TwinBackend
 
     try:
         plan = load_plan(config.plan)
@@ -89,7 +92,7 @@ def main(config: Config) -> int:
     stop_requested = threading.Event()
     session_ref: list = []
 
-    def _interrupt(signum, frame):  # noqa: ANN001
+    def _interrupt(signum, frame):
         recording = bool(session_ref) and session_ref[0].recording
         if recording and not stop_requested.is_set():
             stop_requested.set()
@@ -114,7 +117,7 @@ def main(config: Config) -> int:
             stack.append(closer)
         on_tick = None
         if config.viewer or config.teleop == "browser":
-            viewer = _start_viewer(config, agent)
+            viewer = _start_viewer(config, agent, backend, plan.instruction)
             if viewer is None:
                 return 3
             stack.append(viewer.close)
@@ -168,7 +171,7 @@ def main(config: Config) -> int:
             signal.signal(s, handler)
 
 
-def _make_agent(config: Config, backend):  # noqa: ANN001, ANN202
+def _make_agent(config: Config, backend):
     from teleop.mapping import MappingConfig
 
     if config.teleop == "scripted":
@@ -186,7 +189,8 @@ def _make_agent(config: Config, backend):  # noqa: ANN001, ANN202
     return BrowserTeleop(mapping), None
 
 
-def _start_viewer(config: Config, agent):  # noqa: ANN001, ANN202
+def _start_viewer(config: Config, agent: Any, backend: Any, instruction: str) -> Any:
+    """The live viewer; with --teleop browser, with the teleop widgets wired to the agent."""
     import sys
 
     from teleop.browser import BrowserTeleop
@@ -196,33 +200,63 @@ def _start_viewer(config: Config, agent):  # noqa: ANN001, ANN202
     except ImportError as e:
         print(f"fp3 collect: the live viewer is not available ({e})", file=sys.stderr)
         return None
-    viewer = LiveViewer(ViewerConfig(port=config.viewer_port))
+
+    def on_command(command: Any) -> None:  # in viser's thread; only E-STOP is shown in collection
+        if command.kind != "estop":
+            return
+        env = getattr(backend, "env", None)
+        if env is not None:
+            # latched at once: every later command is refused (the arm holds) and homing fails, so the
+            # session ends at the next demo with the reason; only a restart releases it (as in fp3 run)
+            env.robot.safety.latch_stop("emergency stop pressed in the viewer")
+        if isinstance(agent, BrowserTeleop):
+            agent.end_episode(False)
+        print("[collect] EMERGENCY STOP pressed in the viewer: commands are refused until restart", flush=True)
+
+    viewer = LiveViewer(
+        ViewerConfig(host=config.viewer_host, port=config.viewer_port, instruction=instruction),
+        on_command=on_command,
+    )
     if isinstance(agent, BrowserTeleop):
-        attach = getattr(viewer, "attach_teleop", None)
-        if attach is None:
-            print("fp3 collect --teleop browser: not implemented yet. The viewer has no teleop widgets (gizmo, "
-                  "gripper slider, episode buttons) to drive teleop.browser.BrowserTeleop; they land with the "
-                  "viewer work. Use --teleop oculus or --teleop scripted; nothing was recorded.", file=sys.stderr)
-            return None
-        attach(agent)
+        viewer.attach_teleop(agent)
     viewer.start()
+    if isinstance(agent, BrowserTeleop):
+        print("[collect] browser teleop: open the viewer, drag the gizmo to move the gripper, the slider to "
+              "close it; end each demo with Success, Failure or Discard", flush=True)
     return viewer
 
 
-def _viewer_tick(viewer):  # noqa: ANN001, ANN202
+def _viewer_tick(viewer):
+    """Publish each tick to the viewer (never blocks): the observation, the demo's tick, the control rate, and
+    what the operator should know (the agent's hint, or what the safety layer did to the command)."""
+    import collections
+    import time
+
     from viewer.server import ViewerFrame, ViewerStatus
 
-    tick = [0]
+    state = {"tick": 0, "resets": None}
+    stamps: collections.deque[int] = collections.deque(maxlen=30)
 
-    def on_tick(obs, action, report, agent):  # noqa: ANN001
-        tick[0] += 1
+    def on_tick(obs, action, report, agent):
+        resets = getattr(agent, "resets", None)
+        if resets != state["resets"]:  # a new demo (browser teleop counts its resets)
+            state["resets"], state["tick"] = resets, 0
+            stamps.clear()
+        state["tick"] += 1
+        stamps.append(time.monotonic_ns())  # the achieved wall-clock rate
+        hz = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9) if len(stamps) > 1 and stamps[-1] > stamps[0] else 0.0
+        message = getattr(agent, "status_message", "")
+        if report.refused:
+            message = f"safety: command refused ({report.refused}); holding"
+        elif report.clipped and not message:
+            message = f"safety: target clipped ({', '.join(report.clipped)})"
         viewer.publish(ViewerFrame(observation=obs, status=ViewerStatus(
-            state="recording", tick=tick[0], message=getattr(agent, "status_message", ""))))
+            state="recording", control_hz=hz, tick=state["tick"], message=message)))
 
     return on_tick
 
 
-def _franka_backend(config: Config):  # noqa: ANN202
+def _franka_backend(config: Config):
     import sys
 
     from robot.env import RobotEnv

@@ -34,6 +34,7 @@ _EXPORTS = {
     "FP3Dataset": "fp3.data.dataset",
     "DatasetConfig": "fp3.data.dataset",
     "window_indices": "fp3.data.dataset",
+    "select_entries": "fp3.data.dataset",
     "NormStats": "fp3.data.normalize",
 }
 

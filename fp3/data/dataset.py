@@ -32,7 +32,13 @@ import numpy as np
 import torch
 import torch.utils.data
 
-from fp3.data.errors import EpisodeFormatError, NonFiniteSampleError
+from fp3.data.errors import (
+    EmptySplitError,
+    EpisodeFormatError,
+    ManifestError,
+    MissingEpisodeError,
+    NonFiniteSampleError,
+)
 from fp3.data.normalize import NormStats
 from fp3.data.processed import ManifestEntry, ProcessedFile, read_manifest
 
@@ -69,6 +75,46 @@ def window_indices(
     return obs, act
 
 
+SPLITS = ("train", "val", "all")
+
+
+def select_entries(
+    source: str | os.PathLike | Sequence[ManifestEntry | str | os.PathLike], split: str = "train"
+) -> list[ManifestEntry]:
+    """The entries of ``split`` (``train``: train true, ``val``: train false, ``all``), every file checked to exist.
+
+    ``source`` is a manifest path or a sequence of :class:`ManifestEntry` / file paths (all counted as train).
+    Raises :class:`ManifestError` (no or unreadable manifest), :class:`EmptySplitError` (nothing in the split)
+    or :class:`MissingEpisodeError` (listed files that are not there), each naming the manifest, split and paths.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
+    if isinstance(source, (str, os.PathLike)):
+        if not str(source):
+            raise ManifestError("no manifest given (the manifest.json that `fp3 convert` writes)")
+        name = f"manifest {Path(source)}"
+        if not Path(source).is_file():
+            raise ManifestError(f"{name}: no such file")
+        entries = read_manifest(source)
+    else:
+        name = "episode list"
+        entries = [e if isinstance(e, ManifestEntry) else ManifestEntry(path=str(e), lang="") for e in source]
+    if not entries:
+        raise EmptySplitError(f"{name} lists no episodes")
+    chosen = [e for e in entries if split == "all" or e.train == (split == "train")]
+    if not chosen:
+        n = len(entries)
+        why = f"no entry has train true (all {n} are held out)" if split == "train" else f"all {n} are train"
+        raise EmptySplitError(f"{name}: no episodes for split {split!r}: {why}")
+    missing = [e.path for e in chosen if not Path(e.path).is_file()]
+    if missing:
+        more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
+        raise MissingEpisodeError(
+            f"{name}: {len(missing)} episode file(s) of split {split!r} missing: {', '.join(missing[:3])}{more}"
+        )
+    return chosen
+
+
 class FP3Dataset(torch.utils.data.Dataset):
     """A torch ``Dataset`` over a manifest (or a list of processed files).
 
@@ -78,6 +124,10 @@ class FP3Dataset(torch.utils.data.Dataset):
         stats: action normalisation statistics; ``None`` computes them from this dataset's episodes (use the
             training set's stats for validation).
         config: windows and augmentation.
+
+    Raises the manifest errors of :func:`select_entries` (each names the manifest, the split and the paths),
+    :class:`EpisodeFormatError` for a file that lacks a view or disagrees with the others, and
+    :class:`NonFiniteSampleError` for NaN/inf actions or proprio.
     """
 
     def __init__(
@@ -89,20 +139,7 @@ class FP3Dataset(torch.utils.data.Dataset):
         config: DatasetConfig | None = None,
     ) -> None:
         self.config = config or DatasetConfig()
-        if isinstance(source, (str, os.PathLike)):
-            entries = read_manifest(source)
-        else:
-            entries = [
-                e if isinstance(e, ManifestEntry) else ManifestEntry(path=str(e), lang="") for e in source
-            ]
-        if split == "train":
-            entries = [e for e in entries if e.train]
-        elif split == "val":
-            entries = [e for e in entries if not e.train]
-        elif split != "all":
-            raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
-        if not entries:
-            raise ValueError(f"no episodes for split {split!r}")
+        entries = select_entries(source, split)
         self.entries = entries
         self.paths = [Path(e.path) for e in entries]
         self.proprio: list[np.ndarray] = []
@@ -232,7 +269,7 @@ class FP3Dataset(torch.utils.data.Dataset):
         out: dict[str, Any] = {}
         for key, value in item.items():
             if key == "actions_raw":
-                out["actions"] = torch.from_numpy(self.stats.normalize(value).astype(np.float32))
+                out["actions"] = torch.from_numpy(self.stats.normalize_action(value).astype(np.float32))
             elif isinstance(value, np.ndarray):
                 out[key] = torch.from_numpy(np.ascontiguousarray(value, dtype=np.float32))
             else:

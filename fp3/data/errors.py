@@ -15,3 +15,19 @@ class EpisodeStateError(DataError):
 
 class NonFiniteSampleError(DataError, ValueError):
     """A training sample holds NaN or inf; the message names the episode file, the key and the step."""
+
+
+class ManifestError(EpisodeFormatError):
+    """A manifest that is missing, unreadable or malformed (names the manifest file)."""
+
+
+class EmptySplitError(ManifestError):
+    """A manifest (or list of episodes) with no episode in the asked split; names the manifest and the split."""
+
+
+class MissingEpisodeError(ManifestError):
+    """Episode files that a manifest lists but that do not exist; names the manifest and the missing paths."""
+
+
+class StatsError(DataError, ValueError):
+    """Normalisation statistics that are malformed or cannot be read (names the file or field)."""

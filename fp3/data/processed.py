@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fp3.data.errors import EpisodeFormatError
+from fp3.data.errors import EpisodeFormatError, ManifestError
 
 PROCESSED_FILE = "trajectory_pcd.h5"
 MANIFEST_FILE = "manifest.json"
@@ -279,13 +279,13 @@ def read_manifest(path: str | os.PathLike) -> list[ManifestEntry]:
     try:
         items = json.loads(p.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise EpisodeFormatError(f"{p}: not a readable manifest JSON ({e})") from e
+        raise ManifestError(f"{p}: not a readable manifest JSON ({e})") from e
     if not isinstance(items, list):
-        raise EpisodeFormatError(f"{p}: a manifest is a JSON list of {{path, lang, train}}")
+        raise ManifestError(f"{p}: a manifest is a JSON list of {{path, lang, train}}")
     out = []
     for i, item in enumerate(items):
         if not isinstance(item, dict) or "path" not in item:
-            raise EpisodeFormatError(f"{p}: entry {i} has no 'path'")
+            raise ManifestError(f"{p}: entry {i} has no 'path'")
         ep = Path(os.path.expanduser(item["path"]))
         if not ep.is_absolute():
             ep = p.parent / ep

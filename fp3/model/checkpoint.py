@@ -23,7 +23,7 @@ import torch
 from fp3.model.config import ConfigError, ModelConfig, get_config
 from fp3.model.model import FP3Model
 from fp3.model.normalization import NormStats
-from fp3.model.release_layout import KeyMapError, from_release, to_release
+from fp3.model.release_layout import KeyMapError, from_release, mismatch_listing, to_release
 from fp3.model.uni3d import Uni3DPointEncoder
 
 log = logging.getLogger(__name__)
@@ -45,49 +45,62 @@ def save_checkpoint(
     stats: NormStats | None = None,
     *,
     extra: Mapping[str, Any] | None = None,
+    state_dict: Mapping[str, torch.Tensor] | None = None,
 ) -> Path:
-    """Write ``model`` (and its normalisation stats) as our checkpoint folder ``path``; returns the folder."""
+    """Write ``model`` (and its normalisation stats) as our checkpoint folder ``path``; returns the folder.
+
+    ``state_dict`` replaces ``model.state_dict()`` (a training run passes the full state gathered from FSDP
+    shards); ``model`` still gives the config.
+    """
     from safetensors.torch import save_file
 
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    sd = {k: v.detach().contiguous().cpu() for k, v in (state_dict or model.state_dict()).items()}
     save_file(sd, str(out / WEIGHTS), metadata={"format": "fp3", "config": model.cfg.name})
     (out / CONFIG).write_text(model.cfg.to_json())
-    if stats is not None:
-        (out / STATS).write_text(json.dumps(stats.to_dict(), indent=2))
-    elif (out / STATS).exists():
-        (out / STATS).unlink()
+    save_stats(out, stats)
     if extra is not None:
         (out / EXTRA).write_text(json.dumps(dict(extra), indent=2, default=str))
     return out
 
 
-def _checkpoint_dir(path: str | Path) -> Path:
+def _checkpoint_dir(path: str | Path, required: tuple[str, ...] = (WEIGHTS, CONFIG)) -> Path:
+    """The checkpoint folder of ``path`` (a folder, or a ``.safetensors`` file in it) holding ``required``."""
     p = Path(path)
-    if p.is_file() and p.name == WEIGHTS:
+    if p.is_file() and p.suffix == ".safetensors":
         p = p.parent
     if not p.is_dir():
         raise CheckpointError(
             f"checkpoint {p}: not a folder (our checkpoints are folders with {WEIGHTS} and {CONFIG})"
         )
-    for name in (WEIGHTS, CONFIG):
+    for name in required:
         if not (p / name).is_file():
             raise CheckpointError(f"checkpoint {p}: missing {name}")
     return p
 
 
 def load_config(path: str | Path) -> ModelConfig:
-    p = _checkpoint_dir(path)
+    """The :class:`ModelConfig` of a checkpoint folder (ours, or a LoRA one: both hold ``config.json``)."""
+    p = _checkpoint_dir(path, (CONFIG,))
     return ModelConfig.from_json((p / CONFIG).read_text(), source=str(p / CONFIG))
 
 
+def save_stats(folder: str | Path, stats: NormStats | None) -> None:
+    """Write ``normalization.json`` into a checkpoint folder (ours or LoRA); None removes a stale one."""
+    f = Path(folder) / STATS
+    if stats is not None:
+        stats.save(f)
+    elif f.exists():
+        f.unlink()
+
+
 def load_stats(path: str | Path) -> NormStats | None:
-    p = _checkpoint_dir(path)
-    f = p / STATS
+    """The stats of a checkpoint folder (ours or a LoRA one), or None when it has no ``normalization.json``."""
+    f = _checkpoint_dir(path, ()) / STATS
     if not f.is_file():
         return None
-    return NormStats.from_dict(json.loads(f.read_text()), source=str(f))
+    return NormStats.load(f)
 
 
 def load_checkpoint(
@@ -126,18 +139,10 @@ def _load_strict(model: torch.nn.Module, sd: Mapping[str, torch.Tensor], source:
 
 
 def _listing(title: str, missing: list[str], unexpected: list[str], shapes: list[str]) -> str:
-    lines = [title + ":"]
-    for name, items in (
-        ("missing from the file", missing),
-        ("not in the model", unexpected),
-        ("shape mismatch", shapes),
-    ):
-        if items:
-            lines.append(f"  {name} ({len(items)}):")
-            lines += [f"    {x}" for x in items[:50]]
-            if len(items) > 50:
-                lines.append(f"    ... and {len(items) - 50} more")
-    return "\n".join(lines)
+    return mismatch_listing(
+        title,
+        (("missing from the file", missing), ("not in the model", unexpected), ("shape mismatch", shapes)),
+    )
 
 
 # ------------------------------------------------------------------------------------------------ torch.load
@@ -189,10 +194,33 @@ def uni3d_state_dict(
     return {(k.removeprefix("module.")): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
 
 
+def split_fused_qkv(sd: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """timm's fused EVA attention keys (``attn.qkv.weight`` (3W, W), ``attn.q_bias``, ``attn.v_bias``) as the
+    separate ``q_proj`` / ``k_proj`` / ``v_proj`` Linears our encoders use (k has no bias: timm's ``k_bias`` is a
+    constant zero). The same attention maths; other keys pass through.
+
+    Uni3D-Ti/S checkpoints were saved from timm's fused layout; Uni3D-B/L (and the released FP3) are separate.
+    """
+    out: dict[str, torch.Tensor] = {}
+    for k, v in sd.items():
+        if k.endswith(".attn.qkv.weight"):
+            pre = k[: -len("qkv.weight")]
+            q, kk, vv = v.chunk(3, dim=0)
+            out[pre + "q_proj.weight"], out[pre + "k_proj.weight"], out[pre + "v_proj.weight"] = q, kk, vv
+        elif k.endswith(".attn.q_bias"):
+            out[k[: -len("q_bias")] + "q_proj.bias"] = v
+        elif k.endswith(".attn.v_bias"):
+            out[k[: -len("v_bias")] + "v_proj.bias"] = v
+        elif not k.endswith(".attn.k_bias"):
+            out[k] = v
+    return out
+
+
 def map_uni3d(
     sd: Mapping[str, torch.Tensor], encoder: Uni3DPointEncoder, *, source: str = "Uni3D checkpoint"
 ) -> tuple[dict[str, torch.Tensor], list[str]]:
-    """Uni3D keys -> our encoder's keys (FP3's recipe: drop ``point_encoder.``, ``visual.`` -> ``visual_``).
+    """Uni3D keys -> our encoder's keys (FP3's recipe: drop ``point_encoder.``, ``visual.`` -> ``visual_``;
+    a fused qkv is split by :func:`split_fused_qkv`).
 
     Returns (state dict for ``encoder``, the keys deliberately ignored). Every other key must map; every encoder
     tensor must be present with its shape; otherwise :class:`CheckpointError` lists the differences.
@@ -201,7 +229,7 @@ def map_uni3d(
     out: dict[str, torch.Tensor] = {}
     ignored: list[str] = []
     unknown: list[str] = []
-    for k, v in sd.items():
+    for k, v in split_fused_qkv(sd).items():
         if k in UNI3D_UNUSED_TOP:
             ignored.append(k)
             continue

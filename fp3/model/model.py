@@ -53,7 +53,8 @@ class FP3Model(nn.Module):
 
     def materialize_nonpersistent_buffers(self, device: str | torch.device = "cpu") -> None:
         """After loading a state dict into a model built on the meta device, create the buffers no state dict
-        carries (timm's fused-qkv attention keeps a constant zero ``k_bias``)."""
+        carries. Our trunks are built with separate q/k/v and have none; a fused timm attention would keep a
+        constant zero ``k_bias``, rebuilt here."""
         for mod_name, mod in self.named_modules():
             for name in list(getattr(mod, "_non_persistent_buffers_set", ())):
                 buf = mod._buffers.get(name)
@@ -144,31 +145,59 @@ class FP3Model(nn.Module):
         *,
         k_noise: int | None = None,
         generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+        timesteps: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The release's epsilon-MSE: each item noised ``k_noise`` times (default ``cfg.noise_samples``, 8).
 
         The observation is encoded once per item and its tokens repeated K times (the K copies share one
         diffusion timestep, as released); the fusion encoder runs on the copies, so its dropout differs per copy
         exactly as in the release.
+
+        ``noise`` (K, B, Tp, A) and ``timesteps`` (B,) integers in [0, num_train_timesteps), when given, are used
+        instead of draws from ``generator`` (noise first, then timesteps, in that order when both are drawn);
+        K is then ``noise.shape[0]``. The training loop passes both, drawn per item (:mod:`fp3.training.loss`).
         """
-        K = self.cfg.noise_samples if k_noise is None else int(k_noise)
-        if K < 1:
-            raise ValueError(f"k_noise must be >= 1, got {K}")
-        actions = torch.as_tensor(batch["actions"]).float()
         cfg = self.cfg
+        actions = torch.as_tensor(batch["actions"]).float()
         if actions.ndim != 3 or actions.shape[1:] != (cfg.pred_horizon, cfg.action_dim):
             raise ValueError(
                 f"actions must be (B, {cfg.pred_horizon}, {cfg.action_dim}), got {tuple(actions.shape)}"
             )
         actions = torch.nan_to_num(actions, nan=0.0, posinf=0.0, neginf=0.0)
-        tokens = self.encode_obs(batch)
         B = actions.shape[0]
         dev = actions.device
-        noise = torch.randn((K, *actions.shape), device=dev, generator=generator)
-        t = torch.randint(0, cfg.num_train_timesteps, (B,), device=dev, generator=generator)
+        if noise is not None:
+            noise = torch.as_tensor(noise).to(dev, torch.float32)
+            if noise.ndim != 4 or noise.shape[1:] != actions.shape:
+                raise ValueError(
+                    f"noise must be (K, {B}, {cfg.pred_horizon}, {cfg.action_dim}) for these actions, got "
+                    f"{tuple(noise.shape)}"
+                )
+            if k_noise is not None and int(k_noise) != noise.shape[0]:
+                raise ValueError(f"k_noise {k_noise} disagrees with the {noise.shape[0]} noise samples given")
+            K = noise.shape[0]
+        else:
+            K = cfg.noise_samples if k_noise is None else int(k_noise)
+        if K < 1:
+            raise ValueError(f"k_noise must be >= 1, got {K}")
+        # encode before drawing: without a generator the draws share the global RNG with the encoders' dropout
+        tokens = self.encode_obs(batch)
+        if noise is None:
+            noise = torch.randn((K, *actions.shape), device=dev, generator=generator)
+        if timesteps is None:
+            t = torch.randint(0, cfg.num_train_timesteps, (B,), device=dev, generator=generator)
+        else:
+            t = torch.as_tensor(timesteps)
+            if t.shape != (B,):
+                raise ValueError(f"timesteps must be ({B},), got {tuple(t.shape)}")
+            # checked only where it costs no device sync (the training loop draws them on the CPU)
+            if t.device.type == "cpu" and bool(((t < 0) | (t >= cfg.num_train_timesteps)).any()):
+                raise ValueError(f"timesteps must lie in [0, {cfg.num_train_timesteps})")
+            t = t.to(dev, torch.long)
         noisy = torch.cat([self.scheduler.add_noise(actions, noise[i], t) for i in range(K)], dim=0)
         pred = self.denoiser(noisy, t.repeat(K), tokens.repeat(K, 1, 1))
-        return F.mse_loss(pred, noise.reshape(K * B, *actions.shape[1:]))
+        return F.mse_loss(pred.float(), noise.reshape(K * B, *actions.shape[1:]))
 
     # ----------------------------------------------------------------------------------------------- sampling
     def sampler(self, num_inference_steps: int | None = None) -> DDIMSampler:

@@ -15,7 +15,7 @@ them: ``W = W0 + (alpha / r) * B @ A`` (r = 32, alpha = 16 as released; both rea
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 
@@ -137,16 +137,26 @@ def from_release(
             continue
         out[k] = v.to(ours[k].dtype)
     if missing or unexpected or shapes:
-        lines = ["the released FP3 state dict does not match this model's layout:"]
-        for title, items in (
-            ("missing from the checkpoint", missing),
-            ("not in the model", unexpected),
-            ("shape mismatch", shapes),
-        ):
-            if items:
-                lines.append(f"  {title} ({len(items)}):")
-                lines += [f"    {x}" for x in items[:50]]
-                if len(items) > 50:
-                    lines.append(f"    ... and {len(items) - 50} more")
-        raise KeyMapError("\n".join(lines))
+        raise KeyMapError(
+            mismatch_listing(
+                "the released FP3 state dict does not match this model's layout",
+                (
+                    ("missing from the checkpoint", missing),
+                    ("not in the model", unexpected),
+                    ("shape mismatch", shapes),
+                ),
+            )
+        )
     return out
+
+
+def mismatch_listing(title: str, sections: Sequence[tuple[str, Sequence[str]]], limit: int = 50) -> str:
+    """``title:`` then each non-empty section as ``  name (n):`` and up to ``limit`` of its items."""
+    lines = [title + ":"]
+    for name, items in sections:
+        if items:
+            lines.append(f"  {name} ({len(items)}):")
+            lines += [f"    {x}" for x in items[:limit]]
+            if len(items) > limit:
+                lines.append(f"    ... and {len(items) - limit} more")
+    return "\n".join(lines)

@@ -114,14 +114,24 @@ class MiniPointNet(nn.Module):
 
 
 def build_timm_trunk(cfg: PointEncoderConfig) -> nn.Module:
-    """The timm EVA/EVA02 model whose blocks and norms Uni3D uses (built without 2D weights)."""
+    """The timm EVA/EVA02 model whose blocks and norms Uni3D uses (built without 2D weights).
+
+    Always with separate q/k/v projections (``qkv_fused=False``), the layout of Uni3D-B/L and the released FP3:
+    timm's fused variant (the default of its tiny/small EVA02) calls ``F.linear(x, qkv.weight, bias)``, which
+    would bypass a LoRA adapter on ``qkv``, so every config is LoRA-compatible as built. Fused Uni3D-Ti/S
+    checkpoints are split on loading (:func:`fp3.model.checkpoint.split_fused_qkv`).
+    """
     import timm
 
-    kwargs: dict = {"pretrained": False, "drop_path_rate": cfg.drop_path_rate}
+    kwargs: dict = {"pretrained": False, "drop_path_rate": cfg.drop_path_rate, "qkv_fused": False}
     if cfg.depth is not None:
         kwargs["depth"] = cfg.depth
     try:
         trunk = timm.create_model(cfg.timm_model, **kwargs)
+    except TypeError as e:  # an unexpected keyword: not an EVA model
+        raise ConfigError(
+            f"point_encoder.timm_model {cfg.timm_model!r} is not a timm EVA/EVA02 model ({e})"
+        ) from e
     except RuntimeError as e:
         raise ConfigError(f"point_encoder.timm_model {cfg.timm_model!r}: {e}") from e
     if trunk.embed_dim != cfg.width:

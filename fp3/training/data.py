@@ -1,4 +1,6 @@
-"""From a manifest to model batches: checks with clear errors, the collate adapter, the stats adapter.
+"""From dataset items to model batches: the action-range check with a clear error, the collate adapter.
+
+Manifest and episode-file checks are :func:`fp3.data.dataset.select_entries`' (the Dataset runs them).
 
 The Dataset (:class:`fp3.data.dataset.FP3Dataset`) yields items ``pointcloud/<role>`` (To, N, 6),
 ``proprio`` (To, 7), ``actions`` (Tp, 10) normalised, ``lang_emb`` (D,), ``episode``, ``step``; the model
@@ -7,9 +9,7 @@ takes ``point_clouds`` (B, To, V, N, 6) in its view order, ``proprio``, ``lang``
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,71 +18,17 @@ import torch
 from fp3.training.errors import ActionRangeError, TrainingDataError
 
 
-def check_manifest(path: str | os.PathLike) -> tuple[int, int]:
-    """(train episodes, held-out episodes) of a manifest, or a :class:`TrainingDataError` naming what is wrong."""
-    from fp3.data.errors import EpisodeFormatError
-    from fp3.data.processed import read_manifest
-
-    p = Path(path)
-    if not str(path):
-        raise TrainingDataError(
-            "no manifest given (--manifest PATH, the manifest.json that `fp3 convert` writes)"
-        )
-    if not p.is_file():
-        raise TrainingDataError(f"manifest {p}: no such file")
-    try:
-        entries = read_manifest(p)
-    except EpisodeFormatError as e:
-        raise TrainingDataError(str(e)) from e
-    if not entries:
-        raise TrainingDataError(f"manifest {p}: it lists no episodes")
-    missing = [e.path for e in entries if not Path(e.path).is_file()]
-    if missing:
-        more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
-        raise TrainingDataError(
-            f"manifest {p}: {len(missing)} episode file(s) missing: {', '.join(missing[:3])}{more}"
-        )
-    n_train = sum(e.train for e in entries)
-    if n_train == 0:
-        raise TrainingDataError(f"manifest {p}: no entry has train true (all {len(entries)} are held out)")
-    return n_train, len(entries) - n_train
-
-
-def model_stats(data_stats: Any):
-    """The data layer's :class:`fp3.data.normalize.NormStats` as the model's :class:`fp3.model.normalization.NormStats`
-    (same min/max, so the same map: both follow robomimic's min-max to +-0.999999, unscaled under 1e-4)."""
-    from fp3.model.normalization import NormStats as ModelStats
-
-    if isinstance(data_stats, ModelStats):
-        return data_stats
-    return ModelStats(
-        action_min=np.asarray(data_stats.min).tolist(), action_max=np.asarray(data_stats.max).tolist()
-    )
-
-
-def data_stats(model_stats_: Any):
-    """The model's stats as the data layer's (for a fine-tune that keeps its base's normalisation)."""
-    from fp3.data.normalize import NormStats as DataStats
-
-    if isinstance(model_stats_, DataStats):
-        return model_stats_
-    return DataStats(
-        min=np.asarray(model_stats_.action_min, np.float64),
-        max=np.asarray(model_stats_.action_max, np.float64),
-    )
-
-
 def check_action_range(dataset: Any, *, tol: float = 1e-6) -> None:
     """Every normalised action of ``dataset`` within [-1, 1], or an :class:`ActionRangeError` naming file and step."""
     for ep, acts in enumerate(dataset.actions):
-        n = dataset.stats.normalize(acts)
+        n = dataset.stats.normalize_action(acts)
         bad = np.argwhere(np.abs(n) > 1.0 + tol)
         if bad.size:
             t, d = (int(x) for x in bad[0])
             raise ActionRangeError(
                 f"{dataset.paths[ep]}: action dimension {d} at step {t} is {acts[t, d]:.6g}, which normalises to "
-                f"{n[t, d]:.4f}, outside [-1, 1]: the normalisation stats (min {dataset.stats.min[d]:.6g}, max "
-                f"{dataset.stats.max[d]:.6g}) do not cover this data. Recompute them from this data (the default) "
+                f"{n[t, d]:.4f}, outside [-1, 1]: the normalisation stats (min {dataset.stats.action_min[d]:.6g}, max "
+                f"{dataset.stats.action_max[d]:.6g}) do not cover this data. Recompute them from this data (the default) "
                 "or remove the episode."
             )
 

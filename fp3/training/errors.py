@@ -8,7 +8,8 @@ class TrainingError(RuntimeError):
 
 
 class TrainingDataError(TrainingError, ValueError):
-    """The manifest is empty or unreadable, an episode file is missing, or a batch cannot be formed."""
+    """A batch cannot be formed (no language embedding, mixed point counts). Manifest and missing-file errors
+    are the data layer's (:mod:`fp3.data.errors`)."""
 
 
 class ActionRangeError(TrainingDataError):

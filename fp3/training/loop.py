@@ -185,7 +185,8 @@ def run_training(
 def _run(
     cfg: TrainConfig, ctx: DistContext, *, base: str, allow_pickle: bool, stop_after: int | None
 ) -> RunResult:
-    from fp3.data.dataset import DatasetConfig, FP3Dataset
+    from fp3.data.dataset import DatasetConfig, FP3Dataset, select_entries
+    from fp3.data.errors import EmptySplitError
     from fp3.model.checkpoint import load_uni3d_into, save_checkpoint
     from fp3.model.model import FP3Model
     from fp3.training import data as tdata
@@ -204,7 +205,9 @@ def _run(
     check_config_agreement(ctx, {**cfg.identity(), "base": base, "world_size": ctx.world_size})
 
     # ---------------------------------------------------------------------------------- data
-    tdata.check_manifest(cfg.manifest)
+    # fail on a bad manifest before building (or loading) a model: every listed file, and a training split
+    select_entries(cfg.manifest, "all")
+    select_entries(cfg.manifest, "train")
 
     # ---------------------------------------------------------------------------------- model
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
@@ -234,7 +237,7 @@ def _run(
     if cfg.stats == "base":
         if base_stats is None:
             raise TrainingError("stats 'base' needs a base checkpoint with normalisation stats")
-        stats = tdata.data_stats(base_stats)
+        stats = base_stats
     else:
         stats = None
     ds_cfg = DatasetConfig(obs_horizon=mc.obs_horizon, pred_horizon=mc.pred_horizon, roles=tuple(mc.views))
@@ -242,9 +245,9 @@ def _run(
     tdata.check_action_range(train_ds)
     try:
         val_ds = FP3Dataset(cfg.manifest, split="val", stats=train_ds.stats, config=ds_cfg)
-    except ValueError:
+    except EmptySplitError:
         val_ds = None
-    mstats = tdata.model_stats(train_ds.stats)
+    mstats = train_ds.stats
 
     lora_meta = None
     if cfg.lora is not None:
@@ -563,7 +566,7 @@ def save_training_checkpoint(
     """Write the checkpoint of ``step`` atomically (rank 0 writes; every rank gathers state and its RNG)."""
     from safetensors.torch import save_file
 
-    from fp3.model.checkpoint import CONFIG, EXTRA, STATS, WEIGHTS
+    from fp3.model.checkpoint import save_checkpoint
     from fp3.training import lora as tlora
     from fp3.training import state as tstate
 
@@ -576,11 +579,12 @@ def save_training_checkpoint(
         tmp = tstate.tmp_dir(root, step)
         if cfg.lora is None:
             assert full_sd is not None
-            save_file(full_sd, str(tmp / WEIGHTS), metadata={"format": "fp3", "config": model.cfg.name})  # type: ignore[union-attr]
-            (tmp / CONFIG).write_text(model.cfg.to_json())  # type: ignore[union-attr]
-            (tmp / STATS).write_text(json.dumps(stats.to_dict(), indent=2))
-            (tmp / EXTRA).write_text(
-                json.dumps({"step": step, "train_config": cfg.to_dict()}, indent=2, default=str)
+            save_checkpoint(
+                tmp,
+                model,  # type: ignore[arg-type]
+                stats,
+                extra={"step": step, "train_config": cfg.to_dict()},
+                state_dict=full_sd,
             )
         else:
             tlora.save_adapter(tmp, model, dataclasses.replace(lora_meta, step=step), stats=stats)
@@ -661,8 +665,8 @@ def action_error(wrapped, model, val_ds, cfg: TrainConfig, mc, device, autocast,
         _reshard(wrapped)
         model.train()
     lo, hi = mc.obs_horizon - 1, mc.obs_horizon - 1 + mc.action_horizon
-    p = val_ds.stats.unnormalize(pred)[:, lo:hi]
-    gt = val_ds.stats.unnormalize(batch["actions"].float().cpu().numpy())[:, lo:hi]
+    p = val_ds.stats.unnormalize_action(pred)[:, lo:hi]
+    gt = val_ds.stats.unnormalize_action(batch["actions"].float().cpu().numpy())[:, lo:hi]
     return {
         "val/action_pos_err_mm": float(np.linalg.norm(p[..., :3] - gt[..., :3], axis=-1).mean() * 1000),
         "val/action_rot6d_err": float(np.linalg.norm(p[..., 3:9] - gt[..., 3:9], axis=-1).mean()),

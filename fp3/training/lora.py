@@ -6,9 +6,8 @@ under the configured prefixes (by default the two point encoders, the observatio
 everything else, except the modules named to train in full. One peft ``LoraModel`` over the whole network is
 the release's two ``get_peft_model`` calls (one per sub-network) with the same targets.
 
-timm's fused-qkv EVA attention (the ``tiny`` trunk) calls ``F.linear(x, qkv.weight, bias)`` and would bypass an
-adapter on ``qkv``; :func:`apply_lora` switches such modules to ``qkv_bias_separate`` (``qkv(x) + bias``, the
-same maths) so the adapter is in the path. Uni3D-L/B use separate q/k/v projections and are unaffected.
+Every config's point encoders are built with separate q/k/v projections (:func:`fp3.model.uni3d.build_timm_trunk`),
+so each projection is a plain ``nn.Linear`` that peft wraps and that the forward pass calls.
 
 A LoRA checkpoint folder holds ``adapter.safetensors`` (the adapters, the fully trained modules and the
 BatchNorm running stats, which keep updating in train mode as released), ``adapter.json`` (the LoRA settings
@@ -67,14 +66,6 @@ def apply_lora(model: nn.Module, cfg: LoRAConfig) -> list[str]:
     from peft import LoraConfig, LoraModel
 
     targets = lora_target_names(model, cfg)
-    for _, mod in model.named_modules():
-        # timm EVA fused qkv: route the projection through the (wrapped) Linear, see the module docstring
-        if (
-            getattr(mod, "qkv", None) is not None
-            and getattr(mod, "q_bias", None) is not None
-            and hasattr(mod, "qkv_bias_separate")
-        ):
-            mod.qkv_bias_separate = True
     lc = LoraConfig(
         r=cfg.rank,
         lora_alpha=cfg.alpha,
@@ -171,6 +162,8 @@ def save_adapter(folder: Path, model: nn.Module, meta: AdapterMeta, *, stats: An
     """Write a LoRA checkpoint's files into ``folder`` (the caller renames it into place)."""
     from safetensors.torch import save_file
 
+    from fp3.model.checkpoint import save_stats
+
     folder.mkdir(parents=True, exist_ok=True)
     save_file(
         adapter_state(model),
@@ -179,8 +172,7 @@ def save_adapter(folder: Path, model: nn.Module, meta: AdapterMeta, *, stats: An
     )
     (folder / ADAPTER_META).write_text(meta.to_json())
     (folder / "config.json").write_text(model.cfg.to_json())  # type: ignore[union-attr]
-    if stats is not None:
-        (folder / "normalization.json").write_text(json.dumps(stats.to_dict(), indent=2))
+    save_stats(folder, stats)
 
 
 def is_adapter_checkpoint(path: str | Path) -> bool:
@@ -210,7 +202,7 @@ def load_lora_checkpoint(
     """
     from safetensors.torch import load_file
 
-    from fp3.model.normalization import NormStats
+    from fp3.model.checkpoint import load_config, load_stats
 
     p = Path(path)
     if not is_adapter_checkpoint(p):
@@ -222,9 +214,7 @@ def load_lora_checkpoint(
             f"{p}: its base checkpoint (sha256 {meta.base_sha256[:16]}...) is not at {base_path}; give its current "
             "location with --base PATH"
         )
-    from fp3.model.config import ModelConfig
-
-    saved_cfg = ModelConfig.from_json((p / "config.json").read_text(), source=str(p / "config.json"))
+    saved_cfg = load_config(p)
     model, _, _ = load_base(base_path, config=saved_cfg, allow_pickle=allow_pickle)
     got = state_dict_hash(model)
     if got != meta.base_sha256:
@@ -234,6 +224,4 @@ def load_lora_checkpoint(
         )
     apply_lora(model, LoRAConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta.lora.items()}))
     load_adapter_state(model, load_file(str(p / ADAPTER_WEIGHTS)), source=str(p / ADAPTER_WEIGHTS))
-    f = p / "normalization.json"
-    stats = NormStats.from_dict(json.loads(f.read_text()), source=str(f)) if f.is_file() else None
-    return model.to(device).eval(), stats, meta
+    return model.to(device).eval(), load_stats(p), meta

@@ -1,11 +1,11 @@
-"""The training loss with per-item diffusion noise, and the module DDP/FSDP wrap.
+"""Per-item diffusion noise for the training loss, and the module DDP/FSDP wrap.
 
 :meth:`fp3.model.FP3Model.loss` draws the K noises and the timesteps for the whole batch from one generator,
-so they depend on how the batch is split. For a run whose loss curve must not depend on the world size or the
-micro-batch size, each item's K noises and its timestep here come from a generator seeded by the item's
-position in the sample stream (:mod:`fp3.training.sampler`). The maths is :meth:`FP3Model.loss`'s exactly
-(the test checks it against that method with the same draws): the observation is encoded once per item, its
-tokens repeated K times, the K copies share one timestep, epsilon-MSE over all of them.
+so they would depend on how the batch is split. For a run whose loss curve must not depend on the world size
+or the micro-batch size, each item's K noises and its timestep come from a generator seeded by the item's
+position in the sample stream (:mod:`fp3.training.sampler`, :func:`item_noise`) and are passed to
+:meth:`FP3Model.loss` (``noise=``, ``timesteps=``), which does the maths: the observation encoded once per
+item, its tokens repeated K times, the K copies sharing one timestep, epsilon-MSE over all of them.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from fp3.model.model import FP3Model
@@ -39,20 +38,6 @@ def item_noise(
     return torch.stack(noises, dim=1), torch.cat(ts)
 
 
-def diffusion_loss(
-    model: FP3Model, batch: Mapping[str, torch.Tensor], noise: torch.Tensor, timesteps: torch.Tensor
-) -> torch.Tensor:
-    """Epsilon-MSE of ``batch`` with the given noise (K, B, Tp, A) and timesteps (B,), as :meth:`FP3Model.loss`."""
-    actions = torch.nan_to_num(torch.as_tensor(batch["actions"]).float(), nan=0.0, posinf=0.0, neginf=0.0)
-    K, B = noise.shape[:2]
-    if actions.shape != noise.shape[1:]:
-        raise ValueError(f"actions {tuple(actions.shape)} do not match noise {tuple(noise.shape)}")
-    tokens = model.encode_obs(batch)
-    noisy = torch.cat([model.scheduler.add_noise(actions, noise[i], timesteps) for i in range(K)], dim=0)
-    pred = model.denoiser(noisy, timesteps.repeat(K), tokens.repeat(K, 1, 1))
-    return F.mse_loss(pred.float(), noise.reshape(K * B, *actions.shape[1:]))
-
-
 class LossModule(nn.Module):
     """``forward(batch, noise, timesteps) -> loss``: what DDP/FSDP wrap (their hooks need a forward call).
 
@@ -74,5 +59,6 @@ class LossModule(nn.Module):
     ) -> torch.Tensor:
         if sample:
             return self.model.sample(batch, noise=noise)
-        assert timesteps is not None
-        return diffusion_loss(self.model, batch, noise, timesteps)
+        if timesteps is None:
+            raise ValueError("LossModule: the loss needs the timesteps (None is only for sample=True)")
+        return self.model.loss(batch, noise=noise, timesteps=timesteps)

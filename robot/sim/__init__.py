@@ -19,7 +19,6 @@ ensure_headless_gl()
 
 from robot.sim.camera import SimCamera, SimCameraConfig  # noqa: E402
 from robot.sim.depth_noise import DepthNoiseConfig  # noqa: E402
-from robot.sim.ik import FlangeIK, IKConfig  # noqa: E402
 from robot.sim.robot import SimRobot  # noqa: E402
 from robot.sim.scene import SceneConfig  # noqa: E402
 from robot.sim.twin import CAMERA_NAMES, Twin, TwinConfig  # noqa: E402
@@ -28,8 +27,6 @@ from robot.sim.world import SimWorld  # noqa: E402
 __all__ = [
     "CAMERA_NAMES",
     "DepthNoiseConfig",
-    "FlangeIK",
-    "IKConfig",
     "SceneConfig",
     "SimCamera",
     "SimCameraConfig",

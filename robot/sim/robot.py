@@ -9,7 +9,7 @@ import numpy as np
 from robot import panda
 from robot.robot import Robot
 from robot.safety import SafetyConfig
-from robot.sim.ik import FlangeIK, IKConfig
+from robot.kinematics import IKConfig, PandaKinematics
 from robot.sim.world import SimWorld
 from robot.types import Action, RobotState
 
@@ -18,6 +18,9 @@ log = logging.getLogger(__name__)
 
 class SimRobot(Robot):
     """Each :meth:`command` is one control tick: safety, IK to joint targets, then ``1/control_hz`` s of physics.
+
+    The IK is the real driver's (:class:`robot.kinematics.PandaKinematics`, damped least squares on the same
+    MJCF), so the twin exercises the same path from a flange target to joint targets as the robot.
 
     Sim time advances with the loop, not with wall time (``advances_own_time``), so a twin episode runs as
     fast as the machine allows; ``RobotEnv`` paces it to wall time only when asked.
@@ -37,7 +40,7 @@ class SimRobot(Robot):
         super().__init__(name="sim robot (MuJoCo twin)", safety=safety)
         self.world = world
         self.control_period = 1.0 / control_hz
-        self.ik = FlangeIK(world.model, ik)
+        self.ik = PandaKinematics(ik)
         self.home_speed = home_speed
         self.ik_failures = 0
 
@@ -58,7 +61,7 @@ class SimRobot(Robot):
         )
 
     def _send(self, action: Action, state: RobotState) -> None:
-        result = self.ik.solve(action.T_base_flange, q_init=state.joint_positions)
+        result = self.ik.inverse(action.T_base_flange, state.joint_positions)
         if not result.converged and (result.position_error > 1e-3 or result.rotation_error > 1e-2):
             self.ik_failures += 1
             log.debug("IK did not converge: %.4f m, %.4f rad", result.position_error, result.rotation_error)

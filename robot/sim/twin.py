@@ -15,7 +15,7 @@ from robot.mounts import CameraMount
 from robot.safety import SafetyConfig
 from robot.sim.camera import SimCamera, SimCameraConfig
 from robot.sim.depth_noise import DepthNoiseConfig
-from robot.sim.ik import IKConfig
+from robot.kinematics import IKConfig
 from robot.sim.robot import SimRobot
 from robot.sim.scene import THIRD_PERSON_CAMERA, WRIST_CAMERA, SceneConfig, build_spec
 from robot.sim.world import SimWorld
