@@ -178,7 +178,8 @@ def write_board_pdf(
         y += int(text_px * 1.3)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    image.save(path, format="PDF", resolution=exact_dpi)
+    # Bilevel, so Pillow stores the page losslessly (CCITT G4) instead of as a JPEG with ringing at the edges.
+    image.convert("1", dither=Image.Dither.NONE).save(path, format="PDF", resolution=exact_dpi)
     page_size_mm = (page.shape[1] / px_per_mm, page.shape[0] / px_per_mm)
     return PrintedBoard(
         path=path,

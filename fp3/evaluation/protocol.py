@@ -1,0 +1,286 @@
+"""The FP3 evaluation protocol in the twin: in-domain and in-the-wild trials, seeded, each one recorded.
+
+The paper scores each task with 20 trials in the training scenes with the training objects ("in-domain")
+and 20 in unseen scenes with unseen objects ("in the wild"), 5 trials per scene. Here each setting takes
+``ceil(trials / trials_per_scene)`` scenes of the task (:mod:`robot.sim.tasks`): the in-domain ones spread
+evenly over the 8 training scenes (0, 2, 5, 7 for 20 trials), the in-the-wild ones the 4 unseen scenes.
+
+A trial: build (once per scene) the twin of the scene, draw the placement from the trial's seed, home the
+arm, and run the policy with :class:`fp3.runner.Runner` (the loop ``fp3 run`` runs, sync by default) for
+up to the task's time limit. The trial succeeds when the task's success check (simulator state) holds for
+``success_hold_ticks`` consecutive ticks; the episode then ends. Everything is seeded from
+``(seed, setting, scene, trial)``, so the same command gives the same trials.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from robot.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+Setting = Literal["in_domain", "in_the_wild"]
+SETTINGS: tuple[Setting, ...] = ("in_domain", "in_the_wild")
+
+#: builds the policy for a scene's twin: (twin, rng) -> a ``fp3.runner.ChunkPolicy``
+PolicyFactory = Callable[[Any, np.random.Generator], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """The protocol's settings (defaults: the paper's).
+
+    Attributes:
+        task: the task name (``clean_table``, ``stand_up_cup``).
+        trials: trials per setting (the paper: 20).
+        trials_per_scene: trials in each scene (the paper: 5).
+        settings: which settings to run.
+        seed: the base seed of every placement and of the policy's noise.
+        mode: the runner's chunk execution (``sync``: as released).
+        max_seconds: the time limit of a trial (s); None: the task's.
+        success_hold_ticks: the success check must hold this many consecutive ticks.
+        width, height: camera resolution (FP3: 320 x 180).
+        cameras: which camera roles the policy sees (both, as FP3; empty for a policy that needs none).
+        record_rollouts: also write each trial as a raw episode (with frames) under ``out/rollouts``.
+    """
+
+    task: str = "clean_table"
+    trials: int = 20
+    trials_per_scene: int = 5
+    settings: tuple[Setting, ...] = SETTINGS
+    seed: int = 0
+    mode: Literal["sync", "async"] = "sync"
+    max_seconds: float | None = None
+    success_hold_ticks: int = 8
+    width: int = 320
+    height: int = 180
+    cameras: tuple[str, ...] = ("third_person", "wrist")
+    record_rollouts: bool = False
+
+    def __post_init__(self) -> None:
+        if self.trials < 1 or self.trials_per_scene < 1:
+            raise ConfigError(f"eval: trials ({self.trials}) and trials_per_scene ({self.trials_per_scene}) must be >= 1")
+        bad = [s for s in self.settings if s not in SETTINGS]
+        if bad or not self.settings:
+            raise ConfigError(f"eval: settings must be a non-empty subset of {SETTINGS}, got {self.settings}")
+        if self.success_hold_ticks < 1:
+            raise ConfigError(f"eval: success_hold_ticks must be >= 1, got {self.success_hold_ticks}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialSpec:
+    """One planned trial.
+
+    Attributes:
+        setting: ``in_domain`` or ``in_the_wild``.
+        scene_id: the task scene.
+        scene_index: the scene's index in its list (training or unseen).
+        trial: the trial's number within its scene, from 0.
+        seed: the integer seed of the trial (placement and policy noise).
+    """
+
+    setting: Setting
+    scene_id: str
+    scene_index: int
+    trial: int
+    seed: int
+
+    def rng(self) -> np.random.Generator:
+        return np.random.default_rng(self.seed)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialResult:
+    """What one trial did (one row of ``trials.csv``)."""
+
+    task: str
+    setting: str
+    scene_id: str
+    object_id: str
+    trial: int
+    seed: int
+    success: bool
+    ticks: int
+    sim_seconds: float
+    end_state: str
+    message: str
+    placement: str
+    wall_seconds: float
+    rollout: str = ""
+
+
+def plan_trials(task: Any, config: EvalConfig) -> list[TrialSpec]:
+    """The trials of the protocol, in the order they run (scene by scene)."""
+    out: list[TrialSpec] = []
+    for s_idx, setting in enumerate(SETTINGS):
+        if setting not in config.settings:
+            continue
+        scenes = task.train_scenes if setting == "in_domain" else task.unseen_scenes
+        n_scenes = math.ceil(config.trials / config.trials_per_scene)
+        if n_scenes <= len(scenes):
+            picks = [int(round(x)) for x in np.linspace(0, len(scenes) - 1, n_scenes)] if n_scenes > 1 else [0]
+        else:  # more trials than the scenes hold at this rate: go round the scenes again
+            picks = [i % len(scenes) for i in range(n_scenes)]
+        remaining = config.trials
+        counts: dict[int, int] = {}
+        for pick in picks:
+            n = min(config.trials_per_scene, remaining)
+            remaining -= n
+            for _ in range(n):
+                k = counts.get(pick, 0)
+                counts[pick] = k + 1
+                seed = int(np.random.SeedSequence([config.seed, s_idx, pick, k]).generate_state(1)[0])
+                out.append(TrialSpec(setting, scenes[pick].scene_id, pick, k, seed))
+    return out
+
+
+class Evaluation:
+    """Runs the protocol for one task and one policy, writing every trial as it finishes.
+
+    Args:
+        config: the protocol's settings.
+        policy_factory: ``(twin, rng) -> ChunkPolicy`` called once per scene (a loaded checkpoint can return
+            the same instance every time; a privileged expert needs the scene's twin).
+        out: the folder for ``trials.jsonl``, ``trials.csv``, ``results.md``, ``results.csv`` (and rollouts);
+            None writes nothing.
+        policy_name: how the tables name the policy.
+    """
+
+    def __init__(self, config: EvalConfig, policy_factory: PolicyFactory, *, out: str | Path | None = None,
+                 policy_name: str = "policy") -> None:
+        from robot.sim.tasks import get_task
+
+        self.config = config
+        self.task = get_task(config.task)
+        self.policy_factory = policy_factory
+        self.out = None if out is None else Path(out)
+        self.policy_name = policy_name
+        self.results: list[TrialResult] = []
+
+    def trials(self) -> list[TrialSpec]:
+        return plan_trials(self.task, self.config)
+
+    def run(self, *, progress: Callable[[TrialResult, int, int], None] | None = None) -> list[TrialResult]:
+        """Run every trial; returns the results (also written to ``out`` as they come)."""
+        specs = self.trials()
+        if self.out is not None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "trials.jsonl").write_text("")
+        done = 0
+        for scene_id, group in _by_scene(specs):
+            scene = self.task.scene(scene_id)
+            for result in self._run_scene(scene, group):
+                self.results.append(result)
+                done += 1
+                if self.out is not None:
+                    with open(self.out / "trials.jsonl", "a") as f:
+                        f.write(json.dumps(dataclasses.asdict(result)) + "\n")
+                if progress is not None:
+                    progress(result, done, len(specs))
+        if self.out is not None:
+            from fp3.evaluation.report import write_reports
+
+            write_reports(self.results, self.out, policy=self.policy_name)
+        return self.results
+
+    def _run_scene(self, scene: Any, specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
+        from fp3.runner import RunnerConfig
+        from robot.sim import TwinConfig
+        from robot.types import CameraRole
+
+        cfg = self.config
+        roles = tuple(CameraRole(r) for r in cfg.cameras)
+        twin = self.task.make_twin(scene, TwinConfig(width=cfg.width, height=cfg.height, realtime=False,
+                                                     seed=specs[0].seed % (2**31)))
+        max_seconds = cfg.max_seconds if cfg.max_seconds is not None else self.task.max_seconds
+        runner_config = RunnerConfig(mode=cfg.mode, max_steps=max(1, int(round(max_seconds * twin.config.control_hz))))
+        try:
+            with twin.env(roles=roles) as env:
+                policy = self.policy_factory(twin, np.random.default_rng(specs[0].seed))
+                for spec in specs:
+                    yield self._run_trial(twin, env, scene, spec, policy, runner_config)
+        finally:
+            twin.close()
+
+    def _run_trial(self, twin: Any, env: Any, scene: Any, spec: TrialSpec, policy: Any, runner_config: Any) -> TrialResult:
+        from fp3.runner import Runner
+
+        cfg = self.config
+        t_wall = time.perf_counter()
+        rng = spec.rng()
+        placement = self.task.place(twin, scene, rng)
+        env.reset()
+        if hasattr(policy, "seed") and not callable(policy.seed):
+            # FP3ChunkPolicy: chunk k of this trial draws its diffusion noise from seed + k, whatever ran before
+            policy.seed = spec.seed % (2**31)
+            if hasattr(policy, "_calls"):
+                policy._calls = 0  # noqa: SLF001
+        recorder = self._recorder(env, spec) if cfg.record_rollouts and self.out is not None else None
+        streak = [0]
+        achieved = [False]
+
+        def on_tick(record: Any, obs: Any, current: Any) -> bool:
+            if recorder is not None:
+                recorder.add_tick(obs, sent=record.report.action, requested=record.requested, chunk=current,
+                                  chunk_id=record.chunk_id, chunk_index=record.chunk_index, hold=record.hold)
+            streak[0] = streak[0] + 1 if self.task.success(twin) else 0
+            if streak[0] >= cfg.success_hold_ticks:
+                achieved[0] = True
+                return True
+            return False
+
+        t0 = twin.world.time_ns
+        runner = Runner(env, policy, runner_config, on_tick=on_tick)
+        episode = runner.run_episode(self.task.instruction)
+        success = achieved[0]
+        rollout = "" if recorder is None else str(recorder.close(success=success))
+        return TrialResult(
+            task=self.task.name,
+            setting=spec.setting,
+            scene_id=spec.scene_id,
+            object_id=scene.obj.object_id,
+            trial=spec.trial,
+            seed=spec.seed,
+            success=success,
+            ticks=episode.ticks,
+            sim_seconds=(twin.world.time_ns - t0) * 1e-9,
+            end_state="success" if success else episode.state,
+            message=episode.message if not success else "",
+            placement=json.dumps(placement, sort_keys=True),
+            wall_seconds=time.perf_counter() - t_wall,
+            rollout=rollout,
+        )
+
+    def _recorder(self, env: Any, spec: TrialSpec) -> Any:
+        from fp3.runner import RolloutRecorder
+
+        assert self.out is not None
+        return RolloutRecorder(
+            self.out / "rollouts",
+            cameras=[(str(c.serial), c.role.value) for c in env.cameras],
+            task=self.task.instruction,
+            mode=self.config.mode,
+            robot_serial="sim",
+            pred_horizon=16,
+        )
+
+
+def _by_scene(specs: Sequence[TrialSpec]) -> Iterator[tuple[str, list[TrialSpec]]]:
+    group: list[TrialSpec] = []
+    for s in specs:
+        if group and s.scene_id != group[0].scene_id:
+            yield group[0].scene_id, group
+            group = []
+        group.append(s)
+    if group:
+        yield group[0].scene_id, group
