@@ -10,6 +10,18 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import pytest  # noqa: E402
 
 
+@pytest.fixture
+def one_torch_thread():
+    """Tiny-model tests are op-overhead bound: one thread is as fast on an idle 2-core machine and far faster
+    on a busy one, and it keeps float reductions in one order within a test."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def twin():
     """One twin for the read-only tests of a session (tests reset it before use)."""

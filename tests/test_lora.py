@@ -12,12 +12,7 @@ from torch import nn
 from fp3.training.config import LoRAConfig, OptimConfig, TrainConfig
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _obs(B=2, N=64, seed=0):

@@ -21,13 +21,7 @@ from fp3.model.normalization import NormStats
 from fp3.model.release_layout import KeyMapError, from_release, merge_lora, to_release
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

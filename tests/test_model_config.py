@@ -13,24 +13,16 @@ from fp3.model import FP3Model, ModelConfig, count_parameters, get_config
 from fp3.model.config import ConfigError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-REF = Path(__file__).resolve().parents[1] / "shared" / "reference"
-if not REF.is_dir():
-    REF = Path("/work/shared/reference")
+#: Every key and shape of the released checkpoint, read by building the released model (copied from the
+#: project's shared/reference/ so the test never depends on a folder outside the repository).
+REF = Path(__file__).resolve().parent / "data"
 
 
 def _tsv(name: str) -> dict[str, tuple[int, ...]]:
     path = REF / name
-    if not path.is_file():
-        pytest.skip(f"{path} not available")
     out = {}
     with path.open() as f:
         for row in csv.DictReader(f, delimiter="\t"):

@@ -11,13 +11,7 @@ from fp3.model import FP3Model, get_config
 from fp3.model.uni3d import farthest_point_sample, group_points
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

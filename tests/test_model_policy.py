@@ -16,13 +16,7 @@ from fp3.model.policy import FP3Policy, PolicyInputError, proprio_from_state
 from robot.geometry import rotation_to_6d
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """These tiny-model tests are op-overhead bound: one thread is as fast alone and far faster on a busy box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -15,13 +15,7 @@ from fp3.training.optim import lr_factor, param_groups
 from fp3.training.sampler import GlobalBatchSampler
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # two cores shared with others: one thread is faster here and keeps float sums in a fixed order
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
