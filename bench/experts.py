@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def run_task(name: str, episodes: int, seed: int, unseen: bool) -> tuple[int, int, list[float], list[str]]:
@@ -72,8 +72,11 @@ def main() -> int:
         ok, total, times, lines = run_task(name, args.episodes, args.seed, args.unseen)
         print("\n".join(lines))
         rates[name] = ok / total
-        print(f"{name}: {ok}/{total} = {100 * ok / total:.1f}% success, median {statistics.median(times):.2f} s "
-              f"wall per episode", flush=True)
+        print(
+            f"{name}: {ok}/{total} = {100 * ok / total:.1f}% success, median {statistics.median(times):.2f} s "
+            f"wall per episode",
+            flush=True,
+        )
     worst = min(rates, key=rates.get)
     print(f"lowest expert success rate: {100 * rates[worst]:.1f}% ({worst})")
     return 0

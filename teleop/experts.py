@@ -31,11 +31,13 @@ def waypoint_action(waypoints: Sequence[Waypoint], start: FloatArray, tick: int,
     computes it (eased straight lines and slerps from ``start``), but as a pure function of the tick."""
     previous = start
     for w in waypoints:
-        move, hold = int(round(w.duration * control_hz)), int(round(w.hold * control_hz))
+        move, hold = round(w.duration * control_hz), round(w.hold * control_hz)
         if tick < move + hold:
             s = min(1.0, (tick + 1) / move) if move else 1.0
             s = 0.5 - 0.5 * np.cos(np.pi * s)
-            return Action(T_base_flange=_interpolate(previous, w.T_base_flange, s), gripper_position=w.gripper_position)
+            return Action(
+                T_base_flange=_interpolate(previous, w.T_base_flange, s), gripper_position=w.gripper_position
+            )
         tick -= move + hold
         previous = w.T_base_flange
     last = waypoints[-1]
@@ -43,7 +45,7 @@ def waypoint_action(waypoints: Sequence[Waypoint], start: FloatArray, tick: int,
 
 
 def path_ticks(waypoints: Sequence[Waypoint], control_hz: float) -> int:
-    return sum(int(round(w.duration * control_hz)) + int(round(w.hold * control_hz)) for w in waypoints)
+    return sum(round(w.duration * control_hz) + round(w.hold * control_hz) for w in waypoints)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +95,9 @@ class TaskExpert:
         speed: scales the motion (2 = twice as fast).
     """
 
-    def __init__(self, task: Any, twin: Any, rng: np.random.Generator | None = None, *, speed: float = 1.0) -> None:
+    def __init__(
+        self, task: Any, twin: Any, rng: np.random.Generator | None = None, *, speed: float = 1.0
+    ) -> None:
         self.task = task
         self._twin = twin
         self.rng = rng or np.random.default_rng(0)
@@ -154,7 +158,7 @@ class TaskExpert:
 
 def _phase(waypoints: Sequence[Waypoint], tick: int, hz: float) -> str:
     for w in waypoints:
-        n = int(round(w.duration * hz)) + int(round(w.hold * hz))
+        n = round(w.duration * hz) + round(w.hold * hz)
         if tick < n:
             return w.label
         tick -= n
@@ -193,13 +197,15 @@ class CleanTableExpert(TaskExpert):
         above = 0.10 + float(self.rng.uniform(0.0, 0.04))
         carry_z = BIN_HEIGHT + 0.10
         over_bin = np.array([T_bin[0, 3], T_bin[1, 3], carry_z])
+        drop = np.array([T_bin[0, 3], T_bin[1, 3], BIN_HEIGHT + 0.045])
         return [
             Waypoint(hand.flange_for(R, grasp + [0, 0, above]), 0.0, 1.5 * k, label="approach"),
             Waypoint(hand.flange_for(R, grasp), 0.0, 1.0 * k, hold=0.2, label="descend"),
             Waypoint(hand.flange_for(R, grasp), 1.0, 0.1, hold=0.7, label="close"),
             Waypoint(hand.flange_for(R, [grasp[0], grasp[1], carry_z]), 1.0, 1.0 * k, hold=0.1, label="lift"),
-            Waypoint(hand.flange_for(R, over_bin), 1.0, 1.5 * k, hold=0.2, label="carry"),
-            Waypoint(hand.flange_for(R, over_bin), 0.0, 0.1, hold=0.8, label="drop"),
+            Waypoint(hand.flange_for(R, over_bin), 1.0, 1.5 * k, label="carry"),
+            Waypoint(hand.flange_for(R, drop), 1.0, 0.5 * k, hold=0.1, label="lower"),
+            Waypoint(hand.flange_for(R, drop), 0.0, 0.1, hold=0.7, label="drop"),
             Waypoint(hand.flange_for(R, over_bin + [0, 0, 0.08]), 0.0, 0.7 * k, hold=0.3, label="retreat"),
         ]
 
@@ -212,9 +218,12 @@ class CleanTableExpert(TaskExpert):
 
         g = self.twin.model.geom("obj_0")
         t = int(g.type[0]) if hasattr(g.type, "__len__") else int(g.type)
-        return {int(mujoco.mjtGeom.mjGEOM_BOX): "box", int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
-                int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
-                int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid"}.get(t, "sphere")
+        return {
+            int(mujoco.mjtGeom.mjGEOM_BOX): "box",
+            int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
+            int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
+            int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
+        }.get(t, "sphere")
 
 
 class StandUpCupExpert(TaskExpert):
@@ -275,14 +284,18 @@ class StandUpCupExpert(TaskExpert):
         obj = getattr(self.twin, "task_object", None)
         if obj is not None:
             return obj
-        raise RuntimeError("StandUpCupExpert needs twin.task_object (the cup's TaskObject); build the twin "
-                           "with robot.sim.tasks.Task.make_twin")
+        raise RuntimeError(
+            "StandUpCupExpert needs twin.task_object (the cup's TaskObject); build the twin "
+            "with robot.sim.tasks.Task.make_twin"
+        )
 
 
 EXPERTS: dict[str, type[TaskExpert]] = {"clean_table": CleanTableExpert, "stand_up_cup": StandUpCupExpert}
 
 
-def make_expert(task: str | Any, twin: Any, rng: np.random.Generator | None = None, *, speed: float = 1.0) -> TaskExpert:
+def make_expert(
+    task: str | Any, twin: Any, rng: np.random.Generator | None = None, *, speed: float = 1.0
+) -> TaskExpert:
     """The scripted expert of ``task`` (a name or a ``Task``) for ``twin`` (a Twin, or a callable returning
     the current one); ``rng`` varies the plan per episode."""
     from robot.sim.tasks import get_task
@@ -332,7 +345,7 @@ class ExpertChunkPolicy:
         # the twin advances a whole number of physics steps per tick (1/15 s rounds to 33 x 2 ms)
         dt = float(self.expert.twin.model.opt.timestep)
         tick_s = max(1, round(1.0 / hz / dt)) * dt
-        tick = int(round((newest.timestamp_ns - self._t0) * 1e-9 / tick_s))
+        tick = round((newest.timestamp_ns - self._t0) * 1e-9 / tick_s)
         ticks = tick + np.arange(self.pred_horizon) - (self.obs_horizon - 1)
         actions = [waypoint_action(self.expert.waypoints, self._start, max(int(t), 0), hz) for t in ticks]
         return ActionChunk(
@@ -348,3 +361,137 @@ def expert_policy_factory(task: Any) -> Callable[[Any, np.random.Generator], Exp
         return ExpertChunkPolicy(make_expert(task, twin, rng))
 
     return make
+
+
+# ---------------------------------------------------------------------------------------------- collection
+
+
+class TaskBackend:
+    """A ``teleop.session.Backend`` for a twin task: one twin per plan scene, the task's placement per demo.
+
+    A plan scene whose ``scene_id`` names one of the task's scenes gets that scene; any other gets the task's
+    training scene at the same position in the plan (so ``n_scenes = 8`` plans map onto the 8 training
+    scenes).
+
+    Args:
+        task: the task (a name or a ``Task``).
+        width, height: render resolution (FP3: 320 x 180).
+        seed: seeds the per-demo placements (with the scene index and the attempt number).
+        realtime: pace the loop to wall time.
+    """
+
+    robot_serial = "sim"
+
+    def __init__(
+        self, task: Any, *, width: int = 320, height: int = 180, seed: int = 0, realtime: bool = False
+    ) -> None:
+        from robot.sim.tasks import get_task
+
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.width, self.height, self.seed, self.realtime = width, height, seed, realtime
+        self.twin: Any = None
+        self.env: Any = None
+        self.task_scene: Any = None
+        self._scene_index = 0
+        self.rng = np.random.default_rng(seed)
+
+    def task_scene_for(self, scene: Any, index: int) -> Any:
+        from robot.sim.tasks import TaskError
+
+        try:
+            return self.task.scene(scene.scene_id)
+        except TaskError:
+            return self.task.train_scenes[index % len(self.task.train_scenes)]
+
+    def open_scene(self, scene: Any, index: int) -> Any:
+        import contextlib
+
+        from robot.sim import TwinConfig
+
+        @contextlib.contextmanager
+        def opened() -> Any:
+            self._scene_index = index
+            self.task_scene = self.task_scene_for(scene, index)
+            config = TwinConfig(width=self.width, height=self.height, realtime=self.realtime)
+            twin = self.task.make_twin(self.task_scene, config)
+            self.twin = twin
+            try:
+                with twin.env() as env:
+                    self.env = env
+                    yield env
+            finally:
+                self.twin = self.env = None
+                twin.close()
+
+        return opened()
+
+    def prepare_demo(self, env: Any, scene: Any, attempt: int) -> dict[str, Any]:
+        """Home, draw the task's placement from (seed, scene, attempt), settle; returns the placement."""
+        self.rng = np.random.default_rng([self.seed, self._scene_index, attempt])
+        placement = self.task.place(self.twin, self.task_scene, self.rng)
+        env.reset()
+        placement["task_scene_id"] = self.task_scene.scene_id
+        placement["object_id"] = self.task_scene.obj.object_id
+        return placement
+
+
+class _BackendExpert:
+    """The task's expert for whichever twin the backend holds now, re-seeded per demo from the backend."""
+
+    def __init__(self, backend: TaskBackend, speed: float) -> None:
+        self.backend = backend
+        self.expert = make_expert(backend.task, lambda: backend.twin, backend.rng, speed=speed)
+
+    def reset(self) -> None:
+        self.expert.rng = self.backend.rng
+        self.expert.reset()
+
+    def act(self, observation: Observation) -> Action:
+        return self.expert.act(observation)
+
+    def episode_end(self) -> bool | None:
+        return self.expert.episode_end()
+
+    @property
+    def movement_enabled(self) -> bool:
+        return True
+
+    @property
+    def status_message(self) -> str:
+        return self.expert.status_message
+
+
+def task_backend_and_expert(
+    plan: Any,
+    *,
+    width: int = 320,
+    height: int = 180,
+    seed: int = 0,
+    realtime: bool = False,
+    speed: float = 1.0,
+) -> tuple[TaskBackend, Any] | None:
+    """For ``fp3 collect --robot sim --teleop scripted``: the backend and the scripted operator of the plan's
+    task when it is one of the twin's tasks (:data:`robot.sim.tasks.TASKS`), else None."""
+    from robot.sim.tasks import TASKS
+
+    if plan.task not in TASKS or plan.task not in EXPERTS:
+        return None
+    backend = TaskBackend(plan.task, width=width, height=height, seed=seed, realtime=realtime)
+    return backend, _BackendExpert(backend, speed)
+
+
+def task_plan(task: str, *, demos_per_scene: int = 10) -> Any:
+    """The paper's collection plan for a twin task: its 8 training scenes x ``demos_per_scene`` demos."""
+    from robot.sim.tasks import get_task
+    from teleop.plan import CollectionPlan, Scene
+
+    t = get_task(task)
+    scenes = tuple(Scene(scene_id=s.scene_id, object_id=s.obj.object_id) for s in t.train_scenes)
+    return CollectionPlan(
+        task=t.name,
+        instruction=t.instruction,
+        scenes=scenes,
+        demos_per_scene=demos_per_scene,
+        max_seconds=t.max_seconds,
+        source=f"robot.sim.tasks:{t.name}",
+    )

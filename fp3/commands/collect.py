@@ -102,15 +102,27 @@ def main(config: Config) -> int:
     previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     stack = []
     try:
+        task_pair = None
         if config.robot == "sim":
             realtime = config.realtime if config.realtime is not None else config.teleop != "scripted"
-            backend = TwinBackend(width=config.width, height=config.height, seed=config.seed, realtime=realtime)
+            if config.teleop == "scripted":
+                # the twin's tasks (clean_table, stand_up_cup) have their own scenes and expert
+                from teleop.experts import task_backend_and_expert
+
+                task_pair = task_backend_and_expert(
+                    plan, width=config.width, height=config.height, seed=config.seed, realtime=realtime,
+                    speed=config.scripted_speed,
+                )
+            if task_pair is not None:
+                backend = task_pair[0]
+            else:
+                backend = TwinBackend(width=config.width, height=config.height, seed=config.seed, realtime=realtime)
         else:
             backend = _franka_backend(config)
             if backend is None:
                 return 3
             stack.append(backend.env.disconnect)
-        agent, closer = _make_agent(config, backend)
+        agent, closer = (task_pair[1], None) if task_pair is not None else _make_agent(config, backend)
         if agent is None:
             return 3
         if closer is not None:

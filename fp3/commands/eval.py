@@ -1,19 +1,169 @@
-"""fp3 eval: not implemented yet (issue #10)."""
+"""fp3 eval: score a policy with the FP3 paper's protocol in the MuJoCo twin.
+
+Per task, ``--trials`` trials (the paper: 20) in the training scenes with the training objects (in-domain)
+and as many in unseen scenes with unseen objects (in the wild), ``--trials-per-scene`` (5) in each scene.
+Every trial is seeded from ``--seed`` and its scene, so the same command gives the same trials; each one is
+written to OUT/trials.jsonl and OUT/trials.csv as it ends, and the table (OUT/results.md, OUT/results.csv)
+gives the success rate with its 95% Wilson interval per cell, in the paper's layout. See docs/eval.md.
+
+Examples::
+
+    fp3 eval --checkpoint runs/clean_table/checkpoint --task clean_table --trials 20
+    fp3 eval --policy expert --task stand_up_cup --trials 20     # the privileged scripted expert (a harness check)
+    fp3 eval --policy hold --task clean_table --trials 5         # a policy that does nothing: the 0% floor
+"""
 
 from __future__ import annotations
 
 import dataclasses
-
-from fp3.commands._pending import not_implemented
+import sys
+from typing import Literal
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     checkpoint: str = ""
-    """policy checkpoint"""
+    """policy checkpoint (our checkpoint folder or a released FP3 .pth); needed with --policy checkpoint"""
     task: str = "clean_table"
-    """task name"""
+    """the twin task: clean_table or stand_up_cup"""
+    trials: int = 20
+    """trials per setting (the paper: 20)"""
+    trials_per_scene: int = 5
+    """trials in each scene (the paper: 5)"""
+    settings: tuple[Literal["in_domain", "in_the_wild"], ...] = ("in_domain", "in_the_wild")
+    """which settings to run: in_domain (training scenes, seen objects), in_the_wild (unseen scenes and objects)"""
+    policy: Literal["checkpoint", "expert", "hold"] = "checkpoint"
+    """checkpoint: the FP3 policy of --checkpoint; expert: the task's scripted expert (privileged: it reads the
+    object's true pose; checks the harness); hold: a policy that never moves (the floor)"""
+    out: str = ""
+    """output folder (default: outputs/eval/<task>-<policy>)"""
+    seed: int = 0
+    """base seed of every placement and of the policy's diffusion noise"""
+    mode: Literal["sync", "async"] = "sync"
+    """chunk execution, as in fp3 run (sync: as released)"""
+    max_seconds: float | None = None
+    """time limit of a trial (s); default: the task's (30 s)"""
+    record_rollouts: bool = False
+    """also write each trial as a raw episode with the camera frames and the predicted chunks (OUT/rollouts)"""
+    width: int = 320
+    """camera width (px)"""
+    height: int = 180
+    """camera height (px)"""
+    device: str | None = None
+    """torch device for the policy (default: cuda if available, else cpu)"""
+    language_cache: str = ""
+    """folder of cached CLIP instruction embeddings"""
+    clip_weights: str = ""
+    """CLIP weights file used to fill the language cache on a miss"""
+    zero_language: bool = False
+    """feed a zero language embedding (the fallback when no --language-cache is given)"""
 
 
 def main(config: Config) -> int:
-    return not_implemented("eval", issue=10, missing="The twin's tasks and the evaluation protocol are not built.")
+    import logging
+    from pathlib import Path
+
+    from fp3.evaluation import EvalConfig, Evaluation, markdown_table
+    from robot.errors import ConfigError, RobotError
+    from robot.sim.tasks import TASKS
+
+    if config.task not in TASKS:
+        print(f"fp3 eval: unknown task {config.task!r}; tasks: {sorted(TASKS)}", file=sys.stderr)
+        return 2
+    try:
+        eval_config = EvalConfig(
+            task=config.task,
+            trials=config.trials,
+            trials_per_scene=config.trials_per_scene,
+            settings=tuple(config.settings),
+            seed=config.seed,
+            mode=config.mode,
+            max_seconds=config.max_seconds,
+            width=config.width,
+            height=config.height,
+            record_rollouts=config.record_rollouts,
+            # the scripted policies read the true state: render only when something looks at the frames
+            cameras=("third_person", "wrist")
+            if config.policy == "checkpoint" or config.record_rollouts
+            else (),
+        )
+    except ConfigError as e:
+        print(f"fp3 eval: {e}", file=sys.stderr)
+        return 2
+    factory, name = _policy_factory(config)
+    if factory is None:
+        return 2 if name != "unavailable" else 3
+    out = Path(config.out or f"outputs/eval/{config.task}-{config.policy}")
+    # the runner logs every early end (each success ends its episode) as a warning; the table says it all
+    logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
+    evaluation = Evaluation(eval_config, factory, out=out, policy_name=name)
+    n = len(evaluation.trials())
+    print(
+        f"[eval] {config.task}: {n} trials ({', '.join(config.settings)}), policy {name}, seed {config.seed} "
+        f"-> {out}",
+        flush=True,
+    )
+
+    def progress(r, i, total):
+        print(
+            f"[eval] {i:>3}/{total} {r.setting:<11} {r.scene_id:<24} trial {r.trial} "
+            f"{'SUCCESS' if r.success else 'failure'} ({r.ticks} ticks, {r.wall_seconds:.1f} s)",
+            flush=True,
+        )
+
+    try:
+        results = evaluation.run(progress=progress)
+    except RobotError as e:
+        print(f"fp3 eval: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\n[eval] interrupted; the finished trials are in {out / 'trials.jsonl'}", file=sys.stderr)
+        return 130
+    print()
+    print(markdown_table(results, policy=name))
+    print(f"[eval] written: {out / 'results.md'}, {out / 'results.csv'}, {out / 'trials.csv'}")
+    return 0
+
+
+def _policy_factory(config: Config):
+    """(factory, name) for the chosen policy; (None, reason) after printing why it cannot be built."""
+    if config.policy == "hold":
+        from fp3.evaluation.policies import HoldPolicy
+
+        policy = HoldPolicy()
+        return (lambda twin, rng: policy), "hold"
+    if config.policy == "expert":
+        from teleop.experts import expert_policy_factory
+
+        return expert_policy_factory(config.task), "scripted expert (privileged)"
+    from pathlib import Path
+
+    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError
+
+    if not config.checkpoint:
+        print("fp3 eval: give --checkpoint PATH (or --policy expert / --policy hold)", file=sys.stderr)
+        return None, "usage"
+    if not Path(config.checkpoint).exists():
+        print(f"fp3 eval: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
+        return None, "usage"
+    zero = config.zero_language or not config.language_cache
+    if zero and not config.zero_language:
+        print(
+            "WARNING: no --language-cache given: the policy gets a zero language embedding", file=sys.stderr
+        )
+    try:
+        policy = FP3ChunkPolicy.from_checkpoint(
+            config.checkpoint,
+            device=config.device,
+            language_cache=config.language_cache or None,
+            clip_weights=config.clip_weights or None,
+            zero_language=zero,
+            seed=config.seed,
+        )
+    except PolicyUnavailableError as e:
+        print(f"fp3 eval: {e}", file=sys.stderr)
+        return None, "unavailable"
+    except (OSError, ValueError, KeyError) as e:
+        print(f"fp3 eval: could not load checkpoint {config.checkpoint}: {e}", file=sys.stderr)
+        return None, "usage"
+    return (lambda twin, rng: policy), f"FP3 {Path(config.checkpoint).name}"

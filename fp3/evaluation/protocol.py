@@ -69,7 +69,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.trials_per_scene < 1:
-            raise ConfigError(f"eval: trials ({self.trials}) and trials_per_scene ({self.trials_per_scene}) must be >= 1")
+            raise ConfigError(
+                f"eval: trials ({self.trials}) and trials_per_scene ({self.trials_per_scene}) must be >= 1"
+            )
         bad = [s for s in self.settings if s not in SETTINGS]
         if bad or not self.settings:
             raise ConfigError(f"eval: settings must be a non-empty subset of {SETTINGS}, got {self.settings}")
@@ -128,7 +130,7 @@ def plan_trials(task: Any, config: EvalConfig) -> list[TrialSpec]:
         scenes = task.train_scenes if setting == "in_domain" else task.unseen_scenes
         n_scenes = math.ceil(config.trials / config.trials_per_scene)
         if n_scenes <= len(scenes):
-            picks = [int(round(x)) for x in np.linspace(0, len(scenes) - 1, n_scenes)] if n_scenes > 1 else [0]
+            picks = [round(x) for x in np.linspace(0, len(scenes) - 1, n_scenes)] if n_scenes > 1 else [0]
         else:  # more trials than the scenes hold at this rate: go round the scenes again
             picks = [i % len(scenes) for i in range(n_scenes)]
         remaining = config.trials
@@ -156,8 +158,14 @@ class Evaluation:
         policy_name: how the tables name the policy.
     """
 
-    def __init__(self, config: EvalConfig, policy_factory: PolicyFactory, *, out: str | Path | None = None,
-                 policy_name: str = "policy") -> None:
+    def __init__(
+        self,
+        config: EvalConfig,
+        policy_factory: PolicyFactory,
+        *,
+        out: str | Path | None = None,
+        policy_name: str = "policy",
+    ) -> None:
         from robot.sim.tasks import get_task
 
         self.config = config
@@ -200,10 +208,14 @@ class Evaluation:
 
         cfg = self.config
         roles = tuple(CameraRole(r) for r in cfg.cameras)
-        twin = self.task.make_twin(scene, TwinConfig(width=cfg.width, height=cfg.height, realtime=False,
-                                                     seed=specs[0].seed % (2**31)))
+        twin = self.task.make_twin(
+            scene,
+            TwinConfig(width=cfg.width, height=cfg.height, realtime=False, seed=specs[0].seed % (2**31)),
+        )
         max_seconds = cfg.max_seconds if cfg.max_seconds is not None else self.task.max_seconds
-        runner_config = RunnerConfig(mode=cfg.mode, max_steps=max(1, int(round(max_seconds * twin.config.control_hz))))
+        runner_config = RunnerConfig(
+            mode=cfg.mode, max_steps=max(1, round(max_seconds * twin.config.control_hz))
+        )
         try:
             with twin.env(roles=roles) as env:
                 policy = self.policy_factory(twin, np.random.default_rng(specs[0].seed))
@@ -212,7 +224,9 @@ class Evaluation:
         finally:
             twin.close()
 
-    def _run_trial(self, twin: Any, env: Any, scene: Any, spec: TrialSpec, policy: Any, runner_config: Any) -> TrialResult:
+    def _run_trial(
+        self, twin: Any, env: Any, scene: Any, spec: TrialSpec, policy: Any, runner_config: Any
+    ) -> TrialResult:
         from fp3.runner import Runner
 
         cfg = self.config
@@ -224,15 +238,22 @@ class Evaluation:
             # FP3ChunkPolicy: chunk k of this trial draws its diffusion noise from seed + k, whatever ran before
             policy.seed = spec.seed % (2**31)
             if hasattr(policy, "_calls"):
-                policy._calls = 0  # noqa: SLF001
+                policy._calls = 0
         recorder = self._recorder(env, spec) if cfg.record_rollouts and self.out is not None else None
         streak = [0]
         achieved = [False]
 
         def on_tick(record: Any, obs: Any, current: Any) -> bool:
             if recorder is not None:
-                recorder.add_tick(obs, sent=record.report.action, requested=record.requested, chunk=current,
-                                  chunk_id=record.chunk_id, chunk_index=record.chunk_index, hold=record.hold)
+                recorder.add_tick(
+                    obs,
+                    sent=record.report.action,
+                    requested=record.requested,
+                    chunk=current,
+                    chunk_id=record.chunk_id,
+                    chunk_index=record.chunk_index,
+                    hold=record.hold,
+                )
             streak[0] = streak[0] + 1 if self.task.success(twin) else 0
             if streak[0] >= cfg.success_hold_ticks:
                 achieved[0] = True

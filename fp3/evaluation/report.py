@@ -18,8 +18,12 @@ PAPER_FP3: dict[str, tuple[float, float]] = {
     "fold_towel": (90.0, 85.0),
     "pour_water": (95.0, 75.0),
 }
-TASK_TITLES = {"clean_table": "Clean Table", "stand_up_cup": "Stand up Cup", "fold_towel": "Fold Towel",
-               "pour_water": "Pour Water"}
+TASK_TITLES = {
+    "clean_table": "Clean Table",
+    "stand_up_cup": "Stand up Cup",
+    "fold_towel": "Fold Towel",
+    "pour_water": "Pour Water",
+}
 SETTING_TITLES = {"in_domain": "In-domain", "in_the_wild": "In-the-wild"}
 
 
@@ -65,10 +69,18 @@ def markdown_table(results: Sequence[Any], *, policy: str = "policy", paper: boo
         lines.append(f"| {TASK_TITLES.get(t, t)} | {policy} | " + " | ".join(row) + " |")
         if paper and t in PAPER_FP3:
             ref = dict(zip(SETTING_TITLES, PAPER_FP3[t]))
-            lines.append(f"| {TASK_TITLES.get(t, t)} | FP3 (paper, real robot) | "
-                         + " | ".join(f"{ref[s]:.0f}% (20 trials)" for s in settings) + " |")
-    lines += ["", "Cells: success rate (successes/trials) [95% Wilson interval, %].", "",
-              "| Task | Setting | Scene | Object | Success |", "|---|---|---|---|---|"]
+            lines.append(
+                f"| {TASK_TITLES.get(t, t)} | FP3 (paper, real robot) | "
+                + " | ".join(f"{ref[s]:.0f}% (20 trials)" for s in settings)
+                + " |"
+            )
+    lines += [
+        "",
+        "Cells: success rate (successes/trials) [95% Wilson interval, %].",
+        "",
+        "| Task | Setting | Scene | Object | Success |",
+        "|---|---|---|---|---|",
+    ]
     by_scene = cells(results, key="scene_id")
     seen: set[tuple[str, str]] = set()
     for r in results:
@@ -76,8 +88,10 @@ def markdown_table(results: Sequence[Any], *, policy: str = "policy", paper: boo
         if k in seen:
             continue
         seen.add(k)
-        lines.append(f"| {TASK_TITLES.get(r.task, r.task)} | {SETTING_TITLES.get(r.setting, r.setting)} | "
-                     f"{r.scene_id} | {r.object_id} | {by_scene[k].markdown()} |")
+        lines.append(
+            f"| {TASK_TITLES.get(r.task, r.task)} | {SETTING_TITLES.get(r.setting, r.setting)} | "
+            f"{r.scene_id} | {r.object_id} | {by_scene[k].markdown()} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -89,10 +103,14 @@ def write_reports(results: Sequence[Any], out: str | Path, *, policy: str = "pol
     paths["markdown"].write_text(markdown_table(results, policy=policy))
     with open(paths["csv"], "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["task", "setting", "policy", "successes", "trials", "success_rate", "ci95_low", "ci95_high"])
+        w.writerow(
+            ["task", "setting", "policy", "successes", "trials", "success_rate", "ci95_low", "ci95_high"]
+        )
         for (task, setting), c in cells(results).items():
             lo, hi = c.ci
-            w.writerow([task, setting, policy, c.successes, c.trials, f"{c.rate:.4f}", f"{lo:.4f}", f"{hi:.4f}"])
+            w.writerow(
+                [task, setting, policy, c.successes, c.trials, f"{c.rate:.4f}", f"{lo:.4f}", f"{hi:.4f}"]
+            )
     if results:
         names = [f.name for f in dataclasses.fields(results[0])]
         with open(paths["trials"], "w", newline="") as f:

@@ -67,9 +67,13 @@ class TaskObject:
         if self.shape not in SHAPES:
             raise TaskError(f"object {self.object_id}: shape must be one of {SHAPES}, got {self.shape!r}")
         if not 0.01 <= self.size <= 0.045:
-            raise TaskError(f"object {self.object_id}: size {self.size} m is outside [0.01, 0.045] (the 2F-85 opens 85 mm)")
+            raise TaskError(
+                f"object {self.object_id}: size {self.size} m is outside [0.01, 0.045] (the 2F-85 opens 85 mm)"
+            )
         if self.shape == "cup" and not self.height > 2 * self.size * 0.9:
-            raise TaskError(f"object {self.object_id}: a cup needs a height above its diameter, got {self.height}")
+            raise TaskError(
+                f"object {self.object_id}: a cup needs a height above its diameter, got {self.height}"
+            )
 
     @property
     def rest_height(self) -> float:
@@ -133,13 +137,23 @@ def _edit_common(spec: mujoco.MjSpec, scene: TaskScene) -> None:
     spec.delete(spec.body("ball"))
     table = spec.geom("table")
     if scene.table_texture != "plain":
-        kw: dict[str, Any] = dict(name="task_table_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=256, height=256)
+        kw: dict[str, Any] = {
+            "name": "task_table_tex",
+            "type": mujoco.mjtTexture.mjTEXTURE_2D,
+            "width": 256,
+            "height": 256,
+        }
         c1, c2 = list(scene.table_rgba[:3]), list(scene.table_texture_rgba[:3])
         if scene.table_texture == "checker":
             kw.update(builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=c1, rgb2=c2)
         else:
-            kw.update(builtin=mujoco.mjtBuiltin.mjBUILTIN_FLAT, rgb1=c1, rgb2=c1, mark=mujoco.mjtMark.mjMARK_EDGE,
-                      markrgb=c2)
+            kw.update(
+                builtin=mujoco.mjtBuiltin.mjBUILTIN_FLAT,
+                rgb1=c1,
+                rgb2=c1,
+                mark=mujoco.mjtMark.mjMARK_EDGE,
+                markrgb=c2,
+            )
         spec.add_texture(**kw)
         mat = spec.add_material(name="task_table_mat", texrepeat=[6, 6])
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "task_table_tex"
@@ -157,9 +171,12 @@ def _edit_common(spec: mujoco.MjSpec, scene: TaskScene) -> None:
         elif d.shape == "cylinder":
             geom_type, size, z = mujoco.mjtGeom.mjGEOM_CYLINDER, [sx, sy, 0.0], sy
         else:
-            raise TaskError(f"scene {scene.scene_id}: distractor shape must be box or cylinder, got {d.shape!r}")
-        spec.worldbody.add_geom(name=f"distractor_{i}", type=geom_type, size=size, pos=[d.xy[0], d.xy[1], z],
-                                rgba=list(d.rgba))
+            raise TaskError(
+                f"scene {scene.scene_id}: distractor shape must be box or cylinder, got {d.shape!r}"
+            )
+        spec.worldbody.add_geom(
+            name=f"distractor_{i}", type=geom_type, size=size, pos=[d.xy[0], d.xy[1], z], rgba=list(d.rgba)
+        )
 
 
 def _add_object(spec: mujoco.MjSpec, obj: TaskObject) -> None:
@@ -169,30 +186,44 @@ def _add_object(spec: mujoco.MjSpec, obj: TaskObject) -> None:
     s = obj.size
     G = mujoco.mjtGeom
     # rolling friction: a crumpled paper ball (or a can on its side) does not roll away on a flat table
-    common = dict(rgba=list(obj.rgba), friction=[1.0, 0.01, 0.002], condim=6)
+    common = {"rgba": list(obj.rgba), "friction": [1.0, 0.01, 0.002], "condim": 6}
     if obj.shape == "sphere":
         body.add_geom(name="obj_0", type=G.mjGEOM_SPHERE, size=[s, 0, 0], mass=obj.mass, **common)
     elif obj.shape == "lumpy":
         # a crumpled paper ball: a core and six lobes that stick out unevenly (fixed pattern per size)
         body.add_geom(name="obj_0", type=G.mjGEOM_SPHERE, size=[0.8 * s, 0, 0], mass=0.5 * obj.mass, **common)
-        rng = np.random.default_rng(int(round(s * 1e4)))
+        rng = np.random.default_rng(round(s * 1e4))
         dirs = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
         dirs += rng.uniform(-0.35, 0.35, dirs.shape)
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         for k, u in enumerate(dirs):
             r = float(rng.uniform(0.4, 0.55) * s)
-            body.add_geom(name=f"obj_{k + 1}", type=G.mjGEOM_SPHERE, size=[r, 0, 0], pos=((s - r) * u).tolist(),
-                          mass=0.5 * obj.mass / len(dirs), **common)
+            body.add_geom(
+                name=f"obj_{k + 1}",
+                type=G.mjGEOM_SPHERE,
+                size=[r, 0, 0],
+                pos=((s - r) * u).tolist(),
+                mass=0.5 * obj.mass / len(dirs),
+                **common,
+            )
     elif obj.shape == "ellipsoid":
-        body.add_geom(name="obj_0", type=G.mjGEOM_ELLIPSOID, size=[s, 0.75 * s, 0.6 * s], mass=obj.mass, **common)
+        body.add_geom(
+            name="obj_0", type=G.mjGEOM_ELLIPSOID, size=[s, 0.75 * s, 0.6 * s], mass=obj.mass, **common
+        )
     elif obj.shape == "box":
         body.add_geom(name="obj_0", type=G.mjGEOM_BOX, size=[s, s, s], mass=obj.mass, **common)
     elif obj.shape in ("cylinder", "capsule"):
         # lying on its side along the body's x axis
         t = G.mjGEOM_CYLINDER if obj.shape == "cylinder" else G.mjGEOM_CAPSULE
         half = 1.6 * s if obj.shape == "cylinder" else 1.1 * s
-        body.add_geom(name="obj_0", type=t, size=[s, half, 0], quat=[0.7071068, 0, 0.7071068, 0], mass=obj.mass,
-                      **common)
+        body.add_geom(
+            name="obj_0",
+            type=t,
+            size=[s, half, 0],
+            quat=[0.7071068, 0, 0.7071068, 0],
+            mass=obj.mass,
+            **common,
+        )
     elif obj.shape == "cup":
         _add_cup_geoms(body, obj, common)
 
@@ -207,16 +238,28 @@ def _add_cup_geoms(body: Any, obj: TaskObject, common: dict[str, Any]) -> None:
     bottom so that it stands stably (a real mug's base is its heaviest part)."""
     G = mujoco.mjtGeom
     R, H, n = obj.size, obj.height, obj.sides
-    body.add_geom(name="obj_0", type=G.mjGEOM_CYLINDER, size=[R, CUP_BOTTOM / 2, 0], pos=[0, 0, CUP_BOTTOM / 2],
-                  mass=0.6 * obj.mass, **common)
+    body.add_geom(
+        name="obj_0",
+        type=G.mjGEOM_CYLINDER,
+        size=[R, CUP_BOTTOM / 2, 0],
+        pos=[0, 0, CUP_BOTTOM / 2],
+        mass=0.6 * obj.mass,
+        **common,
+    )
     r_mid = R - CUP_WALL / 2
     half_w = r_mid * np.tan(np.pi / n) + 0.0005  # segments overlap a little so the wall is closed
     hz = (H - CUP_BOTTOM) / 2
     for k in range(n):
         a = 2 * np.pi * k / n
-        body.add_geom(name=f"obj_{k + 1}", type=G.mjGEOM_BOX, size=[CUP_WALL / 2, half_w, hz],
-                      pos=[r_mid * np.cos(a), r_mid * np.sin(a), CUP_BOTTOM + hz],
-                      quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], mass=0.4 * obj.mass / n, **common)
+        body.add_geom(
+            name=f"obj_{k + 1}",
+            type=G.mjGEOM_BOX,
+            size=[CUP_WALL / 2, half_w, hz],
+            pos=[r_mid * np.cos(a), r_mid * np.sin(a), CUP_BOTTOM + hz],
+            quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)],
+            mass=0.4 * obj.mass / n,
+            **common,
+        )
 
 
 # ---------------------------------------------------------------------------------------------- state helpers
@@ -366,15 +409,22 @@ class CleanTable(Task):
         body = spec.worldbody.add_body(name="bin", pos=[0.5, -0.3, 0.0])
         rgba = list(scene.receptacle_rgba)
         parts = [
-            ("bottom", [hx + w, hy + w, w / 2], [0, 0, w / 2]),
+            # a thick bottom, sunk into the table: a thin one lets a falling object tunnel through it
+            ("bottom", [hx + w, hy + w, 0.01], [0, 0, w - 0.01]),
             ("px", [w / 2, hy + w, h / 2], [hx + w / 2, 0, h / 2]),
             ("nx", [w / 2, hy + w, h / 2], [-hx - w / 2, 0, h / 2]),
             ("py", [hx, w / 2, h / 2], [0, hy + w / 2, h / 2]),
             ("ny", [hx, w / 2, h / 2], [0, -hy - w / 2, h / 2]),
         ]
         for name, size, pos in parts:
-            body.add_geom(name=f"bin_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos, rgba=rgba,
-                          friction=[1.0, 0.005, 0.0001])
+            body.add_geom(
+                name=f"bin_{name}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=size,
+                pos=pos,
+                rgba=rgba,
+                friction=[1.0, 0.005, 0.0001],
+            )
 
     def place(self, twin: Any, scene: TaskScene, rng: np.random.Generator) -> dict[str, Any]:
         twin.reset()
@@ -388,7 +438,11 @@ class CleanTable(Task):
         twin.model.body_pos[bin_id] = [bin_xy[0], bin_xy[1], 0.0]
         set_free_pose(twin, "obj", [obj_xy[0], obj_xy[1], scene.obj.rest_height + 0.002], yaw_quat(yaw))
         settle(twin)
-        return {"object_xy": [float(v) for v in obj_xy], "object_yaw": yaw, "bin_xy": [float(v) for v in bin_xy]}
+        return {
+            "object_xy": [float(v) for v in obj_xy],
+            "object_yaw": yaw,
+            "bin_xy": [float(v) for v in bin_xy],
+        }
 
     def success(self, twin: Any) -> bool:
         return object_in_bin(twin) and not gripper_touches(twin, "obj")
@@ -470,9 +524,15 @@ _UNSEEN_TABLES: tuple[tuple[RGBA, str, RGBA, float], ...] = (
 
 
 def _distractors(k: int, unseen: bool) -> tuple[Distractor, ...]:
-    """Static clutter behind and to the left of the work area, out of the arm's path (x 0.70-0.80 or y > 0.26)."""
-    palette = [(0.2, 0.6, 0.9, 1), (0.9, 0.6, 0.2, 1), (0.6, 0.9, 0.4, 1), (0.8, 0.3, 0.8, 1), (0.95, 0.9, 0.3, 1)]
-    spots = [(0.78, 0.18), (0.76, -0.05), (0.50, 0.34), (0.66, 0.32), (0.80, -0.28)]
+    """Static clutter behind and to the left of the work area, out of the arm's path (x >= 0.7 or y >= 0.34)."""
+    palette = [
+        (0.2, 0.6, 0.9, 1),
+        (0.9, 0.6, 0.2, 1),
+        (0.6, 0.9, 0.4, 1),
+        (0.8, 0.3, 0.8, 1),
+        (0.95, 0.9, 0.3, 1),
+    ]
+    spots = [(0.78, 0.18), (0.76, -0.05), (0.45, 0.40), (0.70, 0.38), (0.80, -0.28)]
     rng = np.random.default_rng(100 + k + (50 if unseen else 0))
     n = 1 + k % 3 if not unseen else 2 + k % 2
     chosen = rng.choice(len(spots), size=n, replace=False)
@@ -480,15 +540,33 @@ def _distractors(k: int, unseen: bool) -> tuple[Distractor, ...]:
     for j in chosen:
         c = palette[int(rng.integers(len(palette)))]
         if rng.random() < 0.5:
-            out.append(Distractor("box", spots[j], (float(rng.uniform(0.02, 0.04)), float(rng.uniform(0.02, 0.04)),
-                                                      float(rng.uniform(0.02, 0.06))), c))
+            out.append(
+                Distractor(
+                    "box",
+                    spots[j],
+                    (
+                        float(rng.uniform(0.02, 0.04)),
+                        float(rng.uniform(0.02, 0.04)),
+                        float(rng.uniform(0.02, 0.06)),
+                    ),
+                    c,
+                )
+            )
         else:
-            out.append(Distractor("cylinder", spots[j], (float(rng.uniform(0.02, 0.03)), float(rng.uniform(0.03, 0.07)),
-                                                           0.0), c))
+            out.append(
+                Distractor(
+                    "cylinder",
+                    spots[j],
+                    (float(rng.uniform(0.02, 0.03)), float(rng.uniform(0.03, 0.07)), 0.0),
+                    c,
+                )
+            )
     return tuple(out)
 
 
-def _scenes(prefix: str, objects: list[TaskObject], tables: tuple, unseen: bool, bins: list[RGBA]) -> tuple[TaskScene, ...]:
+def _scenes(
+    prefix: str, objects: list[TaskObject], tables: tuple, unseen: bool, bins: list[RGBA]
+) -> tuple[TaskScene, ...]:
     return tuple(
         TaskScene(
             scene_id=f"{prefix}_{i + 1:02d}",
@@ -548,13 +626,17 @@ CLEAN_TABLE = CleanTable(
     name="clean_table",
     instruction="put the paper ball into the bin",
     train_scenes=_scenes("clean_table_train", CLEAN_TABLE_TRAIN_OBJECTS, _TABLES, False, _BINS),
-    unseen_scenes=_scenes("clean_table_unseen", CLEAN_TABLE_UNSEEN_OBJECTS, _UNSEEN_TABLES, True, _UNSEEN_BINS),
+    unseen_scenes=_scenes(
+        "clean_table_unseen", CLEAN_TABLE_UNSEEN_OBJECTS, _UNSEEN_TABLES, True, _UNSEEN_BINS
+    ),
 )
 STAND_UP_CUP = StandUpCup(
     name="stand_up_cup",
     instruction="stand up the cup",
     train_scenes=_scenes("stand_up_cup_train", STAND_UP_CUP_TRAIN_OBJECTS, _TABLES, False, _BINS),
-    unseen_scenes=_scenes("stand_up_cup_unseen", STAND_UP_CUP_UNSEEN_OBJECTS, _UNSEEN_TABLES, True, _UNSEEN_BINS),
+    unseen_scenes=_scenes(
+        "stand_up_cup_unseen", STAND_UP_CUP_UNSEEN_OBJECTS, _UNSEEN_TABLES, True, _UNSEEN_BINS
+    ),
 )
 
 TASKS: dict[str, Task] = {t.name: t for t in (CLEAN_TABLE, STAND_UP_CUP)}
