@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -87,6 +88,7 @@ class SafetyLayer:
         self._stop_reason: str | None = None
         self.n_refused = 0
         self.n_clipped = 0
+        self._clip_log: dict[str, tuple[float, int]] = {}
         lower, upper = panda.JOINT_LIMITS
         self._q_lo = lower + self.config.joint_limit_margin
         self._q_hi = upper - self.config.joint_limit_margin
@@ -162,7 +164,7 @@ class SafetyLayer:
         T[:3, 3] = boxed
         if clipped:
             self.n_clipped += 1
-            log.info("command clipped by %s", ", ".join(clipped))
+            self._log_clip(", ".join(clipped))
         return SafetyReport(action=Action(T_base_flange=T, gripper_position=gripper), clipped=tuple(clipped))
 
     def clamp_joint_targets(self, q: FloatArray) -> tuple[FloatArray, bool]:
@@ -174,8 +176,20 @@ class SafetyLayer:
         clamped = not np.array_equal(out, q)
         if clamped:
             self.n_clipped += 1
-            log.info("joint targets clamped to the limits less %.2f rad", self.config.joint_limit_margin)
+            self._log_clip(f"joint limits less {self.config.joint_limit_margin:.2f} rad")
         return out, clamped
+
+    def _log_clip(self, what: str) -> None:
+        """Log a clip at most once per second per kind: following a far target clips every tick, and the
+        count in the log line (and ``n_clipped``, and each report) keeps every one of them visible."""
+        now = time.monotonic()
+        last, count = self._clip_log.get(what, (-np.inf, 0))
+        if now - last >= 1.0:
+            suffix = f" ({count + 1} times in the last {now - last:.0f} s)" if count and np.isfinite(last) else ""
+            log.info("command clipped by %s%s", what, suffix)
+            self._clip_log[what] = (now, 0)
+        else:
+            self._clip_log[what] = (last, count + 1)
 
     def _refuse(self, state: RobotState, reason: str, *, quiet: bool = False) -> SafetyReport:
         self.n_refused += 1

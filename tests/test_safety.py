@@ -132,3 +132,15 @@ def test_joint_targets_are_kept_inside_the_limits_less_the_margin():
 def test_bad_safety_configs_are_rejected(kwargs):
     with pytest.raises(ConfigError):
         SafetyConfig(**kwargs)
+
+
+def test_repeated_clips_are_logged_once_per_second_and_all_counted(caplog):
+    import logging
+
+    layer = SafetyLayer()
+    far = Action(make_pose(R_DOWN, [0.8, 0.3, 0.4]), 0.0)
+    with caplog.at_level(logging.INFO, logger="robot.safety"):
+        reports = [layer.filter(far, state_at()) for _ in range(50)]
+    assert all(r.clipped == ("translation",) for r in reports)
+    assert layer.n_clipped == 50
+    assert len([r for r in caplog.records if "clipped" in r.getMessage()]) == 1
