@@ -55,3 +55,21 @@ def test_demo_runs_the_twin_headless_to_completion():
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "success: 1/1 picks" in proc.stdout
     assert "lifted the ball" in proc.stdout
+
+
+@pytest.mark.slow
+def test_demo_with_the_viewer_serves_on_loopback_and_finishes():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, MUJOCO_GL="egl")
+    proc = subprocess.run(
+        [sys.executable, "-m", "fp3.cli", "demo", "--episodes", "1", "--wait-for-browser", "0", "--linger", "0",
+         "--port", str(port)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "viewer: http://127.0.0.1:" in proc.stdout
+    assert "success: 1/1 picks" in proc.stdout

@@ -25,8 +25,10 @@ class Config:
     """viewer interface to bind (0.0.0.0 exposes it to the network, with a warning)"""
     port: int = 8080
     """viewer port"""
-    linger: float = 0.0
-    """seconds to keep the viewer open after the last episode"""
+    wait_for_browser: float = 30.0
+    """with the viewer: seconds to wait for a browser to connect before the first episode"""
+    linger: float | None = None
+    """with the viewer: seconds to keep it open after the last episode (default: until Ctrl-C)"""
 
 
 def main(config: Config) -> int:
@@ -44,7 +46,11 @@ def main(config: Config) -> int:
 
         viewer = LiveViewer(ViewerConfig(host=config.host, port=config.port))
         viewer.start()
-        print("[demo] open the URL above in a browser to watch the clouds and the robot")
+        print(f"[demo] open {viewer.url} in a browser to watch the clouds and the robot; waiting up to "
+              f"{config.wait_for_browser:.0f} s for it to connect")
+        deadline = time.monotonic() + config.wait_for_browser
+        while time.monotonic() < deadline and not viewer.server.get_clients():
+            time.sleep(0.2)
     rng = np.random.default_rng(config.seed)
     t0 = time.perf_counter()
     twin = Twin(TwinConfig(realtime=realtime))
@@ -108,8 +114,16 @@ def main(config: Config) -> int:
         print(f"[demo] loop timing: {env.stats()}")
     print(f"[demo] success: {successes}/{config.episodes} picks")
     if viewer is not None:
-        if config.linger > 0:
-            print(f"[demo] the viewer stays open for {config.linger:.0f} s")
-            time.sleep(config.linger)
-        viewer.close()
+        try:
+            if config.linger is None:
+                print("[demo] the viewer stays open; Ctrl-C to quit")
+                while True:
+                    time.sleep(1.0)
+            elif config.linger > 0:
+                print(f"[demo] the viewer stays open for {config.linger:.0f} s")
+                time.sleep(config.linger)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            viewer.close()
     return 0 if successes == config.episodes else 1
