@@ -4,36 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fakes.fixtures import FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL, write_fake_site
 from fakes.fixtures import fake_polymetis, fake_zed, loopback_only  # noqa: F401 - fixtures
 
 from fp3.cli import main as fp3_main
 
-THIRD, WRIST = 40000001, 40000002
+THIRD, WRIST = FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL
 
 
-def _site(tmp_path: Path) -> Path:
-    path = tmp_path / "site.toml"
-    path.write_text(f"""
-[robot]
-host = "127.0.0.1"
-
-[zed]
-resolution = "VGA"
-fps = 100
-retrieve_size = [168, 94]
-
-[[cameras]]
-serial = "{THIRD}"
-role = "third_person"
-
-[[cameras]]
-serial = "{WRIST}"
-role = "wrist"
-
-[calibration]
-file = "calib.json"
-""")
-    return path
 
 
 def test_real_run_without_the_board_in_view_is_refused_and_saves_nothing(
@@ -53,7 +31,7 @@ def test_real_run_without_the_board_in_view_is_refused_and_saves_nothing(
             "--robot",
             "real",
             "--config",
-            str(_site(tmp_path)),
+            str(write_fake_site(tmp_path)),
             "--camera",
             "third_person",
             "--yes",
@@ -77,7 +55,7 @@ def test_real_run_needs_a_site_config(capsys):
 def test_real_run_asks_before_moving(fake_polymetis, fake_zed, tmp_path, capsys, monkeypatch):  # noqa: F811
     monkeypatch.setattr("builtins.input", lambda prompt="": "n")
     rc = fp3_main(
-        ["calibrate", "run", "--robot", "real", "--config", str(_site(tmp_path)), "--camera", "wrist"]
+        ["calibrate", "run", "--robot", "real", "--config", str(write_fake_site(tmp_path)), "--camera", "wrist"]
     )
     out = capsys.readouterr().out
     assert rc == 1 and "will move by itself" in out and "nothing was done" in out
@@ -106,7 +84,7 @@ def test_real_verify_reads_once_moves_nothing_and_reports(fake_polymetis, fake_z
         str(WRIST): {"role": "wrist", "T_parent_cam": np.eye(4).tolist(), "timestamp": time.time()},
     }
     (tmp_path / "calib.json").write_text(json.dumps({"format": FORMAT, "cameras": cameras}))
-    rc = fp3_main(["calibrate", "verify", "--robot", "real", "--config", str(_site(tmp_path))])
+    rc = fp3_main(["calibrate", "verify", "--robot", "real", "--config", str(write_fake_site(tmp_path))])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "warning: the third_person calibration" in out and "3.0 h old" in out

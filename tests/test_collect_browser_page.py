@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_geometry import project_to_page
 
 PLAN = """
 task = "browser_page"
@@ -31,18 +32,6 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _project(points: np.ndarray, client, width: int, height: int) -> np.ndarray:
-    """Pixel (u, v) of base-frame points in the browser's camera (three.js: vertical fov, +z up)."""
-    pos = np.asarray(client.camera.position, dtype=float)
-    forward = np.asarray(client.camera.look_at, dtype=float) - pos
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    rel = points - pos
-    z = rel @ forward
-    f = 0.5 * height / np.tan(0.5 * float(client.camera.fov))
-    return np.stack([width / 2 + f * (rel @ right) / z, height / 2 - f * (rel @ up) / z], axis=1)
 
 
 def _until(predicate, timeout: float, what: str) -> None:
@@ -113,7 +102,7 @@ def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: P
                 found["flange"] = teleop.gizmo_pose()
                 found["camera"] = (np.asarray(client.camera.position, float), np.asarray(client.camera.look_at, float),
                                    float(client.camera.fov))
-                found["box"] = _project(
+                found["box"] = project_to_page(
                     found["gizmo_xyz"] + 0.35 * np.array(
                         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float
                     ),

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes.fixtures import FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL, write_fake_site
 from fakes.fixtures import fake_polymetis, fake_zed, loopback_only  # noqa: F401 - fixtures
 
 from fp3.cli import main as fp3_main
@@ -15,7 +16,7 @@ from robot import panda
 from robot.geometry import make_pose
 from test_kinematics import dh_flange
 
-THIRD, WRIST = 40000001, 40000002
+THIRD, WRIST = FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL
 # The third-person camera 1.4 m above the base looking straight down; the wrist camera on the flange, looking
 # along the flange's z. Each sees a flat wall 1.25 m in front of it.
 T_BASE_THIRD = make_pose(np.diag([1.0, -1.0, -1.0]), [0.4, 0.0, 1.4])
@@ -23,29 +24,6 @@ T_FLANGE_WRIST = make_pose(np.eye(3), [0.0, 0.0, 0.0])
 WALL = 1.25
 
 
-def _site(tmp_path: Path, *, calibration: bool = True, host: str = "127.0.0.1") -> Path:
-    text = f"""
-[robot]
-host = "{host}"
-
-[zed]
-resolution = "VGA"
-fps = 100
-retrieve_size = [168, 94]
-
-[[cameras]]
-serial = "{THIRD}"
-role = "third_person"
-
-[[cameras]]
-serial = "{WRIST}"
-role = "wrist"
-"""
-    if calibration:
-        text += '\n[calibration]\nfile = "calib.json"\n'
-    path = tmp_path / "site.toml"
-    path.write_text(text)
-    return path
 
 
 def _calibration(tmp_path: Path, age_s: float = 600.0) -> None:
@@ -86,7 +64,7 @@ def test_check_hardware_reports_everything_and_writes_a_cloud_where_the_walls_ar
         rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
     robot_server, _, sl = rig
     _calibration(tmp_path)
-    assert _run(_site(tmp_path), tmp_path) == 0
+    assert _run(write_fake_site(tmp_path), tmp_path) == 0
     out = capsys.readouterr().out
     assert "127.0.0.1:50051" in out and "gripper width           40.0 mm of 85.0 mm" in out
     assert f"camera {THIRD} (third_person, ZED2)" in out and f"camera {WRIST} (wrist, ZED_M)" in out
@@ -112,7 +90,7 @@ def test_check_hardware_reports_everything_and_writes_a_cloud_where_the_walls_ar
 
 
 def test_missing_host_is_a_config_error(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
-    site = _site(tmp_path)
+    site = write_fake_site(tmp_path)
     site.write_text(site.read_text().replace('host = "127.0.0.1"', ""))
     assert _run(site, tmp_path) == 2
     assert "[robot] host is missing" in capsys.readouterr().err
@@ -126,7 +104,7 @@ def test_no_config_given(capsys: pytest.CaptureFixture[str]) -> None:
 def test_absent_robot_server_fails_first_and_names_it(fake_polymetis, fake_zed, tmp_path: Path,  # noqa: ANN001, F811
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     _calibration(tmp_path)
-    assert _run(_site(tmp_path), tmp_path) == 1
+    assert _run(write_fake_site(tmp_path), tmp_path) == 1
     err = capsys.readouterr().err
     assert "FAILED" in err and "127.0.0.1:50051" in err and "launch_robot.py" in err
 
@@ -135,22 +113,22 @@ def test_absent_camera_fails_and_names_its_serial(rig, tmp_path: Path, capsys: p
     _, _, sl = rig
     sl._DEVICES.pop(WRIST)
     _calibration(tmp_path)
-    assert _run(_site(tmp_path), tmp_path) == 1
+    assert _run(write_fake_site(tmp_path), tmp_path) == 1
     err = capsys.readouterr().err
     assert f"camera {WRIST}" in err and "open failed" in err
     assert not sl._DEVICES[THIRD].in_use  # the camera opened before it was closed again
 
 
 def test_missing_calibration_fails_with_the_file_named(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
-    assert _run(_site(tmp_path), tmp_path) == 1
+    assert _run(write_fake_site(tmp_path), tmp_path) == 1
     err = capsys.readouterr().err
     assert "calib.json" in err and "fp3 calibrate" in err
-    assert _run(_site(tmp_path, calibration=False), tmp_path) == 1
+    assert _run(write_fake_site(tmp_path, calibration=False), tmp_path) == 1
     assert "no [calibration] file" in capsys.readouterr().err
 
 
 def test_slow_camera_fails_the_frame_rate_check(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
     _calibration(tmp_path)
     # Asking for more than it can deliver: the fakes run at 100 fps, require 2x that.
-    assert _run(_site(tmp_path), tmp_path, "--min-fps-fraction", "2.0") == 1
+    assert _run(write_fake_site(tmp_path), tmp_path, "--min-fps-fraction", "2.0") == 1
     assert f"camera {THIRD} delivers" in capsys.readouterr().err

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from browser_geometry import project_to_page
 
 from robot.geometry import make_pose
 from robot.types import CameraRole
@@ -121,20 +122,6 @@ def test_publish_never_blocks_on_a_slow_viewer(twin, monkeypatch: pytest.MonkeyP
         viewer.close()
 
 
-def _project(points: np.ndarray, client, width: int, height: int) -> np.ndarray:  # noqa: ANN001
-    """Pixel (u, v) of base-frame points in the browser's camera (three.js: vertical fov, +z up)."""
-    pos = np.asarray(client.camera.position, dtype=float)
-    forward = np.asarray(client.camera.look_at, dtype=float) - pos
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    rel = points - pos
-    z = rel @ forward
-    f = 0.5 * height / np.tan(0.5 * float(client.camera.fov))
-    u = width / 2 + f * (rel @ right) / z
-    v = height / 2 - f * (rel @ up) / z
-    return np.stack([u, v], axis=1)
 
 
 @pytest.mark.browser
@@ -187,7 +174,7 @@ def test_browser_shows_the_cloud_and_the_chunk_and_the_buttons_reach_the_server(
                 Image.fromarray(shot.astype(np.uint8)).save(os.path.join(out, "viewer_scene.png"))
 
             def box(points: np.ndarray, pad: int = 6) -> tuple[slice, slice]:
-                uv = _project(points, client, w, h)
+                uv = project_to_page(points, client, w, h)
                 u0, v0 = np.floor(uv.min(0)).astype(int) - pad
                 u1, v1 = np.ceil(uv.max(0)).astype(int) + pad
                 assert 0 <= u0 < u1 <= w and 0 <= v0 < v1 <= h, "the test scene must be in view"

@@ -95,3 +95,33 @@ def no_sdks(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     for name in ("polymetis", "pyzed", "pyzed.sl"):
         monkeypatch.setitem(sys.modules, name, None)  # None in sys.modules makes import raise ImportError
     yield
+
+
+#: Serials of the two fake ZEDs the site-config tests use.
+FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL = 40000001, 40000002
+
+
+def write_fake_site(tmp_path, *, calibration: bool = True, host: str = "127.0.0.1"):  # noqa: ANN001, ANN201
+    """A site config naming the fake robot on loopback and the two fake ZEDs (small frames, fast)."""
+    text = f"""
+[robot]
+host = "{host}"
+
+[zed]
+resolution = "VGA"
+fps = 100
+retrieve_size = [168, 94]
+
+[[cameras]]
+serial = "{FAKE_THIRD_SERIAL}"
+role = "third_person"
+
+[[cameras]]
+serial = "{FAKE_WRIST_SERIAL}"
+role = "wrist"
+"""
+    if calibration:
+        text += '\n[calibration]\nfile = "calib.json"\n'
+    path = tmp_path / "site.toml"
+    path.write_text(text)
+    return path
