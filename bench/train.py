@@ -115,6 +115,39 @@ def bench(
     return micro / dts[0], (micro / dts[1] if baseline else None), peak
 
 
+def conv1d_patch_forward(net, groups: torch.Tensor) -> torch.Tensor:
+    """Point-BERT's / Uni3D's own MiniPointNet forward: kernel-1 Conv1d on (B*G, C, M), the baseline."""
+    B, G, M, C = groups.shape
+    f = net.first_conv(groups.reshape(B * G, M, C).transpose(1, 2))
+    g = f.max(dim=2, keepdim=True).values
+    f = net.second_conv(torch.cat([g.expand(-1, -1, M), f], dim=1))
+    return f.max(dim=2).values.reshape(B, G, net.out_dim)
+
+
+def bench_patch_encoder(*, repeats: int) -> tuple[float, float, float]:
+    """(ms ours, ms Conv1d baseline, max |difference|): forward + backward of tiny's mini-PointNet on one
+    micro-batch of 16 items (16 x 2 frames x 2 views = 64 clouds of 64 groups x 16 points), train mode."""
+    from fp3.model import get_config
+    from fp3.model.uni3d import MiniPointNet
+
+    pe = get_config("tiny").point_encoder
+    torch.manual_seed(0)
+    net = MiniPointNet(pe.pointnet_dims).train()
+    groups = torch.randn(64, pe.num_group, pe.group_size, 6)
+    diff = (net(groups) - conv1d_patch_forward(net, groups)).abs().max().item()
+
+    def ours() -> None:
+        net.zero_grad(set_to_none=True)
+        net(groups).square().mean().backward()
+
+    def conv() -> None:
+        net.zero_grad(set_to_none=True)
+        conv1d_patch_forward(net, groups).square().mean().backward()
+
+    t_ours, t_conv = time_steps([ours, conv], lambda: None, repeats=repeats, warmup=2)
+    return 1000 * t_ours, 1000 * t_conv, diff
+
+
 def fit_micro(name: str, device: torch.device, precision: str, sizes=(32, 16, 8, 4, 2)):
     for m in sizes:
         try:
@@ -178,6 +211,14 @@ def main() -> None:
     )
     print("ratio: tiny vs the baseline in the same run; GPU rows vs large fp32 in the same run")
     print(headline)
+    t_ours, t_conv, diff = bench_patch_encoder(repeats=reps)
+    print()
+    print_table(
+        [("matmul on (rows, channels) (ours)", f"{t_ours:.1f}", f"{t_conv / t_ours:.2f}"),
+         ("kernel-1 Conv1d (Point-BERT, baseline)", f"{t_conv:.1f}", "1.00")],
+        ("tiny mini-PointNet, forward + backward, 64 clouds", "ms", "speed-up"),
+    )
+    print(f"same outputs: max |difference| {diff:.1e}")
 
 
 if __name__ == "__main__":

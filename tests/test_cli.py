@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 
@@ -46,15 +47,17 @@ def test_pending_message_is_plain(capsys):
 
 
 @pytest.mark.slow
-def test_demo_runs_the_twin_headless_to_completion():
+def test_demo_runs_the_shipped_checkpoint_headless_and_counts_successes():
     env = dict(os.environ, MUJOCO_GL="egl")
     proc = subprocess.run(
         [sys.executable, "-m", "fp3.cli", "demo", "--headless", "--episodes", "1"],
         capture_output=True, text=True, timeout=300, env=env,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "success: 1/1 picks" in proc.stdout
-    assert "lifted the ball" in proc.stdout
+    assert "policy FP3 clean_table_tiny, async chunks" in proc.stdout
+    assert re.search(r"episode 1/1 clean_table_train_01 / \w+: (SUCCESS|failure), \d+ ticks", proc.stdout), proc.stdout
+    assert re.search(r"success: [01]/1 episodes", proc.stdout), proc.stdout
+    assert "Traceback" not in proc.stderr
 
 
 @pytest.mark.slow
@@ -65,11 +68,18 @@ def test_demo_with_the_viewer_serves_on_loopback_and_finishes():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = dict(os.environ, MUJOCO_GL="egl")
+    # the scripted expert keeps this about the viewer path, not about the network's success rate
     proc = subprocess.run(
-        [sys.executable, "-m", "fp3.cli", "demo", "--episodes", "1", "--wait-for-browser", "0", "--linger", "0",
-         "--port", str(port)],
+        [sys.executable, "-m", "fp3.cli", "demo", "--policy", "expert", "--episodes", "1", "--wait-for-browser", "0",
+         "--linger", "0", "--port", str(port)],
         capture_output=True, text=True, timeout=300, env=env,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "viewer: http://127.0.0.1:" in proc.stdout
-    assert "success: 1/1 picks" in proc.stdout
+    assert "success: 1/1 episodes" in proc.stdout
+
+
+def test_demo_refuses_a_missing_checkpoint(tmp_path):
+    from fp3.commands import demo
+
+    assert demo.main(demo.Config(headless=True, checkpoint=str(tmp_path / "nothing"))) == 2

@@ -78,3 +78,15 @@ def test_missing_weights_say_what_to_do(tmp_path):
         find_weights("EVA02-E-14-plus", "laion2b_s9b_b144k", cache_dir=tmp_path)
     with pytest.raises(LanguageModelError, match="no such file"):
         TextEncoder("EVA02-E-14-plus", "laion2b_s9b_b144k", weights=tmp_path / "nope.bin")
+
+
+def test_zero_embedding_is_the_networks_width_and_ignores_the_text():
+    from fp3.data.convert import load_text_encoder
+    from fp3.model.config import get_config
+    from fp3.model.language import zero_embedding
+
+    encode = load_text_encoder("fp3.model.language:zero_embedding")
+    assert encode is zero_embedding
+    for text in ("put the paper ball into the bin", ""):
+        e = encode(text)
+        assert e.shape == (get_config("large").lang_dim,) and e.dtype == np.float32 and not e.any()

@@ -212,3 +212,62 @@ def test_bad_inputs_name_the_field(tiny):
         tiny.encode_obs(dict(obs, point_clouds=torch.zeros(1, 2, 3, 100, 6)))
     with pytest.raises(KeyError, match="third_person"):
         tiny.encode_obs(dict(obs, point_clouds={"wrist": obs["point_clouds"][:, :, 0]}))
+
+
+def test_patch_encoder_equals_point_berts_conv1d_forward():
+    """The mini-PointNet runs its kernel-1 convs as matmuls; outputs, gradients and BatchNorm running
+    statistics must equal Point-BERT's Conv1d forward on (B*G, C, M)."""
+    import copy
+
+    from fp3.model.uni3d import MiniPointNet
+
+    def conv1d_forward(net, groups):
+        B, G, M, C = groups.shape
+        f = net.first_conv(groups.reshape(B * G, M, C).transpose(1, 2))
+        g = f.max(dim=2, keepdim=True).values
+        f = net.second_conv(torch.cat([g.expand(-1, -1, M), f], dim=1))
+        return f.max(dim=2).values.reshape(B, G, net.out_dim)
+
+    torch.manual_seed(0)
+    ours = MiniPointNet((32, 64, 128, 96)).train()
+    ref = copy.deepcopy(ours)
+    groups = torch.randn(3, 10, 16, 6)
+    a, b = ours(groups), conv1d_forward(ref, groups)
+    assert a.shape == (3, 10, 96)
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    (a * torch.arange(96.0)).sum().backward()
+    (b * torch.arange(96.0)).sum().backward()
+    # biases ahead of a BatchNorm have a zero gradient in exact arithmetic, so compare against the largest one
+    scale = max(q.grad.abs().max().item() for q in ref.parameters())
+    for (name, p), q in zip(ours.named_parameters(), ref.parameters()):
+        assert (p.grad - q.grad).abs().max().item() <= 1e-5 * scale, name
+    for (name, p), q in zip(ours.named_buffers(), ref.buffers()):
+        torch.testing.assert_close(p, q, msg=name)
+    ours.eval(), ref.eval()
+    torch.testing.assert_close(ours(groups), conv1d_forward(ref, groups), atol=1e-5, rtol=1e-5)
+
+
+def test_sincos_proprio_sees_the_euler_wrap_as_one_pose():
+    """A top-down flange has roll +pi or -pi from one tick to the next (the same pose): with
+    ``proprio_angles="sincos"`` the network's state tokens are equal for both, with "raw" (the release) not."""
+    from fp3.model import FP3Model, get_config
+
+    torch.manual_seed(0)
+    proprio = torch.tensor([[[0.45, -0.05, 0.30, np.pi - 1e-6, 0.01, 0.3, 0.0]] * 2])
+    wrapped = proprio.clone()
+    wrapped[..., 3] = -np.pi + 1e-6
+    turned = proprio.clone()
+    turned[..., 5] += 0.5  # another yaw: another pose, which both must tell apart
+    lang = torch.zeros(1, 1024)
+    for angles, same in (("sincos", True), ("raw", False)):
+        cfg = get_config("tiny").replace(proprio_angles=angles)
+        model = FP3Model(cfg).eval()
+        assert model.state_emb[0].in_features == (10 if angles == "sincos" else 7)
+        pc = torch.rand(1, cfg.obs_horizon, len(cfg.views), 256, 6)
+        with torch.no_grad():
+            a, b, c = (
+                model.encode_obs({"point_clouds": pc, "proprio": p, "lang": lang})[:, 1 : 1 + cfg.obs_horizon]
+                for p in (proprio, wrapped, turned)
+            )
+        assert torch.allclose(a, b, atol=1e-5) == same, angles
+        assert not torch.allclose(a, c, atol=1e-3), angles

@@ -1,129 +1,173 @@
-"""fp3 demo: the MuJoCo twin of the DROID setup picking up a ball with a scripted motion.
+"""fp3 demo: the shipped FP3 checkpoint cleaning the table in the MuJoCo twin, watched in the browser.
 
-This is the first thing to run. It builds the twin (Panda + Robotiq 2F-85, a ZED 2 stand-in in front-left
-of the table and a ZED mini stand-in on the wrist), then runs a scripted pick through the same contract,
-safety layer and 15 Hz loop that teleoperation and the policy use, printing each phase.
+This is the first thing to run. It builds the twin of the DROID setup (Panda + Robotiq 2F-85, a ZED 2
+stand-in in front of the table and a ZED mini stand-in on the wrist) in the ``clean_table`` task's training
+scenes, loads the checkpoint that ships with the package (``tiny``, trained with ``fp3 train`` on 80 twin
+demos: fp3/checkpoints/clean_table_tiny/README.md), and runs it as ``fp3 run`` does on the robot: async
+chunk execution at 15 Hz, through the same contract, safety layer and watchdog. Each episode places the
+paper ball anew and ends on the task's success check or after 30 s; the success count comes at the end.
+The viewer (http://127.0.0.1:8080, printed) shows both cameras' clouds, the robot and the predicted chunk.
+
+Examples::
+
+    fp3 demo                      # with the viewer; stays open until Ctrl-C
+    fp3 demo --headless           # no browser: prints each episode and the count
+    fp3 demo --policy expert      # the privileged scripted expert instead of the network
 """
 
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
+from typing import Literal
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     headless: bool = False
     """run without the browser viewer (for machines with no browser)"""
-    episodes: int = 2
-    """how many scripted picks to run"""
+    episodes: int = 3
+    """how many episodes to run, each in the next training scene (spread over the task's 8)"""
+    policy: Literal["checkpoint", "expert"] = "checkpoint"
+    """checkpoint: the FP3 network; expert: the task's scripted expert (reads the ball's true pose)"""
+    checkpoint: str = ""
+    """checkpoint folder (default: the shipped clean_table_tiny)"""
+    mode: Literal["sync", "async"] = "async"
+    """chunk execution (fp3 run's --mode): async predicts the next chunk while the current one runs"""
     seed: int = 0
-    """seeds the ball's placement"""
-    realtime: bool | None = None
-    """pace the loop to wall time (15 Hz); default: yes with the viewer, no when headless"""
+    """seeds the placements and the policy's diffusion noise"""
+    realtime: bool = True
+    """pace the twin to wall time (15 Hz) as on the robot; off runs as fast as the machine can"""
+    device: str | None = None
+    """torch device for the policy (default: cuda if available, else cpu)"""
     host: str = "127.0.0.1"
     """viewer interface to bind (0.0.0.0 exposes it to the network, with a warning)"""
     port: int = 8080
-    """viewer port"""
+    """viewer port (viser takes the next free one if it is taken; the printed URL is the real one)"""
     wait_for_browser: float = 30.0
     """with the viewer: seconds to wait for a browser to connect before the first episode"""
     linger: float | None = None
     """with the viewer: seconds to keep it open after the last episode (default: until Ctrl-C)"""
 
 
+TASK = "clean_table"
+
+
 def main(config: Config) -> int:
-    import numpy as np
+    import logging
 
-    from robot import run_episode
-    from robot.geometry import invert_pose, make_pose
-    from robot.sim import Twin, TwinConfig
-    from teleop.scripted import Waypoint, WaypointAgent
+    from fp3.evaluation import EvalConfig, Evaluation
+    from robot.errors import RobotError
 
-    realtime = (not config.headless) if config.realtime is None else config.realtime
-    viewer = None
-    if not config.headless:
-        from viewer.server import LiveViewer, ViewerConfig, ViewerFrame, ViewerStatus
-
-        viewer = LiveViewer(ViewerConfig(host=config.host, port=config.port))
-        viewer.start()
-        print(f"[demo] open {viewer.url} in a browser to watch the clouds and the robot; waiting up to "
-              f"{config.wait_for_browser:.0f} s for it to connect")
-        deadline = time.monotonic() + config.wait_for_browser
-        while time.monotonic() < deadline and not viewer.server.get_clients():
-            time.sleep(0.2)
-    rng = np.random.default_rng(config.seed)
-    t0 = time.perf_counter()
-    twin = Twin(TwinConfig(realtime=realtime))
-    print(f"[demo] built the twin in {time.perf_counter() - t0:.1f} s: Panda + Robotiq 2F-85, cameras "
-          f"{', '.join(f'{c.role.value} ({c.serial}, {c.config.width}x{c.config.height})' for c in twin.cameras)}")
-    R_down = np.diag([1.0, -1.0, -1.0])
-    pinch = twin.model.site("pinch").id
-    successes = 0
-    with twin, twin.env() as env:
-        T_flange_pinch = invert_pose(twin.world.T_base_flange()) @ twin.world.site_pose(pinch)
-        for episode in range(1, config.episodes + 1):
-            twin.reset()
-            ball_xy = np.array([rng.uniform(0.45, 0.62), rng.uniform(-0.15, 0.15)])
-            ball_qadr = twin.model.joint("ball").qposadr[0]
-            twin.data.qpos[ball_qadr : ball_qadr + 3] = [*ball_xy, twin.config.ball_radius]
-            twin.world.advance(0.2)
-            ball = twin.data.body("ball").xpos.copy()
-
-            def flange_for_pinch_at(p):
-                return make_pose(R_down, p) @ invert_pose(make_pose(np.eye(3), T_flange_pinch[:3, 3]))
-
-            waypoints = [
-                Waypoint(flange_for_pinch_at(ball + [0, 0, 0.12]), 0.0, 1.5, label="approach above the ball"),
-                Waypoint(flange_for_pinch_at(ball + [0, 0, 0.005]), 0.0, 1.0, hold=0.2, label="descend"),
-                Waypoint(flange_for_pinch_at(ball + [0, 0, 0.005]), 1.0, 0.1, hold=0.8, label="close the gripper"),
-                Waypoint(flange_for_pinch_at(ball + [0, 0, 0.20]), 1.0, 1.2, hold=0.3, label="lift"),
-            ]
-            agent = WaypointAgent(waypoints, control_hz=twin.config.control_hz)
-            agent.reset()
-            print(f"[demo] episode {episode}/{config.episodes}: ball at "
-                  f"({ball[0]:.3f}, {ball[1]:.3f}, {ball[2]:.3f}) m in the base frame")
-            last_phase = ""
-            clipped = refused = 0
-            wall0, sim0 = time.perf_counter(), twin.world.time_ns
-
-            def on_step(step, obs, action, report):
-                nonlocal last_phase, clipped, refused
-                if viewer is not None:
-                    stats = env.stats()
-                    viewer.publish(ViewerFrame(observation=obs, status=ViewerStatus(
-                        state="running", control_hz=stats.achieved_hz, tick=step,
-                        message=f"episode {episode}: {agent.phase}", mode="scripted")))
-                clipped += bool(report.clipped)
-                refused += report.refused is not None
-                if agent.phase != last_phase:
-                    last_phase = agent.phase
-                    p = obs.robot.T_base_flange[:3, 3]
-                    print(f"[demo]   t={(obs.timestamp_ns - sim0) / 1e9:5.2f} s  {agent.phase:<26} flange "
-                          f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, gripper {obs.robot.gripper_position:.2f}")
-                return agent.done
-
-            steps = run_episode(env, agent, max_steps=agent.total_ticks + 1, on_step=on_step)
-            lift = float(twin.data.body("ball").xpos[2] - ball[2])
-            ok = lift > 0.1
-            successes += ok
-            wall = time.perf_counter() - wall0
-            sim = (twin.world.time_ns - sim0) / 1e9
-            print(f"[demo]   {'lifted' if ok else 'missed'} the ball by {lift * 100:.1f} cm; {steps} ticks, "
-                  f"{sim:.1f} s of sim time in {wall:.1f} s wall ({sim / wall:.1f}x real time); "
-                  f"safety clipped {clipped} and refused {refused} commands")
-        print(f"[demo] loop timing: {env.stats()}")
-    print(f"[demo] success: {successes}/{config.episodes} picks")
+    if config.episodes < 1:
+        print("fp3 demo: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    factory, name = _policy(config)
+    if factory is None:
+        return 2
+    # every early end (a success ends its episode) is logged by the runner; the demo prints its own lines
+    logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
+    logging.getLogger("robot.safety").setLevel(logging.WARNING)
+    eval_config = EvalConfig(
+        task=TASK,
+        trials=config.episodes,
+        trials_per_scene=1,
+        settings=("in_domain",),
+        seed=config.seed,
+        mode=config.mode,
+        realtime=config.realtime,
+        cameras=("third_person", "wrist") if config.policy == "checkpoint" or not config.headless else (),
+    )
+    viewer = None if config.headless else _start_viewer(config)
+    on_tick = None
     if viewer is not None:
-        try:
-            if config.linger is None:
-                print("[demo] the viewer stays open; Ctrl-C to quit")
-                while True:
-                    time.sleep(1.0)
-            elif config.linger > 0:
-                print(f"[demo] the viewer stays open for {config.linger:.0f} s")
-                time.sleep(config.linger)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            viewer.close()
-    return 0 if successes == config.episodes else 1
+        from fp3.runner.session import viewer_frame
+
+        def on_tick(spec, runner, record, obs, current) -> None:
+            viewer.publish(viewer_frame(runner, record, obs, current))
+
+    evaluation = Evaluation(eval_config, factory, policy_name=name, on_tick=on_tick)
+    print(f"[demo] {TASK}: {config.episodes} episode(s) in the training scenes, policy {name}, "
+          f"{config.mode} chunks, {'real time (15 Hz)' if config.realtime else 'as fast as possible'}")
+    t0 = time.perf_counter()
+
+    def progress(r, i, total) -> None:
+        secs = f"{r.sim_seconds:.1f} s" + ("" if config.realtime else f" in {r.wall_seconds:.1f} s wall")
+        if r.success:
+            why = ""
+        elif r.end_state == "done":
+            why = f" (the task's {evaluation.task.max_seconds:.0f} s limit)"
+        else:
+            why = f" ({r.end_state}: {r.message})" if r.message else f" ({r.end_state})"
+        print(f"[demo] episode {i}/{total} {r.scene_id} / {r.object_id}: "
+              f"{'SUCCESS' if r.success else 'failure'}, {r.ticks} ticks, {secs}{why}", flush=True)
+
+    try:
+        results = evaluation.run(progress=progress)
+    except RobotError as e:
+        print(f"fp3 demo: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        results = evaluation.results
+        print("\n[demo] interrupted", file=sys.stderr)
+    successes = sum(r.success for r in results)
+    print(f"[demo] success: {successes}/{len(results)} episodes ({TASK}, policy {name}, "
+          f"{time.perf_counter() - t0:.0f} s)")
+    if viewer is not None:
+        _linger(viewer, config.linger)
+    return 0
+
+
+def _policy(config: Config):
+    """(factory, name) of the policy, or (None, why) after printing why it cannot be built."""
+    if config.policy == "expert":
+        from teleop.experts import expert_policy_factory
+
+        return expert_policy_factory(TASK), "scripted expert (privileged)"
+    from pathlib import Path
+
+    from fp3.checkpoints import ShippedCheckpointMissing, shipped_checkpoint
+    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError
+
+    try:
+        path = Path(config.checkpoint) if config.checkpoint else shipped_checkpoint()
+    except ShippedCheckpointMissing as e:
+        print(f"fp3 demo: {e}", file=sys.stderr)
+        return None, "missing"
+    try:
+        # the shipped checkpoint was trained without language (its README says why); the instruction is shown only
+        policy = FP3ChunkPolicy.from_checkpoint(path, device=config.device, zero_language=True, seed=config.seed)
+    except (PolicyUnavailableError, OSError, ValueError, KeyError) as e:
+        print(f"fp3 demo: could not load checkpoint {path}: {e}", file=sys.stderr)
+        return None, "unavailable"
+    return (lambda twin, rng: policy), f"FP3 {path.name}"
+
+
+def _start_viewer(config: Config):  # noqa: ANN202 - viewer.server.LiveViewer
+    from robot.sim.tasks import get_task
+    from viewer.server import LiveViewer, ViewerConfig
+
+    viewer = LiveViewer(ViewerConfig(host=config.host, port=config.port, instruction=get_task(TASK).instruction))
+    viewer.start()
+    print(f"[demo] open {viewer.url} in a browser to watch the clouds, the robot and the predicted chunk; "
+          f"waiting up to {config.wait_for_browser:.0f} s for it to connect", flush=True)
+    deadline = time.monotonic() + config.wait_for_browser
+    while time.monotonic() < deadline and not viewer.server.get_clients():
+        time.sleep(0.2)
+    return viewer
+
+
+def _linger(viewer, linger: float | None) -> None:
+    try:
+        if linger is None:
+            print("[demo] the viewer stays open; Ctrl-C to quit")
+            while True:
+                time.sleep(1.0)
+        elif linger > 0:
+            print(f"[demo] the viewer stays open for {linger:.0f} s")
+            time.sleep(linger)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()

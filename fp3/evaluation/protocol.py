@@ -34,6 +34,8 @@ SETTINGS: tuple[Setting, ...] = ("in_domain", "in_the_wild")
 
 #: builds the policy for a scene's twin: (twin, rng) -> a ``fp3.runner.ChunkPolicy``
 PolicyFactory = Callable[[Any, np.random.Generator], Any]
+#: sees every tick of every trial: (spec, runner, record, observation, current chunk) -> None
+TickObserver = Callable[[Any, Any, Any, Any, Any], None]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +54,8 @@ class EvalConfig:
         width, height: camera resolution (FP3: 320 x 180).
         cameras: which camera roles the policy sees (both, as FP3; empty for a policy that needs none).
         record_rollouts: also write each trial as a raw episode (with frames) under ``out/rollouts``.
+        realtime: pace the twin to wall time (15 Hz), for a person watching; the scores do not depend on it
+            in sync mode, while in async mode they do (the chunk's latency is then real time).
     """
 
     task: str = "clean_table"
@@ -66,6 +70,7 @@ class EvalConfig:
     height: int = 180
     cameras: tuple[str, ...] = ("third_person", "wrist")
     record_rollouts: bool = False
+    realtime: bool = False
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.trials_per_scene < 1:
@@ -156,6 +161,7 @@ class Evaluation:
         out: the folder for ``trials.jsonl``, ``trials.csv``, ``results.md``, ``results.csv`` (and rollouts);
             None writes nothing.
         policy_name: how the tables name the policy.
+        on_tick: called after every tick of every trial (a live viewer); it cannot end a trial.
     """
 
     def __init__(
@@ -165,6 +171,7 @@ class Evaluation:
         *,
         out: str | Path | None = None,
         policy_name: str = "policy",
+        on_tick: TickObserver | None = None,
     ) -> None:
         from robot.sim.tasks import get_task
 
@@ -173,6 +180,7 @@ class Evaluation:
         self.policy_factory = policy_factory
         self.out = None if out is None else Path(out)
         self.policy_name = policy_name
+        self.on_tick = on_tick
         self.results: list[TrialResult] = []
 
     def trials(self) -> list[TrialSpec]:
@@ -210,7 +218,7 @@ class Evaluation:
         roles = tuple(CameraRole(r) for r in cfg.cameras)
         twin = self.task.make_twin(
             scene,
-            TwinConfig(width=cfg.width, height=cfg.height, realtime=False, seed=specs[0].seed % (2**31)),
+            TwinConfig(width=cfg.width, height=cfg.height, realtime=cfg.realtime, seed=specs[0].seed % (2**31)),
         )
         max_seconds = cfg.max_seconds if cfg.max_seconds is not None else self.task.max_seconds
         runner_config = RunnerConfig(
@@ -242,6 +250,7 @@ class Evaluation:
         recorder = self._recorder(env, spec) if cfg.record_rollouts and self.out is not None else None
         streak = [0]
         achieved = [False]
+        runner_ref: list[Any] = []
 
         def on_tick(record: Any, obs: Any, current: Any) -> bool:
             if recorder is not None:
@@ -254,6 +263,8 @@ class Evaluation:
                     chunk_index=record.chunk_index,
                     hold=record.hold,
                 )
+            if self.on_tick is not None:
+                self.on_tick(spec, runner_ref[0], record, obs, current)
             streak[0] = streak[0] + 1 if self.task.success(twin) else 0
             if streak[0] >= cfg.success_hold_ticks:
                 achieved[0] = True
@@ -262,6 +273,7 @@ class Evaluation:
 
         t0 = twin.world.time_ns
         runner = Runner(env, policy, runner_config, on_tick=on_tick)
+        runner_ref.append(runner)
         episode = runner.run_episode(self.task.instruction)
         success = achieved[0]
         rollout = "" if recorder is None else str(recorder.close(success=success))

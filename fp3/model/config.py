@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any
+from typing import Any, Literal
 
 #: names of the camera views, in the released token order (hand camera first). Our roles (robot.types.CameraRole).
 DEFAULT_VIEWS: tuple[str, ...] = ("wrist", "third_person")
@@ -143,8 +143,20 @@ class ModelConfig:
     """DEPARTURE: False applies point dropout and patch dropout only in training mode; True as released (always)"""
     normalize_proprio: bool = False
     """min-max normalise proprio with the checkpoint's stats (the release feeds it raw: False)"""
+    proprio_angles: Literal["raw", "sincos"] = "raw"
+    """DEPARTURE when "sincos": the network sees the 3 Euler angles of the proprio as (sin, cos) pairs (10 inputs
+    instead of 7). "raw" is the release. A top-down gripper has roll at +-pi, where DROID's Euler angles jump by
+    2 pi from one tick to the next, so a raw input flips sign at random; sin/cos is continuous there"""
 
     def __post_init__(self) -> None:
+        if self.proprio_angles not in ("raw", "sincos"):
+            raise ConfigError(
+                f"model config {self.name!r}: proprio_angles must be 'raw' or 'sincos', got {self.proprio_angles!r}"
+            )
+        if self.proprio_angles == "sincos" and self.proprio_dim != 7:
+            raise ConfigError(
+                f"model config {self.name!r}: proprio_angles 'sincos' needs DROID's 7-D proprio, not {self.proprio_dim}"
+            )
         if self.width % self.n_heads:
             raise ConfigError(
                 f"model config {self.name!r}: width {self.width} is not divisible by n_heads {self.n_heads}"

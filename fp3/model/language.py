@@ -199,3 +199,18 @@ class EmbeddingCache:
         os.replace(tmp, p)  # atomic, so a reader never sees half a file
         (p.with_suffix(".txt")).write_text(text)
         return emb
+
+
+#: width of the released FP3's language input (EVA02-E-14-plus ``encode_text``)
+LANG_DIM = 1024
+
+
+def zero_embedding(instruction: str) -> np.ndarray:
+    """A (1024,) zero vector whatever the instruction: the text encoder of a single-task, language-free dataset.
+
+    For ``fp3 convert --text-encoder fp3.model.language:zero_embedding`` when the CLIP weights are not on the
+    machine; a policy trained on it is run with ``--zero-language``. The shipped twin checkpoint
+    (``checkpoints/``) is one: the CLIP weights (about 10 GB) cannot be fetched where it was trained.
+    """
+    del instruction
+    return np.zeros(LANG_DIM, np.float32)

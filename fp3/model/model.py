@@ -29,6 +29,11 @@ from fp3.model.uni3d import Uni3DPointEncoder
 SHARED_VIEW = "shared"
 
 
+def proprio_features(cfg: ModelConfig) -> int:
+    """Inputs of the state embedding: the proprio's numbers, with each Euler angle as two under "sincos"."""
+    return cfg.proprio_dim + (3 if cfg.proprio_angles == "sincos" else 0)
+
+
 class FP3Model(nn.Module):
     """FP3 (the release's ``nets.policy``): observation encoder + ``noise_pred_net``, plus the DDIM scheduler."""
 
@@ -42,7 +47,7 @@ class FP3Model(nn.Module):
         )
         D = cfg.width
         self.state_emb = nn.Sequential(
-            nn.Linear(cfg.proprio_dim, cfg.state_hidden), nn.Mish(), nn.Linear(cfg.state_hidden, D)
+            nn.Linear(proprio_features(cfg), cfg.state_hidden), nn.Mish(), nn.Linear(cfg.state_hidden, D)
         )
         self.camera_emb = nn.Linear(pe.embed_dim, D)
         self.lang_emb = nn.Linear(cfg.lang_dim, D)
@@ -131,6 +136,9 @@ class FP3Model(nn.Module):
         if lang.ndim != 2 or lang.shape[1] != cfg.lang_dim:
             raise ValueError(f"lang must be (B, {cfg.lang_dim}), got {tuple(lang.shape)}")
         cams = self.encode_points(obs["point_clouds"])
+        if cfg.proprio_angles == "sincos":
+            angles = proprio[..., 3:6]
+            proprio = torch.cat([proprio[..., :3], angles.sin(), angles.cos(), proprio[..., 6:]], dim=-1)
         state = self.state_emb(proprio)
         return torch.cat([self.lang_emb(lang).unsqueeze(1), state, cams], dim=1)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 from fp3.model.config import ConfigError, PointEncoderConfig
 
@@ -107,10 +108,23 @@ class MiniPointNet(nn.Module):
     def forward(self, groups: torch.Tensor) -> torch.Tensor:
         """(B, G, M, C) groups -> (B, G, out) tokens."""
         B, G, M, C = groups.shape
-        f = self.first_conv(groups.reshape(B * G, M, C).transpose(1, 2))
-        g = f.max(dim=2, keepdim=True).values
-        f = self.second_conv(torch.cat([g.expand(-1, -1, M), f], dim=1))
-        return f.max(dim=2).values.reshape(B, G, self.out_dim)
+        f = _pointwise(self.first_conv, groups.reshape(B * G * M, C)).reshape(B * G, M, -1)
+        g = f.max(dim=1, keepdim=True).values
+        f = torch.cat([g.expand(-1, M, -1), f], dim=2).reshape(B * G * M, -1)
+        f = _pointwise(self.second_conv, f).reshape(B * G, M, self.out_dim)
+        return f.max(dim=1).values.reshape(B, G, self.out_dim)
+
+
+def _pointwise(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """A Sequential of kernel-1 Conv1d / BatchNorm1d / ReLU run on (rows, channels): the same maths as on (N, C, L),
+    but the convolutions become plain matmuls, whose backward is several times faster on CPU than mkldnn's conv
+    backward. The modules (and so the state dict: the release's Conv1d weights (out, in, 1)) are unchanged."""
+    for layer in layers:
+        if isinstance(layer, nn.Conv1d):
+            x = F.linear(x, layer.weight.squeeze(-1), layer.bias)
+        else:  # BatchNorm1d takes (N, C) with the same per-channel statistics as (N, C, L); ReLU is elementwise
+            x = layer(x)
+    return x
 
 
 def build_timm_trunk(cfg: PointEncoderConfig) -> nn.Module:

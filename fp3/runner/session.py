@@ -11,6 +11,7 @@ import logging
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from fp3.runner.chunk import ChunkPolicy, PlannedChunk
 from fp3.runner.loop import EpisodeResult, Runner, RunnerConfig, TickRecord
@@ -157,36 +158,7 @@ class RunSession:
                 hold=record.hold,
             )
         if self.viewer is not None:
-            from viewer.server import ChunkView, ViewerFrame
-
-            chunk_view = None
-            clouds = None
-            if current is not None:
-                cfg = self.runner.config
-                executed = current.index_for(record.tick, cfg.obs_horizon) + (0 if record.hold else 1)
-                chunk_view = ChunkView(
-                    current.chunk.T_base_flange, current.chunk.gripper, executed, current.chunk_id
-                )
-                if current.obs_tick == record.tick or record.tick - current.obs_tick <= 1:
-                    clouds = current.chunk.clouds
-            self.viewer.publish(
-                ViewerFrame(
-                    observation=obs, clouds=clouds, chunk=chunk_view, status=self._status(record.tick)
-                )
-            )
-
-    def _status(self, tick: int):  # noqa: ANN202 - viewer.server.ViewerStatus
-        from viewer.server import ViewerStatus
-
-        r = self.runner
-        return ViewerStatus(
-            state=r.state,
-            control_hz=r.control_hz,
-            inference_ms=1000.0 * r.last_inference_s,
-            tick=tick,
-            message=r.message,
-            mode=r.config.mode,
-        )
+            self.viewer.publish(viewer_frame(self.runner, record, obs, current))
 
     def _publish_idle(self) -> None:
         if self.viewer is None:
@@ -213,3 +185,26 @@ class RunSession:
             )
         )
         time.sleep(0)  # let the viewer thread run
+
+
+def viewer_frame(runner: Runner, record: TickRecord, obs: Observation, current: PlannedChunk | None) -> Any:
+    """The live viewer's frame of one runner tick: the observation, the chunk being executed (with how many
+    of its actions have run), the clouds the policy saw when this tick made the chunk, and the readouts."""
+    from viewer.server import ChunkView, ViewerFrame, ViewerStatus
+
+    chunk_view = None
+    clouds = None
+    if current is not None:
+        executed = current.index_for(record.tick, runner.config.obs_horizon) + (0 if record.hold else 1)
+        chunk_view = ChunkView(current.chunk.T_base_flange, current.chunk.gripper, executed, current.chunk_id)
+        if record.tick - current.obs_tick <= 1:
+            clouds = current.chunk.clouds
+    status = ViewerStatus(
+        state=runner.state,
+        control_hz=runner.control_hz,
+        inference_ms=1000.0 * runner.last_inference_s,
+        tick=record.tick,
+        message=runner.message,
+        mode=runner.config.mode,
+    )
+    return ViewerFrame(observation=obs, clouds=clouds, chunk=chunk_view, status=status)
