@@ -237,6 +237,21 @@ def test_files_with_different_point_counts_are_refused(tmp_path):
         FP3Dataset([str(tmp_path / "a.h5"), str(tmp_path / "b.h5")], split="all")
 
 
+def test_the_perception_settings_of_the_files_are_exposed_and_must_agree(tmp_path):
+    from fp3.data.errors import EpisodeFormatError
+
+    box = {"n_points": N, "crop_min": [-1.0, -1.0, 0.01], "crop_max": [1.0, 1.0, 1.0]}
+    for name, perception in (("a", box), ("b", box), ("c", dict(box, crop_min=[-1.0, -1.0, -1.0]))):
+        ep = episode(3)
+        ep.attrs = {"fp3_convert_settings": json.dumps({"perception": perception})}
+        write_processed(tmp_path / f"{name}.h5", ep)
+    same = FP3Dataset([str(tmp_path / "a.h5"), str(tmp_path / "b.h5")], split="all")
+    assert same.perception == box
+    with pytest.raises(EpisodeFormatError, match=r"c.h5 was converted with other perception settings"):
+        FP3Dataset([str(tmp_path / "a.h5"), str(tmp_path / "c.h5")], split="all")
+    assert FP3Dataset(make_files(tmp_path / "old", [(3, {})]), split="all").perception is None
+
+
 def test_manifest_errors_name_the_manifest_split_and_missing_paths(tmp_path):
     from fp3.data.dataset import select_entries
     from fp3.data.errors import EmptySplitError, ManifestError, MissingEpisodeError

@@ -388,3 +388,24 @@ def test_emergency_stop_halts_the_twin() -> None:
         drift = np.linalg.norm(twin.data.site("flange").xpos - p_stop)
         assert drift < 0.01, f"the flange drifted {drift * 1000:.1f} mm after the stop"
         assert np.max(np.abs(twin.data.qvel[:7])) < 0.02
+
+
+def test_a_checkpoint_gets_its_training_datas_clouds(tmp_path):
+    """The crop box and point count the data was converted with come back from the checkpoint's extra.json;
+    a checkpoint that records none gets FP3's default (the released 1 m box, 4000 points)."""
+    import json
+
+    from fp3.perception import PerceptionConfig
+    from fp3.runner.policies import PolicyUnavailableError, checkpoint_perception
+
+    (tmp_path / "extra.json").write_text(json.dumps({"perception": {
+        "n_points": 2000, "crop_min": [-1.0, -1.0, 0.01], "crop_max": [1.0, 1.0, 1.0], "seed": 0,
+    }}))
+    got = checkpoint_perception(tmp_path)
+    assert got == PerceptionConfig(n_points=2000, crop_min=(-1.0, -1.0, 0.01), crop_max=(1.0, 1.0, 1.0))
+    (tmp_path / "extra.json").write_text(json.dumps({"step": 5, "perception": None}))
+    assert checkpoint_perception(tmp_path) == PerceptionConfig()
+    assert checkpoint_perception(tmp_path / "elsewhere") == PerceptionConfig()
+    (tmp_path / "extra.json").write_text(json.dumps({"perception": {"n_points": 10, "colour_space": "hsv"}}))
+    with pytest.raises(PolicyUnavailableError, match="colour_space"):
+        checkpoint_perception(tmp_path)

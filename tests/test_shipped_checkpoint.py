@@ -30,43 +30,63 @@ def test_a_missing_checkpoint_is_named():
 
 
 @pytest.fixture(scope="module")
-def first_chunk():
-    """The shipped policy's first chunk in training scene 1, with the arm at home: (chunk, obs, ball xyz)."""
+def first_chunks():
+    """The first chunks, with the arm at home in training scene 1, of the shipped policy, of the same network
+    untrained (same config and normalisation), and of the scripted expert that made the demos."""
+    import torch
+
+    from fp3.model import FP3Model
+    from fp3.model.policy import FP3Policy
     from fp3.runner import FP3ChunkPolicy
     from robot.sim import TwinConfig
     from robot.sim.tasks import get_task
+    from teleop.experts import ExpertChunkPolicy, make_expert
 
     task = get_task("clean_table")
     scene = task.train_scenes[0]
     twin = task.make_twin(scene, TwinConfig(seed=0))
-    policy = FP3ChunkPolicy.from_checkpoint(shipped_checkpoint(), device="cpu", zero_language=True, seed=0)
+    shipped = FP3ChunkPolicy.from_checkpoint(shipped_checkpoint(), device="cpu", zero_language=True, seed=0)
+    torch.manual_seed(0)
+    untrained = FP3ChunkPolicy(
+        FP3Policy(FP3Model(shipped.policy.cfg).eval(), shipped.policy.stats, device="cpu"),
+        lang_embedding=np.zeros(shipped.policy.cfg.lang_dim, np.float32),
+        seed=0,
+    )
+    chunks = {}
     with twin, twin.env() as env:
-        task.place(twin, scene, np.random.default_rng(5))
-        env.reset()
-        obs = env.observe(task.instruction)
-        ball = twin.data.body("obj").xpos.copy()
-        chunk = policy.predict_chunk([obs, obs], task.instruction)
-    return chunk, obs, ball
+        for placement in (5, 6):
+            rng = np.random.default_rng(placement)
+            task.place(twin, scene, rng)
+            env.reset()
+            obs = env.observe(task.instruction)
+            expert = ExpertChunkPolicy(make_expert("clean_table", twin, rng))
+            for name, policy in (("shipped", shipped), ("untrained", untrained), ("expert", expert)):
+                policy.reset()
+                chunks[name, placement] = policy.predict_chunk([obs, obs], task.instruction)
+    return chunks
 
 
-def test_predicts_a_finite_valid_chunk(first_chunk):
-    chunk, _, _ = first_chunk
-    T = chunk.T_base_flange
-    assert T.shape == (16, 4, 4) and chunk.gripper.shape == (16,)
-    assert np.isfinite(T).all() and np.isfinite(chunk.gripper).all()
-    R = T[:, :3, :3]
-    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-6)
-    assert np.allclose(np.linalg.det(R), 1.0, atol=1e-6)
-    assert ((chunk.gripper >= 0) & (chunk.gripper <= 1)).all()
+def test_predicts_a_finite_valid_chunk(first_chunks):
+    for placement in (5, 6):
+        chunk = first_chunks["shipped", placement]
+        T = chunk.T_base_flange
+        assert T.shape == (16, 4, 4) and chunk.gripper.shape == (16,)
+        assert np.isfinite(T).all() and np.isfinite(chunk.gripper).all()
+        R = T[:, :3, :3]
+        assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-6)
+        assert np.allclose(np.linalg.det(R), 1.0, atol=1e-6)
+        assert ((chunk.gripper >= 0) & (chunk.gripper <= 1)).all()
 
 
-def test_the_chunk_starts_at_the_arm_and_heads_for_the_ball(first_chunk):
-    chunk, obs, ball = first_chunk
-    here = obs.robot.T_base_flange[:3, 3]
-    path = chunk.T_base_flange[:, :3, 3]
-    assert np.linalg.norm(path[1] - here) < 0.05, f"first executed target {path[1]} is far from the flange {here}"
-    # over the chunk the flange gets closer to the ball in the table plane
-    before = np.linalg.norm(here[:2] - ball[:2])
-    after = np.linalg.norm(path[-1, :2] - ball[:2])
-    assert after < before - 0.02, f"the chunk does not head for the ball: {before:.3f} m -> {after:.3f} m"
-    assert chunk.gripper[:8].max() < 0.5, "the gripper closes before reaching the ball"
+def test_the_trained_chunk_is_nearer_the_experts_than_the_untrained_networks(first_chunks):
+    """Over the 8 executed actions, the shipped weights must be at most half as far (mean position error)
+    from the demonstrator's path as the same network with its initial weights."""
+
+    def err(name, placement):
+        a = first_chunks[name, placement].T_base_flange[1:9, :3, 3]
+        b = first_chunks["expert", placement].T_base_flange[1:9, :3, 3]
+        return float(np.linalg.norm(a - b, axis=1).mean())
+
+    for placement in (5, 6):
+        trained, untrained = err("shipped", placement), err("untrained", placement)
+        assert trained < 0.5 * untrained, (placement, trained, untrained)

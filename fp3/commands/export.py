@@ -68,7 +68,7 @@ def export(config: Config) -> str:
         model, stats, saved_extra = load_checkpoint(src)
         if config.use_ema:
             _copy_ema(model, load_file(str(ema_file)))
-        extra.update(step=saved_extra.get("step"))
+        extra.update(step=saved_extra.get("step"), perception=saved_extra.get("perception"))
     with torch.no_grad():
         save_checkpoint(config.out, model, stats, extra=extra)
     return config.out

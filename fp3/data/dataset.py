@@ -22,6 +22,7 @@ workers is safe.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -148,6 +149,7 @@ class FP3Dataset(torch.utils.data.Dataset):
         self.lang: list[np.ndarray | None] = []
         self.lengths: list[int] = []
         self.n_points: dict[str, int] = {}
+        perception: dict[str, Any] = {}
         for e, p in zip(entries, self.paths):
             with ProcessedFile(p) as f:
                 missing = [r for r in self.config.roles if r not in f.roles]
@@ -166,6 +168,7 @@ class FP3Dataset(torch.utils.data.Dataset):
                 self.lang.append(f.language_embedding())
                 self.lengths.append(f.length)
                 self.n_points[str(p)] = f.n_points
+                perception[str(p)] = (f.settings or {}).get("perception")
             for name, arr in (("proprio", self.proprio[-1]), ("actions", self.actions[-1])):
                 bad = np.argwhere(~np.isfinite(arr))
                 if bad.size:
@@ -184,6 +187,17 @@ class FP3Dataset(torch.utils.data.Dataset):
                 f"{other}: {n_other} points per view, but {first} has {n_first}; "
                 "convert all episodes with the same --n-points"
             )
+        kinds = {json.dumps(v, sort_keys=True) for v in perception.values()}
+        if len(kinds) > 1:
+            first, v_first = next(iter(perception.items()))
+            other = next(k for k, v in perception.items() if v != v_first)
+            raise EpisodeFormatError(
+                f"{other} was converted with other perception settings than {first} "
+                f"({perception[other]} against {v_first}); convert all episodes with the same crop box and points"
+            )
+        #: the perception settings every file was converted with (``fp3.perception.PerceptionConfig`` fields),
+        #: None for files that do not record them; a policy trained on them must see clouds made the same way
+        self.perception: dict[str, Any] | None = next(iter(perception.values()), None)
         self.stats = stats if stats is not None else NormStats.from_data(self.actions)
         self._starts = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
         self._handles: OrderedDict[int, ProcessedFile] = OrderedDict()

@@ -90,7 +90,7 @@ class FP3ChunkPolicy:
                 "--clip-weights FILE to fill it), or --zero-language for a checkpoint trained without "
                 "language"
             )
-        return cls(policy, lang_embedding=lang, seed=seed)
+        return cls(policy, lang_embedding=lang, perception=checkpoint_perception(p), seed=seed)
 
     @property
     def views(self) -> tuple[str, ...]:
@@ -133,6 +133,28 @@ class FP3ChunkPolicy:
                 self._cloud_cache.pop(next(iter(self._cloud_cache)))
             self._cloud_cache[key] = self._clouds(obs, self.perception)
         return self._cloud_cache[key]
+
+
+def checkpoint_perception(path: str | Path) -> Any:
+    """The ``PerceptionConfig`` a checkpoint's training data was converted with (its ``extra.json``
+    ``perception``), or FP3's default (4000 points, the released 1 m box) when it records none (a released
+    ``.pth``, an older checkpoint)."""
+    import json
+
+    from fp3.perception import PerceptionConfig
+
+    extra = Path(path) / "extra.json"
+    recorded = json.loads(extra.read_text()).get("perception") if extra.is_file() else None
+    if not recorded:
+        return PerceptionConfig()
+    fields = {f.name for f in dataclasses.fields(PerceptionConfig)}
+    unknown = sorted(set(recorded) - fields)
+    if unknown:
+        raise PolicyUnavailableError(f"{extra}: perception settings this version does not know: {unknown}")
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()}
+    config = PerceptionConfig(**kw)
+    log.info("clouds as the training data's: %s", config)
+    return config
 
 
 @dataclasses.dataclass(frozen=True)

@@ -497,6 +497,7 @@ def _run(
                     stats=mstats,
                     lora_meta=lora_meta,
                     device=device,
+                    perception=train_ds.perception,
                 )
     finally:
         if bar is not None:
@@ -562,8 +563,12 @@ def save_training_checkpoint(
     stats: Any,
     lora_meta: Any,
     device: torch.device,
+    perception: dict[str, Any] | None = None,
 ) -> Path:
-    """Write the checkpoint of ``step`` atomically (rank 0 writes; every rank gathers state and its RNG)."""
+    """Write the checkpoint of ``step`` atomically (rank 0 writes; every rank gathers state and its RNG).
+
+    ``perception``: the point-cloud settings the training data was converted with, kept in ``extra.json`` so
+    that ``fp3 run`` / ``fp3 eval`` make the robot's clouds the same way."""
     from safetensors.torch import save_file
 
     from fp3.model.checkpoint import save_checkpoint
@@ -583,7 +588,7 @@ def save_training_checkpoint(
                 tmp,
                 model,  # type: ignore[arg-type]
                 stats,
-                extra={"step": step, "train_config": cfg.to_dict()},
+                extra={"step": step, "train_config": cfg.to_dict(), "perception": perception},
                 state_dict=full_sd,
             )
         else:
