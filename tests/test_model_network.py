@@ -31,9 +31,9 @@ def _obs(B: int = 2, N: int = 300, seed: int = 0) -> dict:
     }
 
 
-def _fps_reference(xyz: np.ndarray, n: int) -> list[int]:
-    """Plain farthest-point sampling from index 0, points near the origin skipped (as pointnet2's kernel)."""
-    valid = (xyz**2).sum(-1) > 1e-3
+def _fps_reference(xyz: np.ndarray, n: int, *, skip_near_origin: bool = True) -> list[int]:
+    """Plain farthest-point sampling from index 0, points near the origin skipped if asked (pointnet2's kernel)."""
+    valid = (xyz**2).sum(-1) > (1e-3 if skip_near_origin else -1.0)
     picks = [0]
     d = np.full(len(xyz), np.inf)
     for _ in range(n - 1):
@@ -43,14 +43,26 @@ def _fps_reference(xyz: np.ndarray, n: int) -> list[int]:
     return picks
 
 
-def test_fps_matches_a_plain_reference_and_skips_zeroed_points():
+def test_fps_matches_a_plain_reference_and_skips_zeroed_points_when_asked():
     rng = np.random.default_rng(1)
     xyz = rng.uniform(-1, 1, (2, 400, 3)).astype(np.float32)
-    xyz[:, 50:120] = 0.0  # the cropped/invalid points the converter zero-fills
-    idx = farthest_point_sample(torch.from_numpy(xyz), 64).numpy()
+    xyz[:, 50:120] = 0.0  # zero-filled invalid points
+    idx = farthest_point_sample(torch.from_numpy(xyz), 64, skip_near_origin=True).numpy()
     for b in range(2):
         assert idx[b].tolist() == _fps_reference(xyz[b].astype(np.float64), 64)
         assert not np.any((idx[b][1:] >= 50) & (idx[b][1:] < 120))
+
+
+def test_fps_by_default_can_pick_an_origin_point_as_the_release_does():
+    """The release's FPS (openpoints) has the near-origin skip commented out: a point at the origin is an
+    ordinary point, picked when it is the farthest (here the only point far from a small blob)."""
+    assert get_config("large").point_encoder.fps_skip_near_origin is False
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(0.5, 0.6, (1, 100, 3)).astype(np.float32)
+    xyz[0, 40] = 0.0
+    idx = farthest_point_sample(torch.from_numpy(xyz), 8).numpy()[0]
+    ref = _fps_reference(xyz[0].astype(np.float64), 8, skip_near_origin=False)
+    assert idx[1] == 40 and idx.tolist() == ref
 
 
 def test_groups_are_the_knn_of_each_centre_relative_xyz_absolute_rgb():

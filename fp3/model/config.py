@@ -62,9 +62,25 @@ class PointEncoderConfig:
     max_points: int | None = None
     """if set, a cloud with more points is thinned to this many (evenly strided) before grouping; None (the
     release) uses every point. Only ``tiny`` sets it, to keep CPU inference cheap"""
-    fps_skip_near_origin: bool = True
-    """as the pointnet2 CUDA FPS kernels do: points with |p|^2 <= 1e-3 m^2 are never picked as centres after the
-    first, so the zeroed (cropped / invalid) points at the base origin never become patches"""
+    fps_skip_near_origin: bool = False
+    """True never picks points with |p|^2 <= 1e-3 m^2 as centres after the first, so zeroed (invalid) points at
+    the base origin never become patches. False is the release: the FPS kernel it calls (openpoints'
+    ``furthest_point_sample``) has that skip commented out, so an origin point can be picked. Our clouds pad
+    by repeating valid points (:func:`fp3.perception.cloud.pad_by_repeat`), so only NaN points (zeroed by
+    the model, as released) are ever at the origin"""
+    cls_pos_init_std: float = 0.02
+    """DEPARTURE: std of the normal initialisation of ``cls_pos``, the CLS token's position embedding. The release
+    draws it with ``randn`` (std 1.0), harmless there because it always loads Uni3D or FP3 weights over it; from
+    scratch a CLS of norm about sqrt(width) swamps the patch tokens (norm about 2), and the encoder's output
+    barely depends on its cloud (docs/model.md gives the measurement). 0.02 is the ViT convention. Loaded
+    weights replace it, so it changes nothing when a Uni3D or FP3 checkpoint is loaded; 1.0 is the release"""
+    pos_embed_init_gain: float = 10.0
+    """DEPARTURE: factor on PyTorch's default initialisation of the first layer of the centre-position MLP. That
+    default suits inputs of unit scale, but the centres are base-frame metres that differ by tenths of a metre
+    across the workspace, so at gain 1 the position tokens hardly change with where things are and a
+    from-scratch encoder learns to use them very slowly (docs/model.md gives the measurement). At 10, a 10 cm
+    move changes each pre-activation by about 0.3. Loaded weights replace it (nothing changes when a Uni3D or
+    FP3 checkpoint is loaded); 1.0 is the release"""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """The FP3 network: per-view Uni3D encoders, observation tokens, the denoiser, the diffusion loss and sampler.
 
-Observation batch (a dict; all tensors float32 on the model's device):
+Observation batch (a dict; tensors on the model's device, cast to the model's dtype: float32, or float64 for
+the exactness tests):
 
 * ``point_clouds``: (B, To, V, N, 6) in ``cfg.views`` order, or a dict ``view -> (B, To, N, 6)``; xyz in metres
   in the robot base frame, rgb in [0, 1]; NaN/inf are set to 0 as the release does;
@@ -71,6 +72,11 @@ class FP3Model(nn.Module):
                     )
                 mod._buffers[name] = torch.zeros(buf.shape, dtype=buf.dtype, device=device)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The parameters' floating dtype (float32 as trained; bf16 autocast does not change it)."""
+        return self.state_emb[0].weight.dtype
+
     # ----------------------------------------------------------------------------------------------- encoding
     def _view_clouds(self, point_clouds: torch.Tensor | Mapping[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -97,7 +103,7 @@ class FP3Model(nn.Module):
             raise ValueError(
                 f"point_clouds must be (B, To={cfg.obs_horizon}, V={len(cfg.views)}, N, 6), got {tuple(pcs.shape)}"
             )
-        return torch.nan_to_num(pcs.float(), nan=0.0, posinf=0.0, neginf=0.0)
+        return torch.nan_to_num(pcs.to(self.dtype), nan=0.0, posinf=0.0, neginf=0.0)
 
     def encode_points(self, point_clouds: torch.Tensor | Mapping[str, torch.Tensor]) -> torch.Tensor:
         """(B, To, V, N, 6) clouds -> (B, To * V, D) camera tokens ordered time-major: [v0(t-1), v1(t-1), v0(t), ...]."""
@@ -107,8 +113,9 @@ class FP3Model(nn.Module):
             feats = self.point_encoders[SHARED_VIEW](pcs.reshape(B * To * V, N, 6)).reshape(B, To, V, -1)
         else:
             # grouping (FPS + kNN) has no weights: one batched call for all views, then each view's own encoder
+            # view-major (V, B, To) order, so that a reshape to (V, B * To) gives each view its own items' clouds
             first = self.point_encoders[self.cfg.views[0]]
-            centre, groups = first.group(pcs.transpose(1, 2).reshape(V * B * To, N, 6))
+            centre, groups = first.group(pcs.permute(2, 0, 1, 3, 4).reshape(V * B * To, N, 6))
             centre = centre.reshape(V, B * To, *centre.shape[1:])
             groups = groups.reshape(V, B * To, *groups.shape[1:])
             feats = torch.stack(
@@ -127,8 +134,9 @@ class FP3Model(nn.Module):
         for key in ("point_clouds", "proprio", "lang"):
             if key not in obs:
                 raise KeyError(f"observation batch lacks {key!r} (has {sorted(obs)})")
-        proprio = torch.nan_to_num(torch.as_tensor(obs["proprio"]).float(), nan=0.0, posinf=0.0, neginf=0.0)
-        lang = torch.nan_to_num(torch.as_tensor(obs["lang"]).float(), nan=0.0, posinf=0.0, neginf=0.0)
+        dtype = self.dtype
+        proprio = torch.nan_to_num(torch.as_tensor(obs["proprio"]).to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
+        lang = torch.nan_to_num(torch.as_tensor(obs["lang"]).to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
         if proprio.ndim != 3 or proprio.shape[1:] != (cfg.obs_horizon, cfg.proprio_dim):
             raise ValueError(
                 f"proprio must be (B, {cfg.obs_horizon}, {cfg.proprio_dim}), got {tuple(proprio.shape)}"
@@ -167,7 +175,7 @@ class FP3Model(nn.Module):
         K is then ``noise.shape[0]``. The training loop passes both, drawn per item (:mod:`fp3.training.loss`).
         """
         cfg = self.cfg
-        actions = torch.as_tensor(batch["actions"]).float()
+        actions = torch.as_tensor(batch["actions"]).to(self.dtype)
         if actions.ndim != 3 or actions.shape[1:] != (cfg.pred_horizon, cfg.action_dim):
             raise ValueError(
                 f"actions must be (B, {cfg.pred_horizon}, {cfg.action_dim}), got {tuple(actions.shape)}"
@@ -176,7 +184,7 @@ class FP3Model(nn.Module):
         B = actions.shape[0]
         dev = actions.device
         if noise is not None:
-            noise = torch.as_tensor(noise).to(dev, torch.float32)
+            noise = torch.as_tensor(noise).to(dev, actions.dtype)
             if noise.ndim != 4 or noise.shape[1:] != actions.shape:
                 raise ValueError(
                     f"noise must be (K, {B}, {cfg.pred_horizon}, {cfg.action_dim}) for these actions, got "
@@ -192,7 +200,7 @@ class FP3Model(nn.Module):
         # encode before drawing: without a generator the draws share the global RNG with the encoders' dropout
         tokens = self.encode_obs(batch)
         if noise is None:
-            noise = torch.randn((K, *actions.shape), device=dev, generator=generator)
+            noise = torch.randn((K, *actions.shape), device=dev, dtype=actions.dtype, generator=generator)
         if timesteps is None:
             t = torch.randint(0, cfg.num_train_timesteps, (B,), device=dev, generator=generator)
         else:
@@ -205,7 +213,7 @@ class FP3Model(nn.Module):
             t = t.to(dev, torch.long)
         noisy = torch.cat([self.scheduler.add_noise(actions, noise[i], t) for i in range(K)], dim=0)
         pred = self.denoiser(noisy, t.repeat(K), tokens.repeat(K, 1, 1))
-        return F.mse_loss(pred.float(), noise.reshape(K * B, *actions.shape[1:]))
+        return F.mse_loss(pred.to(actions.dtype), noise.reshape(K * B, *actions.shape[1:]))
 
     # ----------------------------------------------------------------------------------------------- sampling
     def sampler(self, num_inference_steps: int | None = None) -> DDIMSampler:
@@ -245,7 +253,7 @@ class FP3Model(nn.Module):
             B = context.shape[0]
         if noise is None:
             dev = next(self.parameters()).device
-            noise = torch.randn((B, cfg.pred_horizon, cfg.action_dim), device=dev, generator=generator)
+            noise = torch.randn((B, cfg.pred_horizon, cfg.action_dim), device=dev, dtype=self.dtype, generator=generator)
         if reencode_each_step:
             return self.sampler(num_inference_steps).run(lambda x, t: self.denoiser(x, t, tokens), noise)
         return self.sample_from_context(context, noise, num_inference_steps=num_inference_steps)

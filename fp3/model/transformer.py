@@ -143,8 +143,10 @@ class SinusoidalPosEmb(nn.Module):
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
-        freqs = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
-        arg = t.float().unsqueeze(-1) * freqs
+        # float32 for integer or low-precision t (as released); float64 t stays float64 (the exactness tests)
+        dtype = torch.float64 if t.dtype == torch.float64 else torch.float32
+        freqs = torch.exp(torch.arange(half, device=t.device, dtype=dtype) * -(math.log(10000) / (half - 1)))
+        arg = t.to(dtype).unsqueeze(-1) * freqs
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
@@ -172,6 +174,8 @@ class Denoiser(nn.Module):
         """Predicted noise (B, Tp, A) for ``sample`` (B, Tp, A) at diffusion ``timestep`` (B,) or scalar."""
         t = torch.as_tensor(timestep, device=sample.device)
         t = t.reshape(-1).expand(sample.shape[0])
+        if context.dtype == torch.float64:
+            t = t.double()
         cond = context + self.diffusion_step_encoder(t).unsqueeze(1)
         return self.action_pred(self.decoder(self.action_emb(sample), cond))
 

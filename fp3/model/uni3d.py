@@ -20,12 +20,13 @@ import torch.nn.functional as F
 from fp3.model.config import ConfigError, PointEncoderConfig
 
 
-def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool = True) -> torch.Tensor:
+def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool = False) -> torch.Tensor:
     """Indices (B, n) of farthest-point samples of ``xyz`` (B, N, 3), starting at index 0 as pointnet2's kernel.
 
-    With ``skip_near_origin`` the points with |p|^2 <= 1e-3 are never picked after the first (the pointnet2
-    CUDA kernels skip them), so zero-filled invalid points do not become centres. Exact: same picks as the
-    kernel up to ties. Static shapes only, so it can be captured in a CUDA graph.
+    With ``skip_near_origin`` the points with |p|^2 <= 1e-3 are never picked after the first (the original
+    pointnet2 kernel skips them), so zero-filled invalid points do not become centres; without it (the default)
+    every point can be picked, as in the openpoints kernel the release calls, whose skip is commented out.
+    Exact: same picks as the kernel up to ties. Static shapes only, so it can be captured in a CUDA graph.
     """
     B, N, _ = xyz.shape
     if n > N:
@@ -53,10 +54,11 @@ def square_distance(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
     return dist + (dst**2).sum(-1).unsqueeze(-2)
 
 
-def group_points(pc: torch.Tensor, num_group: int, group_size: int, *, skip_near_origin: bool = True):
+def group_points(pc: torch.Tensor, num_group: int, group_size: int, *, skip_near_origin: bool = False):
     """FPS centres (B, G, 3) and kNN groups (B, G, M, 6) of ``pc`` (B, N, 6): xyz relative to the centre, rgb as is."""
     with torch.autocast(pc.device.type, enabled=False):  # bf16 distances would pick the wrong neighbours
-        return _group_points(pc.float(), num_group, group_size, skip_near_origin)
+        # float32 at least (bf16 in), float64 kept (the exactness tests)
+        return _group_points(pc.to(torch.promote_types(pc.dtype, torch.float32)), num_group, group_size, skip_near_origin)
 
 
 def _group_points(pc: torch.Tensor, num_group: int, group_size: int, skip_near_origin: bool):
@@ -172,8 +174,10 @@ class Uni3DPointEncoder(nn.Module):
         self.encoder2trans = nn.Linear(cfg.pointnet_dims[3], W)
         self.trans2embed = nn.Linear(W, cfg.embed_dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, W))
-        self.cls_pos = nn.Parameter(torch.randn(1, 1, W))
+        self.cls_pos = nn.Parameter(torch.randn(1, 1, W) * cfg.cls_pos_init_std)
         self.pos_embed = nn.Sequential(nn.Linear(3, cfg.pos_hidden), nn.GELU(), nn.Linear(cfg.pos_hidden, W))
+        with torch.no_grad():
+            self.pos_embed[0].weight.mul_(cfg.pos_embed_init_gain)
         self.visual_pos_drop = trunk.pos_drop
         self.visual_blocks = trunk.blocks
         self.visual_norm = trunk.norm

@@ -113,6 +113,9 @@ class TrainConfig:
     """seed of initialisation, shuffling, the diffusion noise and the augmentation (release 1)"""
     num_workers: int = 8
     """DataLoader worker processes per process (release 8); 0 loads in the main process"""
+    threads: int = 0
+    """CPU threads of each training process; 0 picks them from the machine's load (fp3.training.threads), so a
+    run on a shared machine does not oversubscribe its cores. Ignored on GPU"""
     save_every: int = 5000
     """write a checkpoint every this many steps (and always at the end)"""
     keep_last: int = 3
@@ -164,6 +167,7 @@ class TrainConfig:
             "resume",
             "progress",
             "num_workers",
+            "threads",
             "tensorboard",
             "wandb_project",
             "device",

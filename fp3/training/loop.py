@@ -196,6 +196,10 @@ def _run(
 
     out = Path(cfg.out)
     device = resolve_device(cfg, ctx)
+    if device.type == "cpu":
+        from fp3.training.threads import set_cpu_threads
+
+        set_cpu_threads(cfg.threads)
     autocast = autocast_for(cfg, device)
     micro, accum = accumulation_steps(cfg.global_batch, ctx.world_size, cfg.micro_batch)
     if cfg.distributed == "fsdp" and cfg.ema:
@@ -472,17 +476,21 @@ def _run(
                 )
                 t_window, n_window = time.perf_counter(), 0
             if val_ds is not None and cfg.val_every and done % cfg.val_every == 0:
-                v = {
-                    "val/loss": validation_loss(
-                        wrapped, model, val_ds, cfg, mc, micro, device, autocast, collate
-                    )
-                }
+                v = validation_loss(wrapped, model, val_ds, cfg, mc, micro, device, autocast, collate)
                 if cfg.action_eval_every and done % cfg.action_eval_every == 0:
                     v.update(action_error(wrapped, model, val_ds, cfg, mc, device, autocast, collate))
                 vals.append({"step": done, **v})
                 logger.scalars(done, v)
                 if ctx.is_main:
                     log.info("step %d: %s", done, ", ".join(f"{k} {x:.4g}" for k, x in v.items()))
+                    if v.get("val/cloud_sensitivity", 1.0) < BLIND_SENSITIVITY:
+                        log.warning(
+                            "step %d: the policy is blind to its point clouds: the held-out loss rises only "
+                            "%.2f%% when each window gets another window's clouds (proprio shuffled: %+.2f%%)",
+                            done,
+                            100 * v["val/cloud_sensitivity"],
+                            100 * v.get("val/proprio_sensitivity", 0.0),
+                        )
             if done % cfg.save_every == 0 or done == cfg.steps or done == end_step:
                 last_ckpt = save_training_checkpoint(
                     out,
@@ -624,14 +632,31 @@ def _val_items(n_val: int, n_items: int) -> list[int]:
     return sorted({round(x) for x in np.linspace(0, n_val - 1, min(n_items, n_val))})
 
 
+#: a held-out loss that rises less than this (relative) when the clouds are shuffled across items: a blind policy
+BLIND_SENSITIVITY = 0.02
+
+
+def _rolled(batch: dict[str, Any], key: str) -> dict[str, Any]:
+    """``batch`` with ``key`` taken from the next item (item b gets item b+1's, the last the first's)."""
+    return {**batch, key: torch.roll(batch[key], 1, dims=0)}
+
+
 @torch.no_grad()
 def validation_loss(
     wrapped, model, val_ds, cfg: TrainConfig, mc, micro: int, device, autocast, collate
-) -> float:
-    """Mean loss over fixed held-out windows with fixed noise (eval mode: no dropout or augmentation)."""
+) -> dict[str, float]:
+    """Held-out loss on fixed windows with fixed noise (eval mode: no dropout or augmentation), and how much it
+    rises when each item is given another item's clouds (or proprio) with everything else kept: a policy that
+    does not look at its clouds loses nothing when they are shuffled.
+
+    Returns ``val/loss``, ``val/loss_clouds_shuffled``, ``val/cloud_sensitivity`` (relative rise),
+    ``val/loss_proprio_shuffled`` and ``val/proprio_sensitivity``. Chunks of one item are not shuffled.
+    """
     idx = _val_items(len(val_ds), cfg.val_batches * micro)
     model.eval()
-    total, n = 0.0, 0
+    # the loss over the shuffled chunks alone is the baseline of the sensitivities (a 1-item chunk is not shuffled)
+    sums = {"loss": 0.0, "loss_of_shuffled": 0.0, "clouds": 0.0, "proprio": 0.0}
+    n = n_shuffled = 0
     try:
         for s in range(0, len(idx), micro):
             chunk = idx[s : s + micro]
@@ -644,14 +669,27 @@ def validation_loss(
                 action_dim=mc.action_dim,
                 num_train_timesteps=mc.num_train_timesteps,
             )
+            noise, t = noise.to(device), t.to(device)
             with autocast():
-                loss = wrapped(batch, noise.to(device), t.to(device))
-            total += float(loss) * len(chunk)
-            n += len(chunk)
+                loss = float(wrapped(batch, noise, t))
+                sums["loss"] += loss * len(chunk)
+                n += len(chunk)
+                if len(chunk) > 1:
+                    sums["clouds"] += float(wrapped(_rolled(batch, "point_clouds"), noise, t)) * len(chunk)
+                    sums["proprio"] += float(wrapped(_rolled(batch, "proprio"), noise, t)) * len(chunk)
+                    n_shuffled += len(chunk)
+                    sums["loss_of_shuffled"] += loss * len(chunk)
     finally:
         _reshard(wrapped)
         model.train()
-    return total / max(1, n)
+    out = {"val/loss": sums["loss"] / max(1, n)}
+    if n_shuffled:
+        base = sums["loss_of_shuffled"] / n_shuffled
+        for key in ("clouds", "proprio"):
+            shuffled = sums[key] / n_shuffled
+            out[f"val/loss_{key}_shuffled"] = shuffled
+            out[f"val/{key.removesuffix('s')}_sensitivity"] = shuffled / base - 1.0 if base > 0 else 0.0
+    return out
 
 
 @torch.no_grad()
