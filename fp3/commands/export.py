@@ -26,6 +26,8 @@ class Config:
     """export the EMA weights (the run must have had --ema)"""
     allow_pickle: bool = False
     """allow a fully pickled released base checkpoint (only for a file you trust)"""
+    overwrite: bool = False
+    """replace what --out holds already (without it, a non-empty --out is refused)"""
 
 
 def export(config: Config) -> str:
@@ -48,6 +50,15 @@ def export(config: Config) -> str:
         if last is None:
             raise CheckpointStateError(f"{src}: no complete checkpoint in {src / 'checkpoints'}")
         src = last
+    dest = Path(config.out)
+    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
+        if dest.resolve() == src.resolve() or src.resolve() in dest.resolve().parents:
+            raise CheckpointStateError(f"--out {dest} is the checkpoint being exported; choose another folder")
+        if not dest.is_dir() or not config.overwrite:
+            raise CheckpointStateError(
+                f"--out {dest} already exists and is not empty; pass --overwrite to replace it, or choose "
+                "another folder"
+            )
     ema_file = src / tstate.EMA_FILE
     if config.use_ema and not ema_file.is_file():
         raise CheckpointStateError(f"{src}: no {tstate.EMA_FILE} (the run had no --ema)")
@@ -92,5 +103,13 @@ def main(config: Config) -> int:
     except (TrainingError, CheckpointError, ValueError) as e:
         print(f"fp3 export: {e}", file=sys.stderr)
         return 1
-    print(f"fp3 export: wrote {out}")
+    import json
+    from pathlib import Path
+
+    extra = json.loads((Path(out) / "extra.json").read_text())
+    step = extra.get("step")
+    print(
+        f"fp3 export: wrote {out} from {extra['exported_from']}"
+        + (f" (step {step})" if step is not None else " (no step recorded)")
+    )
     return 0

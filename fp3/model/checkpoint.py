@@ -83,7 +83,11 @@ def _checkpoint_dir(path: str | Path, required: tuple[str, ...] = (WEIGHTS, CONF
 def load_config(path: str | Path) -> ModelConfig:
     """The :class:`ModelConfig` of a checkpoint folder (ours, or a LoRA one: both hold ``config.json``)."""
     p = _checkpoint_dir(path, (CONFIG,))
-    return ModelConfig.from_json((p / CONFIG).read_text(), source=str(p / CONFIG))
+    try:
+        text = (p / CONFIG).read_text()
+    except UnicodeDecodeError as e:
+        raise CheckpointError(f"{p / CONFIG}: not a text (JSON) file ({e})") from None
+    return ModelConfig.from_json(text, source=str(p / CONFIG))
 
 
 def save_stats(folder: str | Path, stats: NormStats | None) -> None:
@@ -111,16 +115,40 @@ def load_checkpoint(
     ``config`` overrides the saved one (for example to switch ``augment_at_inference``); it must describe the
     same architecture.
     """
-    from safetensors.torch import load_file
-
     p = _checkpoint_dir(path)
     cfg = config or load_config(p)
-    sd = load_file(str(p / WEIGHTS), device="cpu")
+    extra = load_extra(p)
+    sd = _load_safetensors(p / WEIGHTS)
     with torch.device("meta"):
         model = FP3Model(cfg)
     _load_strict(model, sd, str(p / WEIGHTS))
-    extra = json.loads((p / EXTRA).read_text()) if (p / EXTRA).is_file() else {}
     return model.to(device).eval(), load_stats(p), extra
+
+
+def _load_safetensors(f: Path) -> dict[str, torch.Tensor]:
+    """The tensors of a ``.safetensors`` file; a truncated or foreign file is a :class:`CheckpointError`."""
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(f), device="cpu")
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own (Rust) error type, or OSError
+        raise CheckpointError(
+            f"{f}: not a readable safetensors file ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from e
+
+
+def load_extra(path: str | Path) -> dict[str, Any]:
+    """``extra.json`` of a checkpoint folder ({} when it has none); a file that is not a JSON object is named."""
+    f = Path(path) / EXTRA
+    if not f.is_file():
+        return {}
+    try:
+        data = json.loads(f.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{f}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{f}: expected a JSON object, got {type(data).__name__}")
+    return data
 
 
 def _load_strict(model: torch.nn.Module, sd: Mapping[str, torch.Tensor], source: str) -> None:

@@ -181,13 +181,24 @@ class ModelConfig:
         """Tokens into the fusion encoder: 1 language + To proprio + To * views point clouds (7 as released)."""
         return 1 + self.obs_horizon + self.obs_horizon * len(self.views)
 
-    def replace(self, **changes: Any) -> ModelConfig:
-        """A copy with some fields changed (``point_encoder`` may be given as a dict of its changes)."""
+    def replace(self, *, source: str = "model config change", **changes: Any) -> ModelConfig:
+        """A copy with some fields changed (``point_encoder`` may be given as a dict of its changes); an unknown
+        field or a value of the wrong kind is a :class:`ConfigError` naming ``source``."""
+        changes = {k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()}
         pe = changes.pop("point_encoder", None)
         if isinstance(pe, dict):
-            changes["point_encoder"] = dataclasses.replace(self.point_encoder, **pe)
+            pe_changes = {k: tuple(v) if isinstance(v, list) else v for k, v in pe.items()}
+            changes["point_encoder"] = _build(
+                PointEncoderConfig,
+                {**dataclasses.asdict(self.point_encoder), **pe_changes},
+                f"{source}: point_encoder",
+            )
         elif pe is not None:
             changes["point_encoder"] = pe
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ConfigError(f"{source}: unknown field(s) {unknown} for {type(self).__name__}")
+        _check_types(type(self), changes, source)
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -224,10 +235,60 @@ def _build(cls: type, data: dict[str, Any], source: str) -> Any:
     kwargs = {}
     for k, v in data.items():
         kwargs[k] = tuple(v) if isinstance(v, list) else v  # JSON has no tuples
+    _check_types(cls, kwargs, source)
     try:
         return cls(**kwargs)
     except TypeError as e:
         raise ConfigError(f"{source}: {e}") from e
+
+
+def _type_ok(value: Any, hint: Any) -> bool:
+    """Whether a JSON value fits a field's annotation (the few kinds the model configs use)."""
+    import typing
+
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return True
+    if origin is Literal:
+        return value in typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        return any(_type_ok(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_type_ok(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_type_ok(v, a) for v, a in zip(value, args))
+    if dataclasses.is_dataclass(hint):
+        return isinstance(value, hint)
+    return True  # an annotation this check does not know: left to the dataclass
+
+
+def _check_types(cls: type, kwargs: dict[str, Any], source: str) -> None:
+    """A field given a value of the wrong kind ("width": "wide") is named, not left to fail in arithmetic."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    for k, v in kwargs.items():
+        if k in hints and not _type_ok(v, hints[k]):
+            raise ConfigError(
+                f"{source}: field {k!r} of {cls.__name__} must be {_describe(hints[k])}, got {v!r}"
+            )
+
+
+def _describe(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
 
 
 def _large() -> ModelConfig:

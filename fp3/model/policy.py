@@ -118,11 +118,9 @@ class FP3Policy:
         """From our checkpoint folder, or a released FP3 ``.pth`` (recognised by being a file, not a folder)."""
         from fp3.model.checkpoint import load_checkpoint, load_release_checkpoint
 
-        dev = (
-            torch.device(device)
-            if device is not None
-            else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        )
+        from fp3.model.device import check_device
+
+        dev = check_device(device) if not isinstance(device, torch.device) else device
         p = Path(path)
         if p.is_file() and p.suffix != ".safetensors":
             model, stats, _ = load_release_checkpoint(p, allow_pickle=allow_pickle, device=dev)

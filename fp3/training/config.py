@@ -129,6 +129,9 @@ class TrainConfig:
     """held-out windows sampled (DDIM) for the action-prediction error"""
     resume: bool = False
     """continue from the newest complete checkpoint in ``out`` (bit-for-bit on CPU)"""
+    overwrite: bool = False
+    """start a new run in an ``out`` that holds an earlier one, deleting its checkpoints and metrics (without
+    this or ``resume``, such an ``out`` is refused)"""
     stats: Literal["data", "base"] = "data"
     """action normalisation: min-max of this run's training data (as released), or the base checkpoint's
     (then an action outside its range is an error)"""
@@ -150,6 +153,15 @@ class TrainConfig:
             raise ValueError("global_batch must be >= 1 and micro_batch >= 0")
         if self.save_every < 1:
             raise ValueError(f"save_every must be >= 1, got {self.save_every}")
+        if self.resume and self.overwrite:
+            raise ValueError("give --resume (continue the run in out) or --overwrite (replace it), not both")
+        for name in ("keep_last", "num_workers", "val_every", "val_batches", "action_eval_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.log_every < 1:
+            raise ValueError(f"log_every must be >= 1, got {self.log_every}")
+        if self.noise_samples < 0:
+            raise ValueError(f"noise_samples must be >= 0 (0: the model config's), got {self.noise_samples}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -162,6 +174,7 @@ class TrainConfig:
         d = self.to_dict()
         for k in (
             "resume",
+            "overwrite",
             "progress",
             "num_workers",
             "tensorboard",

@@ -72,10 +72,10 @@ def resolve_model_config(cfg: TrainConfig, base_cfg: Any = None):
         try:
             changes = json.loads(cfg.model_overrides)
         except json.JSONDecodeError as e:
-            raise ValueError(f"model_overrides is not a JSON object: {e}") from e
+            raise ValueError(f"--model-overrides is not a JSON object: {e}") from e
         if not isinstance(changes, dict):
-            raise ValueError("model_overrides must be a JSON object of ModelConfig fields")
-        mc = mc.replace(**changes)
+            raise ValueError("--model-overrides must be a JSON object of ModelConfig fields")
+        mc = mc.replace(source="--model-overrides", **changes)
     if cfg.noise_samples:
         mc = mc.replace(noise_samples=cfg.noise_samples)
     return mc
@@ -83,7 +83,9 @@ def resolve_model_config(cfg: TrainConfig, base_cfg: Any = None):
 
 def resolve_device(cfg: TrainConfig, ctx: DistContext) -> torch.device:
     if cfg.device != "auto":
-        return torch.device(cfg.device)
+        from fp3.model.device import check_device
+
+        return check_device(cfg.device, option="--device")
     if torch.cuda.is_available():
         return torch.device("cuda", ctx.local_rank)
     return torch.device("cpu")
@@ -195,6 +197,8 @@ def _run(
     from fp3.training.optim import EMA, build_optimizer, build_scheduler
 
     out = Path(cfg.out)
+    # before any work: an earlier run in out is continued (--resume) or replaced (--overwrite), never mixed in
+    tstate.check_out(out, resume=cfg.resume, overwrite=cfg.overwrite)
     device = resolve_device(cfg, ctx)
     autocast = autocast_for(cfg, device)
     micro, accum = accumulation_steps(cfg.global_batch, ctx.world_size, cfg.micro_batch)
@@ -203,6 +207,11 @@ def _run(
             "EMA with FSDP is not implemented (the averages would be sharded); use DDP or turn EMA off"
         )
     check_config_agreement(ctx, {**cfg.identity(), "base": base, "world_size": ctx.world_size})
+    if cfg.overwrite and ctx.is_main:
+        gone = tstate.clear_run(out)
+        if gone:
+            log.warning("--overwrite: deleted the earlier run's %s in %s", ", ".join(gone), out)
+    ctx.barrier()
 
     # ---------------------------------------------------------------------------------- data
     # fail on a bad manifest before building (or loading) a model: every listed file, and a training split
@@ -609,7 +618,7 @@ def save_training_checkpoint(
             tmp / tstate.STATE_FILE,
         )
         tstate.commit(tmp, final)
-        tstate.prune(out, cfg.keep_last)
+        tstate.prune(out, cfg.keep_last, newest=final)
     ctx.barrier()
     return final
 

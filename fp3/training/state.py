@@ -7,7 +7,8 @@ Layout of a run folder::
         adapter.safetensors adapter.json config.json normalization.json (LoRA: adapters + the base's hash)
         ema.safetensors                  (when EMA is on)
         training_state.pt                optimiser, scheduler, step, RNG states of every rank, train config
-    <out>/checkpoints/LATEST             the newest folder's name (for people; the loader scans the folders)
+    <out>/checkpoints/LATEST             the newest folder's name (for people; the loader scans the folders),
+                                         replaced atomically after each checkpoint is committed
 
 Everything is first written into ``.tmp-step_...`` beside it, flushed to disk, then renamed, so a run killed at
 any moment leaves the previous checkpoint whole, and a half-written one is never mistaken for a checkpoint.
@@ -64,10 +65,17 @@ def commit(tmp: Path, final: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, final)
-    latest = final.parent / "LATEST"
-    lt = final.parent / f".LATEST.tmp-{os.getpid()}"
-    lt.write_text(final.name + "\n")
-    os.replace(lt, latest)
+    write_latest(final.parent, final.name)
+
+
+def write_latest(root: Path, name: str) -> None:
+    """Point ``root/LATEST`` at ``name`` atomically (written beside it, flushed, renamed)."""
+    lt = root / f".LATEST.tmp-{os.getpid()}"
+    with open(lt, "w") as fh:
+        fh.write(name + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(lt, root / "LATEST")
 
 
 def tmp_dir(root: Path, step: int) -> Path:
@@ -97,12 +105,76 @@ def latest_checkpoint(out: str | os.PathLike) -> Path | None:
     return found[-1][1] if found else None
 
 
-def prune(out: str | os.PathLike, keep_last: int) -> None:
-    """Delete all but the newest ``keep_last`` checkpoints, and leftovers of interrupted writes."""
+#: what makes a folder a run's (``fp3 train`` refuses to start a new run over one)
+RUN_MARKERS = ("checkpoints", "metrics.jsonl", "base", "tensorboard")
+
+
+def existing_run(out: str | os.PathLike) -> list[str]:
+    """The names in ``out`` that belong to an earlier run (empty for a new or empty folder)."""
+    p = Path(out)
+    if not p.is_dir():
+        return []
+    return [n for n in RUN_MARKERS if _holds_something(p / n)]
+
+
+def _holds_something(p: Path) -> bool:
+    """A file, or a folder with anything in it (an empty folder left by a refused start is not a run)."""
+    return p.is_file() or (p.is_dir() and any(p.iterdir()))
+
+
+def check_out(out: str | os.PathLike, *, resume: bool, overwrite: bool) -> None:
+    """Refuse an ``out`` that cannot hold this run, before any work: a file (or a file above it), or the folder of
+    an earlier run when neither ``resume`` nor ``overwrite`` says what to do with it."""
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise CheckpointStateError(f"--out {p}: is a file, not a run folder")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise CheckpointStateError(f"--out {p}: {parent} is a file, so no folder can be made under it")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise CheckpointStateError(f"--out {p}: {parent} is not writable")
+            break
+    if resume or overwrite:
+        return
+    found = existing_run(p)
+    if found:
+        raise CheckpointStateError(
+            f"--out {p} already holds a run ({', '.join(found)}); pass --resume to continue it, --overwrite to "
+            "replace it, or choose another --out"
+        )
+
+
+def clear_run(out: str | os.PathLike) -> list[str]:
+    """Delete an earlier run's files from ``out`` (``--overwrite``); returns what was deleted."""
+    p = Path(out)
+    gone = existing_run(p)
+    for n in gone:
+        q = p / n
+        shutil.rmtree(q) if q.is_dir() else q.unlink()
+    return gone
+
+
+def prune(out: str | os.PathLike, keep_last: int, *, newest: Path | None = None) -> None:
+    """Delete all but the newest ``keep_last`` checkpoints, and leftovers of interrupted writes.
+
+    ``newest`` (the checkpoint just committed) is never deleted, and any checkpoint of a higher step is: it
+    can only be left by another run, and keeping it would make it the one a resume or an export picks."""
     root = checkpoint_root(out)
+    found = list_checkpoints(out)
+    if newest is not None:
+        newest = Path(newest)
+        step = next((s for s, d in found if d.name == newest.name), None)
+        if step is not None:
+            for _, d in [(s, d) for s, d in found if s > step]:
+                shutil.rmtree(d, ignore_errors=True)
+            found = [(s, d) for s, d in found if s <= step]
     if keep_last > 0:
-        for _, d in list_checkpoints(out)[:-keep_last]:
-            shutil.rmtree(d, ignore_errors=True)
+        for _, d in found[:-keep_last]:
+            if newest is None or d.name != newest.name:
+                shutil.rmtree(d, ignore_errors=True)
+    if newest is not None and (root / newest.name).is_dir():
+        write_latest(root, newest.name)
     for d in root.glob(".tmp-step_*"):
         if not d.name.endswith(f"-{os.getpid()}"):
             shutil.rmtree(d, ignore_errors=True)
