@@ -117,7 +117,8 @@ def test_corrupt_input_is_skipped_by_path_and_the_run_resumes(tmp_path, capsys):
 
     rc = main(Config(input=str(raw), output=str(out), n_points=32, workers=1, progress=False))
     text = capsys.readouterr().out
-    assert rc == 0 and f"FAILED {bad}:" in text and "skipped (already converted) 1" in text
+    # episodes failed: the run says so in its exit status (1), after converting the rest
+    assert rc == 1 and f"FAILED {bad}:" in text and "skipped (already converted) 1" in text
 
 
 def test_shards_split_the_episodes(tmp_path):

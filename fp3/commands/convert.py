@@ -54,12 +54,21 @@ class Config:
 
 
 def main(config: Config) -> int:
+    from pathlib import Path
+
     from fp3.data.convert import ConvertSettings, load_text_encoder, merge_manifests, parse_shard, run_convert
     from fp3.perception.cloud import PerceptionConfig
+    from robot.paths import check_output_dir
 
     if not config.output:
         print("fp3 convert: --output is required", file=sys.stderr)
         return 2
+    # before the first episode: an output that cannot be written, and counts that mean nothing
+    check_output_dir(config.output, option="--output")
+    for name in ("workers", "n_val"):
+        if getattr(config, name) < 0:
+            print(f"fp3 convert: --{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}", file=sys.stderr)
+            return 2
     if config.merge_manifests:
         try:
             print(f"manifest: {merge_manifests(config.output)}")
@@ -69,6 +78,16 @@ def main(config: Config) -> int:
         return 0
     if not config.input:
         print("fp3 convert: --input is required", file=sys.stderr)
+        return 2
+    if not Path(config.input).exists():
+        print(f"fp3 convert: --input {config.input}: no such folder", file=sys.stderr)
+        return 2
+    if Path(config.input).is_file():
+        print(
+            f"fp3 convert: --input {config.input} is a file; give the folder of raw episodes (or one episode's "
+            "folder, which holds trajectory.h5)",
+            file=sys.stderr,
+        )
         return 2
     try:
         shard = parse_shard(config.shard)
@@ -114,4 +133,18 @@ def main(config: Config) -> int:
         return 2
     for line in summary.lines():
         print(line)
-    return 1 if summary.failed and not summary.converted and not summary.skipped else 0
+    if summary.planned == 0 and shard[1] == 1:
+        print(
+            f"fp3 convert: no raw episodes (trajectory.h5) under {config.input}"
+            + ("" if config.include_failure else " (episodes under failure/ need --include-failure)"),
+            file=sys.stderr,
+        )
+        return 2
+    if summary.failed:
+        print(
+            f"fp3 convert: {len(summary.failed)} of {summary.planned} episode(s) failed and were left out "
+            "(listed above as FAILED, with why)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0

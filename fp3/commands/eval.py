@@ -20,6 +20,10 @@ import sys
 from typing import Literal
 
 
+#: what an eval writes into --out (an --out holding any of them is an earlier eval)
+EVAL_FILES = ("trials.jsonl", "trials.csv", "results.md", "results.csv")
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     checkpoint: str = ""
@@ -28,8 +32,8 @@ class Config:
     """the twin task: clean_table or stand_up_cup"""
     trials: int = 20
     """trials per setting (the paper: 20)"""
-    trials_per_scene: int = 5
-    """trials in each scene (the paper: 5)"""
+    trials_per_scene: int | None = None
+    """trials in each scene (the paper: 5; default 5, or --trials when that is fewer)"""
     settings: tuple[Literal["in_domain", "in_the_wild"], ...] = ("in_domain", "in_the_wild")
     """which settings to run: in_domain (training scenes, seen objects), in_the_wild (unseen scenes and objects)"""
     policy: Literal["checkpoint", "expert", "hold"] = "checkpoint"
@@ -37,6 +41,8 @@ class Config:
     object's true pose; checks the harness); hold: a policy that never moves (the floor)"""
     out: str = ""
     """output folder (default: outputs/eval/<task>-<policy>)"""
+    overwrite: bool = False
+    """replace the trials and tables of an earlier eval in --out (without it, such an --out is refused)"""
     seed: int = 0
     """base seed of every placement and of the policy's diffusion noise"""
     mode: Literal["sync", "async"] = "sync"
@@ -65,6 +71,7 @@ def main(config: Config) -> int:
 
     from fp3.evaluation import EvalConfig, Evaluation, markdown_table
     from robot.errors import ConfigError, RobotError
+    from robot.paths import check_output_dir
     from robot.sim.tasks import TASKS
 
     if config.task not in TASKS:
@@ -74,7 +81,9 @@ def main(config: Config) -> int:
         eval_config = EvalConfig(
             task=config.task,
             trials=config.trials,
-            trials_per_scene=config.trials_per_scene,
+            trials_per_scene=config.trials_per_scene
+            if config.trials_per_scene is not None
+            else min(5, max(config.trials, 1)),
             settings=tuple(config.settings),
             seed=config.seed,
             mode=config.mode,
@@ -90,10 +99,24 @@ def main(config: Config) -> int:
     except ConfigError as e:
         print(f"fp3 eval: {e}", file=sys.stderr)
         return 2
+    out = Path(config.out or f"outputs/eval/{config.task}-{config.policy}")
+    # before the policy loads: an earlier eval's trials are never replaced without being asked
+    check_output_dir(out, option="--out")
+    earlier = [n for n in EVAL_FILES if (out / n).is_file()]
+    if earlier and not config.overwrite:
+        print(
+            f"fp3 eval: --out {out} holds an earlier eval ({', '.join(earlier)}); pass --overwrite to replace it, "
+            "or choose another --out",
+            file=sys.stderr,
+        )
+        return 2
+    if config.device is not None and config.policy == "checkpoint":
+        from fp3.model.device import check_device
+
+        check_device(config.device)
     factory, name = _policy_factory(config)
     if factory is None:
         return 2 if name != "unavailable" else 3
-    out = Path(config.out or f"outputs/eval/{config.task}-{config.policy}")
     # the runner logs every early end (each success ends its episode) as a warning; the table says it all
     logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
     evaluation = Evaluation(eval_config, factory, out=out, policy_name=name)

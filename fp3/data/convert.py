@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from fp3.data.errors import OptionError
 from fp3.data.normalize import STATS_FILE, NormStats
 from fp3.data.processed import (
     ATTR_SETTINGS,
@@ -39,6 +40,7 @@ from fp3.data.processed import (
     write_processed,
 )
 from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes
+from fp3.data.sanity import check_values
 from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
 
 log = logging.getLogger(__name__)
@@ -145,10 +147,20 @@ def convert_episode(
     Raises on unreadable input (:class:`fp3.data.errors.EpisodeFormatError` and the like); ``out_path`` is then
     untouched.
     """
+    from fp3.data.sanity import check_raw_episode
+
     cfg = settings.perception
     with RawEpisode(
         episode, svo_resolution=settings.svo_resolution, third_person_serial=settings.third_person_serial
     ) as ep:
+        # values no robot has: refused before a single cloud is made, naming the episode, key and step
+        check_raw_episode(
+            str(ep.file_path),
+            cartesian_position=ep.cartesian_position,
+            gripper_position=ep.gripper_position,
+            action_cartesian_position=ep.action_cartesian_position,
+            action_gripper_position=ep.action_gripper_position,
+        )
         roles = [r for r in ("wrist", "third_person") if r in ep.cameras]
         if not roles:
             raise ValueError(f"{ep.file_path}: no wrist or exterior camera recorded")
@@ -314,6 +326,8 @@ def run_convert(
     inp, outp = Path(input_root), Path(output_root)
     if not inp.exists():
         raise FileNotFoundError(f"input folder {inp} does not exist")
+    if workers < 0 or n_val < 0:
+        raise OptionError(f"workers ({workers}) and n_val ({n_val}) must be >= 0")
     episodes = (
         [inp] if (inp / TRAJECTORY_FILE).is_file() else find_episodes(inp, include_failure=include_failure)
     )
@@ -376,24 +390,31 @@ def run_convert(
         _run_pool(tasks, nproc, record)
     if bar is not None:
         bar.close()
-    entries = []
+    # the manifest and the statistics are made from what was kept, after it was kept: every output (this run's
+    # and the ones skipped as already converted, perhaps by an older version) is read back and checked again
+    entries, train_actions = [], []
     for o in sorted(done_ok):
         rel = o.relative_to(outp)
         try:
             with ProcessedFile(o) as f:
                 lang = f.instruction
-        except Exception as e:  # noqa: BLE001
-            summary.failed.append((str(o), f"output unreadable after conversion: {e}"))
+                ld = f.low_dim()
+            check_values(
+                str(o),
+                {
+                    "cartesian_position": ld["cartesian_position"],
+                    "gripper_position": ld["gripper_position"],
+                    "abs_pos": ld["abs_pos"],
+                    "abs_rot_6d": ld["abs_rot_6d"],
+                    "action_gripper": ld["action_gripper"],
+                },
+                positions=("cartesian_position", "abs_pos"),
+            )
+        except Exception as e:  # noqa: BLE001 - reported per episode and left out of manifest and statistics
+            summary.failed.append((str(o), f"output not usable, left out of the manifest: {e}"))
             continue
         entries.append(ManifestEntry(path=str(rel), lang=lang, train=str(rel) not in val))
-    name = MANIFEST_FILE if n == 1 else f"manifest.shard-{i}-of-{n}.json"
-    write_manifest(outp / name, entries)
-    summary.manifest = str(outp / name)
-    train_actions = []
-    for e in entries:
-        if e.train:
-            with ProcessedFile(outp / e.path) as f:
-                ld = f.low_dim()
+        if entries[-1].train:
             train_actions.append(
                 np.concatenate([ld["abs_pos"], ld["abs_rot_6d"], ld["action_gripper"]], axis=1)
             )
@@ -401,6 +422,10 @@ def run_convert(
         stats_name = STATS_FILE if n == 1 else f"norm_stats.shard-{i}-of-{n}.json"
         NormStats.from_data(train_actions).save(outp / stats_name)
         summary.stats = str(outp / stats_name)
+    name = MANIFEST_FILE if n == 1 else f"manifest.shard-{i}-of-{n}.json"
+    if entries or not (outp / name).exists():  # a run that kept nothing leaves an earlier manifest alone
+        write_manifest(outp / name, entries)
+        summary.manifest = str(outp / name)
     summary.seconds = time.perf_counter() - t0
     return summary
 
@@ -436,6 +461,12 @@ def load_text_encoder(spec: str) -> Callable[[str], npt.ArrayLike]:
     factory = spec.endswith("()")
     mod_name, _, attr = spec.removesuffix("()").partition(":")
     if not mod_name or not attr:
-        raise ValueError(f"--text-encoder must look like package.module:function, got {spec!r}")
-    obj = getattr(importlib.import_module(mod_name), attr)
+        raise OptionError(f"--text-encoder must look like package.module:function, got {spec!r}")
+    try:
+        module = importlib.import_module(mod_name)
+    except ImportError as e:
+        raise OptionError(f"--text-encoder {spec!r}: module {mod_name!r} cannot be imported ({e})") from None
+    obj = getattr(module, attr, None)
+    if obj is None or not callable(obj):
+        raise OptionError(f"--text-encoder {spec!r}: {mod_name} has no function {attr!r}")
     return obj() if factory else obj

@@ -31,3 +31,12 @@ class MissingEpisodeError(ManifestError):
 
 class StatsError(DataError, ValueError):
     """Normalisation statistics that are malformed or cannot be read (names the file or field)."""
+
+
+class ImplausibleEpisodeError(EpisodeFormatError):
+    """An episode whose proprio or actions cannot be a real robot's (NaN or inf, a position far outside any
+    workspace, a jump no arm makes in one tick); names the episode, the key and the step. It is not converted."""
+
+
+class OptionError(DataError, ValueError):
+    """A data command's option that cannot work (a text encoder that does not import, a negative count)."""

@@ -82,6 +82,15 @@ class EvalConfig:
             raise ConfigError(f"eval: settings must be a non-empty subset of {SETTINGS}, got {self.settings}")
         if self.success_hold_ticks < 1:
             raise ConfigError(f"eval: success_hold_ticks must be >= 1, got {self.success_hold_ticks}")
+        if self.trials_per_scene > self.trials:
+            raise ConfigError(
+                f"eval: trials_per_scene ({self.trials_per_scene}) exceeds trials ({self.trials}): every trial "
+                "would be in one scene; lower --trials-per-scene"
+            )
+        if self.max_seconds is not None and not self.max_seconds > 0:
+            raise ConfigError(f"eval: max_seconds must be > 0 (or unset for the task's), got {self.max_seconds}")
+        if self.width < 1 or self.height < 1:
+            raise ConfigError(f"eval: width and height must be >= 1, got {self.width} x {self.height}")
 
 
 @dataclasses.dataclass(frozen=True)
