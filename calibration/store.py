@@ -220,7 +220,7 @@ class CalibrationStore:
             raise CalibrationFileError(f"{path}: no calibration file; run `fp3 calibrate run` first")
         try:
             data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CalibrationFileError(f"{path}: not readable as JSON ({exc})") from None
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise CalibrationFileError(f"{path}: field 'format' must be {FORMAT!r}")

@@ -61,6 +61,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("calibration.errors", "CalibrationError"),
     ("robot.errors", "RobotError"),
     ("viewer.browser", "BrowserError"),
+    ("builtins", "UnicodeDecodeError"),  # a binary file given where a text one (JSON, TOML) belongs
     ("json", "JSONDecodeError"),
     ("tomllib", "TOMLDecodeError"),
     ("tomli", "TOMLDecodeError"),

@@ -99,12 +99,14 @@ class SiteConfig:
 def load_site_config(path: str | Path) -> SiteConfig:
     """Read and check a site config. Raises :class:`~robot.errors.ConfigError` naming the file and the field."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"site config {path} is a folder; give the site's TOML file")
     if not path.is_file():
         raise ConfigError(f"site config {path} does not exist: copy examples/site.example.toml and fill it in")
     tomllib = _tomllib()
     try:
         data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     return parse_site_config(data, source=path)
 

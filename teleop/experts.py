@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from robot.errors import ConfigError
 from robot.geometry import FloatArray, invert_pose, make_pose
 from robot.types import Action, Observation
 from teleop.scripted import Waypoint, _interpolate
@@ -98,6 +99,8 @@ class TaskExpert:
     def __init__(
         self, task: Any, twin: Any, rng: np.random.Generator | None = None, *, speed: float = 1.0
     ) -> None:
+        if not (np.isfinite(speed) and speed > 0):
+            raise ConfigError(f"--scripted-speed must be a positive number (2 = twice as fast), got {speed}")
         self.task = task
         self._twin = twin
         self.rng = rng or np.random.default_rng(0)

@@ -189,10 +189,18 @@ def load_plan(path: str | Path) -> CollectionPlan:
         import tomli as tomllib
 
     p = Path(path)
+    if p.is_dir():
+        raise PlanError(
+            f"collection plan {p} is a folder; give the plan's TOML file (see examples/plan.example.toml)"
+        )
     try:
         data = tomllib.loads(p.read_text())
     except FileNotFoundError as e:
         raise PlanError(f"collection plan {p} does not exist (see examples/plan.example.toml)") from e
+    except UnicodeDecodeError as e:
+        raise PlanError(f"{p}: not a text (TOML) file ({e})") from None
+    except OSError as e:
+        raise PlanError(f"collection plan {p} cannot be read: {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise PlanError(f"{p}: not valid TOML: {e}") from e
     return parse_plan(data, source=str(p))

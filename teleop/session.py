@@ -33,6 +33,7 @@ from typing import Any, Protocol, TextIO
 import numpy as np
 
 from robot.env import RobotEnv
+from robot.errors import ConfigError
 from robot.geometry import FloatArray, cartesian_position_from_pose, invert_pose, make_pose
 from robot.safety import SafetyReport
 from robot.types import Action, Observation
@@ -332,6 +333,8 @@ class ScriptedPick:
 
     def __init__(self, backend: TwinBackend, *, speed: float = 1.0, lift_threshold: float = 0.1) -> None:
         self.backend = backend
+        if not (np.isfinite(speed) and speed > 0):
+            raise ConfigError(f"--scripted-speed must be a positive number (2 = twice as fast), got {speed}")
         self.speed = speed
         self.lift_threshold = lift_threshold
         self._agent: Any = None

@@ -35,6 +35,8 @@ class Board:
     """print resolution (adjusted so a square is a whole number of pixels)"""
     margin_mm: float = 8.0
     """white margin around the board (mm); the default page (296 x 206 mm) fits A4 landscape"""
+    overwrite: bool = False
+    """replace an existing --out file"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +78,24 @@ class Run:
     """start flange position (m, base frame), flange pointing down; default: a pose that shows the board"""
     seed: int = 0
     """of the pose set and the validation split"""
+
+    def __post_init__(self) -> None:
+        # checked when the command line is read, before anything renders or moves
+        from calibration.solve import METHODS, SolveConfig
+
+        if self.method != "auto" and self.method not in METHODS:
+            raise ValueError(f"--method must be auto or one of {', '.join(METHODS)}, got {self.method!r}")
+        least = SolveConfig().min_pairs
+        if self.views < least:
+            raise ValueError(f"--views must be >= {least} (the solve needs {least} usable views), got {self.views}")
+        if not self.settle_s >= 0 or not 0 < self.max_rotation <= 3.14:
+            raise ValueError(
+                f"--settle-s must be >= 0 and --max-rotation in (0, pi], got {self.settle_s}, {self.max_rotation}"
+            )
+        if not (self.max_translation_mm > 0 and self.max_rotation_deg > 0):
+            raise ValueError("--max-translation-mm and --max-rotation-deg must be > 0")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"--width and --height must be >= 1, got {self.width} x {self.height}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +144,9 @@ def main(config: Config) -> int:
 
 def _board(cmd: Board) -> int:
     from calibration.board import write_board_pdf
+    from robot.paths import check_output_file
 
+    check_output_file(cmd.out, option="--out", suffixes=(".pdf",), overwrite=cmd.overwrite)
     printed = write_board_pdf(cmd.board, cmd.out, dpi=cmd.dpi, margin_mm=cmd.margin_mm)
     w, h = printed.page_size_mm
     print(f"wrote {printed.path}: {cmd.board.describe()}")
@@ -152,6 +174,8 @@ def _run_sim(cmd: Run) -> int:
     from robot.types import CameraRole
 
     role = CameraRole(cmd.camera)
+    if _check_file(cmd.file or "calibration.json") is None:
+        return 2
     twin_board = TwinBoardConfig(board=cmd.board)
     placement = (
         GripperBoard(config=twin_board) if role is CameraRole.THIRD_PERSON else TableBoard(config=twin_board)
@@ -182,6 +206,22 @@ def _run_sim(cmd: Run) -> int:
     return _save(cmd, collected, result, cmd.file or "calibration.json")
 
 
+def _check_file(file: str):
+    """Before the arm moves: the calibration file can be written, and an existing one can be read (it is
+    updated, not replaced). The store, or None after saying why not."""
+    from calibration.errors import CalibrationError
+    from calibration.store import CalibrationStore
+    from robot.errors import ConfigError
+    from robot.paths import check_output_file
+
+    try:
+        check_output_file(file, option="--file")
+        return CalibrationStore.load_or_empty(file)
+    except (CalibrationError, ConfigError) as exc:
+        print(f"fp3 calibrate: {exc}; nothing was moved", file=sys.stderr)
+        return None
+
+
 def _save(cmd: Run, collected, result, file: str) -> int:
     from calibration.errors import CalibrationError
     from calibration.store import CalibrationStore, entry_from_result
@@ -200,7 +240,18 @@ def _save(cmd: Run, collected, result, file: str) -> int:
         print(f"fp3 calibrate: {exc}", file=sys.stderr)
         return REFUSED
     store.put(entry)
-    path = store.save()
+    try:
+        path = store.save()
+    except (OSError, CalibrationError) as exc:
+        # the path was fine before the run; it is not now (a full disk, a folder removed): keep the result
+        fallback = _fallback_path(entry.serial)
+        CalibrationStore({entry.serial: entry}, path=fallback).save()
+        print(
+            f"fp3 calibrate: could not write {file} ({exc}); the {entry.role.value} calibration is saved in "
+            f"{fallback} instead (copy its camera entry into {file})",
+            file=sys.stderr,
+        )
+        return REFUSED
     print(
         f"saved the {entry.role.value} calibration of {entry.serial} to {path}"
         + (" (FORCED)" if entry.forced else "")
@@ -243,6 +294,8 @@ def _run_real(cmd: Run) -> int:
         print(
             f"fp3 calibrate: {site.path} has no [calibration] file and no --file was given", file=sys.stderr
         )
+        return 2
+    if _check_file(file) is None:
         return 2
     where = (
         "held by the gripper, facing the camera" if role is CameraRole.THIRD_PERSON else "flat on the table"
@@ -288,6 +341,21 @@ def _run_real(cmd: Run) -> int:
     print(collected.report())
     print(result.report())
     return _save(cmd, collected, result, file)
+
+
+def _fallback_path(serial: str):
+    """Where a calibration goes when its file cannot be written at the end: the current folder (where the
+    run's output is), else the temporary folder; never an existing file."""
+    import os
+    import tempfile
+    import time
+    from pathlib import Path
+
+    name = f"calibration-{serial}-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    for folder in (Path.cwd(), Path(tempfile.gettempdir())):
+        if os.access(folder, os.W_OK) and not (folder / name).exists():
+            return folder / name
+    return Path(tempfile.mkdtemp(prefix="fp3-calibration-")) / name
 
 
 def _load_mounts(cmd: Verify, file: str, serials=None):

@@ -78,6 +78,20 @@ def main(config: Config) -> int:
     except PlanError as e:
         print(f"fp3 collect: {e}", file=sys.stderr)
         return 2
+    # before the twin or the robot starts: a speed that cannot move, a root that cannot hold an episode
+    import math
+
+    from robot.paths import check_output_dir
+
+    if not (math.isfinite(config.scripted_speed) and config.scripted_speed > 0):
+        print(f"fp3 collect: --scripted-speed must be > 0 (2 = twice as fast), got {config.scripted_speed}",
+              file=sys.stderr)
+        return 2
+    if config.max_attempts_per_scene is not None and config.max_attempts_per_scene < 1:
+        print(f"fp3 collect: --max-attempts-per-scene must be >= 1, got {config.max_attempts_per_scene}",
+              file=sys.stderr)
+        return 2
+    check_output_dir(config.root, option="--root")
     if config.teleop == "scripted" and config.robot != "sim":
         print("fp3 collect: --teleop scripted picks the twin's object from ground truth; use it with --robot sim",
               file=sys.stderr)

@@ -94,6 +94,8 @@ def select_entries(
         if not str(source):
             raise ManifestError("no manifest given (the manifest.json that `fp3 convert` writes)")
         name = f"manifest {Path(source)}"
+        if Path(source).is_dir():
+            raise ManifestError(f"{name}: is a folder; give the manifest.json in it")
         if not Path(source).is_file():
             raise ManifestError(f"{name}: no such file")
         entries = read_manifest(source)

@@ -278,7 +278,7 @@ class NormStats:
         p = Path(path)
         try:
             d = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
             raise StatsError(f"{p}: cannot read normalisation statistics: {e}") from e
         return cls.from_dict(d, source=str(p))
 

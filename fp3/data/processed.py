@@ -199,6 +199,17 @@ class ProcessedFile:
     def low_dim(self) -> dict[str, np.ndarray]:
         """Proprio and action arrays as float64: ``cartesian_position (T,6)``, ``gripper_position (T,1)``,
         ``abs_pos (T,3)``, ``abs_rot_6d (T,6)``, ``action_gripper (T,1)``."""
+        try:
+            return self._low_dim()
+        except EpisodeFormatError:
+            raise
+        except (KeyError, OSError, ValueError, RuntimeError) as e:  # h5py's errors on damaged chunks
+            raise EpisodeFormatError(
+                f"{self.path}: cannot read its proprio and actions ({type(e).__name__}: {e}); the file is "
+                "damaged: convert the episode again"
+            ) from e
+
+    def _low_dim(self) -> dict[str, np.ndarray]:
         f = self._f
         T = self.length
         out = {
@@ -227,7 +238,13 @@ class ProcessedFile:
 
     def clouds(self, role: str, start: int, stop: int) -> np.ndarray:
         """(stop - start, N, 6) float32 of ``role`` for steps [start, stop)."""
-        return np.asarray(self._f[cloud_key(role)][start:stop], dtype=np.float32)
+        try:
+            return np.asarray(self._f[cloud_key(role)][start:stop], dtype=np.float32)
+        except (KeyError, OSError, ValueError, RuntimeError) as e:  # h5py's errors on damaged chunks
+            raise EpisodeFormatError(
+                f"{self.path}: cannot read {cloud_key(role)} steps {start}..{stop - 1} "
+                f"({type(e).__name__}: {e}); the file is damaged: convert the episode again"
+            ) from e
 
     @property
     def n_points(self) -> int:
@@ -276,9 +293,11 @@ class ManifestEntry:
 def read_manifest(path: str | os.PathLike) -> list[ManifestEntry]:
     """Entries of a manifest JSON; relative paths are taken relative to the manifest's folder."""
     p = Path(path)
+    if p.is_dir():
+        raise ManifestError(f"{p}: is a folder; give the manifest file ({p / MANIFEST_FILE}?)")
     try:
         items = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ManifestError(f"{p}: not a readable manifest JSON ({e})") from e
     if not isinstance(items, list):
         raise ManifestError(f"{p}: a manifest is a JSON list of {{path, lang, train}}")
