@@ -151,7 +151,7 @@ def write_board_pdf(
     if not 0 <= margin_mm < 1000 or not 0 <= label_mm < 1000:
         raise ConfigError(f"board pdf: --margin-mm must be in [0, 1000) mm, got {margin_mm}")
     if Path(path).suffix.lower() != ".pdf":
-        raise ConfigError(f"board pdf: {path}: the file name must end in .pdf (the board is written as a PDF)")
+        raise ConfigError(f"board pdf: {path}: the name must end in .pdf (the board is written as a PDF)")
     square_mm = config.square_length * 1000.0
     pixels_per_square = int(round(square_mm / MM_PER_INCH * dpi))
     exact_dpi = pixels_per_square * MM_PER_INCH / square_mm

@@ -47,8 +47,8 @@ def _usage() -> str:
 #: exit status of a user error (bad option, unreadable or missing file), as for a usage error
 USER_ERROR = 2
 
-#: (module, class) of the error types that mean bad input rather than a bug. Looked up in ``sys.modules`` only:
-#: an exception of a class can exist only once its module is imported, so the handler imports nothing heavy.
+#: (module, class) of the error types that mean bad input rather than a bug. Looked up in ``sys.modules``
+#: only: an exception of a class exists only once its module is imported, so the handler imports nothing.
 USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("fp3.data.errors", "DataError"),
     ("fp3.training.errors", "TrainingError"),

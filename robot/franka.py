@@ -47,7 +47,8 @@ POLYMETIS_INSTALL_HINT = (
     "the Franka driver needs the Polymetis client (facebookresearch/fairo), which is not on PyPI: build polymetis "
     "with torchcontrol from the fairo commit your NUC runs, inside this environment (`pip install -e ./polymetis` "
     "in a fairo checkout; the prebuilt `conda install -c fair-robotics polymetis` targets Python 3.8 only). "
-    "See docs/hardware.md. Without the robot, use `--robot sim`."
+    "See docs/hardware.md. Without the robot, the twin stands in (`fp3 run --robot sim`, "
+    "`fp3 collect --robot sim`)."
 )
 
 #: DROID's per-tick joint bound (relative_max_joint_delta, rad per 1/15 s step).

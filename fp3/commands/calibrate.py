@@ -87,10 +87,10 @@ class Run:
             raise ValueError(f"--method must be auto or one of {', '.join(METHODS)}, got {self.method!r}")
         least = SolveConfig().min_pairs
         if self.views < least:
-            raise ValueError(f"--views must be >= {least} (the solve needs {least} usable views), got {self.views}")
+            raise ValueError(f"--views must be >= {least} (the solve needs {least} views), got {self.views}")
         if not self.settle_s >= 0 or not 0 < self.max_rotation <= 3.14:
             raise ValueError(
-                f"--settle-s must be >= 0 and --max-rotation in (0, pi], got {self.settle_s}, {self.max_rotation}"
+                f"--settle-s must be >= 0 and --max-rotation in (0, pi]: got {self.settle_s}, {self.max_rotation}"
             )
         if not (self.max_translation_mm > 0 and self.max_rotation_deg > 0):
             raise ValueError("--max-translation-mm and --max-rotation-deg must be > 0")

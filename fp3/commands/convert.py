@@ -67,7 +67,8 @@ def main(config: Config) -> int:
     check_output_dir(config.output, option="--output")
     for name in ("workers", "n_val"):
         if getattr(config, name) < 0:
-            print(f"fp3 convert: --{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}", file=sys.stderr)
+            flag = "--" + name.replace("_", "-")
+            print(f"fp3 convert: {flag} must be >= 0, got {getattr(config, name)}", file=sys.stderr)
             return 2
     if config.merge_manifests:
         try:
@@ -84,8 +85,8 @@ def main(config: Config) -> int:
         return 2
     if Path(config.input).is_file():
         print(
-            f"fp3 convert: --input {config.input} is a file; give the folder of raw episodes (or one episode's "
-            "folder, which holds trajectory.h5)",
+            f"fp3 convert: --input {config.input} is a file; give the folder of raw episodes (or one "
+            "episode's folder, which holds trajectory.h5)",
             file=sys.stderr,
         )
         return 2

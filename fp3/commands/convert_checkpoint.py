@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from typing import Literal
 
 
@@ -43,13 +44,23 @@ def main(config: Config) -> int:
         save_checkpoint,
     )
     from fp3.model.config import ConfigError
+    from robot.paths import check_input_file, check_output_dir
+
+    # the paths first: a mistake there must not wait for a large file and a large model
+    check_input_file(config.input, option="--input")
+    check_output_dir(config.output, option="--output")
+
+    def say(text: str) -> None:
+        print(f"fp3 convert-checkpoint: {text}", file=sys.stderr, flush=True)
 
     try:
         cfg = get_config(config.model)
         kind = config.kind
         obj = None
+        say(f"reading {config.input} ...")
         if kind == "auto":
             obj = _torch_load(config.input, allow_pickle=config.allow_pickle)
+        say(f"building the {cfg.name} model and matching the file's tensors (large: a minute on CPU) ...")
             kind = "release" if isinstance(obj, dict) and "model" in obj else "uni3d"
         if kind == "release":
             model, stats, info = load_release_checkpoint(
@@ -65,7 +76,7 @@ def main(config: Config) -> int:
             stats = None
             info = {"source": config.input, "layout": "uni3d", "seed": config.seed}
     except (CheckpointError, ConfigError) as e:
-        print(f"fp3 convert-checkpoint: {e}")
+        print(f"fp3 convert-checkpoint: {e}", file=sys.stderr)
         return 2
     out = save_checkpoint(config.output, model, stats, extra=info)
     n = sum(p.numel() for p in model.parameters())

@@ -105,8 +105,8 @@ def main(config: Config) -> int:
     earlier = [n for n in EVAL_FILES if (out / n).is_file()]
     if earlier and not config.overwrite:
         print(
-            f"fp3 eval: --out {out} holds an earlier eval ({', '.join(earlier)}); pass --overwrite to replace it, "
-            "or choose another --out",
+            f"fp3 eval: --out {out} holds an earlier eval ({', '.join(earlier)}); pass --overwrite to replace "
+            "it, or choose another --out",
             file=sys.stderr,
         )
         return 2
@@ -174,6 +174,7 @@ def _policy_factory(config: Config):
         print(
             "WARNING: no --language-cache given: the policy gets a zero language embedding", file=sys.stderr
         )
+    print(f"[eval] loading the checkpoint {config.checkpoint} ...", file=sys.stderr, flush=True)
     try:
         policy = FP3ChunkPolicy.from_checkpoint(
             config.checkpoint,

@@ -53,7 +53,7 @@ def export(config: Config) -> str:
     dest = Path(config.out)
     if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
         if dest.resolve() == src.resolve() or src.resolve() in dest.resolve().parents:
-            raise CheckpointStateError(f"--out {dest} is the checkpoint being exported; choose another folder")
+            raise CheckpointStateError(f"--out {dest} is the checkpoint being exported; choose another")
         if not dest.is_dir() or not config.overwrite:
             raise CheckpointStateError(
                 f"--out {dest} already exists and is not empty; pass --overwrite to replace it, or choose "

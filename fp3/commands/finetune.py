@@ -45,4 +45,13 @@ def main(config: Config) -> int:
         config = dataclasses.replace(config, lora=None)
     elif config.lora is None:
         config = dataclasses.replace(config, lora=LoRAConfig())
+    if not config.base:
+        import sys
+
+        print(
+            "WARNING: fp3 finetune without --base: the adapters are trained on a fresh model"
+            + (f" (encoders from {config.init_uni3d})" if config.init_uni3d else ", randomly initialised")
+            + ", not on a pre-trained FP3; give --base CHECKPOINT to fine-tune one",
+            file=sys.stderr,
+        )
     return run(config, command="finetune")

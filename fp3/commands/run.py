@@ -107,6 +107,17 @@ def main(config: Config) -> int:
     if not config.scripted and not Path(config.checkpoint).exists():
         print(f"fp3 run: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
         return 2
+    # the cheap inputs first (site config, calibration, device): a mistake must not wait for a model load
+    franka_env = None
+    if config.robot == "franka":
+        franka_env = _franka_env(config)
+        if franka_env is None:
+            return 2
+    if not config.scripted:
+        from fp3.model.device import check_device
+
+        check_device(config.device)
+        print(f"fp3 run: loading the checkpoint {config.checkpoint} ...", file=sys.stderr, flush=True)
     if config.scripted:
         policy = ScriptedCirclePolicy()
     else:
@@ -138,7 +149,7 @@ def main(config: Config) -> int:
     viewer = None
     try:
         with contextlib.ExitStack() as stack:
-            env = _franka_env(config) if config.robot == "franka" else _sim_env(config, stack)
+            env = franka_env if config.robot == "franka" else _sim_env(config, stack)
             if env is None:
                 return 2
             if config.viewer:

@@ -46,7 +46,8 @@ class Collate:
         if any("lang_emb" not in it for it in items):
             raise TrainingDataError(
                 "episode(s) without a language embedding (observation/lang_fixed/language_distilbert): re-run "
-                "`fp3 convert` with a text encoder so each file stores its instruction's CLIP embedding"
+                "`fp3 convert` with a text encoder so each file stores its instruction's CLIP embedding (without "
+                "CLIP weights: --text-encoder fp3.model.language:zero_embedding, a language-free policy)"
             )
         try:
             pcs = torch.stack(
