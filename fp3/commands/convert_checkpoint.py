@@ -44,11 +44,16 @@ def main(config: Config) -> int:
         save_checkpoint,
     )
     from fp3.model.config import ConfigError
+    from robot.errors import ConfigError as PathError
     from robot.paths import check_input_file, check_output_dir
 
     # the paths first: a mistake there must not wait for a large file and a large model
-    check_input_file(config.input, option="--input")
-    check_output_dir(config.output, option="--output")
+    try:
+        check_input_file(config.input, option="--input")
+        check_output_dir(config.output, option="--output")
+    except PathError as e:
+        print(f"fp3 convert-checkpoint: {e}", file=sys.stderr)
+        return 2
 
     def say(text: str) -> None:
         print(f"fp3 convert-checkpoint: {text}", file=sys.stderr, flush=True)
@@ -60,8 +65,8 @@ def main(config: Config) -> int:
         say(f"reading {config.input} ...")
         if kind == "auto":
             obj = _torch_load(config.input, allow_pickle=config.allow_pickle)
-        say(f"building the {cfg.name} model and matching the file's tensors (large: a minute on CPU) ...")
             kind = "release" if isinstance(obj, dict) and "model" in obj else "uni3d"
+        say(f"building the {cfg.name} model and matching the file's tensors (large: a minute on CPU) ...")
         if kind == "release":
             model, stats, info = load_release_checkpoint(
                 config.input, config=cfg, use_ema=config.ema, allow_pickle=config.allow_pickle

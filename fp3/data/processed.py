@@ -192,9 +192,14 @@ class ProcessedFile:
                     raise EpisodeFormatError(f"{self.path}: missing key {key!r}")
             self.length = int(self._f["action/abs_pos"].shape[0])
             self.released = ATTR_SETTINGS not in self._f.attrs
-        except Exception:
+        except EpisodeFormatError:
             self._f.close()
             raise
+        except (KeyError, OSError, ValueError, RuntimeError) as e:  # h5py's errors on a damaged file
+            self._f.close()
+            raise EpisodeFormatError(
+                f"{self.path}: damaged HDF5 ({type(e).__name__}: {e}); convert the episode again"
+            ) from e
 
     def low_dim(self) -> dict[str, np.ndarray]:
         """Proprio and action arrays as float64: ``cartesian_position (T,6)``, ``gripper_position (T,1)``,

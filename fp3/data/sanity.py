@@ -42,7 +42,8 @@ def check_values(source: str, arrays: dict[str, npt.ArrayLike], *, positions: tu
             raise ImplausibleEpisodeError(f"{source}: {key} holds NaN or inf (first at step {_first_bad(bad)})")
         if key in positions:
             xyz = a[:, :3]
-            dist = np.linalg.norm(xyz, axis=1)
+            with np.errstate(over="ignore"):  # random bytes reach 1e308: their norm is inf, and refused
+                dist = np.linalg.norm(xyz, axis=1)
             if (far := dist > MAX_REACH_M).any():
                 t = int(np.flatnonzero(far)[0])
                 raise ImplausibleEpisodeError(
@@ -50,7 +51,8 @@ def check_values(source: str, arrays: dict[str, npt.ArrayLike], *, positions: tu
                     f"{MAX_REACH_M:g} m: not a position a robot reaches; metres expected)"
                 )
             if len(xyz) > 1:
-                step = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    step = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
                 if (jump := step > MAX_STEP_M).any():
                     t = int(np.flatnonzero(jump)[0])
                     raise ImplausibleEpisodeError(

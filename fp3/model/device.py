@@ -19,9 +19,7 @@ def check_device(device: str | None, *, option: str = "--device"):
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError) as e:
-        raise DeviceError(
-            f"{option} {device!r} is not a torch device (cpu, cuda, cuda:N, mps): {str(e).splitlines()[0]}"
-        ) from None
+        raise DeviceError(f"{option} {device}: not a torch device name (cpu, cuda, cuda:N, mps)") from None
     if dev.type == "cpu":
         return dev
     if dev.type == "cuda":

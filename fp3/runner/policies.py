@@ -139,12 +139,11 @@ def checkpoint_perception(path: str | Path) -> Any:
     """The ``PerceptionConfig`` a checkpoint's training data was converted with (its ``extra.json``
     ``perception``), or FP3's default (4000 points, the released 1 m box) when it records none (a released
     ``.pth``, an older checkpoint)."""
-    import json
-
+    from fp3.model.checkpoint import load_extra
     from fp3.perception import PerceptionConfig
 
     extra = Path(path) / "extra.json"
-    recorded = json.loads(extra.read_text()).get("perception") if extra.is_file() else None
+    recorded = load_extra(path).get("perception") if Path(path).is_dir() else None
     if not recorded:
         return PerceptionConfig()
     fields = {f.name for f in dataclasses.fields(PerceptionConfig)}
