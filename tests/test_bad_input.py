@@ -575,3 +575,31 @@ def test_sanity_bounds_pass_a_real_twin_motion():
         "ep", cartesian_position=cart, gripper_position=np.linspace(0, 1, 60),
         action_cartesian_position=cart, action_gripper_position=np.ones(60),
     )
+
+
+# ---------------------------------------------------------------------------------- 5: say so before slow work
+def test_convert_checkpoint_checks_paths_first_and_says_what_it_reads(tmp_path, capsys):
+    folder = tmp_path / "adir"
+    folder.mkdir()
+    rc, _, err = run_cli(capsys, "convert-checkpoint", "--input", str(folder), "--output", str(tmp_path / "o"))
+    assert rc == 2 and "is a folder" in one_error_line(err, "convert-checkpoint")
+    junk = tmp_path / "fp3.pth"
+    junk.write_bytes(os.urandom(2048))
+    (tmp_path / "afile").write_text("keep")
+    rc, _, err = run_cli(capsys, "convert-checkpoint", "--input", str(junk), "--output", str(tmp_path / "afile" / "o"))
+    assert rc == 2 and "--output" in one_error_line(err, "convert-checkpoint")
+    rc, _, err = run_cli(capsys, "convert-checkpoint", "--input", str(junk), "--output", str(tmp_path / "o"),
+                         "--model", "tiny")
+    lines = err.splitlines()
+    assert rc == 2 and f"reading {junk}" in lines[0]  # said before the read
+    assert str(junk) in lines[-1] and not (tmp_path / "o").exists()
+
+
+def test_finetune_without_base_warns_and_missing_text_embedding_names_the_fallback(tmp_path, capsys):
+    from fp3.training.data import Collate
+    from fp3.training.errors import TrainingDataError
+
+    rc, _, err = run_cli(capsys, "finetune", "--manifest", str(tmp_path / "none.json"), "--out", str(tmp_path / "r"))
+    assert rc != 0 and "without --base" in err and "randomly initialised" in err
+    with pytest.raises(TrainingDataError, match="fp3.model.language:zero_embedding"):
+        Collate(("wrist",))([{}])
