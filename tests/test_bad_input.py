@@ -322,7 +322,7 @@ def test_calibrate_run_checks_its_file_before_moving(tmp_path, capsys):
 )
 def test_calibrate_run_refuses_bad_options_when_read(args, words, capsys):
     rc, _, err = run_cli(capsys, "calibrate", "run", "--robot", "sim", *args)
-    assert rc == 2 and words in " ".join(err.split())
+    assert rc == 2 and words in one_error_line(err, "calibrate")
 
 
 def test_calibration_is_kept_in_a_fallback_file_when_saving_fails(tmp_path, capsys, monkeypatch):
@@ -603,3 +603,10 @@ def test_finetune_without_base_warns_and_missing_text_embedding_names_the_fallba
     assert rc != 0 and "without --base" in err and "randomly initialised" in err
     with pytest.raises(TrainingDataError, match="fp3.model.language:zero_embedding"):
         Collate(("wrist",))([{}])
+
+
+def test_run_refuses_a_record_dir_that_is_a_file(tmp_path, capsys):
+    (tmp_path / "afile").write_text("keep")
+    rc, _, err = run_cli(capsys, "run", "--scripted", "--record-dir", str(tmp_path / "afile"), "--no-viewer")
+    assert rc == 2 and "--record-dir" in one_error_line(err, "run")
+    assert (tmp_path / "afile").read_text() == "keep"

@@ -79,23 +79,25 @@ class Run:
     seed: int = 0
     """of the pose set and the validation split"""
 
-    def __post_init__(self) -> None:
-        # checked when the command line is read, before anything renders or moves
-        from calibration.solve import METHODS, SolveConfig
 
-        if self.method != "auto" and self.method not in METHODS:
-            raise ValueError(f"--method must be auto or one of {', '.join(METHODS)}, got {self.method!r}")
-        least = SolveConfig().min_pairs
-        if self.views < least:
-            raise ValueError(f"--views must be >= {least} (the solve needs {least} views), got {self.views}")
-        if not self.settle_s >= 0 or not 0 < self.max_rotation <= 3.14:
-            raise ValueError(
-                f"--settle-s must be >= 0 and --max-rotation in (0, pi]: got {self.settle_s}, {self.max_rotation}"
-            )
-        if not (self.max_translation_mm > 0 and self.max_rotation_deg > 0):
-            raise ValueError("--max-translation-mm and --max-rotation-deg must be > 0")
-        if self.width < 1 or self.height < 1:
-            raise ValueError(f"--width and --height must be >= 1, got {self.width} x {self.height}")
+def _check_run_options(cmd: Run) -> str:
+    """What is wrong with the options of ``run`` ("" when nothing), checked before anything renders or moves."""
+    from calibration.solve import METHODS, SolveConfig
+
+    least = SolveConfig().min_pairs
+    if cmd.method != "auto" and cmd.method not in METHODS:
+        return f"--method must be auto or one of {', '.join(METHODS)}, got {cmd.method!r}"
+    if cmd.views < least:
+        return f"--views must be >= {least} (the solve needs {least} views), got {cmd.views}"
+    if not cmd.settle_s >= 0:
+        return f"--settle-s must be >= 0, got {cmd.settle_s}"
+    if not 0 < cmd.max_rotation <= 3.1416:
+        return f"--max-rotation must be in (0, pi] rad, got {cmd.max_rotation}"
+    if not (cmd.max_translation_mm > 0 and cmd.max_rotation_deg > 0):
+        return "--max-translation-mm and --max-rotation-deg must be > 0"
+    if cmd.width < 1 or cmd.height < 1:
+        return f"--width and --height must be >= 1, got {cmd.width} x {cmd.height}"
+    return ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +140,9 @@ def main(config: Config) -> int:
     if isinstance(cmd, Board):
         return _board(cmd)
     if isinstance(cmd, Run):
+        if problem := _check_run_options(cmd):
+            print(f"fp3 calibrate: {problem}; nothing was moved", file=sys.stderr)
+            return 2
         return _run_real(cmd) if cmd.robot == "real" else _run_sim(cmd)
     return _verify_real(cmd) if cmd.robot == "real" else _verify_sim(cmd)
 

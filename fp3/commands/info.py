@@ -25,7 +25,9 @@ def main(config: Config) -> int:
     try:
         cfg = load_config(config.model) if Path(config.model).is_dir() else get_config(config.model)
     except (ConfigError, CheckpointError) as e:
-        print(f"fp3 info: {e}")
+        import sys
+
+        print(f"fp3 info: {e}", file=sys.stderr)
         return 2
     with torch.device("meta"):
         model = FP3Model(cfg)

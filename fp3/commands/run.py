@@ -108,6 +108,10 @@ def main(config: Config) -> int:
         print(f"fp3 run: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
         return 2
     # the cheap inputs first (site config, calibration, device): a mistake must not wait for a model load
+    if config.record_dir:
+        from robot.paths import check_output_dir
+
+        check_output_dir(config.record_dir, option="--record-dir")
     franka_env = None
     if config.robot == "franka":
         franka_env = _franka_env(config)
