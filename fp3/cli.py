@@ -65,7 +65,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("json", "JSONDecodeError"),
     ("tomllib", "TOMLDecodeError"),
     ("tomli", "TOMLDecodeError"),
-    ("safetensors_rust", "SafetensorError"),
+    ("safetensors._safetensors_rust", "SafetensorError"),
     ("safetensors", "SafetensorError"),
 )
 

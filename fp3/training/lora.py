@@ -200,14 +200,15 @@ def load_lora_checkpoint(
 
     ``base`` defaults to the recorded hint; the base's content hash must equal the recorded one.
     """
-    from safetensors.torch import load_file
-
-    from fp3.model.checkpoint import load_config, load_stats
+    from fp3.model.checkpoint import _load_safetensors, load_config, load_stats
 
     p = Path(path)
     if not is_adapter_checkpoint(p):
         raise CheckpointStateError(f"{p}: not a LoRA checkpoint (no {ADAPTER_META})")
-    meta = AdapterMeta(**json.loads((p / ADAPTER_META).read_text()))
+    try:
+        meta = AdapterMeta(**json.loads((p / ADAPTER_META).read_text()))
+    except (ValueError, TypeError) as e:  # not JSON, not text, or not the fields of an adapter
+        raise CheckpointStateError(f"{p / ADAPTER_META}: not a readable adapter description ({e})") from None
     base_path = Path(base) if base else Path(meta.base_hint)
     if not base_path.exists():
         raise CheckpointStateError(
@@ -223,5 +224,5 @@ def load_lora_checkpoint(
             f"{meta.base_sha256[:16]}...: not the same weights"
         )
     apply_lora(model, LoRAConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta.lora.items()}))
-    load_adapter_state(model, load_file(str(p / ADAPTER_WEIGHTS)), source=str(p / ADAPTER_WEIGHTS))
+    load_adapter_state(model, _load_safetensors(p / ADAPTER_WEIGHTS), source=str(p / ADAPTER_WEIGHTS))
     return model.to(device).eval(), load_stats(p), meta

@@ -118,8 +118,8 @@ def existing_run(out: str | os.PathLike) -> list[str]:
 
 
 def _holds_something(p: Path) -> bool:
-    """A file, or a folder with anything in it (an empty folder left by a refused start is not a run)."""
-    return p.is_file() or (p.is_dir() and any(p.iterdir()))
+    """A non-empty file, or a folder with anything in it (empty ones left by a failed start are not a run)."""
+    return (p.is_file() and p.stat().st_size > 0) or (p.is_dir() and any(p.iterdir()))
 
 
 def check_out(out: str | os.PathLike, *, resume: bool, overwrite: bool) -> None:
