@@ -21,7 +21,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def md5s(root: Path) -> dict[str, str]:
     """md5 of every file under ``root`` (the proof that nothing was touched)."""
     return {
-        str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()
+        str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
     }
 
 
@@ -53,7 +55,9 @@ def in_tmp(tmp_path, monkeypatch):
 def manifest(tmp_path_factory):
     from fp3.training.synthetic import write_synthetic_dataset
 
-    return write_synthetic_dataset(tmp_path_factory.mktemp("data"), n_train=2, n_val=0, length=12, n_points=64)
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("data"), n_train=2, n_val=0, length=12, n_points=64
+    )
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +85,24 @@ def fake_run(out: Path, steps: tuple[int, ...] = (2,)) -> None:
     (out / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
 
 
-TRAIN = ("--model", "tiny", "--global-batch", "2", "--micro-batch", "1", "--noise-samples", "2", "--num-workers",
-         "0", "--no-progress", "--no-tensorboard", "--val-every", "0", "--action-eval-every", "0")
+TRAIN = (
+    "--model",
+    "tiny",
+    "--global-batch",
+    "2",
+    "--micro-batch",
+    "1",
+    "--noise-samples",
+    "2",
+    "--num-workers",
+    "0",
+    "--no-progress",
+    "--no-tensorboard",
+    "--val-every",
+    "0",
+    "--action-eval-every",
+    "0",
+)
 
 
 # ---------------------------------------------------------------------------------- 1: nothing overwritten
@@ -90,7 +110,9 @@ def test_train_refuses_an_out_holding_a_run(manifest, tmp_path, capsys):
     out = tmp_path / "run"
     fake_run(out)
     before = md5s(out)
-    rc, _, err = run_cli(capsys, "train", "--manifest", str(manifest), "--out", str(out), "--steps", "1", *TRAIN)
+    rc, _, err = run_cli(
+        capsys, "train", "--manifest", str(manifest), "--out", str(out), "--steps", "1", *TRAIN
+    )
     line = one_error_line(err, "train")
     assert rc != 0 and f"--out {out}" in line and "--resume" in line and "--overwrite" in line
     assert md5s(out) == before
@@ -139,8 +161,18 @@ def test_overwrite_replaces_the_old_run_and_export_names_the_step(manifest, tmp_
     out = tmp_path / "run"
     fake_run(out, steps=(2,))
     rc, _, err = run_cli(
-        capsys, "train", "--manifest", str(manifest), "--out", str(out), "--steps", "1", "--keep-last", "1",
-        "--overwrite", *TRAIN,
+        capsys,
+        "train",
+        "--manifest",
+        str(manifest),
+        "--out",
+        str(out),
+        "--steps",
+        "1",
+        "--keep-last",
+        "1",
+        "--overwrite",
+        *TRAIN,
     )
     assert rc == 0, err
     root = out / "checkpoints"
@@ -215,7 +247,13 @@ def test_broken_checkpoints_are_one_line_each(tiny_checkpoint, tmp_path, capsys)
     for name, (folder, words) in _broken_checkpoints(tmp_path / "bad", tiny_checkpoint).items():
         before = md5s(folder)
         rc, _, err = run_cli(
-            capsys, "eval", "--checkpoint", str(folder), "--out", str(tmp_path / f"ev-{name}"), "--zero-language"
+            capsys,
+            "eval",
+            "--checkpoint",
+            str(folder),
+            "--out",
+            str(tmp_path / f"ev-{name}"),
+            "--zero-language",
         )
         line = one_error_line(err, "eval")
         assert rc == 2 and str(folder) in line and words in line, (name, line)
@@ -227,7 +265,7 @@ def test_debug_shows_the_traceback_and_bugs_keep_theirs(tmp_path, capsys, monkey
 
     with pytest.raises(ConfigError):
         main(["--debug", "calibrate", "board", "--out", str(tmp_path / "b.png")])
-    import fp3.commands.info as info
+    from fp3.commands import info
 
     def buggy(config):
         return {}["not a user error"]
@@ -239,12 +277,23 @@ def test_debug_shows_the_traceback_and_bugs_keep_theirs(tmp_path, capsys, monkey
 
 @pytest.mark.parametrize(
     ("overrides", "words"),
-    [('{"width": "wide"}', "'width'"), ('{"bogus": 1}', "bogus"), ('{"noise_samples": "x"}', "noise_samples"),
-     ("[1]", "JSON object")],
+    [
+        ('{"width": "wide"}', "'width'"),
+        ('{"bogus": 1}', "bogus"),
+        ('{"noise_samples": "x"}', "noise_samples"),
+        ("[1]", "JSON object"),
+    ],
 )
 def test_bad_model_overrides_name_the_field(overrides, words, manifest, tmp_path, capsys):
     rc, _, err = run_cli(
-        capsys, "train", "--manifest", str(manifest), "--out", str(tmp_path / "r"), "--model-overrides", overrides,
+        capsys,
+        "train",
+        "--manifest",
+        str(manifest),
+        "--out",
+        str(tmp_path / "r"),
+        "--model-overrides",
+        overrides,
         *TRAIN,
     )
     line = one_error_line(err, "train")
@@ -263,7 +312,9 @@ def test_bad_device_is_one_line_before_loading(device, tiny_checkpoint, tmp_path
     )
     line = one_error_line(err, "eval")
     assert rc == 2 and f"--device {device}" in line
-    rc, _, err = run_cli(capsys, "train", "--manifest", "m.json", "--device", device, "--out", str(tmp_path / "r"))
+    rc, _, err = run_cli(
+        capsys, "train", "--manifest", "m.json", "--device", device, "--out", str(tmp_path / "r")
+    )
     assert rc != 0 and f"--device {device}" in one_error_line(err, "train")
 
 
@@ -318,7 +369,11 @@ def test_calibrate_run_checks_its_file_before_moving(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     ("args", "words"),
-    [(("--method", "bogus"), "--method"), (("--views", "0"), "--views"), (("--settle-s", "-1"), "--settle-s")],
+    [
+        (("--method", "bogus"), "--method"),
+        (("--views", "0"), "--views"),
+        (("--settle-s", "-1"), "--settle-s"),
+    ],
 )
 def test_calibrate_run_refuses_bad_options_when_read(args, words, capsys):
     rc, _, err = run_cli(capsys, "calibrate", "run", "--robot", "sim", *args)
@@ -333,8 +388,17 @@ def test_calibration_is_kept_in_a_fallback_file_when_saving_fails(tmp_path, caps
     from robot.types import CameraRole
 
     entry = CalibrationEntry(
-        serial="123", role=CameraRole.THIRD_PERSON, T_parent_cam=np.eye(4), method="tsai", n_views=12,
-        n_inliers=12, residuals={}, K=np.eye(3), image_size=(640, 360), timestamp=time.time(), duration_s=1.0,
+        serial="123",
+        role=CameraRole.THIRD_PERSON,
+        T_parent_cam=np.eye(4),
+        method="tsai",
+        n_views=12,
+        n_inliers=12,
+        residuals={},
+        K=np.eye(3),
+        image_size=(640, 360),
+        timestamp=time.time(),
+        duration_s=1.0,
     )
     monkeypatch.setattr("calibration.store.entry_from_result", lambda *a, **k: entry)
 
@@ -394,8 +458,16 @@ def test_collect_refuses_a_speed_that_cannot_move(speed, tmp_path, capsys):
     if not plan.is_file():
         plan = next((Path(__file__).parents[1] / "examples").glob("*plan*.toml"))
     rc, _, err = run_cli(
-        capsys, "collect", "--plan", str(plan), "--teleop", "scripted", "--root", str(tmp_path / "r"),
-        "--scripted-speed", speed,
+        capsys,
+        "collect",
+        "--plan",
+        str(plan),
+        "--teleop",
+        "scripted",
+        "--root",
+        str(tmp_path / "r"),
+        "--scripted-speed",
+        speed,
     )
     assert rc == 2 and "--scripted-speed" in one_error_line(err, "collect")
     assert not (tmp_path / "r").exists()  # no partial episode, no failures filed
@@ -404,7 +476,9 @@ def test_collect_refuses_a_speed_that_cannot_move(speed, tmp_path, capsys):
 def test_collect_refuses_a_root_that_is_a_file(tmp_path, capsys):
     plan = next((Path(__file__).parents[1] / "examples").glob("*plan*.toml"))
     (tmp_path / "root").write_text("keep")
-    rc, _, err = run_cli(capsys, "collect", "--plan", str(plan), "--teleop", "scripted", "--root", str(tmp_path / "root"))
+    rc, _, err = run_cli(
+        capsys, "collect", "--plan", str(plan), "--teleop", "scripted", "--root", str(tmp_path / "root")
+    )
     assert rc == 2 and "--root" in one_error_line(err, "collect")
     assert (tmp_path / "root").read_text() == "keep"
 
@@ -430,7 +504,9 @@ def test_run_reads_the_site_config_and_calibration_before_the_checkpoint(tmp_pat
     site = write_fake_site(tmp_path)  # names calib.json, which does not exist
     ck = tmp_path / "ck"
     ck.mkdir()
-    rc, _, err = run_cli(capsys, "run", "--robot", "franka", "--site-config", str(site), "--checkpoint", str(ck))
+    rc, _, err = run_cli(
+        capsys, "run", "--robot", "franka", "--site-config", str(site), "--checkpoint", str(ck)
+    )
     line = one_error_line(err, "run")
     assert rc == 2 and "calib.json" in line
 
@@ -485,8 +561,21 @@ def test_convert_refuses_implausible_episodes_by_name(tmp_path, capsys):
         bad[str(ep)] = words
     raw_before = md5s(raw)
     out = tmp_path / "out"
-    rc, text, err = run_cli(capsys, "convert", "--input", str(raw), "--output", str(out), "--n-points", "32",
-                            "--workers", "1", "--n-val", "0", "--no-progress")
+    rc, text, err = run_cli(
+        capsys,
+        "convert",
+        "--input",
+        str(raw),
+        "--output",
+        str(out),
+        "--n-points",
+        "32",
+        "--workers",
+        "1",
+        "--n-val",
+        "0",
+        "--no-progress",
+    )
     assert rc == 1, text + err
     assert "4 of 6 episode(s) failed" in one_error_line(err, "convert")
     for ep, words in bad.items():
@@ -500,8 +589,21 @@ def test_convert_refuses_implausible_episodes_by_name(tmp_path, capsys):
     assert md5s(raw) == raw_before
     # a rerun gives the same answer, and leaves the good output alone
     out_before = md5s(out)
-    rc2, _, _ = run_cli(capsys, "convert", "--input", str(raw), "--output", str(out), "--n-points", "32",
-                        "--workers", "1", "--n-val", "0", "--no-progress")
+    rc2, _, _ = run_cli(
+        capsys,
+        "convert",
+        "--input",
+        str(raw),
+        "--output",
+        str(out),
+        "--n-points",
+        "32",
+        "--workers",
+        "1",
+        "--n-val",
+        "0",
+        "--no-progress",
+    )
     assert rc2 == 1 and md5s(out) == out_before
 
 
@@ -513,11 +615,25 @@ def test_convert_leaves_out_an_earlier_output_that_is_not_plausible(tmp_path, ca
     raw = tmp_path / "raw"
     eps = [write_episode(raw, 4, now=1_700_000_000 + i) for i in range(2)]
     out = tmp_path / "out"
-    args = ("convert", "--input", str(raw), "--output", str(out), "--n-points", "32", "--workers", "1",
-            "--n-val", "0", "--no-progress")
+    args = (
+        "convert",
+        "--input",
+        str(raw),
+        "--output",
+        str(out),
+        "--n-points",
+        "32",
+        "--workers",
+        "1",
+        "--n-val",
+        "0",
+        "--no-progress",
+    )
     assert run_cli(capsys, *args)[0] == 0
     # an output written by an older version, with a NaN in its actions: skipped as converted, but not listed
-    (p0,) = [Path(e.path) for e in read_manifest(out / "manifest.json") if Path(e.path).parent.name == eps[0].name]
+    (p0,) = [
+        Path(e.path) for e in read_manifest(out / "manifest.json") if Path(e.path).parent.name == eps[0].name
+    ]
     with h5py.File(p0, "a") as f:
         a = f["action/abs_pos"][()]
         a[0, 0] = np.nan
@@ -540,23 +656,52 @@ def test_convert_refuses_bad_options_before_converting(args, code, words, tmp_pa
     from test_raw_episode import write_episode
 
     write_episode(tmp_path / "raw", 3, now=1_700_000_000)
-    rc, _, err = run_cli(capsys, "convert", "--input", str(tmp_path / "raw"), "--output", str(tmp_path / "out"),
-                         "--no-progress", *args)
+    rc, _, err = run_cli(
+        capsys,
+        "convert",
+        "--input",
+        str(tmp_path / "raw"),
+        "--output",
+        str(tmp_path / "out"),
+        "--no-progress",
+        *args,
+    )
     assert rc == code and words in one_error_line(err, "convert")
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.h5"))
 
 
 def test_convert_refuses_empty_input_and_bad_paths(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
-    rc, _, err = run_cli(capsys, "convert", "--input", str(tmp_path / "empty"), "--output", str(tmp_path / "o"),
-                         "--no-progress")
+    rc, _, err = run_cli(
+        capsys,
+        "convert",
+        "--input",
+        str(tmp_path / "empty"),
+        "--output",
+        str(tmp_path / "o"),
+        "--no-progress",
+    )
     assert rc == 2 and "no raw episodes" in one_error_line(err, "convert")
     (tmp_path / "afile").write_text("keep")
-    rc, _, err = run_cli(capsys, "convert", "--input", str(tmp_path / "empty"), "--output",
-                         str(tmp_path / "afile" / "out"), "--no-progress")
+    rc, _, err = run_cli(
+        capsys,
+        "convert",
+        "--input",
+        str(tmp_path / "empty"),
+        "--output",
+        str(tmp_path / "afile" / "out"),
+        "--no-progress",
+    )
     assert rc == 2 and "--output" in one_error_line(err, "convert") and "is a file" in err
-    rc, _, err = run_cli(capsys, "convert", "--input", str(tmp_path / "afile"), "--output", str(tmp_path / "o"),
-                         "--no-progress")
+    rc, _, err = run_cli(
+        capsys,
+        "convert",
+        "--input",
+        str(tmp_path / "afile"),
+        "--output",
+        str(tmp_path / "o"),
+        "--no-progress",
+    )
     assert rc == 2 and "is a file" in one_error_line(err, "convert")
     assert (tmp_path / "afile").read_text() == "keep"
 
@@ -572,8 +717,11 @@ def test_sanity_bounds_pass_a_real_twin_motion():
     cart = np.c_[xyz, np.full((60, 3), [np.pi, 0.0, -np.pi])]
     assert np.linalg.norm(np.diff(xyz, axis=0), axis=1).max() < MAX_STEP_M
     check_raw_episode(
-        "ep", cartesian_position=cart, gripper_position=np.linspace(0, 1, 60),
-        action_cartesian_position=cart, action_gripper_position=np.ones(60),
+        "ep",
+        cartesian_position=cart,
+        gripper_position=np.linspace(0, 1, 60),
+        action_cartesian_position=cart,
+        action_gripper_position=np.ones(60),
     )
 
 
@@ -581,15 +729,20 @@ def test_sanity_bounds_pass_a_real_twin_motion():
 def test_convert_checkpoint_checks_paths_first_and_says_what_it_reads(tmp_path, capsys):
     folder = tmp_path / "adir"
     folder.mkdir()
-    rc, _, err = run_cli(capsys, "convert-checkpoint", "--input", str(folder), "--output", str(tmp_path / "o"))
+    rc, _, err = run_cli(
+        capsys, "convert-checkpoint", "--input", str(folder), "--output", str(tmp_path / "o")
+    )
     assert rc == 2 and "is a folder" in one_error_line(err, "convert-checkpoint")
     junk = tmp_path / "fp3.pth"
     junk.write_bytes(os.urandom(2048))
     (tmp_path / "afile").write_text("keep")
-    rc, _, err = run_cli(capsys, "convert-checkpoint", "--input", str(junk), "--output", str(tmp_path / "afile" / "o"))
+    rc, _, err = run_cli(
+        capsys, "convert-checkpoint", "--input", str(junk), "--output", str(tmp_path / "afile" / "o")
+    )
     assert rc == 2 and "--output" in one_error_line(err, "convert-checkpoint")
-    rc, _, err = run_cli(capsys, "convert-checkpoint", "--input", str(junk), "--output", str(tmp_path / "o"),
-                         "--model", "tiny")
+    rc, _, err = run_cli(
+        capsys, "convert-checkpoint", "--input", str(junk), "--output", str(tmp_path / "o"), "--model", "tiny"
+    )
     lines = err.splitlines()
     assert rc == 2 and f"reading {junk}" in lines[0]  # said before the read
     assert str(junk) in lines[-1] and not (tmp_path / "o").exists()
@@ -599,7 +752,9 @@ def test_finetune_without_base_warns_and_missing_text_embedding_names_the_fallba
     from fp3.training.data import Collate
     from fp3.training.errors import TrainingDataError
 
-    rc, _, err = run_cli(capsys, "finetune", "--manifest", str(tmp_path / "none.json"), "--out", str(tmp_path / "r"))
+    rc, _, err = run_cli(
+        capsys, "finetune", "--manifest", str(tmp_path / "none.json"), "--out", str(tmp_path / "r")
+    )
     assert rc != 0 and "without --base" in err and "randomly initialised" in err
     with pytest.raises(TrainingDataError, match="fp3.model.language:zero_embedding"):
         Collate(("wrist",))([{}])

@@ -19,7 +19,6 @@ import dataclasses
 import sys
 from typing import Literal
 
-
 #: what an eval writes into --out (an --out holding any of them is an earlier eval)
 EVAL_FILES = ("trials.jsonl", "trials.csv", "results.md", "results.csv")
 

@@ -39,7 +39,9 @@ def check_values(source: str, arrays: dict[str, npt.ArrayLike], *, positions: tu
             continue
         bad = ~np.isfinite(a)
         if bad.any():
-            raise ImplausibleEpisodeError(f"{source}: {key} holds NaN or inf (first at step {_first_bad(bad)})")
+            raise ImplausibleEpisodeError(
+                f"{source}: {key} holds NaN or inf (first at step {_first_bad(bad)})"
+            )
         if key in positions:
             xyz = a[:, :3]
             with np.errstate(over="ignore"):  # random bytes reach 1e308: their norm is inf, and refused

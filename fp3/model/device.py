@@ -18,7 +18,7 @@ def check_device(device: str | None, *, option: str = "--device"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError) as e:
+    except (RuntimeError, TypeError, ValueError):
         raise DeviceError(f"{option} {device}: not a torch device name (cpu, cuda, cuda:N, mps)") from None
     if dev.type == "cpu":
         return dev

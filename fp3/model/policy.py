@@ -117,7 +117,6 @@ class FP3Policy:
     ) -> FP3Policy:
         """From our checkpoint folder, or a released FP3 ``.pth`` (recognised by being a file, not a folder)."""
         from fp3.model.checkpoint import load_checkpoint, load_release_checkpoint
-
         from fp3.model.device import check_device
 
         dev = check_device(device) if not isinstance(device, torch.device) else device
