@@ -54,7 +54,9 @@ def export(config: Config) -> str:
     if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
         if dest.resolve() == src.resolve() or src.resolve() in dest.resolve().parents:
             raise CheckpointStateError(f"--out {dest} is the checkpoint being exported; choose another")
-        if not dest.is_dir() or not config.overwrite:
+        if not dest.is_dir():
+            raise CheckpointStateError(f"--out {dest} is a file; a checkpoint is a folder")
+        if not config.overwrite:
             raise CheckpointStateError(
                 f"--out {dest} already exists and is not empty; pass --overwrite to replace it, or choose "
                 "another folder"
