@@ -765,3 +765,19 @@ def test_run_refuses_a_record_dir_that_is_a_file(tmp_path, capsys):
     rc, _, err = run_cli(capsys, "run", "--scripted", "--record-dir", str(tmp_path / "afile"), "--no-viewer")
     assert rc == 2 and "--record-dir" in one_error_line(err, "run")
     assert (tmp_path / "afile").read_text() == "keep"
+
+
+def test_check_device_accepts_what_exists_and_names_what_does_not():
+    import torch
+
+    from fp3.model.device import DeviceError, check_device
+
+    assert check_device("cpu") == torch.device("cpu")
+    assert check_device(None).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if torch.cuda.is_available():
+        assert check_device("cuda:0") == torch.device("cuda:0")
+    else:
+        with pytest.raises(DeviceError, match="--device cuda: no CUDA GPU"):
+            check_device("cuda")
+    with pytest.raises(DeviceError, match="--device gpu0: not a torch device"):
+        check_device("gpu0")
