@@ -1,6 +1,7 @@
 """Benchmark of an FP3 training step: samples per second, peak memory, and the paper's run time extrapolated.
 
-Run: python bench/train.py [--quick]
+Run: python bench/train.py [--quick]; python bench/train.py --recipe [--quick] for the clean_table recipe, whole
+(data loading included), before and after issue 14, idle and beside a CPU-bound process.
 
 A "sample" is one dataset window (To = 2 frames of two 4000-point clouds, a 16-step chunk) noised K = 8 times,
 as in pre-training. Each row times the whole optimiser step the loop runs (per-item noise, forward, backward,
@@ -221,5 +222,86 @@ def main() -> None:
     print(f"same outputs: max |difference| {diff:.1e}")
 
 
+# ------------------------------------------------------------------------------------------ the recipe, whole
+#: the clean_table recipe before issue 14 (checkpoint README of clean_table_tiny, first version): 4000-point
+#: clouds that the model thinned to 1024, K = 8, micro-batch 32, torch's default threads (one per core)
+RECIPE_BEFORE = {"n_points": 4000, "noise_samples": 8, "micro_batch": 32, "threads": "cores"}
+#: the recipe now: clouds converted at the 1024 points tiny encodes, K = 4, one micro-batch, threads from the load
+RECIPE_NOW = {"n_points": 1024, "noise_samples": 4, "micro_batch": 64, "threads": "auto"}
+
+
+def _burn(stop) -> None:  # pragma: no cover - runs in a child process
+    x = 0
+    while not stop.is_set():
+        x = (x * 1103515245 + 12345) % 2**31
+
+
+def recipe_samples_per_s(recipe: dict, manifest: Path, out: Path, *, steps: int) -> float:
+    """Median samples/s of the logged windows after the first of a real ``fp3 train`` run (data loading,
+    per-item noise, forward, backward, AdamW, EMA), in a fresh process so the thread setting takes effect."""
+    import json
+    import os
+    import subprocess
+
+    env = dict(os.environ)
+    env.pop("OMP_NUM_THREADS", None)
+    if recipe["threads"] == "cores":
+        env["OMP_NUM_THREADS"] = str(len(os.sched_getaffinity(0)))
+    cmd = [
+        sys.executable, "-m", "fp3.cli", "train", "--manifest", str(manifest), "--out", str(out),
+        "--model", "tiny", "--model-overrides",
+        json.dumps({"proprio_angles": "sincos", "point_encoder": {"patch_dropout": 0.25}}),
+        "--noise-samples", str(recipe["noise_samples"]), "--steps", str(steps), "--global-batch", "64",
+        "--micro-batch", str(recipe["micro_batch"]), "--num-workers", "1", "--ema", "--log-every", "3",
+        "--val-every", "0", "--action-eval-every", "0", "--save-every", str(steps), "--no-progress",
+        "--no-tensorboard",
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, env=env, capture_output=True)
+    rates = [json.loads(x)["train/samples_per_s"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    return float(np.median(rates[1:]))
+
+
+def bench_recipe(*, steps: int) -> None:
+    """The clean_table recipe before and now, side by side, on an idle machine and with one CPU-bound process
+    beside it (what a shared machine does), alternating so that load changes hit both alike."""
+    import multiprocessing as mp
+    import tempfile
+
+    from fp3.training.synthetic import write_synthetic_dataset
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        manifests = {
+            n: write_synthetic_dataset(root / f"data{n}", n_train=8, n_val=0, length=40, n_points=n, seed=0)
+            for n in (RECIPE_BEFORE["n_points"], RECIPE_NOW["n_points"])
+        }
+        for load in ("idle", "one CPU-bound process beside it"):
+            stop = mp.Event()
+            burner = mp.Process(target=_burn, args=(stop,), daemon=True) if load != "idle" else None
+            if burner is not None:
+                burner.start()
+            try:
+                got: dict[str, list[float]] = {"before": [], "now": []}
+                for rep in range(2):
+                    for name, recipe in (("before", RECIPE_BEFORE), ("now", RECIPE_NOW)):
+                        out = root / f"run-{name}-{rep}-{len(rows)}"
+                        got[name].append(
+                            recipe_samples_per_s(recipe, manifests[recipe["n_points"]], out, steps=steps)
+                        )
+            finally:
+                if burner is not None:
+                    stop.set()
+                    burner.join()
+            before, now = float(np.median(got["before"])), float(np.median(got["now"]))
+            rows.append((load, "before (4000 pts, K 8, micro 32, threads = cores)", f"{before:.1f}", "1.00"))
+            rows.append((load, "now (1024 pts, K 4, micro 64, threads from load)", f"{now:.1f}", f"{now / before:.2f}"))
+    print()
+    print_table(rows, ("machine", "clean_table recipe, whole fp3 train step", "samples/s", "ratio"))
+
+
 if __name__ == "__main__":
-    main()
+    if "--recipe" in sys.argv:
+        bench_recipe(steps=7 if "--quick" in sys.argv else 13)
+    else:
+        main()
