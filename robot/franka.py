@@ -6,7 +6,7 @@ talks to both over gRPC. ``polymetis`` is imported when the driver connects, nev
 
 Control, as FP3 and DROID use it: at 15 Hz an absolute flange target (base frame, already filtered by the shared
 safety layer in :meth:`robot.Robot.command`) is turned into joint targets by damped-least-squares IK on the
-twin's Panda model (:mod:`robot.kinematics`), bounded per tick, clamped to the joint limits less a margin, and
+twin's Panda model (:mod:`robot.kinematics`), scaled as a whole to the per-tick bound, clamped to the joint limits less a margin, and
 streamed with ``update_desired_joint_positions`` to a joint impedance controller started once at connect.
 
 Faults: a refused or lost connection, a controller that stopped (a Franka reflex, a limit, the user stop), or an
@@ -71,7 +71,7 @@ class FrankaConfig:
             server's ``default_Kx`` to the joint gains (HybridJointImpedanceControl, the controller DROID ran);
             False is plain joint impedance with ``Kq``, ``Kqd``.
         max_joint_delta_per_tick: bound (rad) on each joint target's distance from the measured joint, per tick
-            (DROID: 0.2 rad per 1/15 s).
+            (DROID: 0.2 rad per 1/15 s); a larger step is scaled down as a whole, keeping its direction.
         check_controller_every_tick: ask the server whether the controller still runs before each update, so a
             controller ended by a reflex is reported at once instead of after a rejected update.
         home_joint_positions: the posture of ``home()`` (DROID's reset pose [0, -pi/5, 0, -4pi/5, 0, 3pi/5, 0]).
@@ -167,6 +167,17 @@ def gripper_width_from_position(position: float, max_width: float) -> float:
     if not max_width > 0:
         raise ValueError(f"max_width must be positive, got {max_width}")
     return float(max_width * (1.0 - min(max(float(position), 0.0), 1.0)))
+
+
+def scale_joint_step(delta: FloatArray, max_delta: float) -> FloatArray:
+    """The joint step ``delta`` (rad) scaled as a whole so that no joint moves more than ``max_delta``.
+
+    As DROID's ``RobotIKSolver.joint_velocity_to_delta`` does: clipping each joint on its own would turn the step (and so the
+    flange's path) towards the joints that happen to be within the bound.
+    """
+    delta = np.asarray(delta, dtype=np.float64)
+    largest = float(np.max(np.abs(delta)))
+    return delta * (max_delta / largest) if largest > max_delta else delta
 
 
 def _import_polymetis() -> Any:
@@ -405,8 +416,8 @@ class FrankaRobot(Robot):
         if not result.converged:
             log.warning("IK did not converge (%.1f mm, %.2f deg off); sending the closest joints found",
                         result.position_error * 1e3, math.degrees(result.rotation_error))
-        step = self.config.max_joint_delta_per_tick
-        q = np.clip(result.q, state.joint_positions - step, state.joint_positions + step)
+        q = state.joint_positions + scale_joint_step(result.q - state.joint_positions,
+                                                     self.config.max_joint_delta_per_tick)
         q, _ = self.safety.clamp_joint_targets(q)
         return q
 

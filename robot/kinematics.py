@@ -45,7 +45,8 @@ class IKConfig:
         rotation_tolerance: ... and the orientation error is below this (rad).
         max_step: largest joint change (rad) in one iteration, per joint.
         nullspace_gain: fraction of the distance to ``home`` taken per iteration in the Jacobian's null space.
-        joint_limit_margin: the solution stays this far (rad) inside the Panda's joint limits.
+        joint_limit_margin: the solution stays this far (rad) inside the Polymetis server's joint limits
+            (:data:`robot.panda.JOINT_LIMITS`), as the safety layer's targets do.
         rotation_weight: weight (m/rad) of the orientation error against the position error.
     """
 
@@ -55,7 +56,7 @@ class IKConfig:
     rotation_tolerance: float = 1e-3
     max_step: float = 0.2
     nullspace_gain: float = 0.05
-    joint_limit_margin: float = 0.1
+    joint_limit_margin: float = panda.JOINT_LIMIT_MARGIN
     rotation_weight: float = 0.5
 
     def __post_init__(self) -> None:
@@ -67,8 +68,7 @@ class IKConfig:
             raise ConfigError(f"ik.max_iterations must be at least 1, got {self.max_iterations}")
         if not 0 <= self.nullspace_gain <= 1:
             raise ConfigError(f"ik.nullspace_gain must be in [0, 1], got {self.nullspace_gain}")
-        if not 0 <= self.joint_limit_margin < 0.5:
-            raise ConfigError(f"ik.joint_limit_margin must be in [0, 0.5) rad, got {self.joint_limit_margin}")
+        panda.check_joint_limit_margin("ik.joint_limit_margin", self.joint_limit_margin)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,9 @@ class SafetyConfig:
         workspace_max: upper corner (m) of that box.
         max_translation_per_tick: bound (m) on the target's distance from the measured flange position.
         max_rotation_per_tick: bound (rad) on the target's rotation from the measured flange orientation.
-        joint_limit_margin: joint targets are kept this far (rad) inside the Panda's joint limits.
+        joint_limit_margin: joint targets are kept this far (rad) inside the joint limits the Polymetis server
+            enforces (:data:`robot.panda.JOINT_LIMITS`); at least the 0.2 rad where its safety controller pushes
+            back (see :mod:`robot.panda`).
         rotation_tolerance: how far from orthonormal (max abs entry of R^T R - I) a target may be before
             it is refused as malformed.
     """
@@ -42,7 +44,7 @@ class SafetyConfig:
     workspace_max: tuple[float, float, float] = (0.85, 0.65, 0.95)
     max_translation_per_tick: float = 0.075
     max_rotation_per_tick: float = 0.15
-    joint_limit_margin: float = 0.1
+    joint_limit_margin: float = panda.JOINT_LIMIT_MARGIN
     rotation_tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -56,8 +58,7 @@ class SafetyConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"safety.{name} must be a positive number, got {value}")
-        if not 0 <= self.joint_limit_margin < 0.5:
-            raise ConfigError(f"safety.joint_limit_margin must be in [0, 0.5) rad, got {self.joint_limit_margin}")
+        panda.check_joint_limit_margin("safety.joint_limit_margin", self.joint_limit_margin)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -138,6 +138,24 @@ def test_joint_targets_are_bounded_per_tick(servers) -> None:  # noqa: ANN001
     assert np.max(np.abs(sent - state.joint_positions)) <= 0.01 + 1e-6
 
 
+def test_a_bounded_joint_step_keeps_the_direction_of_the_ik_step(servers) -> None:  # noqa: ANN001
+    """DROID scales the whole joint step (RobotIKSolver.joint_velocity_to_delta); clipping each joint alone
+    would bend the step towards the joints that happen to be small."""
+    with _robot(max_joint_delta_per_tick=0.05) as robot:
+        state = robot.state()
+        target = state.T_base_flange.copy()
+        target[:3, 3] += [0.06, -0.03, 0.05]
+        q = robot.joint_targets(target, state)
+        ik_step = robot.last_ik.q - state.joint_positions
+    step = q - state.joint_positions
+    assert np.max(np.abs(ik_step)) > 0.1  # the IK step is well over the bound ...
+    assert np.max(np.abs(step)) == pytest.approx(0.05)  # ... so the largest joint moves exactly the bound
+    np.testing.assert_allclose(step, ik_step * (0.05 / np.max(np.abs(ik_step))), atol=1e-12)
+    small = np.abs(ik_step) < 0.05
+    assert small.any()  # a joint under the bound on its own is scaled too (a per-joint clip would keep it)
+    assert np.all(np.abs(step[small]) < np.abs(ik_step[small]))
+
+
 def test_gripper_commands_map_to_width_and_repeats_are_not_resent(servers) -> None:  # noqa: ANN001
     _, gripper_server = servers
     with _robot(gripper_speed=0.07, gripper_force=0.2) as robot:

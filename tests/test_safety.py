@@ -7,7 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from robot import Action, ConfigError, RobotState, SafetyConfig, SafetyLayer
+from robot import panda
 from robot.geometry import make_pose, rotation_angle
+from robot.kinematics import IKConfig
 from robot.panda import HOME_JOINT_POSITIONS, JOINT_LIMITS
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
@@ -106,18 +108,53 @@ def test_latched_stop_refuses_until_released():
 
 
 def test_joint_targets_are_kept_inside_the_limits_less_the_margin():
-    layer = SafetyLayer(SafetyConfig(joint_limit_margin=0.1))
+    layer = SafetyLayer(SafetyConfig(joint_limit_margin=0.3))
     lower, upper = JOINT_LIMITS
     q = upper + 0.5
     q_safe, clamped = layer.clamp_joint_targets(q)
     assert clamped
-    np.testing.assert_allclose(q_safe, upper - 0.1)
+    np.testing.assert_allclose(q_safe, upper - 0.3)
+    q_safe, _ = layer.clamp_joint_targets(lower - 0.5)
+    np.testing.assert_allclose(q_safe, lower + 0.3)
     q_inside = (lower + upper) / 2
     q_same, clamped = layer.clamp_joint_targets(q_inside)
     assert not clamped
     np.testing.assert_array_equal(q_same, q_inside)
     with pytest.raises(ValueError):
         layer.clamp_joint_targets(np.full(7, np.nan))
+
+
+def test_joint_limits_are_the_polymetis_hardware_files():
+    """fairo polymetis/conf/robot_client/franka_hardware.yaml, limits.joint_pos_lower / joint_pos_upper (DROID's
+    config/panda/franka_hardware.yaml has the same numbers); its safety_controller.margins.joint_pos is 0.2."""
+    lower, upper = JOINT_LIMITS
+    assert lower.tolist() == [-2.80, -1.66, -2.80, -2.97, -2.80, 0.08, -2.80]
+    assert upper.tolist() == [2.80, 1.66, 2.80, -0.17, 2.80, 3.65, 2.80]
+    assert panda.POLYMETIS_PUSHBACK_MARGIN == 0.2
+    # Tighter than "datasheet less 0.1 rad" on joints 2, 4 and 6, by up to 2.8 mrad.
+    d_lo, d_hi = panda.DATASHEET_JOINT_LIMITS
+    tighter = np.maximum(lower - (d_lo + 0.1), (d_hi - 0.1) - upper)
+    assert np.flatnonzero(tighter > 0).tolist() == [1, 3, 5]
+    assert tighter.max() == pytest.approx(0.0028, abs=1e-9)
+
+
+def test_default_joint_targets_stay_out_of_polymetis_pushback_zone():
+    layer = SafetyLayer()
+    lower, upper = JOINT_LIMITS
+    q_hi, _ = layer.clamp_joint_targets(upper + 1.0)
+    q_lo, _ = layer.clamp_joint_targets(lower - 1.0)
+    assert np.all(q_hi < upper - panda.POLYMETIS_PUSHBACK_MARGIN) and np.all(q_lo > lower + panda.POLYMETIS_PUSHBACK_MARGIN)
+    np.testing.assert_allclose(q_hi, upper - panda.JOINT_LIMIT_MARGIN)
+    # The IK keeps the same limits by default.
+    assert IKConfig().joint_limit_margin == SafetyConfig().joint_limit_margin == panda.JOINT_LIMIT_MARGIN
+
+
+@pytest.mark.parametrize("margin", [0.1, 0.19, 0.5])
+def test_a_margin_inside_the_pushback_zone_is_refused(margin):
+    with pytest.raises(ConfigError, match="pushes back"):
+        SafetyConfig(joint_limit_margin=margin)
+    with pytest.raises(ConfigError, match="pushes back"):
+        IKConfig(joint_limit_margin=margin)
 
 
 @pytest.mark.parametrize(

@@ -45,6 +45,18 @@ def test_cartesian_control_reaches_target_within_2mm_1deg_in_2s(twin, target_ind
     assert dp < 0.002 and dr < np.deg2rad(1.0)
 
 
+def test_twin_servos_and_ik_use_the_real_servers_joint_limits(twin):
+    """The twin's position servos clip where the Polymetis server does, and its IK keeps the safety margin."""
+    from robot import panda
+
+    lower, upper = panda.JOINT_LIMITS
+    ranges = twin.model.actuator_ctrlrange[twin.world.arm_act]
+    np.testing.assert_allclose(ranges[:, 0], lower)
+    np.testing.assert_allclose(ranges[:, 1], upper)
+    np.testing.assert_allclose(twin.robot.ik.q_max, upper - panda.JOINT_LIMIT_MARGIN)
+    np.testing.assert_allclose(twin.robot.ik.q_min, lower + panda.JOINT_LIMIT_MARGIN)
+
+
 def test_twin_ik_solutions_put_mujocos_flange_on_the_target(twin):
     """The IK (pytorch-kinematics on the MJCF) checked against MuJoCo's own forward kinematics."""
     import mujoco

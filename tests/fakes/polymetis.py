@@ -1,21 +1,42 @@
 """A stand-in for ``polymetis`` (facebookresearch/fairo) with the calls the Franka driver makes.
 
-Names and signatures follow fairo's ``polymetis/python/polymetis/{robot_interface,gripper_interface}.py``:
-``RobotInterface(time_to_go_default=2.0, use_grav_comp=True, *, ip_address="localhost", port=50051,
-enforce_version=True)`` whose constructor fetches the server's metadata (so an absent server fails there),
-``get_robot_state()`` (a ``RobotState`` with ``joint_positions``, ``joint_velocities``, ``timestamp``...),
-``get_joint_positions()``, ``start_joint_impedance(Kq=None, Kqd=None, adaptive=True, **kwargs)``,
-``update_desired_joint_positions(torch.Tensor)``, ``move_to_joint_positions(positions, time_to_go=None, ...)``,
-``is_running_policy()``, ``terminate_current_policy(return_log=True, timeout=None)``; and
-``GripperInterface(ip_address="localhost", port=50052)`` with ``metadata.max_width``, ``get_state()`` and
-``goto(width, speed, force, blocking=True)``.
+It follows the SOURCE at fairo ``0a01a7fa`` (the commit DROID pins), not the docs:
+
+- ``polymetis/python/polymetis/robot_interface.py``: ``RobotInterface(time_to_go_default=1.0, use_grav_comp=True,
+  *, ip_address="localhost", port=50051, enforce_version=True)`` whose constructor fetches the server's metadata
+  (so an absent server fails there), ``get_robot_state()``, ``get_joint_positions()``,
+  ``start_joint_impedance(Kq=None, Kqd=None, adaptive=True, **kwargs)``, ``update_desired_joint_positions``
+  (``update_current_policy``: ``torch.jit.script(ParamDictContainer(param_dict))`` then ``torch.jit.save`` into
+  the bytes that are streamed, so what cannot be scripted fails here as there), ``move_to_joint_positions``,
+  ``is_running_policy()`` (``GetEpisodeInterval``: start != -1 and end == -1), ``terminate_current_policy``.
+  Errors: a failed call on the channel is a ``grpc._channel._InactiveRpcError`` (``code()``, ``details()``), but
+  ``update_current_policy`` and ``send_torch_policy`` (so ``start_joint_impedance`` and
+  ``move_to_joint_positions``) re-raise it as a bare ``grpc.RpcError("POLYMETIS SERVER ERROR --\n<details>")``
+  without ``details()``.
+- ``polymetis/src/polymetis_server.cpp``: ``GetRobotState`` returns the last state the robot client sent (the
+  same timestamp again while that client sends nothing); ``UpdateController`` is accepted while the controller
+  is RUNNING (even if the robot client is not updating); the controller is ended by the first ``ControlUpdate``
+  that comes more than ``THRESHOLD_NS`` (1 s) after the previous one.
+- ``polymetis/src/clients/franka_panda_client/franka_panda_client.cpp``: after a libfranka exception (a reflex)
+  the client waits ``RECOVERY_WAIT_SECS`` (1 s), calls ``automaticErrorRecovery()`` and resumes its loop, up to
+  ``RECOVERY_MAX_TRIES`` (3) times; then it gives up and sends nothing more.
+- ``polymetis/python/polymetis/gripper_interface.py``, ``robot_servers/gripper_server.py`` and
+  ``robot_client/robotiq_gripper/robotiq_gripper_client.py``: the gripper server only caches: ``GetState``
+  returns the last state the Robotiq client pushed with ``ControlUpdate``, ``Goto`` overwrites the command cache
+  and returns at once, whether or not a client is there to apply it. The client (a separate process, 60 Hz)
+  stamps each state with the current time; when a Modbus read fails it sets ``error_code = 1`` and sends the last
+  width it read.
 
 The "servers" are in-process :class:`FakeRobotServer` / :class:`FakeGripperServer` objects registered under a
-host and port; no socket is opened. Fault switches: an unregistered address refuses the connection, ``kill()``
-makes every later call fail as a dead gRPC channel does, ``stop_controller()`` ends the running policy as a
-Franka reflex does, ``fail_after(n)`` raises on the n-th next call, ``hang()`` makes calls block as over a pulled
-cable. Every command that would move hardware is
-appended to ``server.commands``, so tests can check what was (and was not) sent.
+host and port; no socket is opened. Both take a ``clock`` (``time.time_ns`` by default, the NUC's clock); tests
+pass a :class:`fakes.clock.FakeClock` to move time themselves. Fault switches: an unregistered address refuses
+the connection, ``kill()`` makes every later call fail as a dead gRPC channel does, ``stop_controller()`` ends
+the running policy at once (a limit of the server, the user stop), ``reflex(recoverable=...)`` is a Franka reflex
+as the client and server above handle it, ``fail_after(n)`` raises on the n-th next call, ``hang()`` makes calls
+block as over a pulled cable; on the gripper server ``kill_client()`` (the Robotiq client died: stale cache,
+commands cached and never applied) and ``fail_reads()`` (Modbus reads fail: ``error_code`` 1, width frozen).
+Every command that would move hardware is appended to ``server.commands``, so tests can check what was (and was
+not) sent.
 """
 
 from __future__ import annotations
@@ -24,10 +45,14 @@ import dataclasses
 import enum
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
+
+from fakes._torchscript import load_params as _load_params
+from fakes._torchscript import script_and_save as _script_and_save
 
 __version__ = "0.2.0-fake"
 
@@ -43,7 +68,11 @@ class StatusCode(enum.Enum):
 
 
 class RpcError(Exception):
-    """Mimics ``grpc.RpcError`` (really ``grpc._channel._InactiveRpcError``): ``code()`` and ``details()``."""
+    """``grpc.RpcError``: a bare exception; only the channel's own errors (below) have ``code()``/``details()``."""
+
+
+class _InactiveRpcError(RpcError):
+    """``grpc._channel._InactiveRpcError``, what a failed call on a channel raises: ``code()`` and ``details()``."""
 
     def __init__(self, code: StatusCode, details: str) -> None:
         super().__init__(f"<_InactiveRpcError of RPC that terminated with: status = {code.name}, details = \"{details}\">")
@@ -55,6 +84,17 @@ class RpcError(Exception):
 
     def details(self) -> str:
         return self._details
+
+
+def _server_error(exc: _InactiveRpcError) -> RpcError:
+    """What robot_interface.py's ``update_current_policy`` / ``send_torch_policy`` re-raise."""
+    return RpcError(f"POLYMETIS SERVER ERROR --\n{exc.details()}")
+
+
+#: polymetis_server.hpp THRESHOLD_NS and franka_panda_client.hpp RECOVERY_WAIT_SECS / RECOVERY_MAX_TRIES.
+THRESHOLD_NS = 1_000_000_000
+RECOVERY_WAIT_NS = 1_000_000_000
+RECOVERY_MAX_TRIES = 3
 
 
 # The servers --------------------------------------------------------------------------------------
@@ -80,7 +120,7 @@ def reset() -> None:
 def _lookup(host: str, port: int, kind: type) -> Any:
     server = _SERVERS.get((_normalise_host(host), port))
     if server is None or not isinstance(server, kind) or server.refuse:
-        raise RpcError(
+        raise _InactiveRpcError(
             StatusCode.UNAVAILABLE,
             f"failed to connect to all addresses; last error: UNKNOWN: ipv4:{host}:{port}: Failed to connect to "
             "remote host: Connection refused",
@@ -98,7 +138,8 @@ class _FaultSwitches:
     _fail_in: int | None
     calls: list[str]
 
-    def _init_faults(self) -> None:
+    def _init_faults(self, clock: Callable[[], int] | None) -> None:
+        self.clock: Callable[[], int] = clock or time.time_ns
         self.alive = True
         self.refuse = False
         self._fail_in = None
@@ -123,14 +164,18 @@ class _FaultSwitches:
 
     def _rpc(self, name: str) -> None:
         self.calls.append(name)
+        self._advance()
         if not self._answering.wait(timeout=5.0):
-            raise RpcError(StatusCode.UNAVAILABLE, "Deadline Exceeded")
+            raise _InactiveRpcError(StatusCode.UNAVAILABLE, "Deadline Exceeded")
         if self._fail_in is not None:
             self._fail_in -= 1
             if self._fail_in <= 0:
                 self.alive = False
         if not self.alive:
-            raise RpcError(StatusCode.UNAVAILABLE, "Socket closed")
+            raise _InactiveRpcError(StatusCode.UNAVAILABLE, "Socket closed")
+
+    def _advance(self) -> None:
+        """Bring the simulated processes behind the server up to ``clock()``."""
 
 
 @dataclasses.dataclass
@@ -180,27 +225,64 @@ class FakeRobotServer(_FaultSwitches):
     Attributes:
         q: the arm's joint positions (rad).
         policy: the running policy's name (``joint_impedance``...), or None (the default controller holds).
-        commands: (name, payload) of every call that would move the arm, in order.
+        commands: (name, payload) of every call that would move the arm, in order. An update that the server
+            accepted while the robot client was in a reflex (and so ignored) is ``ignored_update``.
+        client_gave_up: the robot client exhausted its recovery attempts and sends nothing more.
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 50051, q0: Any = None,
-                 version: str = __version__) -> None:
+                 version: str = __version__, clock: Callable[[], int] | None = None) -> None:
         self.host, self.port = host, port
-        self._init_faults()
+        self._init_faults(clock)
         self.metadata = RobotClientMetadata(polymetis_version=version)
         self.q = np.array(_HOME if q0 is None else q0, dtype=np.float64)
         self.dq = np.zeros(7)
         self.policy: str | None = None
         self.policy_gains: dict[str, Any] = {}
         self.commands: list[tuple[str, Any]] = []
+        self.loaded_blobs = 0
+        self._reflex_at: int | None = None
+        self._reflex_recoverable = True
+        self._frozen_state: RobotState | None = None
+        self.client_gave_up = False
 
     def stop_controller(self) -> None:
-        """The running policy ends on its own (a Franka reflex or a limit violation): the server keeps answering
-        but ``is_running_policy()`` turns False and updates are rejected."""
+        """The running policy ends at once (a limit check of the server, the user stop): the server keeps
+        answering but ``is_running_policy()`` turns False and updates are rejected."""
         self.policy = None
 
+    def reflex(self, *, recoverable: bool = True) -> None:
+        """A Franka reflex now: libfranka throws in the robot client, which stops sending states and waits 1 s
+        before ``automaticErrorRecovery``. Meanwhile the server repeats the last state, reports the controller as
+        running and accepts (and ignores) updates; the client's first state after recovery comes more than 1 s
+        after its last, so the server ends the controller. ``recoverable=False``: the three recovery attempts fail
+        and the client gives up (the state stays frozen and the controller "running" for good)."""
+        self._frozen_state = self.state()
+        self._reflex_at = self.clock()
+        self._reflex_recoverable = recoverable
+
+    @property
+    def in_reflex(self) -> bool:
+        self._advance()
+        return self._reflex_at is not None
+
+    def _advance(self) -> None:
+        if self._reflex_at is None:
+            return
+        elapsed = self.clock() - self._reflex_at
+        if self._reflex_recoverable and elapsed >= RECOVERY_WAIT_NS:
+            # The recovered client's first ControlUpdate: more than THRESHOLD_NS since the last one.
+            if elapsed >= THRESHOLD_NS:
+                self.policy = None
+            self._reflex_at = None
+            self._frozen_state = None
+        elif not self._reflex_recoverable and elapsed >= RECOVERY_MAX_TRIES * RECOVERY_WAIT_NS:
+            self.client_gave_up = True
+
     def state(self) -> RobotState:
-        now = time.time_ns()
+        if self._frozen_state is not None:
+            return self._frozen_state
+        now = self.clock()
         zeros = [0.0] * 7
         return RobotState(
             timestamp=Timestamp(seconds=now // 1_000_000_000, nanos=now % 1_000_000_000),
@@ -225,28 +307,71 @@ class GripperMetadata:
 
 @dataclasses.dataclass
 class GripperState:
-    """polymetis_pb2.GripperState."""
+    """polymetis_pb2.GripperState at fairo 0a01a7fa (``prev_command_successful`` is never set by the Robotiq
+    client; ``error_code`` is 1 after a failed Modbus read)."""
 
     timestamp: Timestamp
     width: float
     is_grasped: bool = False
     is_moving: bool = False
-    prev_command_successful: bool = True
+    prev_command_successful: bool = False
     error_code: int = 0
 
 
 class FakeGripperServer(_FaultSwitches):
-    """The Robotiq 2F-85 gripper server; the fingers reach each commanded width at once.
+    """The gripper server (a cache) with the Robotiq 2F-85 client behind it; the fingers reach each commanded
+    width at once, or stop on an object of ``object_width`` (then ``is_grasped``).
 
-    ``max_width=0`` mimics ``launch_gripper.py gripper=none`` (a server without a gripper).
+    ``max_width=0`` mimics ``launch_gripper.py gripper=none`` (a server without a gripper). ``width`` is where the
+    fingers really are; the state the server returns is the client's last report, refreshed at every call while
+    the client runs.
     """
 
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 50052, max_width: float = 0.085) -> None:
+    def __init__(self, *, host: str = "127.0.0.1", port: int = 50052, max_width: float = 0.085,
+                 clock: Callable[[], int] | None = None) -> None:
         self.host, self.port = host, port
-        self._init_faults()
+        self._init_faults(clock)
         self.metadata = GripperMetadata(max_width=max_width)
         self.width = max_width
+        self.object_width: float | None = None
         self.commands: list[tuple[str, Any]] = []
+        self.client_alive = True
+        self.reads_fail = False
+        self._read_width = max_width
+        self._cmd: dict[str, Any] | None = None
+        self._applied_cmd: dict[str, Any] | None = None
+        self._cache = GripperState(timestamp=Timestamp(), width=0.0)
+
+    def kill_client(self) -> None:
+        """The Robotiq client process dies: the server keeps answering with the last state it cached and keeps
+        accepting commands that nothing applies."""
+        self._advance()
+        self.client_alive = False
+
+    def fail_reads(self, failing: bool = True) -> None:
+        """Modbus reads of the gripper fail: the client reports ``error_code = 1`` and the last width it read."""
+        self.reads_fail = failing
+
+    def _grasped(self) -> bool:
+        return self.object_width is not None and self.width <= self.object_width + 1e-9 and (
+            self._applied_cmd is not None and self._applied_cmd["width"] < self.object_width)
+
+    def _advance(self) -> None:
+        """One cycle of the Robotiq client: apply a new command, read the gripper, push the state."""
+        if not self.client_alive:
+            return
+        if self._cmd is not None and self._cmd is not self._applied_cmd:
+            self._applied_cmd = self._cmd
+            target = float(min(max(self._cmd["width"], 0.0), self.metadata.max_width))
+            if self.object_width is not None and target < self.object_width:
+                target = max(target, self.object_width)
+            self.width = target
+        now = self.clock()
+        if not self.reads_fail:
+            self._read_width = self.width
+        self._cache = GripperState(timestamp=Timestamp(seconds=now // 1_000_000_000, nanos=now % 1_000_000_000),
+                                   width=self._read_width, is_grasped=self._grasped(),
+                                   error_code=1 if self.reads_fail else 0)
 
 
 # The client API ----------------------------------------------------------------------------------
@@ -258,6 +383,9 @@ class BaseRobotInterface:
     def __init__(self, ip_address: str = "localhost", port: int = 50051, enforce_version: bool = True) -> None:
         self._server: FakeRobotServer = _lookup(ip_address, port, FakeRobotServer)
         self._server._rpc("GetRobotClientMetadata")
+        if self._server.client_gave_up:
+            raise _InactiveRpcError(StatusCode.CANCELLED,
+                                    "Robot context not valid when calling GetRobotClientMetadata!")
         self.metadata = self._server.metadata
         if enforce_version:
             assert __version__ == self.metadata.polymetis_version, (
@@ -275,32 +403,40 @@ class BaseRobotInterface:
     def terminate_current_policy(self, return_log: bool = True, timeout: float | None = None) -> list[RobotState]:
         self._server._rpc("TerminateController")
         if self._server.policy is None:
-            raise RpcError(StatusCode.CANCELLED, "Tried to terminate controller with no controller running.")
+            raise _InactiveRpcError(StatusCode.CANCELLED, "Tried to terminate controller with no controller running.")
         self._server.policy = None
         self._server.commands.append(("terminate_current_policy", None))
         return [] if return_log else None  # type: ignore[return-value]
 
     def update_current_policy(self, param_dict: dict[str, torch.Tensor]) -> int:
-        for key, value in param_dict.items():
-            if not isinstance(value, torch.Tensor):
-                # The real client torch.jit.scripts a Dict[str, Tensor]: anything else fails there.
-                raise TypeError(f"param {key!r} must be a torch.Tensor, got {type(value).__name__}")
-        self._server._rpc("UpdateController")
-        if self._server.policy is None:
-            raise RpcError(StatusCode.CANCELLED, "Tried to perform a controller update with no controller running.")
-        if "joint_pos_desired" in param_dict:
-            q = param_dict["joint_pos_desired"].detach().cpu().numpy().astype(np.float64)
+        blob = _script_and_save(param_dict)  # raises as torch.jit.script does for what it cannot script
+        try:
+            self._server._rpc("UpdateController")
+            params = _load_params(blob)
+            self._server.loaded_blobs += 1
+            if self._server.policy is None:
+                raise _InactiveRpcError(StatusCode.CANCELLED,
+                                        "Tried to perform a controller update with no controller running.")
+        except _InactiveRpcError as exc:
+            raise _server_error(exc) from None
+        if "joint_pos_desired" in params:
+            q = params["joint_pos_desired"].detach().cpu().numpy().astype(np.float64)
             if q.shape != (7,):
-                raise RpcError(StatusCode.UNKNOWN, f"joint_pos_desired has shape {q.shape}")
-            self._server.commands.append(("update_desired_joint_positions", q.copy()))
-            self._server.q = q.copy()
+                raise _server_error(_InactiveRpcError(StatusCode.CANCELLED, "Failed to update controller: "
+                                                      f"joint_pos_desired has shape {q.shape}"))
+            if self._server._reflex_at is not None:
+                # The server accepts it (the controller is RUNNING) but no robot client runs it.
+                self._server.commands.append(("ignored_update", q.copy()))
+            else:
+                self._server.commands.append(("update_desired_joint_positions", q.copy()))
+                self._server.q = q.copy()
         return len(self._server.commands)
 
 
 class RobotInterface(BaseRobotInterface):
     """As fairo's ``RobotInterface``; ``ip_address``/``port``/``enforce_version`` go to the base."""
 
-    def __init__(self, time_to_go_default: float = 2.0, use_grav_comp: bool = True, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, time_to_go_default: float = 1.0, use_grav_comp: bool = True, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.time_to_go_default = time_to_go_default
         self.use_grav_comp = use_grav_comp
@@ -314,13 +450,22 @@ class RobotInterface(BaseRobotInterface):
     def get_joint_velocities(self) -> torch.Tensor:
         return torch.Tensor(self.get_robot_state().joint_velocities)
 
+    def _send_torch_policy(self, name: str) -> None:
+        try:
+            self._server._rpc("SetController")
+            if self._server._reflex_at is not None:
+                # SetController spins until the robot client's next ControlUpdate runs the new controller.
+                raise _InactiveRpcError(StatusCode.CANCELLED, "the robot client sends no ControlUpdate (reflex)")
+        except _InactiveRpcError as exc:
+            raise _server_error(exc) from None
+        self._server.policy = name
+
     def start_joint_impedance(self, Kq: torch.Tensor | None = None, Kqd: torch.Tensor | None = None,
                               adaptive: bool = True, **kwargs: Any) -> list[RobotState] | None:
         self.get_joint_positions()
-        self._server._rpc("SetController")
-        self._server.policy = "hybrid_joint_impedance" if adaptive else "joint_impedance"
         gains = {"Kq": self.Kq_default if Kq is None else Kq, "Kqd": self.Kqd_default if Kqd is None else Kqd,
                  "adaptive": adaptive}
+        self._send_torch_policy("hybrid_joint_impedance" if adaptive else "joint_impedance")
         self._server.policy_gains = gains
         self._server.commands.append(("start_joint_impedance", gains))
         return None
@@ -333,8 +478,7 @@ class RobotInterface(BaseRobotInterface):
                                 **kwargs: Any) -> list[RobotState]:
         current = self.get_joint_positions()
         goal = torch.Tensor(positions) + (current if delta else 0)
-        self._server._rpc("SetController")
-        self._server.policy = "joint_trajectory"
+        self._send_torch_policy("joint_trajectory")
         self._server.commands.append(("move_to_joint_positions", (goal.numpy().astype(np.float64), time_to_go)))
         # Blocking: the trajectory runs to the end, then the default controller holds the goal.
         self._server.q = goal.numpy().astype(np.float64)
@@ -352,16 +496,17 @@ class GripperInterface:
 
     def get_state(self) -> GripperState:
         self._server._rpc("GetState")
-        now = time.time_ns()
-        return GripperState(timestamp=Timestamp(seconds=now // 1_000_000_000, nanos=now % 1_000_000_000),
-                            width=self._server.width)
+        return dataclasses.replace(self._server._cache)
 
     def goto(self, width: float, speed: float, force: float, blocking: bool = True) -> None:
         self._server._rpc("Goto")
-        self._server.commands.append(("goto", {"width": width, "speed": speed, "force": force, "blocking": blocking}))
-        self._server.width = float(min(max(width, 0.0), self._server.metadata.max_width))
+        cmd = {"width": width, "speed": speed, "force": force, "blocking": blocking}
+        self._server.commands.append(("goto", cmd))
+        self._server._cmd = dict(cmd)
+        self._server._advance()
 
     def grasp(self, speed: float, force: float, blocking: bool = True) -> None:
         self._server._rpc("Grasp")
         self._server.commands.append(("grasp", {"speed": speed, "force": force, "blocking": blocking}))
-        self._server.width = 0.0
+        self._server._cmd = {"width": 0.0, "speed": speed, "force": force, "blocking": blocking}
+        self._server._advance()
