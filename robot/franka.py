@@ -74,14 +74,30 @@ class FrankaConfig:
             (DROID: 0.2 rad per 1/15 s); a larger step is scaled down as a whole, keeping its direction.
         check_controller_every_tick: ask the server whether the controller still runs before each update, so a
             controller ended by a reflex is reported at once instead of after a rejected update.
+        robot_state_stale_s: the server's robot state must get a new timestamp between two readings this far
+            apart (s, our clock): the robot client sends one every 1 ms, and stops during a reflex (it waits 1 s
+            before recovering, while the server repeats its last state and accepts updates it cannot run).
+        reflex_restarts_per_episode: after a reflex (the state froze, or the server ended the controller), wait
+            for Polymetis's automatic recovery and restart the impedance controller, up to this many times per
+            episode (from one ``home()`` to the next), as DROID does; each restart is logged and kept in
+            ``FrankaRobot.controller_restarts``. 0 (the default): a reflex is a fault.
+        reflex_recovery_timeout_s: how long (s) to wait for Polymetis's recovery (3 attempts, 1 s apart) before
+            the reflex counts as a fault after all.
         home_joint_positions: the posture of ``home()`` (DROID's reset pose [0, -pi/5, 0, -4pi/5, 0, 3pi/5, 0]).
         home_joint_speed: mean joint speed (rad/s) of the blocking move home; Polymetis's rule is 1/8 of the
             velocity limit (2.175 rad/s / 8).
-        home_min_time_s: shortest duration of the move home (Polymetis's ``time_to_go_default``).
+        home_min_time_s: shortest duration of the move home (Polymetis's ``time_to_go_default``, 1 s).
         home_tolerance: the move home counts as done when every joint is within this (rad) of the target.
         gripper_speed: Robotiq finger speed (m/s) for position commands (DROID: 0.05).
-        gripper_force: Robotiq grip force (DROID: 0.1, the server's normalised force).
+        gripper_force: Robotiq grip force in percent of the force register's range: the Robotiq client sends
+            ``int(255 * force / 100)``, so DROID's 0.1 (the default) is register 0, the gripper's minimum force,
+            and 100 its maximum (the 2F-85's datasheet range is 20 to 235 N).
         gripper_tolerance: a gripper target (in [0, 1]) within this of the last one sent is not sent again.
+        gripper_stale_s: the gripper server only caches what the Robotiq client (a separate process, 60 Hz)
+            reports; a state whose timestamp has not advanced for this long (s) means that client is dead.
+        gripper_stall_s: a gripper that was commanded to a width, is not there, has not moved and holds no object
+            for this long (s) is dead (the server accepts commands that nothing applies).
+        gripper_stall_tolerance: the distance (m) from the commanded width that counts as "not there".
         rpc_timeout_s: a call to a server that has not answered after this long is a fault (a pulled cable makes
             gRPC wait, not fail); the blocking moves of ``home()`` get their duration on top.
         connect_timeout_s: the same bound for connecting.
@@ -98,13 +114,19 @@ class FrankaConfig:
     adaptive_impedance: bool = True
     max_joint_delta_per_tick: float = DROID_MAX_JOINT_DELTA
     check_controller_every_tick: bool = True
+    robot_state_stale_s: float = 0.05
+    reflex_restarts_per_episode: int = 0
+    reflex_recovery_timeout_s: float = 4.0
     home_joint_positions: tuple[float, ...] = tuple(float(v) for v in panda.HOME_JOINT_POSITIONS)
     home_joint_speed: float = 2.175 / 8
-    home_min_time_s: float = 2.0
+    home_min_time_s: float = 1.0
     home_tolerance: float = 0.05
     gripper_speed: float = 0.05
     gripper_force: float = 0.1
     gripper_tolerance: float = 0.01
+    gripper_stale_s: float = 0.5
+    gripper_stall_s: float = 1.0
+    gripper_stall_tolerance: float = 0.005
     rpc_timeout_s: float = 1.0
     connect_timeout_s: float = 10.0
     ik: IKConfig = dataclasses.field(default_factory=IKConfig)
@@ -128,10 +150,21 @@ class FrankaConfig:
         if np.any(home < lower) or np.any(home > upper):
             raise ConfigError(f"robot.home_joint_positions {self.home_joint_positions} are outside the Panda's limits")
         for name in ("max_joint_delta_per_tick", "home_joint_speed", "home_min_time_s", "home_tolerance",
-                     "gripper_speed", "gripper_force", "gripper_tolerance", "rpc_timeout_s", "connect_timeout_s"):
+                     "gripper_speed", "gripper_force", "gripper_tolerance", "rpc_timeout_s", "connect_timeout_s",
+                     "robot_state_stale_s", "reflex_recovery_timeout_s", "gripper_stale_s", "gripper_stall_s",
+                     "gripper_stall_tolerance"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"robot.{name} must be a positive number, got {value!r}")
+        if self.gripper_force > 100:
+            raise ConfigError(
+                f"gripper.force is in percent of the Robotiq's force range (0.1 = minimum, 100 = maximum), got "
+                f"{self.gripper_force!r}"
+            )
+
+        restarts = self.reflex_restarts_per_episode
+        if not isinstance(restarts, int) or isinstance(restarts, bool) or restarts < 0:
+            raise ConfigError(f"robot.reflex_restarts_per_episode must be a whole number >= 0, got {restarts!r}")
 
     @property
     def robot_address(self) -> str:
@@ -180,6 +213,16 @@ def scale_joint_step(delta: FloatArray, max_delta: float) -> FloatArray:
     return delta * (max_delta / largest) if largest > max_delta else delta
 
 
+class _NoController(Exception):
+    """The server said no controller runs, and a restart is allowed (handled by ``FrankaRobot._send``)."""
+
+
+def _stamp_ns(proto: Any) -> int:
+    """A ``google.protobuf.Timestamp`` field of a Polymetis state, in ns (0 when never set)."""
+    stamp = getattr(proto, "timestamp", None)
+    return int(getattr(stamp, "seconds", 0)) * 1_000_000_000 + int(getattr(stamp, "nanos", 0))
+
+
 def _import_polymetis() -> Any:
     try:
         import polymetis
@@ -207,6 +250,8 @@ class FrankaRobot(Robot):
         read_only: connect and read state without starting a controller; commands and ``home()`` are refused.
             ``fp3 check-hardware`` uses this.
         kinematics: the FK/IK model (the twin's Panda); built from ``config.ik`` when omitted.
+        clock: our monotonic clock in ns (``time.monotonic_ns``); tests pass a fake one.
+        sleep: how the driver waits (``time.sleep``), when it waits for Polymetis's reflex recovery.
     """
 
     def __init__(
@@ -216,8 +261,12 @@ class FrankaRobot(Robot):
         safety: SafetyConfig | None = None,
         read_only: bool = False,
         kinematics: PandaKinematics | None = None,
+        clock: Callable[[], int] | None = None,
+        sleep: Callable[[float], None] | None = None,
     ) -> None:
         super().__init__(name=f"Franka at {config.robot_address}", safety=safety)
+        self._clock = clock or time.monotonic_ns
+        self._sleep = sleep or time.sleep
         self.config = config
         self.read_only = read_only
         self._kin = kinematics
@@ -229,6 +278,16 @@ class FrankaRobot(Robot):
         self._last_gripper_target: float | None = None
         self.last_ik: IKResult | None = None
         self.n_sent = 0
+        #: One line per impedance-controller restart after a reflex (``reflex_restarts_per_episode``).
+        self.controller_restarts: list[str] = []
+        self._restarts_this_episode = 0
+        # Liveness: (last timestamp seen, our clock when it last changed) of the robot and gripper states,
+        # (width, our clock when it last moved) of the fingers, and the last commanded width with its time.
+        self._robot_stamp: tuple[int, int] | None = None
+        self._gripper_stamp: tuple[int, int] | None = None
+        self._finger: tuple[float, int] | None = None
+        self._gripper_goal: tuple[float, int] | None = None
+        self._reflex_suspected: str | None = None
         # Every SDK call runs on this worker so that a call that never returns is caught by a timeout; after
         # one, the (stuck) worker is abandoned and a fresh one is made at the next connect.
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
@@ -271,6 +330,8 @@ class FrankaRobot(Robot):
         except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the robot link
             if "no controller running" in _describe(exc):
                 # The server is up, but the policy is gone (a reflex ended it): say that, not "lost".
+                if self._restarts_left():
+                    raise _NoController(_describe(exc)) from exc
                 self._controller_stopped(f" ({_describe(exc)})")
             self._raise_fault(
                 f"lost the Polymetis robot server at {self.config.robot_address} while {what} ({_describe(exc)}). "
@@ -323,7 +384,7 @@ class FrankaRobot(Robot):
                                           cfg.connect_timeout_s)
             metadata = getattr(self._gripper, "metadata", None)
             max_width = float(getattr(metadata, "max_width", 0.0) or 0.0)
-            self._bounded(self._gripper.get_state, (), {}, cfg.connect_timeout_s)
+            first_state = self._bounded(self._gripper.get_state, (), {}, cfg.connect_timeout_s)
         except Exception as exc:  # noqa: BLE001
             self._robot = None
             raise RobotFaultError(
@@ -338,10 +399,20 @@ class FrankaRobot(Robot):
                 f"the gripper server at {cfg.gripper_address} reports no gripper (max_width = {max_width}): it was "
                 f"started without one (gripper=none?). Start it with launch_gripper.py gripper=robotiq_2f."
             )
+        if _stamp_ns(first_state) == 0:
+            self._robot = self._gripper = None
+            raise RobotFaultError(
+                f"the gripper server at {cfg.gripper_address} has never received a state from a Robotiq client (its "
+                f"cached state is empty): the client part of launch_gripper.py failed to start or to open the "
+                f"gripper's serial port. Check the launch_gripper.py log on the NUC and /dev/ttyUSB0."
+            )
         self.max_width = max_width
         if self._kin is None:
             self._kin = PandaKinematics(cfg.ik, home=cfg.home_joint_positions)
         self._last_gripper_target = None
+        self._robot_stamp = self._gripper_stamp = self._finger = self._gripper_goal = None
+        self._reflex_suspected = None
+        self._restarts_this_episode = 0
         if not self.read_only:
             self._start_controller()
         log.info("connected to the Franka at %s and the gripper at %s (max width %.4f m)", cfg.robot_address,
@@ -395,6 +466,9 @@ class FrankaRobot(Robot):
                 f"the Polymetis server at {self.config.robot_address} sent a malformed state (joint positions "
                 f"{q.tolist()}); check that it drives a 7-joint Panda (robot_client=franka_hardware)."
             )
+        now = self._clock()
+        self._check_robot_state_advances(_stamp_ns(proto), now)
+        self._check_gripper_alive(gripper, now)
         assert self._kin is not None
         return RobotState(
             joint_positions=q,
@@ -424,15 +498,112 @@ class FrankaRobot(Robot):
     def _send(self, action: Action, state: RobotState) -> None:
         self._require_writable("send commands")
         q = self.joint_targets(action.T_base_flange, state)
+        if self._reflex_suspected is not None:
+            self._recover_from_reflex(self._reflex_suspected)
+            return
         if self.config.check_controller_every_tick and not self._robot_call(
             "checking the controller", self._robot.is_running_policy
         ):
+            if self._restarts_left():
+                self._recover_from_reflex("the server reports that the controller is no longer running")
+                return
             self._controller_stopped()
         torch = self._torch
-        self._robot_call("sending joint targets", self._robot.update_desired_joint_positions,
-                         torch.tensor(q, dtype=torch.float32))
+        try:
+            self._robot_call("sending joint targets", self._robot.update_desired_joint_positions,
+                             torch.tensor(q, dtype=torch.float32))
+        except _NoController as exc:
+            self._recover_from_reflex(f"the server rejected the update ({exc})")
+            return
         self.n_sent += 1
         self._command_gripper(action.gripper_position)
+
+    # Liveness and reflexes -----------------------------------------------------------------------
+
+    def _check_robot_state_advances(self, stamp: int, now: int) -> None:
+        """The robot client sends a state every 1 ms; one that repeats means it stopped (a reflex, or dead)."""
+        last = self._robot_stamp
+        if last is None or stamp != last[0]:
+            self._robot_stamp = (stamp, now)
+            return
+        frozen_s = (now - last[1]) / 1e9
+        if frozen_s < self.config.robot_state_stale_s:
+            return
+        reason = (f"the robot state from {self.config.robot_address} has not changed for {frozen_s:.2f} s (the "
+                  f"Franka client on the NUC sends one every 1 ms)")
+        if not self.read_only and self._restarts_left():
+            self._reflex_suspected = reason
+            return
+        self._raise_fault(
+            f"{reason}: the Franka stopped (a reflex: Polymetis waits 1 s, recovers, then ends the controller) or "
+            f"franka_panda_client died. The driver has stopped sending commands (the server would have accepted "
+            f"and ignored them). Look in Desk and the NUC's launch_robot.py log for the reason, clear it, then "
+            f"reconnect and home."
+        )
+
+    def _restarts_left(self) -> bool:
+        return self._restarts_this_episode < self.config.reflex_restarts_per_episode
+
+    def _recover_from_reflex(self, reason: str) -> None:
+        """DROID's behaviour: wait for Polymetis's automatic recovery (which ends the controller), then start the
+        impedance controller again at the arm's current pose. Nothing else is sent this tick."""
+        cfg = self.config
+        self._reflex_suspected = None
+        t0 = self._clock()
+        # The server keeps the controller "running" until the recovered client's first update; only then does a
+        # new controller start (one started before would wait for that update, or be ended by it).
+        while self._robot_call("waiting for the reflex recovery", self._robot.is_running_policy):
+            if (self._clock() - t0) / 1e9 > cfg.reflex_recovery_timeout_s:
+                self._raise_fault(
+                    f"{reason}, and Polymetis did not recover within {cfg.reflex_recovery_timeout_s:.1f} s "
+                    f"(franka_panda_client tries 3 times, 1 s apart). The driver has stopped sending commands. "
+                    f"Look in Desk and the NUC's launch_robot.py log, clear the error, then reconnect and home."
+                )
+            self._sleep(0.05)
+        self._robot_stamp = None
+        self._restarts_this_episode += 1
+        self._start_controller()
+        line = (f"restarted the impedance controller on {cfg.robot_address} after a reflex ({reason}); restart "
+                f"{self._restarts_this_episode} of {cfg.reflex_restarts_per_episode} this episode")
+        self.controller_restarts.append(line)
+        log.warning("%s", line)
+
+    def _check_gripper_alive(self, gripper: Any, now: int) -> None:
+        """The gripper server answers from its cache even when the Robotiq client behind it is gone."""
+        cfg = self.config
+        where = (f"the Robotiq client behind the gripper server at {cfg.gripper_address} (launch_gripper.py "
+                 f"gripper=robotiq_2f on the NUC)")
+        error_code = int(getattr(gripper, "error_code", 0) or 0)
+        if error_code:
+            self._raise_fault(
+                f"{where} reports error_code {error_code}: its Modbus read of the gripper failed, so the width it "
+                f"reports is stale. Check the gripper's power and its USB/RS-485 adapter (/dev/ttyUSB0) and the "
+                f"launch_gripper.py log; then reconnect."
+            )
+        stamp = _stamp_ns(gripper)
+        last = self._gripper_stamp
+        if last is None or stamp != last[0]:
+            self._gripper_stamp = (stamp, now)
+        elif (now - last[1]) / 1e9 >= cfg.gripper_stale_s:
+            self._raise_fault(
+                f"{where} has not updated the gripper state for {(now - last[1]) / 1e9:.2f} s (it reports at "
+                f"60 Hz; the server keeps answering with its cached state and accepting commands): the client "
+                f"process died or lost the gripper. Restart launch_gripper.py on the NUC and check the gripper's "
+                f"cable; then reconnect."
+            )
+        width = float(gripper.width)
+        if self._finger is None or abs(width - self._finger[0]) > 5e-4:
+            self._finger = (width, now)
+        goal = self._gripper_goal
+        if goal is None or abs(width - goal[0]) <= cfg.gripper_stall_tolerance or bool(gripper.is_grasped):
+            return
+        still_s = (now - max(self._finger[1], goal[1])) / 1e9
+        if still_s >= cfg.gripper_stall_s:
+            self._raise_fault(
+                f"the gripper was commanded to {goal[0] * 1e3:.1f} mm but has stayed at {width * 1e3:.1f} mm for "
+                f"{still_s:.1f} s without holding an object: {where} accepts commands but nothing moves the "
+                f"fingers. Check the launch_gripper.py log, the gripper's power and cable; then reconnect."
+            )
 
     def _controller_stopped(self, detail: str = "") -> None:
         self._raise_fault(
@@ -451,6 +622,7 @@ class FrankaRobot(Robot):
                            speed=self.config.gripper_speed, force=self.config.gripper_force, blocking=blocking,
                            _timeout_s=timeout_s)
         self._last_gripper_target = float(position)
+        self._gripper_goal = (width, self._clock())
 
     def _home(self) -> None:
         self._require_writable("home")
@@ -479,6 +651,8 @@ class FrankaRobot(Robot):
                 f"was cut short (a reflex or a collision?). Check Desk and the NUC's log."
             )
         self._start_controller()
+        self._restarts_this_episode = 0  # home() starts an episode
+        self._robot_stamp = None
 
     def _halt(self) -> None:
         if self._fault is not None or self.read_only or self._robot is None:

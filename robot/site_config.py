@@ -13,8 +13,9 @@ Layout::
     host = "..."                  # optional, defaults to robot.host
     port = 50052
     speed = 0.05
-    force = 0.1
+    force = 0.1                   # percent of the Robotiq's force range: 0.1 is its minimum
     tolerance = 0.01
+    stale_s = 0.5                 # a state not refreshed by the Robotiq client for this long: dead client
     [zed]                         # settings shared by every camera (robot.zed.ZedConfig fields)
     [[cameras]]                   # one table per camera
     serial = "12345678"
@@ -41,7 +42,8 @@ from robot.zed import ZedCamera, ZedConfig
 
 _SECTIONS = ("robot", "gripper", "zed", "cameras", "calibration", "safety")
 _GRIPPER_KEYS = {"host": "gripper_host", "port": "gripper_port", "speed": "gripper_speed", "force": "gripper_force",
-                 "tolerance": "gripper_tolerance"}
+                 "tolerance": "gripper_tolerance", "stale_s": "gripper_stale_s", "stall_s": "gripper_stall_s",
+                 "stall_tolerance": "gripper_stall_tolerance"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,9 +124,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: str | Path) -> SiteCon
             f"{where}: [robot] host is missing. Set it to the address of the NUC that runs the Polymetis robot "
             f"server, e.g.\n\n  [robot]\n  host = \"<the NUC's address>\"\n\nThere is no default robot address."
         )
-    robot_fields = {f.name for f in dataclasses.fields(FrankaConfig)} - {"gripper_host", "gripper_port",
-                                                                         "gripper_speed", "gripper_force",
-                                                                         "gripper_tolerance", "ik"}
+    robot_fields = {f.name for f in dataclasses.fields(FrankaConfig)} - {*_GRIPPER_KEYS.values(), "ik"}
     _no_unknown(where, "robot", robot_table, (*sorted(robot_fields), "ik"))
     kwargs: dict[str, Any] = {k: _tomlish(v) for k, v in robot_table.items() if k != "ik"}
     if "ik" in robot_table:

@@ -343,6 +343,183 @@ def test_reconnecting_after_a_fault_works_again(servers) -> None:  # noqa: ANN00
     robot.disconnect()
 
 
+# Liveness on a shared fake clock: a dead Robotiq client, reflexes ----------------------------------------
+
+TICK_S = 1 / 15
+
+
+@pytest.fixture
+def clocked(fake_polymetis):  # noqa: ANN001, ANN201, F811
+    """Servers and driver on one FakeClock: time moves only when the test moves it."""
+    from fakes.clock import FakeClock
+
+    clock = FakeClock()
+    robot_server = fake_polymetis.register(fake_polymetis.FakeRobotServer(clock=clock))
+    gripper_server = fake_polymetis.register(fake_polymetis.FakeGripperServer(clock=clock))
+
+    def make(**overrides) -> FrankaRobot:  # noqa: ANN003
+        return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics(),
+                           clock=clock, sleep=clock.sleep)
+
+    return clock, robot_server, gripper_server, make
+
+
+def _tick(robot: FrankaRobot, clock, gripper: float = 0.0) -> None:  # noqa: ANN001
+    clock.advance(TICK_S)
+    target = robot.state().T_base_flange.copy()
+    target[1, 3] += 0.002
+    robot.command(Action(T_base_flange=target, gripper_position=gripper))
+
+
+def _ticks_until_fault(robot: FrankaRobot, clock, n: int, gripper: float = 0.0) -> tuple[int, RobotFaultError]:  # noqa: ANN001
+    for i in range(1, n + 1):
+        try:
+            _tick(robot, clock, gripper)
+        except RobotFaultError as exc:
+            return i, exc
+    raise AssertionError(f"no fault in {n} ticks")
+
+
+def test_a_live_gripper_on_a_moving_clock_is_no_fault(clocked) -> None:  # noqa: ANN001
+    clock, _, gripper_server, make = clocked
+    gripper_server.object_width = 0.03
+    with make() as robot:
+        for i in range(60):  # 4 s, closing on an object half-way: stopped fingers that hold it are fine
+            _tick(robot, clock, gripper=0.0 if i < 20 else 1.0)
+        assert robot.state().gripper_position == pytest.approx(1 - 0.03 / 0.085)
+
+
+def test_a_dead_robotiq_client_is_noticed(clocked) -> None:  # noqa: ANN001
+    """The gripper server answers from its cache and takes commands after its client died (gripper_server.py)."""
+    clock, robot_server, gripper_server, make = clocked
+    robot = make(gripper_stale_s=0.5)
+    robot.connect()
+    for _ in range(5):
+        _tick(robot, clock)
+    gripper_server.kill_client()
+    n, error = _ticks_until_fault(robot, clock, 20, gripper=1.0)
+    assert n == 8  # the first tick at which the cached stamp is >= 0.5 s old (8/15 s)
+    message = str(error)
+    assert "Robotiq client" in message and "127.0.0.1:50052" in message and "has not updated" in message
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_failed_modbus_read_is_a_fault(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make()
+    robot.connect()
+    _tick(robot, clock)
+    gripper_server.fail_reads()  # robotiq_gripper_client.py: error_code = 1, the last width read
+    n, error = _ticks_until_fault(robot, clock, 3)
+    assert n == 1 and "error_code 1" in str(error) and "Modbus" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_gripper_that_takes_commands_but_does_not_move_is_a_fault(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make(gripper_stall_s=1.0)
+    robot.connect()
+    _tick(robot, clock, gripper=0.0)
+    gripper_server.jam()
+    n, error = _ticks_until_fault(robot, clock, 30, gripper=1.0)
+    assert n == 16  # the close was sent at tick 1; 1 s later (15 ticks) the fingers have not moved
+    assert "commanded to 0.0 mm" in str(error) and "85.0 mm" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_gripper_server_whose_client_never_reported_is_refused(clocked) -> None:  # noqa: ANN001
+    _, _, gripper_server, make = clocked
+    gripper_server.kill_client()  # before it ever pushed a state: the cache is empty
+    with pytest.raises(RobotFaultError, match="never received a state from a Robotiq client"):
+        make().connect()
+
+
+def test_a_reflex_is_detected_one_tick_after_the_server_repeats_its_state(clocked) -> None:  # noqa: ANN001
+    """franka_panda_client.cpp waits 1 s after a reflex; meanwhile the server repeats the last state and accepts
+    (and ignores) updates (polymetis_server.cpp): the frozen state is the first sign."""
+    clock, robot_server, gripper_server, make = clocked
+    robot = make()
+    robot.connect()
+    for _ in range(3):
+        _tick(robot, clock)
+    clock.advance(0.03)  # between two ticks
+    robot_server.reflex()
+    n, error = _ticks_until_fault(robot, clock, 10)
+    # Tick 1 reads the state of the reflex instant (new); tick 2 reads it again 1/15 s later: fault.
+    assert n == 2
+    assert robot_server.policy is not None  # the server still says "running": only the state told
+    assert [c[0] for c in robot_server.commands].count("ignored_update") == 1
+    assert "has not changed" in str(error) and "reflex" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_controller_ended_by_the_server_is_seen_within_a_tick_even_with_a_live_state(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, make = clocked
+    robot = make()
+    robot.connect()
+    _tick(robot, clock)
+    robot_server.stop_controller()
+    n, error = _ticks_until_fault(robot, clock, 5)
+    assert n == 1 and "no longer running" in str(error)
+
+
+def test_reflex_restarts_as_droid_up_to_the_configured_count_per_episode(clocked, caplog) -> None:  # noqa: ANN001
+    import logging
+
+    clock, robot_server, _, make = clocked
+    robot = make(reflex_restarts_per_episode=2)
+    robot.connect()
+    _tick(robot, clock)
+    with caplog.at_level(logging.WARNING, logger="robot.franka"):
+        for k in (1, 2):
+            robot_server.reflex()
+            t0 = clock.seconds
+            for _ in range(3):
+                _tick(robot, clock)
+            # The driver waited for Polymetis's recovery (1 s) and started a new controller.
+            assert clock.seconds - t0 >= 1.0 and robot_server.policy is not None
+            assert len(robot.controller_restarts) == k
+            sent = len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"])
+            _tick(robot, clock)
+            assert len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"]) == sent + 1
+    assert sum("restarted the impedance controller" in r.getMessage() for r in caplog.records) == 2
+    assert "restart 2 of 2 this episode" in robot.controller_restarts[-1]
+    starts = [c for c in robot_server.commands if c[0] == "start_joint_impedance"]
+    assert len(starts) == 3
+    robot_server.reflex()  # a third one in the same episode is a fault
+    _, error = _ticks_until_fault(robot, clock, 5)
+    assert "has not changed" in str(error)
+    robot.disconnect()
+
+
+def test_home_starts_a_new_episode_of_restarts(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, make = clocked
+    robot = make(reflex_restarts_per_episode=1)
+    robot.connect()
+    robot_server.stop_controller()
+    _tick(robot, clock)
+    assert len(robot.controller_restarts) == 1
+    robot.home()
+    robot_server.stop_controller()
+    _tick(robot, clock)
+    assert len(robot.controller_restarts) == 2 and "restart 1 of 1" in robot.controller_restarts[-1]
+    robot.disconnect()
+
+
+def test_a_reflex_polymetis_cannot_recover_from_is_a_fault_after_the_timeout(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make(reflex_restarts_per_episode=3, reflex_recovery_timeout_s=4.0)
+    robot.connect()
+    _tick(robot, clock)
+    robot_server.reflex(recoverable=False)
+    t0 = clock.seconds
+    _, error = _ticks_until_fault(robot, clock, 5)
+    assert 4.0 <= clock.seconds - t0 <= 4.5
+    assert "did not recover within 4.0 s" in str(error)
+    assert robot.controller_restarts == []
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
 # No SDK, no default address ---------------------------------------------------------------------------
 
 

@@ -34,7 +34,8 @@ the connection, ``kill()`` makes every later call fail as a dead gRPC channel do
 the running policy at once (a limit of the server, the user stop), ``reflex(recoverable=...)`` is a Franka reflex
 as the client and server above handle it, ``fail_after(n)`` raises on the n-th next call, ``hang()`` makes calls
 block as over a pulled cable; on the gripper server ``kill_client()`` (the Robotiq client died: stale cache,
-commands cached and never applied) and ``fail_reads()`` (Modbus reads fail: ``error_code`` 1, width frozen).
+commands cached and never applied), ``fail_reads()`` (Modbus reads fail: ``error_code`` 1, width frozen) and
+``jam()`` (reads work, the fingers ignore commands).
 Every command that would move hardware is appended to ``server.commands``, so tests can check what was (and was
 not) sent.
 """
@@ -337,16 +338,21 @@ class FakeGripperServer(_FaultSwitches):
         self.commands: list[tuple[str, Any]] = []
         self.client_alive = True
         self.reads_fail = False
+        self._jammed = False
         self._read_width = max_width
         self._cmd: dict[str, Any] | None = None
         self._applied_cmd: dict[str, Any] | None = None
-        self._cache = GripperState(timestamp=Timestamp(), width=0.0)
+        self._cache = GripperState(timestamp=Timestamp(), width=0.0)  # empty until the client's first report
 
     def kill_client(self) -> None:
         """The Robotiq client process dies: the server keeps answering with the last state it cached and keeps
-        accepting commands that nothing applies."""
-        self._advance()
+        accepting commands that nothing applies (killed before any call: it never reported, the cache is empty)."""
         self.client_alive = False
+
+    def jam(self) -> None:
+        """The gripper ignores commands while its reads still work (deactivated by a power blip, or a fault in
+        its gFLT register): the client keeps reporting fresh states of fingers that do not move."""
+        self._jammed = True
 
     def fail_reads(self, failing: bool = True) -> None:
         """Modbus reads of the gripper fail: the client reports ``error_code = 1`` and the last width it read."""
@@ -360,7 +366,7 @@ class FakeGripperServer(_FaultSwitches):
         """One cycle of the Robotiq client: apply a new command, read the gripper, push the state."""
         if not self.client_alive:
             return
-        if self._cmd is not None and self._cmd is not self._applied_cmd:
+        if self._cmd is not None and self._cmd is not self._applied_cmd and not self._jammed:
             self._applied_cmd = self._cmd
             target = float(min(max(self._cmd["width"], 0.0), self.metadata.max_width))
             if self.object_width is not None and target < self.object_width:
