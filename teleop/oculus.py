@@ -57,15 +57,20 @@ class OculusConfig:
         mapping: DROID's controller -> robot mapping (gains, per-tick limits, which controller, timeout).
         ip_address: the headset's IP for adb over Wi-Fi; None: the headset on USB (DROID's default).
         poll_hz: how often the reader thread polls oculus_reader (DROID: 50 Hz).
+        stop_timeout_s: how long :meth:`OculusAgent.close` waits for ``OculusReader.stop()``, which joins
+            oculus_reader's logcat thread with no timeout (that thread blocks until adb delivers another line).
     """
 
     mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
     ip_address: str | None = None
     poll_hz: float = 50.0
+    stop_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0 < self.poll_hz <= 1000:
             raise ConfigError(f"teleop.poll_hz must be in (0, 1000], got {self.poll_hz}")
+        if not 0 < self.stop_timeout_s <= 60:
+            raise ConfigError(f"teleop.stop_timeout_s must be in (0, 60] s, got {self.stop_timeout_s}")
 
 
 class OculusAgent:
@@ -97,6 +102,8 @@ class OculusAgent:
         self.reads = 0
         self.messages = 0
         self._last_logged = ""
+        #: whether the last :meth:`close` saw oculus_reader stop (None before any close).
+        self.reader_stopped: bool | None = None
 
     # Lifecycle ----------------------------------------------------------------------------------
 
@@ -112,24 +119,59 @@ class OculusAgent:
                     "oculus_reader found no Quest: check `adb devices` lists it (USB debugging allowed in the "
                     "headset), or give --oculus-ip for Wi-Fi; see docs/collect.md"
                 ) from e
+            except TypeError as e:
+                # oculus_reader's get_network_device retries with get_device(client=..., retry=...), which takes
+                # no arguments: a headset that is not at the address fails there with this TypeError.
+                if self.config.ip_address is None or "get_device" not in str(e):
+                    raise
+                raise ConfigError(
+                    f"headset not found: oculus_reader found no Quest at {self.config.ip_address}:5555 over Wi-Fi. "
+                    f"Check that the headset is on and on this network (`adb shell ip route` over USB shows its "
+                    f"address), that adb over TCP is enabled (`adb tcpip 5555` with the headset on USB), and "
+                    f"`adb connect {self.config.ip_address}:5555`; see docs/collect.md"
+                ) from e
         if thread and self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="oculus-reader", daemon=True)
             self._thread.start()
         return self
 
-    def close(self) -> None:
-        """Stop the reader thread and the reader."""
+    def close(self) -> bool:
+        """Stop the reader thread and the reader; False (and a warning) if oculus_reader did not stop in time.
+
+        ``OculusReader.stop()`` joins its (non-daemon) logcat thread without a timeout, and that thread sits in
+        a blocking read until adb delivers another line: a headset that went quiet makes it wait for ever. So it
+        runs on a daemon helper bounded by ``stop_timeout_s``.
+        """
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         stop = getattr(self.reader, "stop", None)
-        if callable(stop):
+        if not callable(stop):
+            return True
+        failed: list[BaseException] = []
+
+        def run_stop() -> None:
             try:
                 stop()
-            except Exception:  # noqa: BLE001 - closing must not raise over the real error
-                log.exception("error while stopping oculus_reader")
+            except Exception as e:  # noqa: BLE001 - closing must not raise over the real error
+                failed.append(e)
+
+        helper = threading.Thread(target=run_stop, name="oculus-reader-stop", daemon=True)
+        helper.start()
+        helper.join(timeout=self.config.stop_timeout_s)
+        if helper.is_alive():
+            self.reader_stopped = False
+            log.warning(
+                "oculus_reader did not stop within %.1f s: its logcat thread is still blocked reading from adb "
+                "(the headset sends nothing). It is not a daemon thread, so this process may not exit until adb "
+                "delivers a line; `adb kill-server` ends it.", self.config.stop_timeout_s)
+            return False
+        if failed:
+            log.error("error while stopping oculus_reader: %s", failed[0])
+        self.reader_stopped = True
+        return True
 
     def __enter__(self) -> OculusAgent:
         return self.start()

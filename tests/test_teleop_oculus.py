@@ -370,3 +370,46 @@ def test_process_data_round_trip():
     assert np.allclose(transforms["r"], T, atol=1e-8)
     assert buttons["RG"] is True and buttons["A"] is False and buttons["rightTrig"] == (0.25,)
     assert cartesian_position_from_pose(T).shape == (6,)
+
+
+def test_button_parser_skips_lone_tokens_and_left_buttons_need_a_left_pose():
+    """oculus_reader buttons_parser.parse_buttons: an item of one token is skipped (not a () value)."""
+    _, buttons = fake_oculus.OculusReader.process_data(
+        "r:" + " ".join(["0"] * 16) + "&R,RG,junk,rightTrig 0.5")
+    assert "junk" not in buttons and buttons["RG"] is True and buttons["rightTrig"] == (0.5,)
+    right_only = fake_oculus.format_message({"r": controller_pose(0.0)}, {"RG": True})
+    _, b = fake_oculus.OculusReader.process_data(right_only)
+    assert "X" not in b and "leftTrig" not in b and ",L" not in right_only
+    both = fake_oculus.format_message({"r": controller_pose(0.0), "l": controller_pose(0.1)}, {"X": True})
+    _, b = fake_oculus.OculusReader.process_data(both)
+    assert b["X"] is True and b["leftTrig"] == (0.0,)
+
+
+def test_a_reader_whose_stop_hangs_is_bounded_and_reported(installed, caplog):
+    import logging
+    import time as _time
+
+    fake_oculus.load(recording(5, grip=set(), trigger=lambda k: 0.0))
+    agent = OculusAgent(OculusConfig(stop_timeout_s=0.2)).start(thread=False)
+    agent.reader.stop_blocks = True  # OculusReader.stop() joins a logcat thread stuck in readline()
+    t0 = _time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="teleop.oculus"):
+        assert agent.close() is False
+    assert _time.monotonic() - t0 < 5.0  # bounded (0.2 s asked; generous for a loaded machine)
+    assert agent.reader_stopped is False
+    assert any("did not stop within 0.2 s" in r.getMessage() for r in caplog.records)
+    agent.reader.unblock.set()
+    fake_oculus.load(recording(5, grip=set(), trigger=lambda k: 0.0))
+    agent = OculusAgent().start(thread=False)
+    assert agent.close() is True and agent.reader_stopped is True
+
+
+def test_a_wifi_headset_that_is_not_there_says_headset_not_found(installed):
+    from robot.errors import ConfigError
+
+    fake_oculus.load([], headset_missing=True)
+    with pytest.raises(ConfigError, match="headset not found.*127.0.0.1:5555"):
+        OculusAgent(OculusConfig(ip_address="127.0.0.1")).start(thread=False)
+    fake_oculus.load([], headset_missing=True)
+    with pytest.raises(ConfigError, match="found no Quest"):
+        OculusAgent().start(thread=False)

@@ -1,10 +1,15 @@
 """A fake of rail-berkeley's ``oculus_reader`` (test code only): ``OculusReader`` replays a recorded sequence.
 
-It mimics the calls the teleoperator makes (reference/droid-stack.md 3.1): ``OculusReader(ip_address=None,
-port=5555, APK_name=..., print_FPS=False, run=True)``, ``get_transformations_and_buttons()`` returning the latest
-``(transforms, buttons)`` (both ``{}`` before the first message; the *same* objects until the next message, as the
-real reader's logcat thread does), ``stop()``, and the static ``process_data(string)`` parser of the APK's wire
-format ``"r:<16 floats>|l:<16 floats>&R,A,RG,...,rightJS x y,rightTrig v,rightGrip v"``.
+It follows ``oculus_reader/reader.py`` and ``oculus_reader/buttons_parser.py`` at rail-berkeley/oculus_reader
+``c52b4b6`` (DROID pins ``de73f3d2``, the same code): ``OculusReader(ip_address=None, port=5555, APK_name=...,
+print_FPS=False, run=True)``, ``get_transformations_and_buttons()`` returning the latest ``(transforms,
+buttons)`` (both ``{}`` before the first message; the *same* objects until the next message, as the real
+reader's logcat thread does), ``stop()`` (which joins the logcat thread with no timeout: ``stop_blocks`` makes it
+block as when adb delivers no more lines), and the static ``process_data(string)`` parser of the APK's wire
+format ``"r:<16 floats>|l:<16 floats>&R,A,RG,...,rightJS x y,rightTrig v,rightGrip v"``. The button parser skips
+items of a single token, as ``parse_buttons`` does. Finding no headset: over USB the real reader calls
+``exit(1)`` (``headset_missing``: SystemExit), over Wi-Fi its retry calls ``get_device(client=..., retry=...)``,
+which takes no arguments (``headset_missing`` with an ``ip_address``: that TypeError).
 
 A recording is a list of wire-format strings (what the APK logs). Install one with :func:`load` before the
 agent constructs its reader; then :meth:`OculusReader.advance` delivers the next message (tests step it), or
@@ -14,20 +19,23 @@ agent constructs its reader; then :meth:`OculusReader.advance` delivers the next
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import numpy as np
 
 _recording: list[str] = []
 _auto_advance = False
+_headset_missing = False
 instances: list[OculusReader] = []
 
 
-def load(messages: Sequence[str], *, auto_advance: bool = False) -> None:
-    """Install the recording that the next ``OculusReader()`` replays."""
-    global _recording, _auto_advance
+def load(messages: Sequence[str], *, auto_advance: bool = False, headset_missing: bool = False) -> None:
+    """Install the recording that the next ``OculusReader()`` replays (or make it find no headset)."""
+    global _recording, _auto_advance, _headset_missing
     _recording = list(messages)
     _auto_advance = auto_advance
+    _headset_missing = headset_missing
     instances.clear()
 
 
@@ -47,20 +55,28 @@ def parse_buttons(text: str) -> dict:
             items.remove(key)
     for item in items:
         parts = item.split(" ")
+        if len(parts) < 2:  # a lone token that is no known button: skipped, as parse_buttons does
+            continue
         buttons[parts[0]] = tuple(float(x) for x in parts[1:])
     return buttons
 
 
 def format_message(transforms: dict[str, np.ndarray], buttons: dict) -> str:
-    """The wire-format line for ``transforms`` ({'r': 4x4, 'l': 4x4}) and ``buttons`` (parser's dict)."""
+    """The wire-format line for ``transforms`` ({'r': 4x4, 'l': 4x4}) and ``buttons`` (parser's dict).
+
+    The APK sends a hand's buttons only with that hand's pose: without ``'l'`` there is no left-hand part.
+    """
     t = "|".join(f"{k}:" + " ".join(f"{v:.9g}" for v in np.asarray(T, float).reshape(16)) for k, T in transforms.items())
     right = ["R"] + [k for k in ("A", "B", "RThU", "RJ", "RG", "RTr") if buttons.get(k)]
     for k in ("rightJS", "rightTrig", "rightGrip"):
         if k in buttons:
             right.append(k + " " + " ".join(f"{float(x):.6g}" for x in buttons[k]))
-    left = ["L"] + [k for k in ("X", "Y", "LThU", "LJ", "LG", "LTr") if buttons.get(k)]
-    for k in ("leftJS", "leftTrig", "leftGrip"):
-        left.append(k + " " + " ".join(f"{float(x):.6g}" for x in buttons.get(k, (0.0, 0.0) if k == "leftJS" else (0.0,))))
+    left: list[str] = []
+    if "l" in transforms:
+        left = ["L"] + [k for k in ("X", "Y", "LThU", "LJ", "LG", "LTr") if buttons.get(k)]
+        for k in ("leftJS", "leftTrig", "leftGrip"):
+            default = (0.0, 0.0) if k == "leftJS" else (0.0,)
+            left.append(k + " " + " ".join(f"{float(x):.6g}" for x in buttons.get(k, default)))
     return t + "&" + ",".join(right + left)
 
 
@@ -85,7 +101,13 @@ class OculusReader:
         self.silent = False
         self.running = run
         self.calls = 0
+        self.stop_blocks = False
+        self.unblock = threading.Event()
         instances.append(self)
+        if _headset_missing:
+            if ip_address is not None:
+                raise TypeError("OculusReader.get_device() got an unexpected keyword argument 'client'")
+            raise SystemExit(1)
 
     @staticmethod
     def process_data(string: str) -> tuple[dict | None, dict | None]:
@@ -125,3 +147,5 @@ class OculusReader:
 
     def stop(self) -> None:
         self.running = False
+        if self.stop_blocks:  # thread.join() on a logcat thread stuck in readline()
+            self.unblock.wait(timeout=30.0)
