@@ -7,12 +7,20 @@ depth computation. ``pyzed`` is imported when a camera connects, never at ``impo
 Frames and units: the left rectified image (rgb uint8) and the SDK's DEPTH measure of the left eye, in metres
 (``UNIT.METER`` is requested explicitly: SDK 4.0 defaults to millimetres, a trap DROID fell into), NaN where the
 SDK reports no depth (NaN, +inf too far, -inf too close). ``K`` is the factory calibration of the left eye for
-rectified images, scaled to the retrieve resolution. Timestamps are the SDK's image (exposure) time, moved onto
-this machine's monotonic clock.
+rectified images, scaled to the retrieve resolution.
 
-Failures: a camera whose grab fails ``max_consecutive_failures`` times in a row is reported by serial (its
-``read()`` raises :class:`~robot.errors.CameraError` until frames flow again); the other cameras keep running,
-each in its own thread with its own ``sl.Camera``.
+Timestamps: the SDK's ``TIME_REFERENCE.IMAGE`` time is when it extracted the frame from the USB stream, not the
+exposure. As DROID does (``zed_camera.py``: ``estimated_capture = received - 2.5 frames``), a frame is dated by
+that time less ``capture_latency_frames`` frame periods, moved onto this machine's monotonic clock; the
+extraction time is kept as ``ZedFrame.received_ns``.
+
+Return codes: negative ``ERROR_CODE`` values are warnings in SDK 4 and 5 (``CORRUPTED_FRAME``,
+``CAMERA_REBOOTING``, ``SENSORS_DATA_REQUIRED``, ``CONFIGURATION_FALLBACK``, ...): the grab still delivered a
+frame, which is used, marked with the warning and counted. Positive codes are failures: a camera whose grab fails
+``max_consecutive_failures`` times in a row is reported by serial (its ``read()`` raises
+:class:`~robot.errors.CameraError` until frames flow again); the other cameras keep running, each in its own
+thread with its own ``sl.Camera``. A camera whose ``open()`` fails is closed before the error is raised (the SDK
+keeps a half-opened device claimed). SDK 5 records ``.svo2`` files; ``start_recording`` names them so.
 """
 
 from __future__ import annotations
@@ -78,6 +86,11 @@ class ZedConfig:
         open_timeout_s: how long ``connect()`` waits for the first frame.
         max_consecutive_failures: grabs failing in a row before the camera is reported as failed.
         svo_compression: codec of the SVO recordings (DROID: H265).
+        depth_stabilization: the SDK's depth stabilisation (temporal filtering of depth; 0 off, else its
+            strength 1-100). Explicit because the SDK's default differs between versions (4.x: 1, on; 5.x: 30)
+            and it smears depth on a moving wrist camera; DROID turns it off, as the default 0 does.
+        capture_latency_frames: frames between exposure and the SDK's IMAGE timestamp, subtracted to estimate
+            the capture time (DROID's 2.5).
     """
 
     resolution: str = "HD720"
@@ -91,6 +104,8 @@ class ZedConfig:
     open_timeout_s: float = 5.0
     max_consecutive_failures: int = 10
     svo_compression: str = "H265"
+    depth_stabilization: int = 0
+    capture_latency_frames: float = 2.5
 
     def __post_init__(self) -> None:
         if self.resolution not in RESOLUTIONS:
@@ -115,6 +130,16 @@ class ZedConfig:
                 raise ConfigError(f"cameras.{name} must be positive, got {value}")
         if not isinstance(self.max_consecutive_failures, int) or self.max_consecutive_failures < 1:
             raise ConfigError(f"cameras.max_consecutive_failures must be >= 1, got {self.max_consecutive_failures}")
+        stab = self.depth_stabilization
+        if not isinstance(stab, int) or isinstance(stab, bool) or not 0 <= stab <= 100:
+            raise ConfigError(f"cameras.depth_stabilization must be 0 (off) to 100, got {stab!r}")
+        if not (math.isfinite(self.capture_latency_frames) and 0 <= self.capture_latency_frames <= 10):
+            raise ConfigError(f"cameras.capture_latency_frames must be in [0, 10], got {self.capture_latency_frames}")
+
+    @property
+    def capture_latency_ns(self) -> int:
+        """The estimated exposure-to-IMAGE-timestamp latency (ns) at the configured frame rate."""
+        return int(round(self.capture_latency_frames * 1e9 / self.fps))
 
     @property
     def stale_after_ns(self) -> int:
@@ -130,11 +155,16 @@ class ZedFrame(CameraFrame):
         stale: the frame was older than two control ticks when ``read()`` returned it.
         age_ns: its age (ns) at that moment.
         sequence: the capture thread's frame counter (consecutive reads with the same value got the same frame).
+        received_ns: the SDK's IMAGE timestamp (extraction from the USB stream) on the monotonic clock;
+            ``timestamp_ns`` is the estimated exposure, ``capture_latency_frames`` earlier.
+        warning: the SDK's warning code for this frame's grab (``CORRUPTED_FRAME``...), or "".
     """
 
     stale: bool = False
     age_ns: int = 0
     sequence: int = 0
+    received_ns: int = 0
+    warning: str = ""
 
 
 def scale_intrinsics(K: npt.ArrayLike, from_size: tuple[int, int], to_size: tuple[int, int]) -> FloatArray:
@@ -183,6 +213,24 @@ def _import_sl() -> Any:
     return sl
 
 
+def code_name(code: Any) -> str:
+    """An SDK enum value by its member name (``CAMERA_NOT_DETECTED``; its ``str()`` is the SDK's prose)."""
+    return str(getattr(code, "name", code))
+
+
+def is_warning(code: Any) -> bool:
+    """Negative ``ERROR_CODE`` values are warnings in SDK 4 and 5: the call did its work."""
+    value = getattr(code, "value", None)
+    return isinstance(value, int) and value < 0
+
+
+def sdk_major(sl: Any) -> int:
+    try:
+        return int(str(sl.Camera.get_sdk_version()).split(".")[0])
+    except (ValueError, AttributeError):
+        return 0
+
+
 def _enum(sl: Any, enum_name: str, member: str) -> Any:
     enum = getattr(sl, enum_name)
     try:
@@ -198,14 +246,20 @@ class ZedCamera(Camera):
         serial: the camera's serial number (``ZED_Explorer`` lists it), as a string of digits.
         role: ``third_person`` (the ZED 2) or ``wrist`` (the ZED mini).
         config: how it is opened and read.
+        clock: monotonic ns (``time.monotonic_ns``); tests pass a fake clock.
+        wall_clock: wall-clock ns (``time.time_ns``), the SDK's time base; the same fake clock in tests.
     """
 
-    def __init__(self, serial: str, role: CameraRole, config: ZedConfig | None = None) -> None:
+    def __init__(self, serial: str, role: CameraRole, config: ZedConfig | None = None, *,
+                 clock: Callable[[], int] | None = None, wall_clock: Callable[[], int] | None = None) -> None:
         serial = str(serial).strip()
         if not serial.isdigit():
             raise ConfigError(f"ZED serial numbers are digits, got {serial!r}")
         super().__init__(serial=serial, role=CameraRole(role))
         self.config = config or ZedConfig()
+        self._clock = clock or time.monotonic_ns
+        self._wall_clock = wall_clock or time.time_ns
+        self.grab_warnings = 0
         self._sl: Any = None
         self._cam: Any = None
         self._thread: threading.Thread | None = None
@@ -240,16 +294,23 @@ class ZedCamera(Camera):
         if cfg.depth_maximum_distance is not None:
             init.depth_maximum_distance = cfg.depth_maximum_distance
         init.camera_image_flip = sl.FLIP_MODE.OFF
+        init.depth_stabilization = cfg.depth_stabilization
         init.set_from_serial_number(int(self.serial))
         cam = sl.Camera()
         err = cam.open(init)
-        if err != sl.ERROR_CODE.SUCCESS:
+        if is_warning(err):
+            log.warning("camera %s: open() warns %s (%s); going on", self.serial, code_name(err), err)
+        elif err != sl.ERROR_CODE.SUCCESS:
+            try:
+                cam.close()  # a failed open can leave the device claimed
+            except Exception as exc:  # noqa: BLE001 - the open error is the one to report
+                log.warning("camera %s: close after the failed open: %s", self.serial, exc)
             try:
                 seen = [str(d.serial_number) for d in sl.Camera.get_device_list()]
             except Exception:  # noqa: BLE001 - only for the message
                 seen = []
             raise CameraError(
-                f"camera {self.serial} ({self.role.value}): open failed with {err}. Cameras this machine sees: "
+                f"camera {self.serial} ({self.role.value}): open failed with {code_name(err)}. Cameras this machine sees: "
                 f"{seen or 'none'}. Check that it is plugged directly into the workstation (no hub or extension; a "
                 f"ZED mini's USB-C cable works one way round), that the serial is right (ZED_Explorer lists it), "
                 f"and that no other process has it open."
@@ -318,14 +379,21 @@ class ZedCamera(Camera):
             self._serve_requests()
             try:
                 err = cam.grab(runtime)
-                if err != sl.ERROR_CODE.SUCCESS:
-                    raise CameraError(f"grab returned {err}")
+                warning = code_name(err) if is_warning(err) else ""
+                if err != sl.ERROR_CODE.SUCCESS and not warning:
+                    raise CameraError(f"grab returned {code_name(err)}")
                 for what, code in (("retrieve_image", cam.retrieve_image(image, sl.VIEW.LEFT, sl.MEM.CPU, res)),
                                    ("retrieve_measure", cam.retrieve_measure(depth, sl.MEASURE.DEPTH, sl.MEM.CPU, res))):
-                    if code != sl.ERROR_CODE.SUCCESS:
-                        raise CameraError(f"{what} returned {code}")
+                    if code != sl.ERROR_CODE.SUCCESS and not is_warning(code):
+                        raise CameraError(f"{what} returned {code_name(code)}")
                 image_ns = int(cam.get_timestamp(sl.TIME_REFERENCE.IMAGE).get_nanoseconds())
                 frame = self._make_frame(image.get_data(), depth.get_data(), image_ns)
+                if warning:
+                    self.grab_warnings += 1
+                    if self.grab_warnings == 1 or self.grab_warnings % 100 == 0:
+                        log.warning("camera %s: grab warns %s (%d warnings so far); the frame is used",
+                                    self.serial, warning, self.grab_warnings)
+                    frame = dataclasses.replace(frame, warning=warning)
             except Exception as exc:  # noqa: BLE001 - a failing grab is counted and reported, never fatal here
                 if self._stop.is_set():
                     break
@@ -352,16 +420,17 @@ class ZedCamera(Camera):
                 self._cond.notify_all()
 
     def _make_frame(self, bgra: np.ndarray, depth: np.ndarray, image_ns: int) -> ZedFrame:
-        now_mono, now_wall = time.monotonic_ns(), time.time_ns()
+        now_mono, now_wall = self._clock(), self._wall_clock()
         # The SDK dates images by the wall clock; move that onto the monotonic clock every reading uses.
-        ts = image_ns - (now_wall - now_mono) if image_ns > 0 else now_mono
+        received = min(image_ns - (now_wall - now_mono) if image_ns > 0 else now_mono, now_mono)
         return ZedFrame(
             serial=self.serial,
             role=self.role,
             rgb=bgra_to_rgb(bgra),
             depth=depth_to_metres(depth, "METER"),
             K=self.K.copy(),
-            timestamp_ns=min(ts, now_mono),
+            timestamp_ns=received - self.config.capture_latency_ns,
+            received_ns=received,
         )
 
     def _fail(self, error: CameraError) -> None:
@@ -408,7 +477,7 @@ class ZedCamera(Camera):
         if frame is None:
             raise CameraError(f"camera {self.serial} ({self.role.value}): no frame yet")
         self._last_read_sequence = frame.sequence
-        age = time.monotonic_ns() - frame.timestamp_ns
+        age = self._clock() - frame.timestamp_ns
         stale = age > cfg.stale_after_ns
         if stale:
             self.n_stale += 1
@@ -424,8 +493,11 @@ class ZedCamera(Camera):
     # Recording -----------------------------------------------------------------------------------
 
     def start_recording(self, path: str | Path) -> Path:
-        """Record an SVO (one frame per grab) to ``path`` until :meth:`stop_recording`; returns the path."""
+        """Record an SVO (one frame per grab) to ``path`` until :meth:`stop_recording`; returns the path written,
+        which SDK 5 makes ``.svo2`` (its recording format) where ``path`` says ``.svo``."""
         path = Path(path)
+        if path.suffix == ".svo" and sdk_major(self._sl) >= 5:
+            path = path.with_suffix(".svo2")
         if self.recording is not None:
             raise CameraError(f"camera {self.serial} is already recording to {self.recording}")
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -451,6 +523,8 @@ class ZedCamera(Camera):
         return path
 
 
-def svo_path(episode_dir: str | Path, serial: str) -> Path:
-    """Where an episode's SVO of camera ``serial`` goes (DROID's layout: ``recordings/SVO/<serial>.svo``)."""
-    return Path(episode_dir) / "recordings" / "SVO" / f"{serial}.svo"
+def svo_path(episode_dir: str | Path, serial: str, *, sdk_major_version: int = 4) -> Path:
+    """Where an episode's SVO of camera ``serial`` goes (DROID's layout: ``recordings/SVO/<serial>.svo``;
+    ``.svo2`` from ZED SDK 5 on)."""
+    suffix = ".svo2" if sdk_major_version >= 5 else ".svo"
+    return Path(episode_dir) / "recordings" / "SVO" / f"{serial}{suffix}"

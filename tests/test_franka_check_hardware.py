@@ -55,22 +55,28 @@ def rig(fake_polymetis, fake_zed):  # noqa: ANN001, ANN201, F811
     return robot, gripper, fake_zed
 
 
-def _run(site: Path, tmp_path: Path, *extra: str) -> int:
+def _run(site: Path, tmp_path: Path, *extra: str, min_fps_fraction: str = "0.05") -> int:
+    # The fakes pace themselves on the wall clock, so the rate they reach depends on how loaded this machine is
+    # (30-40 of 100 fps with two CPU-bound processes beside the tests): the passing runs ask for little; the
+    # rate check itself is tested by asking for more than any machine gives (2x).
     return fp3_main(["check-hardware", "--config", str(site), "--duration-s", "0.3", "--output",
-                     str(tmp_path / "out" / "fused.ply"), *extra])
+                     str(tmp_path / "out" / "fused.ply"), "--min-fps-fraction", min_fps_fraction, *extra])
 
 
 def test_check_hardware_reports_everything_and_writes_a_cloud_where_the_walls_are(
         rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
     robot_server, _, sl = rig
     _calibration(tmp_path)
+    t0 = time.time()
     assert _run(write_fake_site(tmp_path), tmp_path) == 0
+    run_s = time.time() - t0  # the age is read during the run, which a loaded machine makes long
     out = capsys.readouterr().out
     assert "127.0.0.1:50051" in out and "gripper width           40.0 mm of 85.0 mm" in out
-    assert f"camera {THIRD} (third_person, ZED2)" in out and f"camera {WRIST} (wrist, ZED_M)" in out
+    assert f"camera {THIRD} (third_person, ZED 2)" in out and f"camera {WRIST} (wrist, ZED Mini)" in out
     fx = sl.HD720_LEFT["fx"] * 168 / 1280
     assert f"fx {fx:.2f}" in out
-    assert "made" in out and "10 min ago" in out and "2.0 h ago - OLD" in out
+    ages = {f"{m:.0f} min ago" for m in np.arange(600.0, 600.0 + run_s + 30.0, 1.0) / 60}
+    assert "made" in out and any(a in out for a in ages) and "2.0 h ago - OLD" in out
     assert "all checks passed" in out
     # Read-only: not a single command reached the robot.
     assert robot_server.commands == []
@@ -130,5 +136,5 @@ def test_missing_calibration_fails_with_the_file_named(rig, tmp_path: Path, caps
 def test_slow_camera_fails_the_frame_rate_check(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
     _calibration(tmp_path)
     # Asking for more than it can deliver: the fakes run at 100 fps, require 2x that.
-    assert _run(write_fake_site(tmp_path), tmp_path, "--min-fps-fraction", "2.0") == 1
+    assert _run(write_fake_site(tmp_path), tmp_path, min_fps_fraction="2.0") == 1
     assert f"camera {THIRD} delivers" in capsys.readouterr().err

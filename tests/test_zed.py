@@ -1,8 +1,17 @@
-"""The pyzed ZED driver against the fake ``pyzed.sl`` (tests/fakes/pyzed/sl.py)."""
+"""The pyzed ZED driver against the fake ``pyzed.sl`` (tests/fakes/pyzed/sl.py).
+
+Every test whose outcome depends on time steps the fake cameras and reads them on a :class:`fakes.clock.FakeClock`
+(``stepped``): a frame exists when the test delivers it, and ages only when the test advances the clock. Waiting
+is only ever for a condition (a frame captured, a failure reported), with a generous deadline that is not part of
+any assertion.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +23,73 @@ from robot.types import CameraFrame, CameraRole
 from robot.zed import ZedCamera, ZedConfig, bgra_to_rgb, depth_to_metres, scale_intrinsics, svo_path
 
 # VGA @ 100 fps keeps the fake's frames small and frequent, so the tests are quick.
-FAST = ZedConfig(resolution="VGA", fps=100, open_timeout_s=2.0, max_consecutive_failures=5)
+FAST = ZedConfig(resolution="VGA", fps=100, open_timeout_s=10.0, max_consecutive_failures=5)
+
+
+def _wait_for(predicate, timeout: float = 10.0) -> None:  # noqa: ANN001
+    """Wait for a condition; the deadline only keeps a broken test from hanging."""
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            raise AssertionError("condition not reached")
+        time.sleep(0.002)
+
+
+@pytest.fixture
+def stepped(fake_zed):  # noqa: ANN001, ANN201, F811
+    """``(clock, open_camera)``: ``open_camera(serial, ...)`` is a context manager that yields a connected
+    (device, camera) pair, both on ``clock``, with the camera's first frame delivered."""
+    from fakes.clock import FakeClock
+
+    clock = FakeClock()
+
+    @contextlib.contextmanager
+    def open_camera(serial: int, config: ZedConfig = FAST, role: CameraRole = CameraRole.WRIST,
+                    **device_kwargs) -> Iterator[tuple]:  # noqa: ANN003
+        device = fake_zed.add_device(serial, clock=clock, **device_kwargs)
+        cam = ZedCamera(str(serial), role, config, clock=clock, wall_clock=clock)
+        device.deliver(1)
+        cam.connect()
+        try:
+            yield device, cam
+        finally:
+            device.release()  # the capture thread may sit in a grab waiting for a frame
+            cam.disconnect()
+
+    return clock, open_camera
+
+
+def step(device, cam: ZedCamera, n: int = 1) -> None:  # noqa: ANN001
+    """Deliver ``n`` frames, one at a time, each captured by the driver before the next."""
+    for _ in range(n):
+        done = cam.frames_captured + cam.grab_failures + 1
+        device.deliver(1)
+        _wait_for(lambda: cam.frames_captured + cam.grab_failures >= done)
+
+
+def while_stepping(device, cam: ZedCamera, fn: Callable[[], object]) -> tuple[object, int]:  # noqa: ANN001
+    """Run ``fn`` (which the capture thread serves between two grabs) while stepping frames one by one;
+    returns its result and how many frames were stepped meanwhile (the first is grabbed before ``fn`` is
+    served, the others after)."""
+    out: list = []
+    errors: list = []
+    worker = threading.Thread(target=lambda: _capture(fn, out, errors), daemon=True)
+    worker.start()
+    n = 0
+    while worker.is_alive():
+        step(device, cam)
+        n += 1
+        worker.join(timeout=0.005)
+    if errors:
+        raise errors[0]
+    return out[0], n
+
+
+def _capture(fn, out: list, errors: list) -> None:  # noqa: ANN001
+    try:
+        out.append(fn())
+    except BaseException as exc:  # noqa: BLE001
+        errors.append(exc)
 
 
 # Unit conversions ----------------------------------------------------------------------------------
@@ -67,114 +142,149 @@ def test_open_by_serial_with_metric_units_and_the_configured_modes(fake_zed) -> 
     assert init.camera_resolution is fake_zed.RESOLUTION.VGA and init.camera_fps == 100
     assert init.depth_minimum_distance == 0.2 and init.depth_maximum_distance == 3.0
     assert init.camera_image_flip is fake_zed.FLIP_MODE.OFF
+    assert init.depth_stabilization == 0  # explicit (DROID's), not the SDK's version-dependent default
     assert isinstance(frame, CameraFrame) and frame.serial == "30000001" and frame.role is CameraRole.THIRD_PERSON
     assert not device.in_use  # closed on exit
 
 
-def test_frame_content_units_intrinsics_and_timestamp(fake_zed) -> None:  # noqa: ANN001, F811
-    fake_zed.add_device(30000002, wall_depth_m=1.25, latency_s=0.01)
-    t0 = time.monotonic_ns()
-    with ZedCamera("30000002", CameraRole.WRIST, FAST) as cam:
+def test_frame_content_units_intrinsics_and_timestamp(stepped) -> None:  # noqa: ANN001
+    clock, open_camera = stepped
+    with open_camera(30000002, wall_depth_m=1.25, latency_s=0.01) as (device, cam):
+        clock.advance(0.5)
+        t_grab = clock()
+        step(device, cam)
         frame = cam.read()
-        t1 = time.monotonic_ns()
     assert frame.rgb.shape == (376, 672, 3) and frame.depth.shape == (376, 672)
-    b, g, r, _ = fake_zed.BGRA
+    b, g, r, _ = stepped_bgra()
     assert frame.rgb[100, 100].tolist() == [r, g, b]
     valid = np.isfinite(frame.depth)
     assert valid.sum() == 376 * 672 - 3  # the SDK's NaN, +inf and -inf pixels became NaN
     np.testing.assert_allclose(frame.depth[valid], 1.25)
-    p = fake_zed.HD720_LEFT
+    p = stepped_hd720()
     sx, sy = 672 / 1280, 376 / 720
     np.testing.assert_allclose(frame.K, [[p["fx"] * sx, 0, p["cx"] * sx], [0, p["fy"] * sy, p["cy"] * sy], [0, 0, 1]])
-    # Exposure time on the monotonic clock: before the read returned, and about the fake's 10 ms latency earlier.
-    assert t0 - 200_000_000 < frame.timestamp_ns <= t1
-    assert not frame.stale and 0 <= frame.age_ns < 100_000_000
+    # The IMAGE timestamp is the extraction; the capture is estimated 2.5 frames (25 ms at 100 fps) before it,
+    # as DROID does. (The fake's true exposure was 10 ms before the extraction: an estimate, not a measurement.)
+    assert frame.received_ns == t_grab
+    assert frame.timestamp_ns == t_grab - 25_000_000
+    assert device.exposure_ns == t_grab - 10_000_000
+    assert frame.age_ns == 25_000_000 and not frame.stale
 
 
-def test_retrieve_size_scales_the_intrinsics(fake_zed) -> None:  # noqa: ANN001, F811
-    fake_zed.add_device(30000003)
-    config = ZedConfig(resolution="VGA", fps=100, retrieve_size=(336, 188))
-    with ZedCamera("30000003", CameraRole.WRIST, config) as cam:
+def stepped_bgra() -> tuple[int, int, int, int]:
+    from fakes.pyzed import sl
+
+    return sl.BGRA
+
+
+def stepped_hd720() -> dict[str, float]:
+    from fakes.pyzed import sl
+
+    return sl.HD720_LEFT
+
+
+def test_retrieve_size_scales_the_intrinsics(stepped) -> None:  # noqa: ANN001
+    _, open_camera = stepped
+    config = ZedConfig(resolution="VGA", fps=100, retrieve_size=(336, 188), open_timeout_s=10.0)
+    with open_camera(30000003, config) as (_, cam):
         frame = cam.read()
     assert frame.rgb.shape == (188, 336, 3) and frame.depth.shape == (188, 336)
-    p = fake_zed.HD720_LEFT
+    p = stepped_hd720()
     np.testing.assert_allclose(frame.K[0, 0], p["fx"] * 336 / 1280)
     np.testing.assert_allclose(frame.K[1, 2], p["cy"] * 188 / 720)
 
 
-def test_reads_return_new_frames_and_never_repeat_while_frames_flow(fake_zed) -> None:  # noqa: ANN001, F811
-    fake_zed.add_device(30000004)
-    patient = ZedConfig(resolution="VGA", fps=100, read_timeout_s=0.5)  # robust to a loaded test machine
-    with ZedCamera("30000004", CameraRole.WRIST, patient) as cam:
-        seqs = [cam.read().sequence for _ in range(5)]
-    assert seqs == sorted(set(seqs))
+def test_reads_return_new_frames_and_never_repeat_while_frames_flow(stepped) -> None:  # noqa: ANN001
+    _, open_camera = stepped
+    with open_camera(30000004) as (device, cam):
+        seqs = [cam.read().sequence]
+        for _ in range(5):
+            step(device, cam)
+            seqs.append(cam.read().sequence)
+    assert seqs == [1, 2, 3, 4, 5, 6]
 
 
-def test_read_does_not_block_and_marks_old_frames_stale(fake_zed) -> None:  # noqa: ANN001, F811
-    device = fake_zed.add_device(30000005)
-    config = ZedConfig(resolution="VGA", fps=100, control_hz=50.0, read_timeout_s=0.01)  # stale after 40 ms
-    with ZedCamera("30000005", CameraRole.THIRD_PERSON, config) as cam:
-        assert not cam.read().stale
-        device.stall()  # frames stop arriving
-        frames, longest = [], 0.0
-        end = time.monotonic() + 0.4
-        while time.monotonic() < end:
-            t = time.monotonic()
-            frames.append(cam.read())
-            longest = max(longest, time.monotonic() - t)
-        device.resume()
-        time.sleep(0.05)
+def test_read_does_not_block_and_marks_old_frames_stale(stepped) -> None:  # noqa: ANN001
+    clock, open_camera = stepped
+    config = ZedConfig(resolution="VGA", fps=100, control_hz=50.0, read_timeout_s=0.01,
+                       open_timeout_s=10.0)  # stale after 40 ms
+    with open_camera(30000005, config, role=CameraRole.THIRD_PERSON) as (device, cam):
+        first = cam.read()
+        assert not first.stale and first.age_ns == 25_000_000  # 2.5 frames at 100 fps
+        clock.advance(0.030)  # no new frame for 30 ms more: 55 ms old
+        t = time.monotonic()
+        again = [cam.read() for _ in range(3)]
+        waited = time.monotonic() - t
+        clock.advance(0.5)
+        step(device, cam)
         fresh = cam.read()
-    # The 10 ms timeout plus generous scheduling slack for a loaded machine; a read that waited for the stalled
-    # camera would have blocked for the whole 0.4 s.
-    assert longest < 0.15
-    assert frames[-1].stale and frames[-1].age_ns > 40_000_000
-    assert len({f.sequence for f in frames}) <= 2  # the same newest frame, handed out again
-    assert not fresh.stale and cam.n_stale > 0
+    # A read that waited for the next frame would wait for ever here (none is delivered); three reads of 10 ms.
+    assert waited < 2.0
+    assert all(f.sequence == first.sequence and f.stale and f.age_ns == 55_000_000 for f in again)
+    assert not fresh.stale and fresh.sequence == first.sequence + 1 and cam.n_stale == 3
 
 
-def test_a_few_dropped_or_raising_grabs_are_tolerated(fake_zed) -> None:  # noqa: ANN001, F811
-    device = fake_zed.add_device(30000006)
-    with ZedCamera("30000006", CameraRole.WRIST, FAST) as cam:
+def test_a_few_dropped_or_raising_grabs_are_tolerated(stepped) -> None:  # noqa: ANN001
+    _, open_camera = stepped
+    with open_camera(30000006) as (device, cam):
         first = cam.read().sequence
         device.drop_next(3)
         device.raise_next(1)
-        time.sleep(0.15)
+        step(device, cam, 4)
+        assert cam.grab_failures == 4 and cam.failure is None
+        step(device, cam)
         frame = cam.read()
-        assert frame.sequence > first and cam.failure is None and cam.grab_failures == 4
+        assert frame.sequence == first + 1 and cam.failure is None
 
 
-def _wait_for(predicate, timeout: float = 2.0) -> None:  # noqa: ANN001
-    end = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > end:
-            raise AssertionError("condition not reached")
-        time.sleep(0.01)
+@pytest.mark.parametrize("code", ["CORRUPTED_FRAME", "CAMERA_REBOOTING", "CONFIGURATION_FALLBACK",
+                                  "SENSORS_DATA_REQUIRED"])
+def test_negative_codes_are_warnings_whose_frames_are_used(stepped, code: str) -> None:  # noqa: ANN001
+    from fakes.pyzed import sl
+
+    _, open_camera = stepped
+    config = ZedConfig(resolution="VGA", fps=100, max_consecutive_failures=2, open_timeout_s=10.0)
+    with open_camera(30000014, config) as (device, cam):
+        first = cam.read().sequence
+        device.warn_next(3, getattr(sl.ERROR_CODE, code))
+        step(device, cam, 3)
+        frame = cam.read()
+        assert cam.failure is None and cam.grab_failures == 0 and cam.grab_warnings == 3
+        assert frame.sequence == first + 3 and frame.warning == code
+        assert np.isfinite(frame.depth).sum() > 0
+        step(device, cam)
+        assert cam.read().warning == ""
 
 
-def test_unplugged_camera_is_reported_by_serial_and_the_other_keeps_running(fake_zed) -> None:  # noqa: ANN001, F811
-    wrist = fake_zed.add_device(30000007, model=fake_zed.MODEL.ZED_M)
-    fake_zed.add_device(30000008)
-    with ZedCamera("30000007", CameraRole.WRIST, FAST) as a, ZedCamera("30000008", CameraRole.THIRD_PERSON, FAST) as b:
+def test_unplugged_camera_is_reported_by_serial_and_the_other_keeps_running(stepped) -> None:  # noqa: ANN001
+    from fakes.pyzed import sl
+
+    _, open_camera = stepped
+    with open_camera(30000007, model=sl.MODEL.ZED_M) as (wrist, a), \
+            open_camera(30000008, role=CameraRole.THIRD_PERSON) as (third, b):
         a.read(), b.read()
         wrist.unplug()
-        _wait_for(lambda: a.failure is not None)
+        step(wrist, a, 5)
+        assert a.failure is not None
         with pytest.raises(CameraError) as info:
             a.read()
         message = str(info.value)
         assert "30000007" in message and "5 grabs failed in a row" in message and "CAMERA_NOT_DETECTED" in message
-        seqs = [b.read().sequence for _ in range(3)]
-        assert seqs == sorted(set(seqs)) and b.failure is None
+        seqs = []
+        for _ in range(3):
+            step(third, b)
+            seqs.append(b.read().sequence)
+        assert seqs == [2, 3, 4] and b.failure is None
         wrist.plug()  # frames flow again: the report clears
-        _wait_for(lambda: a.failure is None)
-        assert not a.read().stale
+        step(wrist, a)
+        assert a.failure is None and not a.read().stale
 
 
-def test_a_camera_raising_on_every_grab_is_reported(fake_zed) -> None:  # noqa: ANN001, F811
-    device = fake_zed.add_device(30000009)
-    with ZedCamera("30000009", CameraRole.WRIST, FAST) as cam:
+def test_a_camera_raising_on_every_grab_is_reported(stepped) -> None:  # noqa: ANN001
+    _, open_camera = stepped
+    with open_camera(30000009) as (device, cam):
         device.raise_next(1000)
-        _wait_for(lambda: cam.failure is not None)
+        step(device, cam, 5)
         with pytest.raises(CameraError, match="30000009.*grab raised"):
             cam.read()
 
@@ -188,16 +298,69 @@ def test_open_failure_names_the_serial_and_the_cameras_seen(fake_zed) -> None:  
     assert not cam.is_connected
 
 
-def test_svo_recording_per_episode(fake_zed, tmp_path: Path) -> None:  # noqa: ANN001, F811
-    fake_zed.add_device(30000011)
-    with ZedCamera("30000011", CameraRole.THIRD_PERSON, FAST) as cam:
-        path = cam.start_recording(svo_path(tmp_path / "episode_0", "30000011"))
-        for _ in range(5):
-            cam.read()
-        assert cam.stop_recording() == path
+def test_a_camera_whose_open_fails_is_closed(fake_zed) -> None:  # noqa: ANN001, F811
+    device = fake_zed.add_device(30000015)
+    device.open_error = fake_zed.ERROR_CODE.CAMERA_FAILED_TO_SETUP  # the SDK claimed the device, then failed
+    with pytest.raises(CameraError, match="30000015.*CAMERA_FAILED_TO_SETUP"):
+        ZedCamera("30000015", CameraRole.WRIST, FAST).connect()
+    assert not device.in_use  # closed: the next open can have it
+    device.open_error = None
+    with ZedCamera("30000015", CameraRole.WRIST, FAST) as cam:
+        assert cam.read().serial == "30000015"
+
+
+def test_depth_stabilisation_is_explicit_and_the_sdk_default_is_not_used(fake_zed) -> None:  # noqa: ANN001, F811
+    device = fake_zed.add_device(30000016)
+    assert fake_zed.InitParameters().depth_stabilization == 1  # SDK 4.x's default: on
+    with ZedCamera("30000016", CameraRole.WRIST, FAST):
+        pass
+    assert device.opened_with.depth_stabilization == 0  # DROID's: off
+    config = ZedConfig(resolution="VGA", fps=100, depth_stabilization=30, open_timeout_s=10.0)
+    with ZedCamera("30000016", CameraRole.WRIST, config):
+        pass
+    assert device.opened_with.depth_stabilization == 30
+    from robot.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="depth_stabilization"):
+        ZedConfig(depth_stabilization=101)
+
+
+def test_the_fake_follows_the_sdks_defaults_and_strings(fake_zed) -> None:  # noqa: ANN001, F811
+    init = fake_zed.InitParameters()
+    assert init.camera_resolution is fake_zed.RESOLUTION.AUTO and init.coordinate_units is fake_zed.UNIT.MILLIMETER
+    assert fake_zed.ERROR_CODE.CORRUPTED_FRAME.value == -2 and fake_zed.ERROR_CODE.CAMERA_REBOOTING.value == -1
+    assert str(fake_zed.ERROR_CODE.CAMERA_NOT_DETECTED) == "CAMERA NOT DETECTED"
+    assert str(fake_zed.MODEL.ZED2) == "ZED 2" and str(fake_zed.MODEL.ZED_M) == "ZED Mini"
+    fake_zed.SDK_VERSION = "5.4.0"
+    init5 = fake_zed.InitParameters()
+    assert init5.depth_mode is fake_zed.DEPTH_MODE.NEURAL and init5.depth_stabilization == 30
+
+
+def test_svo_recording_per_episode(stepped, tmp_path: Path) -> None:  # noqa: ANN001
+    _, open_camera = stepped
+    with open_camera(30000011, role=CameraRole.THIRD_PERSON) as (device, cam):
+        path, n_start = while_stepping(
+            device, cam, lambda: cam.start_recording(svo_path(tmp_path / "episode_0", "30000011")))
+        step(device, cam, 5)
+        stopped, _ = while_stepping(device, cam, cam.stop_recording)
         lines = path.read_text().splitlines()
-    assert path == tmp_path / "episode_0" / "recordings" / "SVO" / "30000011.svo"
-    assert lines[0] == "fake SVO H265" and len(lines) - 1 >= 5  # one SVO frame per grab
+    assert stopped == path == tmp_path / "episode_0" / "recordings" / "SVO" / "30000011.svo"
+    # One SVO frame per grab while recording: those after the start was served, the 5 stepped, and the one
+    # grabbed before the stop was served.
+    assert lines[0] == "fake SVO H265" and len(lines) - 1 == (n_start - 1) + 5 + 1
+
+
+def test_sdk_5_records_svo2(stepped, tmp_path: Path) -> None:  # noqa: ANN001
+    from fakes.pyzed import sl
+
+    sl.SDK_VERSION = "5.4.0"
+    _, open_camera = stepped
+    with open_camera(30000017, role=CameraRole.THIRD_PERSON) as (device, cam):
+        path, _ = while_stepping(device, cam, lambda: cam.start_recording(svo_path(tmp_path / "ep", "30000017")))
+        step(device, cam, 2)
+        while_stepping(device, cam, cam.stop_recording)
+    assert path == tmp_path / "ep" / "recordings" / "SVO" / "30000017.svo2" and path.is_file()
+    assert svo_path(tmp_path, "1", sdk_major_version=5).suffix == ".svo2"
 
 
 def test_serial_must_be_digits() -> None:

@@ -1,19 +1,30 @@
-"""A stand-in for ``pyzed.sl`` (stereolabs/zed-python-api, SDK 4.0 surface) with the calls the ZED driver makes.
+"""A stand-in for ``pyzed.sl`` (stereolabs/zed-python-api) with the calls the ZED driver makes.
 
-Names, signatures and defaults follow SDK 4.0's ``sl.pyx``: ``Camera`` (``open``, ``close``, ``is_opened``,
-``grab``, ``retrieve_image``, ``retrieve_measure``, ``get_timestamp``, ``get_camera_information``,
-``enable_recording``, ``disable_recording``, static ``get_device_list`` and ``get_sdk_version``),
-``InitParameters`` (default ``coordinate_units=UNIT.MILLIMETER`` and ``depth_mode=DEPTH_MODE.PERFORMANCE``, as the
-real SDK 4.0: a driver that forgets to ask for metres gets millimetres), ``RuntimeParameters``,
-``RecordingParameters``, ``Mat`` (``get_data`` gives BGRA uint8 images and float32 depth), ``Resolution`` and the
-enums.
+Names, signatures and defaults follow ``src/pyzed/sl.pyx`` of zed-python-api at ``v4.0.8`` (what
+``get_sdk_version()`` reports by default) and, where :data:`SDK_VERSION` is set to a 5.x, ``v5.4.0``:
+``Camera`` (``open``, ``close``, ``is_opened``, ``grab``, ``retrieve_image``, ``retrieve_measure``,
+``get_timestamp``, ``get_camera_information``, ``enable_recording``, ``disable_recording``, static
+``get_device_list`` and ``get_sdk_version``), ``InitParameters`` (4.0.8: ``camera_resolution=RESOLUTION.AUTO``,
+``depth_mode=DEPTH_MODE.PERFORMANCE``, ``depth_stabilization=1``; 5.4: ``DEPTH_MODE.NEURAL`` and
+``depth_stabilization=30``; both ``coordinate_units=UNIT.MILLIMETER``: a driver that forgets to ask for metres
+gets millimetres), ``RuntimeParameters``, ``RecordingParameters``, ``Mat`` (``get_data`` gives BGRA uint8 images
+and float32 depth), ``Resolution`` and the enums. ``ERROR_CODE`` has the SDK's negative values for warnings (a
+grab that returns one still delivers its frame): 4.0.8 has ``CORRUPTED_FRAME`` (-2) and ``CAMERA_REBOOTING``
+(-1), 4.2 adds ``SENSORS_DATA_REQUIRED`` (-3) and ``CONFIGURATION_FALLBACK`` (-4), 5.x
+``POTENTIAL_CALIBRATION_ISSUE`` (-5) and ``SENSOR_CONFIGURATION_CHANGED`` (-6). ``str()`` of an ``ERROR_CODE``
+or ``MODEL`` is the SDK's ``toString`` ("CAMERA NOT DETECTED", "ZED 2", "ZED Mini"), not the member's name. The
+IMAGE timestamp is when the SDK extracted the frame from the USB stream, after the exposure (``latency_s``).
 
 Cameras are :class:`FakeZedDevice` objects registered by serial with :func:`add_device`. Each sees a flat
 wall ``wall_depth_m`` in front of it (depth is exactly that, in the units asked for, except a few
 invalid pixels: NaN, +inf and -inf as the SDK reports them), and the left image is a constant colour with a
-known BGR order. ``grab()`` paces itself to the camera's frame rate. Fault switches on the device: ``unplug()``
-(grab returns CAMERA_NOT_DETECTED), ``drop_next(n)`` (n grabs return CORRUPTED_FRAME), ``raise_next(n)`` (n grabs
-raise), ``stall()`` / ``resume()`` (grab blocks: frames stop arriving), ``refuse_open``.
+known BGR order. By default ``grab()`` paces itself to the camera's frame rate on the wall clock; a device made
+with ``clock=`` (a :class:`fakes.clock.FakeClock`) is stepped instead: each :meth:`FakeZedDevice.deliver` lets
+one grab return, dated by that clock, so no test depends on the scheduler. Fault switches on the device:
+``unplug()`` (grab returns CAMERA_NOT_DETECTED), ``drop_next(n)`` (n grabs fail with FAILURE), ``warn_next(n,
+code)`` (n grabs return a negative warning code, with their frames), ``raise_next(n)`` (n grabs raise),
+``stall()`` / ``resume()`` (grab blocks: frames stop arriving), ``refuse_open`` and ``open_error`` (open fails;
+with ``open_error`` the failed camera keeps the device claimed until it is closed, as the SDK's does).
 """
 
 from __future__ import annotations
@@ -28,8 +39,16 @@ from typing import Any
 import numpy as np
 
 
+#: What ``Camera.get_sdk_version()`` returns; tests set "5.4.0" for SDK 5 behaviour.
+SDK_VERSION = "4.0.8"
+
+
+def _sdk_major() -> int:
+    return int(SDK_VERSION.split(".")[0])
+
+
 class _Enum(enum.Enum):
-    def __str__(self) -> str:  # pyzed prints enum values by name
+    def __str__(self) -> str:  # pyzed prints most enum values by name
         return self.name
 
     def __repr__(self) -> str:
@@ -37,6 +56,12 @@ class _Enum(enum.Enum):
 
 
 class ERROR_CODE(_Enum):
+    SENSOR_CONFIGURATION_CHANGED = -6
+    POTENTIAL_CALIBRATION_ISSUE = -5
+    CONFIGURATION_FALLBACK = -4
+    SENSORS_DATA_REQUIRED = -3
+    CORRUPTED_FRAME = -2
+    CAMERA_REBOOTING = -1
     SUCCESS = 0
     FAILURE = 1
     NO_GPU_COMPATIBLE = 2
@@ -50,8 +75,8 @@ class ERROR_CODE(_Enum):
     INVALID_CALIBRATION_FILE = 10
     INVALID_SVO_FILE = 11
     SVO_RECORDING_ERROR = 12
-    SVO_UNSUPPORTED_COMPRESSION = 13
-    END_OF_SVOFILE_REACHED = 14
+    END_OF_SVOFILE_REACHED = 13
+    SVO_UNSUPPORTED_COMPRESSION = 14
     INVALID_COORDINATE_SYSTEM = 15
     INVALID_FIRMWARE = 16
     INVALID_FUNCTION_PARAMETERS = 17
@@ -71,7 +96,12 @@ class ERROR_CODE(_Enum):
     MODULE_NOT_COMPATIBLE_WITH_CAMERA = 31
     MOTION_SENSORS_REQUIRED = 32
     MODULE_NOT_COMPATIBLE_WITH_CUDA_VERSION = 33
-    CORRUPTED_FRAME = 34
+
+    def __str__(self) -> str:  # sl.pyx: toString(<c_ERROR_CODE>...), the SDK's words
+        return self.name.replace("_", " ")
+
+    def __repr__(self) -> str:
+        return str(self)
 
 
 class RESOLUTION(_Enum):
@@ -178,6 +208,13 @@ class MODEL(_Enum):
     ZED_X = 4
     ZED_XM = 5
 
+    def __str__(self) -> str:  # sl.pyx: toString(<c_MODEL>...)
+        return {"ZED": "ZED", "ZED_M": "ZED Mini", "ZED2": "ZED 2", "ZED2i": "ZED 2i", "ZED_X": "ZED X",
+                "ZED_XM": "ZED X Mini"}[self.name]
+
+    def __repr__(self) -> str:
+        return str(self)
+
 
 class CAMERA_STATE(_Enum):
     AVAILABLE = 0
@@ -273,14 +310,14 @@ class Timestamp:
 
 
 class InitParameters:
-    """SDK 4.0's defaults; every field is a settable attribute."""
+    """The SDK's defaults (4.0.8, or 5.4 when :data:`SDK_VERSION` is 5.x); every field is a settable attribute."""
 
     def __init__(
         self,
-        camera_resolution: RESOLUTION = RESOLUTION.HD720,
+        camera_resolution: RESOLUTION = RESOLUTION.AUTO,
         camera_fps: int = 0,
         svo_real_time_mode: bool = False,
-        depth_mode: DEPTH_MODE = DEPTH_MODE.PERFORMANCE,
+        depth_mode: DEPTH_MODE | None = None,
         coordinate_units: UNIT = UNIT.MILLIMETER,
         coordinate_system: COORDINATE_SYSTEM = COORDINATE_SYSTEM.IMAGE,
         sdk_verbose: int = 0,
@@ -290,9 +327,14 @@ class InitParameters:
         camera_disable_self_calib: bool = False,
         camera_image_flip: FLIP_MODE = FLIP_MODE.AUTO,
         enable_right_side_measure: bool = False,
-        depth_stabilization: int = 1,
+        depth_stabilization: int | None = None,
         **kwargs: Any,
     ) -> None:
+        sdk5 = _sdk_major() >= 5
+        if depth_mode is None:
+            depth_mode = DEPTH_MODE.NEURAL if sdk5 else DEPTH_MODE.PERFORMANCE
+        if depth_stabilization is None:
+            depth_stabilization = 30 if sdk5 else 1
         self.camera_resolution = camera_resolution
         self.camera_fps = camera_fps
         self.svo_real_time_mode = svo_real_time_mode
@@ -377,23 +419,31 @@ class FakeZedDevice:
         serial: the serial number.
         model: ``MODEL.ZED2`` or ``MODEL.ZED_M``...
         wall_depth_m: the depth (m) of the flat wall every pixel sees.
-        latency_s: how long before ``grab()`` returns the image was exposed (its IMAGE timestamp).
-        grabs: successful grabs so far; ``opened_with``: the InitParameters of the last ``open``.
+        latency_s: how long before its IMAGE timestamp (the extraction from the USB stream) the frame was exposed.
+        clock: None (paced on the wall clock) or a ``FakeClock``: stepped by :meth:`deliver`, dated by it.
+        grabs: successful grabs so far; ``exposure_ns``: the true exposure time of the last one;
+        ``opened_with``: the InitParameters of the last ``open``.
     """
 
     def __init__(self, serial: int, *, model: MODEL = MODEL.ZED2, wall_depth_m: float = 1.25,
-                 latency_s: float = 0.01) -> None:
+                 latency_s: float = 0.01, clock: Any = None) -> None:
         self.serial = int(serial)
         self.model = model
         self.wall_depth_m = wall_depth_m
         self.latency_s = latency_s
+        self.clock = clock
         self.refuse_open = False
+        self.open_error: ERROR_CODE | None = None
         self.plugged = True
         self._drop = 0
+        self._warn: list[ERROR_CODE] = []
         self._raise = 0
+        self._deliverable = 0
+        self._step = threading.Condition()
         self._running = threading.Event()
         self._running.set()
         self.grabs = 0
+        self.exposure_ns = 0
         self.opened_with: InitParameters | None = None
         self.in_use = False
 
@@ -404,7 +454,26 @@ class FakeZedDevice:
         self.plugged = True
 
     def drop_next(self, n: int) -> None:
+        """The next ``n`` grabs fail (FAILURE) without a frame."""
         self._drop = n
+
+    def warn_next(self, n: int, code: ERROR_CODE = ERROR_CODE.CORRUPTED_FRAME) -> None:
+        """The next ``n`` grabs return the negative (warning) ``code``; their frames are there."""
+        if code.value >= 0:
+            raise ValueError(f"{code.name} is not a warning")
+        self._warn = [code] * n
+
+    def release(self) -> None:
+        """Stepped devices: every grab from now on returns at once (lets a capture thread finish)."""
+        self.deliver(10**9)
+
+    def deliver(self, n: int = 1) -> None:
+        """Stepped devices (``clock=``): let ``n`` more grabs return."""
+        if self.clock is None:
+            raise RuntimeError("deliver() is for a device made with clock=")
+        with self._step:
+            self._deliverable += n
+            self._step.notify_all()
 
     def raise_next(self, n: int) -> None:
         self._raise = n
@@ -427,9 +496,11 @@ def add_device(serial: int, **kwargs: Any) -> FakeZedDevice:
 
 
 def reset() -> None:
+    global SDK_VERSION
     for device in _DEVICES.values():
         device.resume()
     _DEVICES.clear()
+    SDK_VERSION = "4.0.8"
 
 
 def _left_params(size: tuple[int, int]) -> CameraParameters:
@@ -458,7 +529,7 @@ class Camera:
 
     @staticmethod
     def get_sdk_version() -> str:
-        return "4.0.8"
+        return SDK_VERSION
 
     def open(self, py_init: InitParameters | None = None) -> ERROR_CODE:
         init = py_init or InitParameters()
@@ -467,6 +538,11 @@ class Camera:
             return ERROR_CODE.CAMERA_NOT_DETECTED
         if device.in_use:
             return ERROR_CODE.CAMERA_DETECTION_ISSUE
+        if device.open_error is not None:
+            # The SDK claimed the device before the setup failed; it stays claimed until close().
+            self._device = device
+            device.in_use = True
+            return device.open_error
         size, rates = _MODES.get(init.camera_resolution, _MODES[RESOLUTION.HD720])
         fps = init.camera_fps if init.camera_fps in rates else rates[min(1, len(rates) - 1)]
         self._device, self._init, self._size, self._fps = device, init, size, fps
@@ -493,12 +569,21 @@ class Camera:
         device = self._device
         if device is None:
             return ERROR_CODE.CAMERA_NOT_INITIALIZED
-        # Pace to the frame rate, as the SDK does (grab waits for the next frame).
-        period = 1.0 / self._fps
-        now = time.monotonic()
-        if self._next_frame > now:
-            time.sleep(self._next_frame - now)
-        self._next_frame = max(self._next_frame + period, time.monotonic())
+        if device.clock is not None:
+            # Stepped: wait for the test to deliver a frame.
+            with device._step:
+                while device._deliverable <= 0:
+                    device._step.wait(timeout=0.01)
+                    if self._device is None:
+                        return ERROR_CODE.CAMERA_NOT_INITIALIZED
+                device._deliverable -= 1
+        else:
+            # Pace to the frame rate, as the SDK does (grab waits for the next frame).
+            period = 1.0 / self._fps
+            now = time.monotonic()
+            if self._next_frame > now:
+                time.sleep(self._next_frame - now)
+            self._next_frame = max(self._next_frame + period, time.monotonic())
         while not device._running.wait(timeout=0.01):
             if self._device is None:
                 return ERROR_CODE.CAMERA_NOT_INITIALIZED
@@ -509,13 +594,17 @@ class Camera:
             return ERROR_CODE.CAMERA_NOT_DETECTED
         if device._drop > 0:
             device._drop -= 1
-            return ERROR_CODE.CORRUPTED_FRAME
-        self._image_ns = time.time_ns() - int(device.latency_s * 1e9)
+            return ERROR_CODE.FAILURE
+        # IMAGE time: when the frame was taken off the USB stream, latency_s after its exposure.
+        self._image_ns = device.clock() if device.clock is not None else time.time_ns()
+        device.exposure_ns = self._image_ns - int(device.latency_s * 1e9)
         device.grabs += 1
         if self._recording is not None:
             self._recorded += 1
             with self._recording.open("a") as f:
                 f.write(f"frame {self._recorded} {self._image_ns}\n")
+        if device._warn:
+            return device._warn.pop()
         return ERROR_CODE.SUCCESS
 
     def _out_size(self, resolution: Resolution | None) -> tuple[int, int]:
@@ -552,7 +641,8 @@ class Camera:
     def get_timestamp(self, time_reference: TIME_REFERENCE) -> Timestamp:
         if time_reference is TIME_REFERENCE.IMAGE:
             return Timestamp(self._image_ns)
-        return Timestamp(time.time_ns())
+        device = self._device
+        return Timestamp(device.clock() if device is not None and device.clock is not None else time.time_ns())
 
     def get_camera_information(self, resizer: Resolution | None = None) -> CameraInformation:
         device = self._require()
