@@ -22,6 +22,7 @@ import concurrent.futures
 import dataclasses
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -74,6 +75,11 @@ class FrankaConfig:
             (DROID: 0.2 rad per 1/15 s); a larger step is scaled down as a whole, keeping its direction.
         check_controller_every_tick: ask the server whether the controller still runs before each update, so a
             controller ended by a reflex is reported at once instead of after a rejected update.
+        send_in_thread: send the joint targets and gripper commands from a sender thread, as DROID does, so the
+            control loop does not wait for them: ``update_desired_joint_positions`` scripts and serialises a
+            TorchScript module per call (10-20 ms on a workstation CPU, see bench/hardware.py). The newest target
+            replaces one not yet sent; a failure of the sender is raised by the next call of the control loop.
+            False: everything on the control thread (the baseline of bench/hardware.py).
         robot_state_stale_s: the server's robot state must get a new timestamp between two readings this far
             apart (s, our clock): the robot client sends one every 1 ms, and stops during a reflex (it waits 1 s
             before recovering, while the server repeats its last state and accepts updates it cannot run).
@@ -114,6 +120,7 @@ class FrankaConfig:
     adaptive_impedance: bool = True
     max_joint_delta_per_tick: float = DROID_MAX_JOINT_DELTA
     check_controller_every_tick: bool = True
+    send_in_thread: bool = True
     robot_state_stale_s: float = 0.05
     reflex_restarts_per_episode: int = 0
     reflex_recovery_timeout_s: float = 4.0
@@ -288,6 +295,17 @@ class FrankaRobot(Robot):
         self._finger: tuple[float, int] | None = None
         self._gripper_goal: tuple[float, int] | None = None
         self._reflex_suspected: str | None = None
+        # The sender thread (send_in_thread): a one-slot mailbox of (joint targets, gripper position), what it
+        # found (a fault to raise, or a stopped controller to handle) and its own SDK worker.
+        self._mailbox: tuple[FloatArray, float] | None = None
+        self._mail = threading.Condition()
+        self._sender: threading.Thread | None = None
+        self._sender_stop = False
+        self._sender_fault: BaseException | None = None
+        self._sender_no_controller: str | None = None
+        self._sender_busy = False
+        self.n_replaced = 0
+        self.sender_executor: concurrent.futures.ThreadPoolExecutor | None = None
         # Every SDK call runs on this worker so that a call that never returns is caught by a timeout; after
         # one, the (stuck) worker is abandoned and a fresh one is made at the next connect.
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
@@ -301,25 +319,44 @@ class FrankaRobot(Robot):
 
     def _raise_fault(self, message: str, cause: BaseException | None = None) -> None:
         self._fault = RobotFaultError(message)
+        if cause is not None:
+            self._fault.__cause__ = cause
         # The latched stop makes the safety layer refuse too, should anyone call command() after catching this.
         self.safety.latch_stop(f"robot fault: {message}")
         log.error("%s", message)
+        if threading.current_thread() is self._sender:
+            self._sender_fault = self._fault
         raise self._fault from cause
 
     def _require_healthy(self) -> None:
         if self._fault is not None:
+            if threading.current_thread() is not self._sender and self._sender_fault is not None:
+                # The sender thread faulted since the last tick: this is the first the control loop hears of it.
+                first, self._sender_fault = self._sender_fault, None
+                raise first
             raise RobotFaultError(f"{self._fault} (the driver sends nothing until it is reconnected)")
 
     def _bounded(self, fn: Callable[..., T], args: Any, kwargs: Any, timeout_s: float) -> T:
-        """``fn(*args, **kwargs)`` on the worker thread; ``TimeoutError`` if it has not returned in time."""
-        if self._executor is None:
-            self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="polymetis")
-        future = self._executor.submit(fn, *args, **kwargs)
+        """``fn(*args, **kwargs)`` on a worker thread; ``TimeoutError`` if it has not returned in time. The sender
+        thread has its own worker, so a state read never queues behind an update in flight."""
+        sender = threading.current_thread() is self._sender
+        executor = self.sender_executor if sender else self._executor
+        if executor is None:
+            executor = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="polymetis-send" if sender else "polymetis")
+            if sender:
+                self.sender_executor = executor
+            else:
+                self._executor = executor
+        future = executor.submit(fn, *args, **kwargs)
         try:
             return future.result(timeout=timeout_s)
         except concurrent.futures.TimeoutError:
-            self._executor.shutdown(wait=False)
-            self._executor = None
+            executor.shutdown(wait=False)
+            if sender:
+                self.sender_executor = None
+            else:
+                self._executor = None
             raise TimeoutError(f"no answer within {timeout_s:.1f} s") from None
 
     def _robot_call(self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None,
@@ -413,8 +450,11 @@ class FrankaRobot(Robot):
         self._robot_stamp = self._gripper_stamp = self._finger = self._gripper_goal = None
         self._reflex_suspected = None
         self._restarts_this_episode = 0
+        self._check_torchscript()
         if not self.read_only:
             self._start_controller()
+            if cfg.send_in_thread:
+                self._start_sender()
         log.info("connected to the Franka at %s and the gripper at %s (max width %.4f m)", cfg.robot_address,
                  cfg.gripper_address, max_width)
 
@@ -439,6 +479,7 @@ class FrankaRobot(Robot):
 
     def _disconnect(self) -> None:
         timeout = self.config.rpc_timeout_s
+        self._stop_sender()
         try:
             if self._fault is None and not self.read_only and self._robot is not None:
                 # Hand the arm back to Polymetis's default controller, which holds the current pose.
@@ -448,9 +489,11 @@ class FrankaRobot(Robot):
             log.warning("while disconnecting from %s: %s", self.config.robot_address, _describe(exc))
         finally:
             self._robot = self._gripper = None
-            if self._executor is not None:
-                self._executor.shutdown(wait=False)
-                self._executor = None
+            for name in ("_executor", "sender_executor"):
+                executor = getattr(self, name)
+                if executor is not None:
+                    executor.shutdown(wait=False)
+                    setattr(self, name, None)
 
     # State ---------------------------------------------------------------------------------------
 
@@ -501,11 +544,24 @@ class FrankaRobot(Robot):
         if self._reflex_suspected is not None:
             self._recover_from_reflex(self._reflex_suspected)
             return
+        if self._sender is not None:
+            gone, self._sender_no_controller = self._sender_no_controller, None
+            if gone is not None:
+                if self._restarts_left():
+                    self._recover_from_reflex(gone)
+                    return
+                self._controller_stopped(f" ({gone})" if gone.startswith("the server rejected") else "")
+            self._post(q, action.gripper_position)
+            return
+        self._send_now(q, action.gripper_position)
+
+    def _send_now(self, q: FloatArray, gripper_position: float) -> None:
+        """The command I/O of one tick: controller check, joint targets, gripper (control or sender thread)."""
         if self.config.check_controller_every_tick and not self._robot_call(
             "checking the controller", self._robot.is_running_policy
         ):
             if self._restarts_left():
-                self._recover_from_reflex("the server reports that the controller is no longer running")
+                self._handle_no_controller("the server reports that the controller is no longer running")
                 return
             self._controller_stopped()
         torch = self._torch
@@ -513,10 +569,106 @@ class FrankaRobot(Robot):
             self._robot_call("sending joint targets", self._robot.update_desired_joint_positions,
                              torch.tensor(q, dtype=torch.float32))
         except _NoController as exc:
-            self._recover_from_reflex(f"the server rejected the update ({exc})")
+            self._handle_no_controller(f"the server rejected the update ({exc})")
             return
         self.n_sent += 1
-        self._command_gripper(action.gripper_position)
+        self._command_gripper(gripper_position)
+
+    def _handle_no_controller(self, reason: str) -> None:
+        if threading.current_thread() is self._sender:
+            self._sender_no_controller = reason  # the control thread restarts it (or faults) at its next tick
+        else:
+            self._recover_from_reflex(reason)
+
+    # The sender thread ---------------------------------------------------------------------------
+
+    def _start_sender(self) -> None:
+        self._sender_stop = False
+        self._sender_fault = None
+        self._sender_no_controller = None
+        self._mailbox = None
+        self._sender = threading.Thread(target=self._sender_loop, name="franka-sender", daemon=True)
+        self._sender.start()
+
+    def _stop_sender(self) -> None:
+        sender = self._sender
+        if sender is None:
+            return
+        if self._fault is None:
+            self.wait_sent(self.config.rpc_timeout_s + 1.0)  # the last target posted still goes out
+        with self._mail:
+            self._sender_stop = True
+            self._mail.notify_all()
+        sender.join(timeout=self.config.rpc_timeout_s + 1.0)
+        if sender.is_alive():
+            log.warning("the Franka sender thread did not stop (an RPC to %s hangs)", self.config.robot_address)
+        self._sender = None
+
+    def _post(self, q: FloatArray, gripper_position: float) -> None:
+        with self._mail:
+            if self._mailbox is not None:
+                self.n_replaced += 1  # the sender is behind: the newest target wins
+            self._mailbox = (q, float(gripper_position))
+            self._mail.notify_all()
+
+    def wait_sent(self, timeout_s: float = 5.0) -> bool:
+        """Block until the sender thread has sent everything posted (tests, ``home()``, ``stop()``)."""
+        end = time.monotonic() + timeout_s
+        with self._mail:
+            while (self._mailbox is not None or self._sender_busy) and self._sender is not None:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._mail.wait(timeout=left)
+        return True
+
+    def _sender_loop(self) -> None:
+        while True:
+            with self._mail:
+                while self._mailbox is None and not self._sender_stop:
+                    self._mail.wait()
+                if self._sender_stop:
+                    return
+                q, gripper = self._mailbox  # type: ignore[misc]
+                self._mailbox = None
+                self._sender_busy = True
+            try:
+                if self._fault is None and self._sender_no_controller is None:
+                    self._send_now(q, gripper)
+            except RobotFaultError:
+                pass  # kept in _sender_fault; the control loop raises it at its next call
+            except Exception as exc:  # noqa: BLE001 - anything else of the sender is a fault too
+                try:
+                    self._raise_fault(f"the Franka sender thread failed: {exc!r}", exc)
+                except RobotFaultError:
+                    pass
+            finally:
+                with self._mail:
+                    self._sender_busy = False
+                    self._mail.notify_all()
+
+    def _check_torchscript(self) -> None:
+        """Every update is a TorchScript archive made here and loaded by the NUC's libtorch: check that this
+        torch still makes one, in a file format that libtorch reads."""
+        from robot import _torchscript
+
+        torch = self._torch
+        try:
+            version = _torchscript.update_file_format()
+        except Exception as exc:  # noqa: BLE001 - a torch without (working) torch.jit.script
+            raise RobotFaultError(
+                f"this torch ({torch.__version__}) cannot TorchScript-script a joint update ({exc!r}), and the "
+                f"Polymetis client sends every update that way (robot_interface.update_current_policy). Use a "
+                f"torch that still has torch.jit.script (see docs/hardware.md, 'torch on both sides')."
+            ) from exc
+        if version > _torchscript.SERVER_MAX_FILE_FORMAT:
+            raise RobotFaultError(
+                f"this torch ({torch.__version__}) writes TorchScript file format {version}, newer than the "
+                f"{_torchscript.SERVER_MAX_FILE_FORMAT} the NUC's libtorch 1.13 reads: the server would refuse "
+                f"every update. See docs/hardware.md, 'torch on both sides'."
+            )
+        log.info("torch %s writes TorchScript file format %d (the NUC's libtorch 1.13 reads up to %d)",
+                 torch.__version__, version, _torchscript.SERVER_MAX_FILE_FORMAT)
 
     # Liveness and reflexes -----------------------------------------------------------------------
 
@@ -626,6 +778,8 @@ class FrankaRobot(Robot):
 
     def _home(self) -> None:
         self._require_writable("home")
+        self.wait_sent(self.config.rpc_timeout_s + 1.0)
+        self._require_healthy()
         torch = self._torch
         cfg = self.config
         self._command_gripper(0.0, blocking=True, timeout_s=cfg.rpc_timeout_s + 5.0)
@@ -656,6 +810,11 @@ class FrankaRobot(Robot):
 
     def _halt(self) -> None:
         if self._fault is not None or self.read_only or self._robot is None:
+            return
+        with self._mail:
+            self._mailbox = None  # a target not yet sent must not follow the hold
+        self.wait_sent(self.config.rpc_timeout_s + 1.0)
+        if self._fault is not None:
             return
         # Hold where the arm is now: the measured joints become the impedance controller's target.
         proto = self._robot_call("reading the joints to hold them", self._robot.get_robot_state)

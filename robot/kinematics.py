@@ -134,29 +134,52 @@ class PandaKinematics:
         self.home = np.asarray(panda.HOME_JOINT_POSITIONS if home is None else home, dtype=np.float64)
         if self.home.shape != (7,):
             raise ConfigError(f"ik home posture must be 7 joint positions, got shape {self.home.shape}")
-        import pytorch_kinematics.transforms as pk_tf
+        # The chain as numbers, read once from pytorch-kinematics' parse of the MJCF: per revolute joint, the
+        # fixed transform from its parent (link offset, then joint offset) and its axis. FK and Jacobian are
+        # then a few 4x4 products in numpy: about 50x cheaper per IK iteration than through torch, which
+        # matters inside the 15 Hz loop (bench/hardware.py).
+        self._frames: list[tuple[FloatArray, FloatArray]] = []
+        for frame in self._chain._serial_frames:
+            if frame.joint.joint_type != "revolute":
+                continue
+            L = np.eye(4) if frame.link.offset is None else frame.link.offset.get_matrix()[0].numpy()
+            O = np.eye(4) if frame.joint.offset is None else frame.joint.offset.get_matrix()[0].numpy()
+            axis = frame.joint.axis.numpy().astype(np.float64)
+            self._frames.append((np.asarray(L, np.float64) @ np.asarray(O, np.float64), axis / np.linalg.norm(axis)))
+        if len(self._frames) != 7:
+            raise ConfigError(f"{panda_xml_path()}: expected 7 revolute arm joints, found {len(self._frames)}")
+        self._T_link7_flange = np.eye(4)
+        self._T_link7_flange[2, 3] = panda.FLANGE_OFFSET
 
-        # Built once: constructing the tool transform per call costs more than the Jacobian's arithmetic.
-        self._tool = pk_tf.Transform3d(pos=torch.tensor([0.0, 0.0, panda.FLANGE_OFFSET], dtype=torch.float64),
-                                       dtype=torch.float64)
+    def _chain_poses(self, q: FloatArray) -> tuple[FloatArray, list[tuple[FloatArray, FloatArray]]]:
+        """T_base_flange and, per joint, (its axis, its origin) in the base frame."""
+        T = np.eye(4)
+        joints = []
+        for (F, axis), theta in zip(self._frames, q):
+            T = T @ F
+            joints.append((T[:3, :3] @ axis, T[:3, 3].copy()))
+            T = T @ _axis_rotation(axis, float(theta))
+        return T @ self._T_link7_flange, joints
 
     def _fk_jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(T_base_flange (4, 4), geometric Jacobian (6, 7) of the flange in the base frame: [v; w])."""
-        torch = self._torch
-        with self._lock:
-            J, T = self._chain.jacobian(torch.from_numpy(np.asarray(q, dtype=np.float64)), locations=self._tool,
-                                        ret_eef_pose=True)
-        return T[0].numpy().copy(), J[0].numpy().copy()
+        T, joints = self._chain_poses(np.asarray(q, dtype=np.float64))
+        J = np.empty((6, 7))
+        for i, (z, p) in enumerate(joints):
+            J[:3, i] = np.cross(z, T[:3, 3] - p)
+            J[3:, i] = z
+        return T, J
 
     def forward(self, q: npt.ArrayLike) -> FloatArray:
         """``T_base_flange`` (4, 4) for joint positions ``q`` (7,) in rad."""
-        q = _as_joints(q)
+        return self._chain_poses(_as_joints(q))[0]
+
+    def forward_torch(self, q: npt.ArrayLike) -> FloatArray:
+        """The same through pytorch-kinematics (the reference the numpy chain is tested against)."""
         torch = self._torch
         with self._lock:
-            T_base_link7 = self._chain.forward_kinematics(torch.from_numpy(q)).get_matrix()[0].numpy()
-        T_link7_flange = np.eye(4)
-        T_link7_flange[2, 3] = panda.FLANGE_OFFSET
-        return T_base_link7 @ T_link7_flange
+            T_base_link7 = self._chain.forward_kinematics(torch.from_numpy(_as_joints(q))).get_matrix()[0].numpy()
+        return T_base_link7 @ self._T_link7_flange
 
     def jacobian(self, q: npt.ArrayLike) -> FloatArray:
         """The flange's geometric Jacobian (6, 7) in the base frame: rows are linear then angular velocity."""
@@ -209,6 +232,15 @@ class PandaKinematics:
         if not converged and best is not None and best[0] < p_err + cfg.rotation_weight * r_err:
             _, q, p_err, r_err = best
         return IKResult(q=q, position_error=p_err, rotation_error=r_err, iterations=iterations, converged=converged)
+
+
+def _axis_rotation(axis: FloatArray, theta: float) -> FloatArray:
+    """The 4x4 rotation by ``theta`` about the unit ``axis`` (Rodrigues)."""
+    x, y, z = axis
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    T = np.eye(4)
+    T[:3, :3] += math.sin(theta) * K + (1.0 - math.cos(theta)) * (K @ K)
+    return T
 
 
 def _as_joints(q: npt.ArrayLike) -> FloatArray:

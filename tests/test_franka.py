@@ -33,6 +33,9 @@ def servers(fake_polymetis):  # noqa: ANN001, F811
 
 
 def _robot(**overrides) -> FrankaRobot:  # noqa: ANN003
+    """The driver with its command I/O on the calling thread (each command has reached the fake server when
+    ``command()`` returns); the sender thread, the default, has its own tests below."""
+    overrides.setdefault("send_in_thread", False)
     return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics())
 
 
@@ -104,7 +107,8 @@ def test_cartesian_target_becomes_joint_targets_that_reach_it(servers) -> None: 
 def test_safety_filters_before_anything_is_sent(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
     safety = SafetyConfig()
-    with FrankaRobot(FrankaConfig(host="127.0.0.1"), safety=safety, kinematics=default_kinematics()) as robot:
+    with FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), safety=safety,
+                     kinematics=default_kinematics()) as robot:
         state = robot.state()
         p0 = state.T_base_flange[:3, 3].copy()
         far = state.T_base_flange.copy()
@@ -188,7 +192,8 @@ def test_home_opens_gripper_moves_to_droid_reset_pose_and_restarts_the_controlle
 
 def test_read_only_starts_no_controller_and_refuses_commands(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
-    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), read_only=True, kinematics=default_kinematics())
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), read_only=True,
+                        kinematics=default_kinematics())
     with robot:
         state = robot.state()
         with pytest.raises(RobotFaultError, match="read-only"):
@@ -358,6 +363,7 @@ def clocked(fake_polymetis):  # noqa: ANN001, ANN201, F811
     gripper_server = fake_polymetis.register(fake_polymetis.FakeGripperServer(clock=clock))
 
     def make(**overrides) -> FrankaRobot:  # noqa: ANN003
+        overrides.setdefault("send_in_thread", False)
         return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics(),
                            clock=clock, sleep=clock.sleep)
 
@@ -518,6 +524,78 @@ def test_a_reflex_polymetis_cannot_recover_from_is_a_fault_after_the_timeout(clo
     assert "did not recover within 4.0 s" in str(error)
     assert robot.controller_restarts == []
     _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+# The sender thread (the default): command I/O off the control thread ---------------------------------------
+
+
+def test_the_sender_thread_sends_what_the_control_thread_computed(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), kinematics=default_kinematics())
+    assert robot.config.send_in_thread
+    with robot:
+        expected = []
+        for k in range(5):
+            state = robot.state()
+            target = state.T_base_flange.copy()
+            target[1, 3] += 0.01
+            expected.append(robot.joint_targets(target, state))
+            robot.command(Action(T_base_flange=target, gripper_position=0.2 * k))
+            assert robot.wait_sent()
+        sender = robot._sender
+        assert sender is not None and sender.name == "franka-sender"
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    np.testing.assert_allclose(np.array(sent), np.array(expected), atol=1e-6)  # float32 on the wire
+    assert len([c for c in gripper_server.commands if c[0] == "goto"]) == 5
+    assert robot_server.loaded_blobs == 5  # each one a TorchScript archive the server loaded
+
+
+def test_a_sender_that_falls_behind_sends_the_newest_target(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    with FrankaRobot(FrankaConfig(host="127.0.0.1", rpc_timeout_s=5.0), kinematics=default_kinematics()) as robot:
+        robot.command(Action.hold(robot.state()))
+        assert robot.wait_sent()
+        robot_server.hang()  # the sender's next call waits (state reads would too: post targets directly)
+        base = np.array(robot_server.q)
+        targets = [base + 0.001 * (i + 1) for i in range(3)]
+        for q in targets:
+            robot._post(q, 0.0)
+        robot_server.unhang()
+        assert robot.wait_sent()
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    assert robot.n_replaced >= 1
+    np.testing.assert_allclose(sent[-1], targets[-1], atol=1e-6)
+    assert not any(np.allclose(s, targets[1], atol=1e-7) for s in sent)  # replaced before it was sent
+
+
+def test_a_fault_of_the_sender_is_raised_by_the_next_tick(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), kinematics=default_kinematics())
+    robot.connect()
+    robot.command(Action.hold(robot.state()))
+    assert robot.wait_sent()
+    robot_server.stop_controller()  # the sender's per-tick check finds it
+    robot.command(Action.hold(robot.state()))
+    assert robot.wait_sent()
+    with pytest.raises(RobotFaultError, match="no longer running"):
+        robot.command(Action.hold(robot.state()))
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_connect_checks_that_this_torch_writes_torchscript_the_server_reads(servers, monkeypatch) -> None:  # noqa: ANN001
+    from robot import _torchscript
+
+    assert _torchscript.update_file_format() <= _torchscript.SERVER_MAX_FILE_FORMAT
+    monkeypatch.setattr(_torchscript, "update_file_format", lambda: 11)
+    with pytest.raises(RobotFaultError, match="file format 11.*libtorch 1.13"):
+        _robot().connect()
+
+    def no_script() -> int:
+        raise RuntimeError("torch.jit.script is gone")
+
+    monkeypatch.setattr(_torchscript, "update_file_format", no_script)
+    with pytest.raises(RobotFaultError, match="cannot TorchScript-script"):
+        _robot().connect()
 
 
 # No SDK, no default address ---------------------------------------------------------------------------

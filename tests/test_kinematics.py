@@ -151,3 +151,11 @@ def test_bad_inputs_are_refused(kin: PandaKinematics) -> None:
         kin.forward(np.zeros(6))
     with pytest.raises(ValueError, match="finite"):
         kin.inverse(np.full((4, 4), np.nan), panda.HOME_JOINT_POSITIONS)
+
+
+def test_numpy_chain_equals_pytorch_kinematics_on_the_mjcf(kin: PandaKinematics) -> None:
+    """The FK/Jacobian the IK uses (numpy, from the parsed chain) against pytorch-kinematics itself."""
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        q = _random_q(rng, 0.0)
+        np.testing.assert_allclose(kin.forward(q), kin.forward_torch(q), atol=1e-12)
