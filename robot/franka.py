@@ -105,7 +105,9 @@ class FrankaConfig:
             for this long (s) is dead (the server accepts commands that nothing applies).
         gripper_stall_tolerance: the distance (m) from the commanded width that counts as "not there".
         rpc_timeout_s: a call to a server that has not answered after this long is a fault (a pulled cable makes
-            gRPC wait, not fail); the blocking moves of ``home()`` get their duration on top.
+            gRPC wait, not fail); the blocking moves of ``home()`` get their duration on top, joint updates 0.5 s
+            (the client scripts each one with TorchScript first) and the first update after connect 10 s (when
+            TorchScript compiles the client's container class).
         connect_timeout_s: the same bound for connecting.
         ik: the inverse kinematics settings.
     """
@@ -305,6 +307,7 @@ class FrankaRobot(Robot):
         self._sender_no_controller: str | None = None
         self._sender_busy = False
         self.n_replaced = 0
+        self._first_update = True
         self.sender_executor: concurrent.futures.ThreadPoolExecutor | None = None
         # Every SDK call runs on this worker so that a call that never returns is caught by a timeout; after
         # one, the (stuck) worker is abandoned and a fresh one is made at the next connect.
@@ -451,6 +454,7 @@ class FrankaRobot(Robot):
         self._reflex_suspected = None
         self._restarts_this_episode = 0
         self._check_torchscript()
+        self._first_update = True
         if not self.read_only:
             self._start_controller()
             if cfg.send_in_thread:
@@ -567,12 +571,18 @@ class FrankaRobot(Robot):
         torch = self._torch
         try:
             self._robot_call("sending joint targets", self._robot.update_desired_joint_positions,
-                             torch.tensor(q, dtype=torch.float32))
+                             torch.tensor(q, dtype=torch.float32), _timeout_s=self._update_timeout_s())
         except _NoController as exc:
             self._handle_no_controller(f"the server rejected the update ({exc})")
             return
         self.n_sent += 1
         self._command_gripper(gripper_position)
+
+    def _update_timeout_s(self) -> float:
+        """The deadline of an update: the client scripts it locally before the RPC, and the first time in a
+        process TorchScript compiles the container class (seconds on a loaded CPU), which is no server fault."""
+        first, self._first_update = self._first_update, False
+        return self.config.rpc_timeout_s + (10.0 if first else 0.5)
 
     def _handle_no_controller(self, reason: str) -> None:
         if threading.current_thread() is self._sender:
@@ -822,7 +832,7 @@ class FrankaRobot(Robot):
         if self._robot_call("checking the controller", self._robot.is_running_policy):
             torch = self._torch
             self._robot_call("holding the pose", self._robot.update_desired_joint_positions,
-                             torch.tensor(q, dtype=torch.float32))
+                             torch.tensor(q, dtype=torch.float32), _timeout_s=self._update_timeout_s())
 
     def _require_writable(self, what: str) -> None:
         self._require_healthy()

@@ -164,10 +164,13 @@ class PandaKinematics:
     def _fk_jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(T_base_flange (4, 4), geometric Jacobian (6, 7) of the flange in the base frame: [v; w])."""
         T, joints = self._chain_poses(np.asarray(q, dtype=np.float64))
+        z = np.array([j[0] for j in joints])
+        r = T[:3, 3] - np.array([j[1] for j in joints])
         J = np.empty((6, 7))
-        for i, (z, p) in enumerate(joints):
-            J[:3, i] = np.cross(z, T[:3, 3] - p)
-            J[3:, i] = z
+        J[0] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]  # z x r, written out: np.cross costs more than the maths
+        J[1] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+        J[2] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+        J[3:] = z.T
         return T, J
 
     def forward(self, q: npt.ArrayLike) -> FloatArray:
@@ -252,9 +255,17 @@ def _as_joints(q: npt.ArrayLike) -> FloatArray:
 
 def _rotation_error(R_target: FloatArray, R: FloatArray) -> FloatArray:
     """The rotation vector (rad, base frame) that takes ``R`` to ``R_target``: log(R_target R^T)."""
-    from scipy.spatial.transform import Rotation
+    D = R_target @ R.T
+    w = np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+    cos = min(max((D[0, 0] + D[1, 1] + D[2, 2] - 1.0) / 2.0, -1.0), 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-6:
+        return 0.5 * w  # log of a near-identity rotation: the skew part
+    if angle > math.pi - 1e-3:
+        from scipy.spatial.transform import Rotation  # near pi the skew part vanishes: the careful way
 
-    return Rotation.from_matrix(R_target @ R.T).as_rotvec()
+        return Rotation.from_matrix(D).as_rotvec()
+    return w * (angle / (2.0 * math.sin(angle)))
 
 
 @functools.cache

@@ -159,3 +159,15 @@ def test_numpy_chain_equals_pytorch_kinematics_on_the_mjcf(kin: PandaKinematics)
     for _ in range(10):
         q = _random_q(rng, 0.0)
         np.testing.assert_allclose(kin.forward(q), kin.forward_torch(q), atol=1e-12)
+
+
+def test_rotation_error_is_the_rotation_vector_at_every_angle() -> None:
+    from robot.kinematics import _rotation_error
+
+    rng = np.random.default_rng(5)
+    R0 = Rotation.random(random_state=1).as_matrix()
+    for angle in (0.0, 1e-8, 1e-4, 0.3, 2.0, np.pi - 1e-4, np.pi - 0.01):
+        axis = rng.normal(size=3)
+        rotvec = axis / np.linalg.norm(axis) * angle
+        R = Rotation.from_rotvec(rotvec).as_matrix() @ R0
+        np.testing.assert_allclose(_rotation_error(R, R0), rotvec, atol=1e-9)
