@@ -348,6 +348,33 @@ def test_reconnecting_after_a_fault_works_again(servers) -> None:  # noqa: ANN00
     robot.disconnect()
 
 
+def test_units_and_defaults_as_the_sdks_have_them(fake_polymetis) -> None:  # noqa: ANN001, F811
+    """Robotiq force is percent of its register range (robotiq_2f_gripper.py: int(255 * force / 100)); the
+    homing default is RobotInterface's time_to_go_default (1 s); update errors are bare RpcErrors."""
+    assert FrankaConfig(host="127.0.0.1").gripper_force == 0.1
+    assert int(255.0 / 100.0 * 0.1) == 0  # DROID's 0.1: register 0, the minimum force
+    with pytest.raises(ConfigError, match="percent"):
+        FrankaConfig(host="127.0.0.1", gripper_force=150.0)
+    assert FrankaConfig(host="127.0.0.1").home_min_time_s == 1.0
+    fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    client = fake_polymetis.RobotInterface(ip_address="127.0.0.1")
+    assert client.time_to_go_default == 1.0
+    with pytest.raises(fake_polymetis.RpcError) as info:
+        client.update_desired_joint_positions(torch.zeros(7))  # no controller running
+    assert not hasattr(info.value, "details") and "no controller running" in str(info.value)
+
+
+def test_a_parameter_that_torchscript_cannot_script_fails_as_on_the_robot(fake_polymetis) -> None:  # noqa: ANN001, F811
+    fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    client = fake_polymetis.RobotInterface(ip_address="127.0.0.1")
+    client.start_joint_impedance()
+    with pytest.raises(Exception) as info:  # torch.jit.script's own error: a list is not a Dict[str, Tensor]
+        client.update_desired_joint_positions([0.0] * 7)  # type: ignore[arg-type]
+    assert not isinstance(info.value, fake_polymetis.RpcError)
+    client.update_desired_joint_positions(torch.zeros(7))
+    assert fake_polymetis._SERVERS[("127.0.0.1", 50051)].loaded_blobs == 1
+
+
 # Liveness on a shared fake clock: a dead Robotiq client, reflexes ----------------------------------------
 
 TICK_S = 1 / 15
