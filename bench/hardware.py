@@ -114,7 +114,8 @@ def main() -> None:
     for mode, r in results.items():
         rows.append((mode, f"{r['p50']:.2f}", f"{r['p99']:.2f}", f"{r['p99'] / base:.2f}", f"{r['script_p50']:.2f}",
                      f"{r['ik_iters']:.0f}", f"{r['sent']}", f"{r['replaced']}"))
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, {args.ticks} ticks at 15 Hz (tick 66.7 ms, quarter 16.7 ms)")
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, {args.ticks} ticks at 15 Hz "
+          "(tick 66.7 ms, quarter 16.7 ms)")
     print_table(rows, ("mode", "tick p50 ms", "tick p99 ms", "p99 / sync", "script+save p50 ms", "IK iters p50",
                        "updates sent", "replaced"))
 

@@ -310,7 +310,8 @@ class ZedCamera(Camera):
             except Exception:  # noqa: BLE001 - only for the message
                 seen = []
             raise CameraError(
-                f"camera {self.serial} ({self.role.value}): open failed with {code_name(err)}. Cameras this machine sees: "
+                f"camera {self.serial} ({self.role.value}): open failed with {code_name(err)}. Cameras this machine "
+                f"sees: "
                 f"{seen or 'none'}. Check that it is plugged directly into the workstation (no hub or extension; a "
                 f"ZED mini's USB-C cable works one way round), that the serial is right (ZED_Explorer lists it), "
                 f"and that no other process has it open."
