@@ -45,7 +45,8 @@ class IKConfig:
         rotation_tolerance: ... and the orientation error is below this (rad).
         max_step: largest joint change (rad) in one iteration, per joint.
         nullspace_gain: fraction of the distance to ``home`` taken per iteration in the Jacobian's null space.
-        joint_limit_margin: the solution stays this far (rad) inside the Panda's joint limits.
+        joint_limit_margin: the solution stays this far (rad) inside the Polymetis server's joint limits
+            (:data:`robot.panda.JOINT_LIMITS`), as the safety layer's targets do.
         rotation_weight: weight (m/rad) of the orientation error against the position error.
     """
 
@@ -55,7 +56,7 @@ class IKConfig:
     rotation_tolerance: float = 1e-3
     max_step: float = 0.2
     nullspace_gain: float = 0.05
-    joint_limit_margin: float = 0.1
+    joint_limit_margin: float = panda.JOINT_LIMIT_MARGIN
     rotation_weight: float = 0.5
 
     def __post_init__(self) -> None:
@@ -67,8 +68,7 @@ class IKConfig:
             raise ConfigError(f"ik.max_iterations must be at least 1, got {self.max_iterations}")
         if not 0 <= self.nullspace_gain <= 1:
             raise ConfigError(f"ik.nullspace_gain must be in [0, 1], got {self.nullspace_gain}")
-        if not 0 <= self.joint_limit_margin < 0.5:
-            raise ConfigError(f"ik.joint_limit_margin must be in [0, 0.5) rad, got {self.joint_limit_margin}")
+        panda.check_joint_limit_margin("ik.joint_limit_margin", self.joint_limit_margin)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,29 +134,55 @@ class PandaKinematics:
         self.home = np.asarray(panda.HOME_JOINT_POSITIONS if home is None else home, dtype=np.float64)
         if self.home.shape != (7,):
             raise ConfigError(f"ik home posture must be 7 joint positions, got shape {self.home.shape}")
-        import pytorch_kinematics.transforms as pk_tf
+        # The chain as numbers, read once from pytorch-kinematics' parse of the MJCF: per revolute joint, the
+        # fixed transform from its parent (link offset, then joint offset) and its axis. FK and Jacobian are
+        # then a few 4x4 products in numpy: about 50x cheaper per IK iteration than through torch, which
+        # matters inside the 15 Hz loop (bench/hardware.py).
+        self._frames: list[tuple[FloatArray, FloatArray]] = []
+        for frame in self._chain._serial_frames:
+            if frame.joint.joint_type != "revolute":
+                continue
+            L = np.eye(4) if frame.link.offset is None else frame.link.offset.get_matrix()[0].numpy()
+            O = np.eye(4) if frame.joint.offset is None else frame.joint.offset.get_matrix()[0].numpy()
+            axis = frame.joint.axis.numpy().astype(np.float64)
+            self._frames.append((np.asarray(L, np.float64) @ np.asarray(O, np.float64), axis / np.linalg.norm(axis)))
+        if len(self._frames) != 7:
+            raise ConfigError(f"{panda_xml_path()}: expected 7 revolute arm joints, found {len(self._frames)}")
+        self._T_link7_flange = np.eye(4)
+        self._T_link7_flange[2, 3] = panda.FLANGE_OFFSET
 
-        # Built once: constructing the tool transform per call costs more than the Jacobian's arithmetic.
-        self._tool = pk_tf.Transform3d(pos=torch.tensor([0.0, 0.0, panda.FLANGE_OFFSET], dtype=torch.float64),
-                                       dtype=torch.float64)
+    def _chain_poses(self, q: FloatArray) -> tuple[FloatArray, list[tuple[FloatArray, FloatArray]]]:
+        """T_base_flange and, per joint, (its axis, its origin) in the base frame."""
+        T = np.eye(4)
+        joints = []
+        for (F, axis), theta in zip(self._frames, q):
+            T = T @ F
+            joints.append((T[:3, :3] @ axis, T[:3, 3].copy()))
+            T = T @ _axis_rotation(axis, float(theta))
+        return T @ self._T_link7_flange, joints
 
     def _fk_jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(T_base_flange (4, 4), geometric Jacobian (6, 7) of the flange in the base frame: [v; w])."""
-        torch = self._torch
-        with self._lock:
-            J, T = self._chain.jacobian(torch.from_numpy(np.asarray(q, dtype=np.float64)), locations=self._tool,
-                                        ret_eef_pose=True)
-        return T[0].numpy().copy(), J[0].numpy().copy()
+        T, joints = self._chain_poses(np.asarray(q, dtype=np.float64))
+        z = np.array([j[0] for j in joints])
+        r = T[:3, 3] - np.array([j[1] for j in joints])
+        J = np.empty((6, 7))
+        J[0] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]  # z x r, written out: np.cross costs more than the maths
+        J[1] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+        J[2] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+        J[3:] = z.T
+        return T, J
 
     def forward(self, q: npt.ArrayLike) -> FloatArray:
         """``T_base_flange`` (4, 4) for joint positions ``q`` (7,) in rad."""
-        q = _as_joints(q)
+        return self._chain_poses(_as_joints(q))[0]
+
+    def forward_torch(self, q: npt.ArrayLike) -> FloatArray:
+        """The same through pytorch-kinematics (the reference the numpy chain is tested against)."""
         torch = self._torch
         with self._lock:
-            T_base_link7 = self._chain.forward_kinematics(torch.from_numpy(q)).get_matrix()[0].numpy()
-        T_link7_flange = np.eye(4)
-        T_link7_flange[2, 3] = panda.FLANGE_OFFSET
-        return T_base_link7 @ T_link7_flange
+            T_base_link7 = self._chain.forward_kinematics(torch.from_numpy(_as_joints(q))).get_matrix()[0].numpy()
+        return T_base_link7 @ self._T_link7_flange
 
     def jacobian(self, q: npt.ArrayLike) -> FloatArray:
         """The flange's geometric Jacobian (6, 7) in the base frame: rows are linear then angular velocity."""
@@ -211,6 +237,15 @@ class PandaKinematics:
         return IKResult(q=q, position_error=p_err, rotation_error=r_err, iterations=iterations, converged=converged)
 
 
+def _axis_rotation(axis: FloatArray, theta: float) -> FloatArray:
+    """The 4x4 rotation by ``theta`` about the unit ``axis`` (Rodrigues)."""
+    x, y, z = axis
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    T = np.eye(4)
+    T[:3, :3] += math.sin(theta) * K + (1.0 - math.cos(theta)) * (K @ K)
+    return T
+
+
 def _as_joints(q: npt.ArrayLike) -> FloatArray:
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (7,) or not np.all(np.isfinite(q)):
@@ -220,9 +255,17 @@ def _as_joints(q: npt.ArrayLike) -> FloatArray:
 
 def _rotation_error(R_target: FloatArray, R: FloatArray) -> FloatArray:
     """The rotation vector (rad, base frame) that takes ``R`` to ``R_target``: log(R_target R^T)."""
-    from scipy.spatial.transform import Rotation
+    D = R_target @ R.T
+    w = np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+    cos = min(max((D[0, 0] + D[1, 1] + D[2, 2] - 1.0) / 2.0, -1.0), 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-6:
+        return 0.5 * w  # log of a near-identity rotation: the skew part
+    if angle > math.pi - 1e-3:
+        from scipy.spatial.transform import Rotation  # near pi the skew part vanishes: the careful way
 
-    return Rotation.from_matrix(R_target @ R.T).as_rotvec()
+        return Rotation.from_matrix(D).as_rotvec()
+    return w * (angle / (2.0 * math.sin(angle)))
 
 
 @functools.cache

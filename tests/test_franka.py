@@ -33,6 +33,9 @@ def servers(fake_polymetis):  # noqa: ANN001, F811
 
 
 def _robot(**overrides) -> FrankaRobot:  # noqa: ANN003
+    """The driver with its command I/O on the calling thread (each command has reached the fake server when
+    ``command()`` returns); the sender thread, the default, has its own tests below."""
+    overrides.setdefault("send_in_thread", False)
     return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics())
 
 
@@ -104,7 +107,8 @@ def test_cartesian_target_becomes_joint_targets_that_reach_it(servers) -> None: 
 def test_safety_filters_before_anything_is_sent(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
     safety = SafetyConfig()
-    with FrankaRobot(FrankaConfig(host="127.0.0.1"), safety=safety, kinematics=default_kinematics()) as robot:
+    with FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), safety=safety,
+                     kinematics=default_kinematics()) as robot:
         state = robot.state()
         p0 = state.T_base_flange[:3, 3].copy()
         far = state.T_base_flange.copy()
@@ -136,6 +140,24 @@ def test_joint_targets_are_bounded_per_tick(servers) -> None:  # noqa: ANN001
         robot.command(Action(T_base_flange=target, gripper_position=0.0))
     sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"][0]
     assert np.max(np.abs(sent - state.joint_positions)) <= 0.01 + 1e-6
+
+
+def test_a_bounded_joint_step_keeps_the_direction_of_the_ik_step(servers) -> None:  # noqa: ANN001
+    """DROID scales the whole joint step (RobotIKSolver.joint_velocity_to_delta); clipping each joint alone
+    would bend the step towards the joints that happen to be small."""
+    with _robot(max_joint_delta_per_tick=0.05) as robot:
+        state = robot.state()
+        target = state.T_base_flange.copy()
+        target[:3, 3] += [0.06, -0.03, 0.05]
+        q = robot.joint_targets(target, state)
+        ik_step = robot.last_ik.q - state.joint_positions
+    step = q - state.joint_positions
+    assert np.max(np.abs(ik_step)) > 0.1  # the IK step is well over the bound ...
+    assert np.max(np.abs(step)) == pytest.approx(0.05)  # ... so the largest joint moves exactly the bound
+    np.testing.assert_allclose(step, ik_step * (0.05 / np.max(np.abs(ik_step))), atol=1e-12)
+    small = np.abs(ik_step) < 0.05
+    assert small.any()  # a joint under the bound on its own is scaled too (a per-joint clip would keep it)
+    assert np.all(np.abs(step[small]) < np.abs(ik_step[small]))
 
 
 def test_gripper_commands_map_to_width_and_repeats_are_not_resent(servers) -> None:  # noqa: ANN001
@@ -170,7 +192,8 @@ def test_home_opens_gripper_moves_to_droid_reset_pose_and_restarts_the_controlle
 
 def test_read_only_starts_no_controller_and_refuses_commands(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
-    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), read_only=True, kinematics=default_kinematics())
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), read_only=True,
+                        kinematics=default_kinematics())
     with robot:
         state = robot.state()
         with pytest.raises(RobotFaultError, match="read-only"):
@@ -323,6 +346,283 @@ def test_reconnecting_after_a_fault_works_again(servers) -> None:  # noqa: ANN00
     robot.command(Action(T_base_flange=robot.state().T_base_flange, gripper_position=0.0))
     assert robot.fault is None and robot_server.policy is not None
     robot.disconnect()
+
+
+def test_units_and_defaults_as_the_sdks_have_them(fake_polymetis) -> None:  # noqa: ANN001, F811
+    """Robotiq force is percent of its register range (robotiq_2f_gripper.py: int(255 * force / 100)); the
+    homing default is RobotInterface's time_to_go_default (1 s); update errors are bare RpcErrors."""
+    assert FrankaConfig(host="127.0.0.1").gripper_force == 0.1
+    assert int(255.0 / 100.0 * 0.1) == 0  # DROID's 0.1: register 0, the minimum force
+    with pytest.raises(ConfigError, match="percent"):
+        FrankaConfig(host="127.0.0.1", gripper_force=150.0)
+    assert FrankaConfig(host="127.0.0.1").home_min_time_s == 1.0
+    fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    client = fake_polymetis.RobotInterface(ip_address="127.0.0.1")
+    assert client.time_to_go_default == 1.0
+    with pytest.raises(fake_polymetis.RpcError) as info:
+        client.update_desired_joint_positions(torch.zeros(7))  # no controller running
+    assert not hasattr(info.value, "details") and "no controller running" in str(info.value)
+
+
+def test_a_parameter_that_torchscript_cannot_script_fails_as_on_the_robot(fake_polymetis) -> None:  # noqa: ANN001, F811
+    fake_polymetis.register(fake_polymetis.FakeRobotServer())
+    client = fake_polymetis.RobotInterface(ip_address="127.0.0.1")
+    client.start_joint_impedance()
+    with pytest.raises(Exception) as info:  # torch.jit.script's own error: a list is not a Dict[str, Tensor]
+        client.update_desired_joint_positions([0.0] * 7)  # type: ignore[arg-type]
+    assert not isinstance(info.value, fake_polymetis.RpcError)
+    client.update_desired_joint_positions(torch.zeros(7))
+    assert fake_polymetis._SERVERS[("127.0.0.1", 50051)].loaded_blobs == 1
+
+
+# Liveness on a shared fake clock: a dead Robotiq client, reflexes ----------------------------------------
+
+TICK_S = 1 / 15
+
+
+@pytest.fixture
+def clocked(fake_polymetis):  # noqa: ANN001, ANN201, F811
+    """Servers and driver on one FakeClock: time moves only when the test moves it."""
+    from fakes.clock import FakeClock
+
+    clock = FakeClock()
+    robot_server = fake_polymetis.register(fake_polymetis.FakeRobotServer(clock=clock))
+    gripper_server = fake_polymetis.register(fake_polymetis.FakeGripperServer(clock=clock))
+
+    def make(**overrides) -> FrankaRobot:  # noqa: ANN003
+        overrides.setdefault("send_in_thread", False)
+        return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics(),
+                           clock=clock, sleep=clock.sleep)
+
+    return clock, robot_server, gripper_server, make
+
+
+def _tick(robot: FrankaRobot, clock, gripper: float = 0.0) -> None:  # noqa: ANN001
+    clock.advance(TICK_S)
+    target = robot.state().T_base_flange.copy()
+    target[1, 3] += 0.002
+    robot.command(Action(T_base_flange=target, gripper_position=gripper))
+
+
+def _ticks_until_fault(robot: FrankaRobot, clock, n: int, gripper: float = 0.0) -> tuple[int, RobotFaultError]:  # noqa: ANN001
+    for i in range(1, n + 1):
+        try:
+            _tick(robot, clock, gripper)
+        except RobotFaultError as exc:
+            return i, exc
+    raise AssertionError(f"no fault in {n} ticks")
+
+
+def test_a_live_gripper_on_a_moving_clock_is_no_fault(clocked) -> None:  # noqa: ANN001
+    clock, _, gripper_server, make = clocked
+    gripper_server.object_width = 0.03
+    with make() as robot:
+        for i in range(60):  # 4 s, closing on an object half-way: stopped fingers that hold it are fine
+            _tick(robot, clock, gripper=0.0 if i < 20 else 1.0)
+        assert robot.state().gripper_position == pytest.approx(1 - 0.03 / 0.085)
+
+
+def test_a_dead_robotiq_client_is_noticed(clocked) -> None:  # noqa: ANN001
+    """The gripper server answers from its cache and takes commands after its client died (gripper_server.py)."""
+    clock, robot_server, gripper_server, make = clocked
+    robot = make(gripper_stale_s=0.5)
+    robot.connect()
+    for _ in range(5):
+        _tick(robot, clock)
+    gripper_server.kill_client()
+    n, error = _ticks_until_fault(robot, clock, 20, gripper=1.0)
+    assert n == 8  # the first tick at which the cached stamp is >= 0.5 s old (8/15 s)
+    message = str(error)
+    assert "Robotiq client" in message and "127.0.0.1:50052" in message and "has not updated" in message
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_failed_modbus_read_is_a_fault(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make()
+    robot.connect()
+    _tick(robot, clock)
+    gripper_server.fail_reads()  # robotiq_gripper_client.py: error_code = 1, the last width read
+    n, error = _ticks_until_fault(robot, clock, 3)
+    assert n == 1 and "error_code 1" in str(error) and "Modbus" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_gripper_that_takes_commands_but_does_not_move_is_a_fault(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make(gripper_stall_s=1.0)
+    robot.connect()
+    _tick(robot, clock, gripper=0.0)
+    gripper_server.jam()
+    n, error = _ticks_until_fault(robot, clock, 30, gripper=1.0)
+    assert n == 16  # the close was sent at tick 1; 1 s later (15 ticks) the fingers have not moved
+    assert "commanded to 0.0 mm" in str(error) and "85.0 mm" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_gripper_server_whose_client_never_reported_is_refused(clocked) -> None:  # noqa: ANN001
+    _, _, gripper_server, make = clocked
+    gripper_server.kill_client()  # before it ever pushed a state: the cache is empty
+    with pytest.raises(RobotFaultError, match="never received a state from a Robotiq client"):
+        make().connect()
+
+
+def test_a_reflex_is_detected_one_tick_after_the_server_repeats_its_state(clocked) -> None:  # noqa: ANN001
+    """franka_panda_client.cpp waits 1 s after a reflex; meanwhile the server repeats the last state and accepts
+    (and ignores) updates (polymetis_server.cpp): the frozen state is the first sign."""
+    clock, robot_server, gripper_server, make = clocked
+    robot = make()
+    robot.connect()
+    for _ in range(3):
+        _tick(robot, clock)
+    clock.advance(0.03)  # between two ticks
+    robot_server.reflex()
+    n, error = _ticks_until_fault(robot, clock, 10)
+    # Tick 1 reads the state of the reflex instant (new); tick 2 reads it again 1/15 s later: fault.
+    assert n == 2
+    assert robot_server.policy is not None  # the server still says "running": only the state told
+    assert [c[0] for c in robot_server.commands].count("ignored_update") == 1
+    assert "has not changed" in str(error) and "reflex" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_controller_ended_by_the_server_is_seen_within_a_tick_even_with_a_live_state(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, make = clocked
+    robot = make()
+    robot.connect()
+    _tick(robot, clock)
+    robot_server.stop_controller()
+    n, error = _ticks_until_fault(robot, clock, 5)
+    assert n == 1 and "no longer running" in str(error)
+
+
+def test_reflex_restarts_as_droid_up_to_the_configured_count_per_episode(clocked, caplog) -> None:  # noqa: ANN001
+    import logging
+
+    clock, robot_server, _, make = clocked
+    robot = make(reflex_restarts_per_episode=2)
+    robot.connect()
+    _tick(robot, clock)
+    with caplog.at_level(logging.WARNING, logger="robot.franka"):
+        for k in (1, 2):
+            robot_server.reflex()
+            t0 = clock.seconds
+            for _ in range(3):
+                _tick(robot, clock)
+            # The driver waited for Polymetis's recovery (1 s) and started a new controller.
+            assert clock.seconds - t0 >= 1.0 and robot_server.policy is not None
+            assert len(robot.controller_restarts) == k
+            sent = len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"])
+            _tick(robot, clock)
+            assert len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"]) == sent + 1
+    assert sum("restarted the impedance controller" in r.getMessage() for r in caplog.records) == 2
+    assert "restart 2 of 2 this episode" in robot.controller_restarts[-1]
+    starts = [c for c in robot_server.commands if c[0] == "start_joint_impedance"]
+    assert len(starts) == 3
+    robot_server.reflex()  # a third one in the same episode is a fault
+    _, error = _ticks_until_fault(robot, clock, 5)
+    assert "has not changed" in str(error)
+    robot.disconnect()
+
+
+def test_home_starts_a_new_episode_of_restarts(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, make = clocked
+    robot = make(reflex_restarts_per_episode=1)
+    robot.connect()
+    robot_server.stop_controller()
+    _tick(robot, clock)
+    assert len(robot.controller_restarts) == 1
+    robot.home()
+    robot_server.stop_controller()
+    _tick(robot, clock)
+    assert len(robot.controller_restarts) == 2 and "restart 1 of 1" in robot.controller_restarts[-1]
+    robot.disconnect()
+
+
+def test_a_reflex_polymetis_cannot_recover_from_is_a_fault_after_the_timeout(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make(reflex_restarts_per_episode=3, reflex_recovery_timeout_s=4.0)
+    robot.connect()
+    _tick(robot, clock)
+    robot_server.reflex(recoverable=False)
+    t0 = clock.seconds
+    _, error = _ticks_until_fault(robot, clock, 5)
+    assert 4.0 <= clock.seconds - t0 <= 4.5
+    assert "did not recover within 4.0 s" in str(error)
+    assert robot.controller_restarts == []
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+# The sender thread (the default): command I/O off the control thread ---------------------------------------
+
+
+def test_the_sender_thread_sends_what_the_control_thread_computed(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), kinematics=default_kinematics())
+    assert robot.config.send_in_thread
+    with robot:
+        expected = []
+        for k in range(5):
+            state = robot.state()
+            target = state.T_base_flange.copy()
+            target[1, 3] += 0.01
+            expected.append(robot.joint_targets(target, state))
+            robot.command(Action(T_base_flange=target, gripper_position=0.2 * k))
+            assert robot.wait_sent()
+        sender = robot._sender
+        assert sender is not None and sender.name == "franka-sender"
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    np.testing.assert_allclose(np.array(sent), np.array(expected), atol=1e-6)  # float32 on the wire
+    assert len([c for c in gripper_server.commands if c[0] == "goto"]) == 5
+    assert robot_server.loaded_blobs == 5  # each one a TorchScript archive the server loaded
+
+
+def test_a_sender_that_falls_behind_sends_the_newest_target(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    with FrankaRobot(FrankaConfig(host="127.0.0.1", rpc_timeout_s=5.0), kinematics=default_kinematics()) as robot:
+        robot.command(Action.hold(robot.state()))
+        assert robot.wait_sent()
+        robot_server.hang()  # the sender's next call waits (state reads would too: post targets directly)
+        base = np.array(robot_server.q)
+        targets = [base + 0.001 * (i + 1) for i in range(3)]
+        for q in targets:
+            robot._post(q, 0.0)
+        robot_server.unhang()
+        assert robot.wait_sent()
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    assert robot.n_replaced >= 1
+    np.testing.assert_allclose(sent[-1], targets[-1], atol=1e-6)
+    assert not any(np.allclose(s, targets[1], atol=1e-7) for s in sent)  # replaced before it was sent
+
+
+def test_a_fault_of_the_sender_is_raised_by_the_next_tick(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"), kinematics=default_kinematics())
+    robot.connect()
+    robot.command(Action.hold(robot.state()))
+    assert robot.wait_sent()
+    robot_server.stop_controller()  # the sender's per-tick check finds it
+    robot.command(Action.hold(robot.state()))
+    assert robot.wait_sent()
+    with pytest.raises(RobotFaultError, match="no longer running"):
+        robot.command(Action.hold(robot.state()))
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_connect_checks_that_this_torch_writes_torchscript_the_server_reads(servers, monkeypatch) -> None:  # noqa: ANN001
+    from robot import _torchscript
+
+    assert _torchscript.update_file_format() <= _torchscript.SERVER_MAX_FILE_FORMAT
+    monkeypatch.setattr(_torchscript, "update_file_format", lambda: 11)
+    with pytest.raises(RobotFaultError, match="file format 11.*libtorch 1.13"):
+        _robot().connect()
+
+    def no_script() -> int:
+        raise RuntimeError("torch.jit.script is gone")
+
+    monkeypatch.setattr(_torchscript, "update_file_format", no_script)
+    with pytest.raises(RobotFaultError, match="cannot TorchScript-script"):
+        _robot().connect()
 
 
 # No SDK, no default address ---------------------------------------------------------------------------

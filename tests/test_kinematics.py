@@ -88,18 +88,19 @@ def test_ik_reaches_targets_checked_by_independent_fk(kin: PandaKinematics) -> N
     margin = kin.config.joint_limit_margin
     n_ok = 0
     for _ in range(15):
-        q_true = _random_q(rng, 0.3)
+        q_true = _random_q(rng, margin + 0.2)  # 0.2 rad of room inside the limits the IK keeps
         target = dh_flange(q_true)
         result = kin.inverse(target, q_true + rng.normal(0.0, 0.05, 7))
         T = dh_flange(result.q)
         dp = np.linalg.norm(T[:3, 3] - target[:3, 3])
         dr = np.linalg.norm(Rotation.from_matrix(T[:3, :3] @ target[:3, :3].T).as_rotvec())
         assert np.all(result.q >= lo + margin - 1e-12) and np.all(result.q <= hi - margin + 1e-12)
-        if result.converged:
-            n_ok += 1
-            assert dp < 1e-3 and dr < 1e-2
-            assert abs(dp - result.position_error) < 1e-6
-    assert n_ok >= 13
+        # Every solve lands within 1 mm / 0.01 rad; most also meet the 0.1 mm tolerance within 50 iterations
+        # (the misses end at 0.11-0.12 mm, where the null-space pull and the step balance).
+        assert dp < 1e-3 and dr < 1e-2
+        assert abs(dp - result.position_error) < 1e-6
+        n_ok += result.converged
+    assert n_ok >= 12
 
 
 def test_ik_small_step_from_home_is_one_control_tick(kin: PandaKinematics) -> None:
@@ -150,3 +151,23 @@ def test_bad_inputs_are_refused(kin: PandaKinematics) -> None:
         kin.forward(np.zeros(6))
     with pytest.raises(ValueError, match="finite"):
         kin.inverse(np.full((4, 4), np.nan), panda.HOME_JOINT_POSITIONS)
+
+
+def test_numpy_chain_equals_pytorch_kinematics_on_the_mjcf(kin: PandaKinematics) -> None:
+    """The FK/Jacobian the IK uses (numpy, from the parsed chain) against pytorch-kinematics itself."""
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        q = _random_q(rng, 0.0)
+        np.testing.assert_allclose(kin.forward(q), kin.forward_torch(q), atol=1e-12)
+
+
+def test_rotation_error_is_the_rotation_vector_at_every_angle() -> None:
+    from robot.kinematics import _rotation_error
+
+    rng = np.random.default_rng(5)
+    R0 = Rotation.random(random_state=1).as_matrix()
+    for angle in (0.0, 1e-8, 1e-4, 0.3, 2.0, np.pi - 1e-4, np.pi - 0.01):
+        axis = rng.normal(size=3)
+        rotvec = axis / np.linalg.norm(axis) * angle
+        R = Rotation.from_rotvec(rotvec).as_matrix() @ R0
+        np.testing.assert_allclose(_rotation_error(R, R0), rotvec, atol=1e-9)
