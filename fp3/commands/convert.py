@@ -42,7 +42,13 @@ class Config:
     svo_height: int = 180
     """height of depth and images read from SVO recordings (released: 180)"""
     third_person_serial: str = ""
-    """which exterior camera is the third-person view when there are several (default: first by serial)"""
+    """which exterior camera (by serial) is the third-person view; overrides --third-person"""
+    third_person: str = "ext1"
+    """the third-person view: ext1 or ext2 (DROID's metadata names; without metadata, exterior serials sorted) or a serial"""
+    frames: str = "auto"
+    """frame source: auto (best present: rgbd, svo with pyzed, mp4-depth, stereo-mp4), rgbd, svo, mp4-depth, stereo-mp4"""
+    extrinsics_override: str = ""
+    """JSON {episode uuid or folder: {serial: pose}} of corrected extrinsics, replacing the files' camera_extrinsics"""
     text_encoder: str = ""
     """package.module:function (or :factory()) giving str -> embedding; empty: store the raw instruction only"""
     n_val: int = 5
@@ -55,6 +61,7 @@ class Config:
 
 def main(config: Config) -> int:
     from fp3.data.convert import ConvertSettings, load_text_encoder, merge_manifests, parse_shard, run_convert
+    from fp3.data.frames import FRAME_CHOICES
     from fp3.perception.cloud import PerceptionConfig
 
     if not config.output:
@@ -90,11 +97,26 @@ def main(config: Config) -> int:
             "fp3 convert: no --text-encoder given: storing the raw instruction only (no language embedding)",
             file=sys.stderr,
         )
+    if config.frames not in FRAME_CHOICES:
+        print(f"fp3 convert: --frames must be one of {', '.join(FRAME_CHOICES)}, got {config.frames!r}", file=sys.stderr)
+        return 2
+    if config.extrinsics_override:
+        from fp3.data.errors import EpisodeFormatError
+        from fp3.data.raw import load_extrinsics_override
+
+        try:
+            load_extrinsics_override(config.extrinsics_override)
+        except EpisodeFormatError as e:
+            print(f"fp3 convert: {e}", file=sys.stderr)
+            return 2
     settings = ConvertSettings(
         perception=perception,
         drop_idle=not config.keep_idle,
         svo_resolution=(config.svo_width, config.svo_height),
         third_person_serial=config.third_person_serial or None,
+        third_person=config.third_person,
+        frames=config.frames,
+        extrinsics_override=config.extrinsics_override,
         text_encoder=config.text_encoder,
     )
     try:

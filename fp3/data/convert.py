@@ -38,7 +38,8 @@ from fp3.data.processed import (
     write_manifest,
     write_processed,
 )
-from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes
+from fp3.data.frames import FRAME_CHOICES, FrameMismatchError, StereoConfig
+from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes, load_extrinsics_override
 from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
 
 log = logging.getLogger(__name__)
@@ -51,33 +52,64 @@ class ConvertSettings:
     Attributes:
         perception: crop box, N, FPS settings, seed.
         drop_idle: drop steps with ``movement_enabled`` false (released default).
+        frames: the frame source (``auto``, ``rgbd``, ``svo``, ``mp4-depth``, ``stereo-mp4``; fp3.data.frames).
         svo_resolution: (width, height) for DROID's SVO depth (released: 320 x 180).
-        third_person_serial: the exterior camera to use when there are several (default: first by serial).
+        third_person: the exterior camera for the third-person view: ``ext1``, ``ext2`` (DROID's metadata
+            names) or a serial.
+        third_person_serial: older spelling of ``third_person`` for a serial (wins when set).
+        extrinsics_override: a JSON file of corrected extrinsics (fp3.data.raw.load_extrinsics_override);
+            its content's digest is part of the settings, so an edited file converts again.
+        intrinsics_resolution: (width, height) DROID's intrinsics are for (None: the file's record, else 1280x720).
+        stereo: semi-global matching settings for ``stereo-mp4``.
+        png_depth_units: units of ``mp4-depth`` PNGs (DROID's: mm).
+        out_of_box_fraction: flag an episode when more than this fraction of a view's frames has fewer than N
+            points in the crop box (wrong extrinsics, units or intrinsics put the cloud elsewhere).
         text_encoder: a name for the encoder used (recorded; ``""`` when none).
     """
 
     perception: PerceptionConfig = dataclasses.field(default_factory=PerceptionConfig)
     drop_idle: bool = True
+    frames: str = "auto"
     svo_resolution: tuple[int, int] = (320, 180)
+    third_person: str = "ext1"
     third_person_serial: str | None = None
+    extrinsics_override: str = ""
+    intrinsics_resolution: tuple[int, int] | None = None
+    stereo: StereoConfig = dataclasses.field(default_factory=StereoConfig)
+    png_depth_units: str = "mm"
+    out_of_box_fraction: float = 0.5
     text_encoder: str = ""
+
+    def __post_init__(self) -> None:
+        if self.frames not in FRAME_CHOICES:
+            raise ValueError(f"--frames must be one of {', '.join(FRAME_CHOICES)}, got {self.frames!r}")
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
+        if self.extrinsics_override:
+            import hashlib
+
+            try:
+                d["extrinsics_override_sha1"] = hashlib.sha1(Path(self.extrinsics_override).read_bytes()).hexdigest()
+            except OSError as e:
+                raise FileNotFoundError(f"--extrinsics-override {self.extrinsics_override}: {e}") from e
         return json.dumps(d, sort_keys=True)
 
 
 @dataclasses.dataclass
 class ConvertSummary:
-    """What a run did. ``failed`` holds (input path, reason)."""
+    """What a run did. ``failed`` and ``flagged`` hold (input path, reason)."""
 
     planned: int = 0
     converted: int = 0
     skipped: int = 0
     frames: int = 0
     idle_dropped: int = 0
+    unmatched_dropped: int = 0
     padded_frames: int = 0
+    sources: dict[str, int] = dataclasses.field(default_factory=dict)
     failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    flagged: list[tuple[str, str]] = dataclasses.field(default_factory=list)
     manifest: str = ""
     stats: str = ""
     seconds: float = 0.0
@@ -88,10 +120,14 @@ class ConvertSummary:
             f"episodes planned {self.planned}: converted {self.converted}, skipped (already converted) {self.skipped}, failed {len(self.failed)}",
             (
                 f"frames written {self.frames} ({fps:.1f} frames/s), idle frames dropped {self.idle_dropped}, "
+                f"steps without a matching camera frame dropped {self.unmatched_dropped}, "
                 f"views with fewer than N points (padded) {self.padded_frames}"
             ),
         ]
+        if self.sources:
+            out.append("frame sources (camera views): " + ", ".join(f"{k} {v}" for k, v in sorted(self.sources.items())))
         out += [f"FAILED {p}: {r}" for p, r in self.failed]
+        out += [f"FLAGGED {p}: {r}" for p, r in self.flagged]
         if self.manifest:
             out.append(f"manifest: {self.manifest}")
         if self.stats:
@@ -133,6 +169,17 @@ def _already_done(out: Path, settings_json: str) -> bool:
         return False
 
 
+def _override_for(episode: Path, ep: RawEpisode, table: dict[str, dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    for key in ep.episode_keys:
+        if key in table:
+            return table[key]
+    text = str(episode.resolve())
+    for key, value in table.items():
+        if "/" in key and text.endswith("/" + key.strip("/")):
+            return value
+    return {}
+
+
 def convert_episode(
     episode: str | os.PathLike,
     out_path: str | os.PathLike,
@@ -140,14 +187,34 @@ def convert_episode(
     settings: ConvertSettings = ConvertSettings(),
     language_embedding: npt.ArrayLike | None = None,
 ) -> dict[str, Any]:
-    """Convert one raw episode folder into ``out_path``; returns counts and the instruction.
+    """Convert one raw episode folder into ``out_path``; returns counts, the frame sources and any flag.
 
-    Raises on unreadable input (:class:`fp3.data.errors.EpisodeFormatError` and the like); ``out_path`` is then
-    untouched.
+    Steps without a matching frame from every camera (timestamps that match none, a recording shorter than the
+    trajectory) are dropped and counted. Raises on unreadable input (:class:`fp3.data.errors.EpisodeFormatError`
+    and the like); ``out_path`` is then untouched.
     """
     cfg = settings.perception
+    table = load_extrinsics_override(settings.extrinsics_override) if settings.extrinsics_override else {}
+    third = settings.third_person_serial or settings.third_person
     with RawEpisode(
-        episode, svo_resolution=settings.svo_resolution, third_person_serial=settings.third_person_serial
+        episode,
+        frames=settings.frames,
+        svo_resolution=settings.svo_resolution,
+        third_person=third,
+        intrinsics_resolution=settings.intrinsics_resolution,
+        stereo=settings.stereo,
+        png_depth_units=settings.png_depth_units,
+    ) as probe:
+        override = _override_for(Path(episode), probe, table) if table else {}
+    with RawEpisode(
+        episode,
+        frames=settings.frames,
+        svo_resolution=settings.svo_resolution,
+        third_person=third,
+        extrinsics_override=override,
+        intrinsics_resolution=settings.intrinsics_resolution,
+        stereo=settings.stereo,
+        png_depth_units=settings.png_depth_units,
     ) as ep:
         roles = [r for r in ("wrist", "third_person") if r in ep.cameras]
         if not roles:
@@ -158,12 +225,22 @@ def convert_episode(
                 f"{ep.file_path}: every one of its {ep.length} steps is idle (movement_enabled false)"
             )
         poses = {r: ep.T_base_cam(r) for r in roles}
-        clouds = {r: np.empty((keep.size, cfg.n_points, 6), np.float32) for r in roles}
-        intr = {r: np.empty((keep.size, 3, 3)) for r in roles}
+        sources = {r: ep.frame_source(r) for r in roles}
+        clouds: dict[str, list[np.ndarray]] = {r: [] for r in roles}
+        intr: dict[str, list[np.ndarray]] = {r: [] for r in roles}
+        kept: list[int] = []
         padded = 0
-        for j, t in enumerate(keep):
+        padded_by_role = dict.fromkeys(roles, 0)
+        unmatched = 0
+        for t in keep:
+            try:
+                frames = {r: ep.frame(r, int(t)) for r in roles}
+            except FrameMismatchError as e:
+                unmatched += 1
+                log.debug("%s: step %d dropped: %s", episode, t, e)
+                continue
             for r in roles:
-                fr = ep.frame(r, int(t))
+                fr = frames[r]
                 view = cloud_from_depth(
                     depth=fr.depth,
                     rgb=fr.rgb,
@@ -172,31 +249,52 @@ def convert_episode(
                     config=cfg,
                     seed=cfg.seed + int(t),
                 )
-                clouds[r][j] = view.points
-                intr[r][j] = fr.K
+                clouds[r].append(view.points)
+                intr[r].append(fr.K)
                 padded += int(view.padded)
+                padded_by_role[r] += int(view.padded)
+            kept.append(int(t))
+        if not kept:
+            raise ValueError(
+                f"{ep.file_path}: none of its {keep.size} steps has a matching frame from every camera "
+                f"({', '.join(f'{r}: {sources[r]}' for r in roles)})"
+            )
+        keep_arr = np.asarray(kept)
+        flags = [
+            f"{r}: {padded_by_role[r]} of {len(kept)} frames have fewer than {cfg.n_points} points in the crop box "
+            "(wrong extrinsics, depth units or intrinsics?)"
+            for r in roles
+            if padded_by_role[r] > settings.out_of_box_fraction * len(kept)
+        ]
         from fp3.data.raw import pose_to_droid6
 
-        extr = {r: np.stack([pose_to_droid6(T) for T in poses[r][keep]]) for r in roles}
+        extr = {r: np.stack([pose_to_droid6(T) for T in poses[r][keep_arr]]) for r in roles}
         instruction = ep.instruction
+        alignment = {r: ep.alignment(r)[1] for r in roles}
         processed = ProcessedEpisode(
-            clouds=clouds,
-            cartesian_position=ep.cartesian_position[keep],
-            gripper_position=ep.gripper_position[keep],
-            action_cartesian_position=ep.action_cartesian_position[keep],
-            action_gripper_position=ep.action_gripper_position[keep],
+            clouds={r: np.stack(clouds[r]) for r in roles},
+            cartesian_position=ep.cartesian_position[keep_arr],
+            gripper_position=ep.gripper_position[keep_arr],
+            action_cartesian_position=ep.action_cartesian_position[keep_arr],
+            action_gripper_position=ep.action_gripper_position[keep_arr],
             instruction=instruction,
             language_embedding=None
             if language_embedding is None
             else np.asarray(language_embedding, np.float32),
             extrinsics=extr,
-            intrinsics=intr,
+            intrinsics={r: np.stack(intr[r]) for r in roles},
             attrs={
                 ATTR_SETTINGS: settings.to_json(),
                 "fp3_source": str(Path(episode).resolve()),
                 "fp3_source_steps": int(ep.length),
-                "fp3_kept_steps": json.dumps(keep.tolist()),
+                "fp3_kept_steps": json.dumps(kept),
                 "fp3_padded_views": int(padded),
+                "fp3_frame_sources": json.dumps({r: sources[r] for r in roles}),
+                "fp3_frame_alignment": json.dumps(alignment),
+                "fp3_unmatched_steps": int(unmatched),
+                "fp3_action_space": ep.action_space,
+                "fp3_extrinsics": json.dumps({r: "override" if ep.overridden(r) else "file" for r in roles}),
+                "fp3_flags": json.dumps(flags),
                 "fp3_language_embedding": "given"
                 if language_embedding is not None
                 else "none: raw instruction only",
@@ -205,9 +303,12 @@ def convert_episode(
         )
         write_processed(out_path, processed)
         return {
-            "frames": int(keep.size),
+            "frames": len(kept),
             "idle_dropped": int(ep.length - keep.size),
+            "unmatched_dropped": unmatched,
             "padded": padded,
+            "sources": {r: sources[r] for r in roles},
+            "flags": flags,
             "instruction": instruction,
         }
 
@@ -276,11 +377,15 @@ def _run_pool(tasks: list, nproc: int, record: Callable[[tuple], None]) -> None:
 
 def _settings_from_json(text: str) -> ConvertSettings:
     d = json.loads(text)
+    d.pop("extrinsics_override_sha1", None)
     p = d.pop("perception")
     p["crop_min"] = tuple(p["crop_min"])
     p["crop_max"] = tuple(p["crop_max"])
     d["svo_resolution"] = tuple(d["svo_resolution"])
-    return ConvertSettings(perception=PerceptionConfig(**p), **d)
+    if d.get("intrinsics_resolution") is not None:
+        d["intrinsics_resolution"] = tuple(d["intrinsics_resolution"])
+    stereo = StereoConfig(**d.pop("stereo", {}))
+    return ConvertSettings(perception=PerceptionConfig(**p), stereo=stereo, **d)
 
 
 def _instruction_of(episode: Path) -> str:
@@ -363,7 +468,13 @@ def run_convert(
             summary.converted += 1
             summary.frames += result["frames"]
             summary.idle_dropped += result["idle_dropped"]
+            summary.unmatched_dropped += result["unmatched_dropped"]
             summary.padded_frames += result["padded"]
+            for name in result["sources"].values():
+                summary.sources[name] = summary.sources.get(name, 0) + 1
+            for flag in result["flags"]:
+                summary.flagged.append((episode, flag))
+                log.warning("flagged %s: %s", episode, flag)
             done_ok.append(Path(out))
         if bar is not None:
             bar.update(1)

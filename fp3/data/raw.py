@@ -621,47 +621,128 @@ def find_episodes(root: str | os.PathLike, *, include_failure: bool = False) -> 
 
 @dataclasses.dataclass(frozen=True)
 class RawFrame:
-    """One camera frame read back: rgb (H, W, 3) uint8, depth (H, W) float32 m (NaN invalid), K (3, 3)."""
+    """One camera frame read back: rgb (H, W, 3) uint8, depth (H, W) float32 m (NaN invalid), K (3, 3) for
+    this frame's size, and the source it came from (``rgbd``, ``svo``, ``mp4-depth``, ``stereo-mp4``)."""
 
     rgb: np.ndarray
     depth: np.ndarray
     K: np.ndarray
+    source: str = ""
+
+
+METADATA_GLOB = "metadata_*.json"
+#: DROID's exterior camera names in its metadata (``ext1``/``ext2``: exterior serials sorted, parse.py)
+EXTERIOR_NAMES = ("ext1", "ext2")
+
+
+def read_metadata(folder: Path) -> dict[str, Any]:
+    """DROID's ``metadata_<uuid>.json`` beside ``trajectory.h5`` (droid/postprocessing/schema.py), or {}."""
+    found = sorted(folder.glob(METADATA_GLOB))
+    if not found:
+        return {}
+    try:
+        data = json.loads(found[0].read_text())
+    except (OSError, ValueError) as e:
+        raise EpisodeFormatError(f"{found[0]}: unreadable metadata JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise EpisodeFormatError(f"{found[0]}: metadata is not a JSON object")
+    return data
+
+
+def load_extrinsics_override(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]:
+    """Corrected camera extrinsics: a JSON object ``{episode: {serial: pose}}``.
+
+    ``episode`` is the metadata ``uuid`` (e.g. ``"AUTOLab+5d05c5aa+2023-07-07-09h-45m-39s"``, how the community's
+    corrected DROID extrinsics are keyed), the episode folder's name, or its path relative to the input root;
+    ``pose`` is DROID's 6-vector (xyz + scipy extrinsic Euler "xyz") or a 4x4 matrix, ``T_base_cam`` of the
+    camera's left eye for an exterior camera and ``T_flange_cam`` (DROID's ``_gripper_offset``) for the wrist.
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise EpisodeFormatError(f"{p}: cannot read the extrinsics override ({e})") from e
+    if not isinstance(data, dict):
+        raise EpisodeFormatError(f"{p}: the extrinsics override must be a JSON object {{episode: {{serial: pose}}}}")
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for episode, per_serial in data.items():
+        if not isinstance(per_serial, dict):
+            raise EpisodeFormatError(f"{p}: entry {episode!r} is not an object {{serial: pose}}")
+        out[str(episode)] = {}
+        for serial, pose in per_serial.items():
+            a = np.asarray(pose, dtype=np.float64)
+            if a.shape == (6,):
+                a = droid6_to_pose(a)
+            if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+                raise EpisodeFormatError(
+                    f"{p}: {episode}/{serial}: a pose is 6 numbers (xyz + Euler xyz) or a 4x4 matrix, got {a.shape}"
+                )
+            out[str(episode)][str(serial)] = a
+    return out
 
 
 class RawEpisode:
-    """Reads one raw episode folder, ours or DROID's (same keys); frames from ``recordings/RGBD`` or, for
-    DROID's own episodes, from ``recordings/SVO`` through pyzed.
+    """Reads one raw episode folder, ours or DROID's (same keys), with frames from any recording DROID users
+    hold (:mod:`fp3.data.frames`: ``rgbd``, ``svo``, ``mp4-depth``, ``stereo-mp4``).
 
     Args:
         path: the episode folder (or its ``trajectory.h5``).
+        frames: the frame source, or ``"auto"``: the best present (rgbd, then svo when pyzed is installed,
+            then mp4-depth, then stereo-mp4).
         svo_resolution: (width, height) at which SVO depth and images are retrieved (the released converter:
-            320 x 180). Ignored for RGBD recordings.
-        third_person_serial: which exterior camera is the ``third_person`` view when there are several (DROID
-            has two); default the first by sorted serial, as the released converter enables.
+            320 x 180).
+        third_person: which exterior camera is the ``third_person`` view: ``"ext1"``/``"ext2"`` (DROID's
+            metadata names; without metadata, exterior serials sorted, as DROID's parse.py orders them) or a
+            serial. Default ``ext1``.
+        third_person_serial: the older name of ``third_person`` for a serial.
+        extrinsics_override: ``{serial: 4x4}`` replacing the file's ``camera_extrinsics`` for this episode
+            (exterior: ``T_base_cam``; wrist: ``T_flange_cam``). See :func:`load_extrinsics_override`.
+        intrinsics_resolution: (width, height) the file's intrinsics are for; default: the file's
+            ``fp3_intrinsics_resolution`` attribute (ours; older files of ours: each stored frame's size), else
+            DROID's 1280 x 720.
+        stereo: the semi-global matching settings for ``stereo-mp4``.
+        png_depth_units: units of ``mp4-depth`` PNGs (DROID's: ``"mm"``).
     """
 
     def __init__(
         self,
         path: str | os.PathLike,
         *,
+        frames: str = "auto",
         svo_resolution: tuple[int, int] = (320, 180),
+        third_person: str | None = None,
         third_person_serial: str | None = None,
+        extrinsics_override: Mapping[str, np.ndarray] | None = None,
+        intrinsics_resolution: tuple[int, int] | None = None,
+        stereo: Any = None,
+        png_depth_units: str = "mm",
     ) -> None:
         import h5py
+
+        from fp3.data.frames import FRAME_CHOICES, StereoConfig
 
         p = Path(path)
         self.path = p.parent if p.name == TRAJECTORY_FILE else p
         self.file_path = self.path / TRAJECTORY_FILE
         self.svo_resolution = svo_resolution
+        if frames not in FRAME_CHOICES:
+            raise ValueError(f"frames must be one of {', '.join(FRAME_CHOICES)}, got {frames!r}")
+        self.frames_wanted = frames
+        self.stereo = stereo if stereo is not None else StereoConfig()
+        self.png_depth_units = png_depth_units
+        self._override = {str(k): np.asarray(v, np.float64) for k, v in (extrinsics_override or {}).items()}
+        self.metadata = read_metadata(self.path)
         try:
             self._f = h5py.File(self.file_path, "r")
         except (OSError, FileNotFoundError) as e:
             raise EpisodeFormatError(f"{self.file_path}: cannot open as HDF5 ({e})") from e
-        self._svo: dict[str, Any] = {}
-        self._rgbd: dict[str, Any] = {}
+        self._sources: dict[str, Any] = {}
+        self._alignment: dict[str, tuple[np.ndarray, str]] = {}
+        self._fk_cache: np.ndarray | None = None
         try:
             self.length = self._read_length()
-            self.cameras = self._read_cameras(third_person_serial)
+            self.cameras = self._read_cameras(third_person_serial if third_person is None else third_person)
+            self.intrinsics_resolution = self._intrinsics_resolution(intrinsics_resolution)
         except Exception:
             self._f.close()
             raise
@@ -672,8 +753,25 @@ class RawEpisode:
             raise EpisodeFormatError(f"{self.file_path}: missing key {key!r}")
         return self._f[key]
 
+    @property
+    def ours(self) -> bool:
+        """True for an episode our writer recorded."""
+        return "fp3_writer" in self._f.attrs
+
+    @property
+    def action_space(self) -> str:
+        """``cartesian_position`` when the file has Cartesian targets, else ``joint_position`` (Cartesian actions
+        then come from forward kinematics of the joint targets)."""
+        return "cartesian_position" if "action/cartesian_position" in self._f else "joint_position"
+
     def _read_length(self) -> int:
-        n = self._need("action/cartesian_position").shape[0]
+        base = "action/cartesian_position" if "action/cartesian_position" in self._f else "action/joint_position"
+        if base not in self._f:
+            raise EpisodeFormatError(
+                f"{self.file_path}: missing key 'action/cartesian_position' (and no 'action/joint_position' to "
+                "derive it from)"
+            )
+        n = self._f[base].shape[0]
         for key in (
             "observation/robot_state/cartesian_position",
             "observation/robot_state/gripper_position",
@@ -681,36 +779,71 @@ class RawEpisode:
         ):
             m = self._need(key).shape[0]
             if m != n:
-                raise EpisodeFormatError(
-                    f"{self.file_path}: {key} has {m} rows, action/cartesian_position {n}"
-                )
+                raise EpisodeFormatError(f"{self.file_path}: {key} has {m} rows, {base} {n}")
         return int(n)
 
-    def _read_cameras(self, third_person_serial: str | None) -> dict[str, str]:
+    def _read_cameras(self, third_person: str | None) -> dict[str, str]:
         """{role: serial} for the wrist camera and one exterior camera."""
-        if "fp3_camera_roles" in self._f.attrs:
+        if "fp3_camera_roles" in self._f.attrs and third_person is None:
             roles = json.loads(self._f.attrs["fp3_camera_roles"])
             return {role: serial for serial, role in roles.items()}
-        types = self._need("observation/camera_type")
         wrist, exterior = [], []
-        for serial in sorted(types.keys()):
-            code = (
-                int(np.asarray(types[serial])[0])
-                if types[serial].shape and types[serial].shape[0]
-                else int(np.asarray(types[serial][()]))
-            )
-            (wrist if code == CAMERA_TYPE_WRIST else exterior).append(serial)
-        out = {}
-        if wrist:
-            out["wrist"] = wrist[0]
-        if third_person_serial is not None:
-            if third_person_serial not in exterior:
-                raise EpisodeFormatError(
-                    f"{self.file_path}: no exterior camera {third_person_serial!r} (have {exterior})"
+        if "observation/camera_type" in self._f:
+            types = self._f["observation/camera_type"]
+            for serial in sorted(types.keys()):
+                code = (
+                    int(np.asarray(types[serial])[0])
+                    if types[serial].shape and types[serial].shape[0]
+                    else int(np.asarray(types[serial][()]))
                 )
-            out["third_person"] = third_person_serial
-        elif exterior:
-            out["third_person"] = exterior[0]
+                (wrist if code == CAMERA_TYPE_WRIST else exterior).append(serial)
+        elif "fp3_camera_roles" in self._f.attrs:
+            for serial, role in json.loads(self._f.attrs["fp3_camera_roles"]).items():
+                (wrist if role == "wrist" else exterior).append(serial)
+            exterior.sort()
+        else:
+            raise EpisodeFormatError(f"{self.file_path}: missing key 'observation/camera_type'")
+        md = self.metadata
+        named = {"wrist": md.get("wrist_cam_serial"), "ext1": md.get("ext1_cam_serial"), "ext2": md.get("ext2_cam_serial")}
+        named = {k: str(v) for k, v in named.items() if v not in (None, "")}
+        for k in EXTERIOR_NAMES:
+            if k not in named and len(exterior) > EXTERIOR_NAMES.index(k):
+                named[k] = exterior[EXTERIOR_NAMES.index(k)]
+        out = {}
+        if "wrist" in named:
+            out["wrist"] = named["wrist"]
+        elif wrist:
+            out["wrist"] = wrist[0]
+        choice = third_person or "ext1"
+        if choice in EXTERIOR_NAMES:
+            if choice in named:
+                out["third_person"] = named[choice]
+            elif third_person is not None:
+                raise EpisodeFormatError(
+                    f"{self.file_path}: no {choice} camera (exterior cameras: {exterior or 'none'})"
+                )
+        else:
+            if choice not in exterior and choice not in named.values():
+                raise EpisodeFormatError(f"{self.file_path}: no exterior camera {choice!r} (have {exterior})")
+            out["third_person"] = choice
+        return out
+
+    def _intrinsics_resolution(self, given: tuple[int, int] | None) -> dict[str, tuple[int, int] | None]:
+        """Per serial, the (width, height) the file's intrinsics are for; None: the stored frames' own size."""
+        from fp3.data.frames import DROID_INTRINSICS_RESOLUTION
+
+        out: dict[str, tuple[int, int] | None] = {}
+        recorded = self._f.attrs.get("fp3_intrinsics_resolution")
+        recorded = json.loads(recorded) if recorded is not None else {}
+        for serial in self.cameras.values():
+            if given is not None:
+                out[serial] = (int(given[0]), int(given[1]))
+            elif serial in recorded:
+                out[serial] = (int(recorded[serial][0]), int(recorded[serial][1]))
+            elif self.ours:
+                out[serial] = None  # our writer stores each frame's own K
+            else:
+                out[serial] = DROID_INTRINSICS_RESOLUTION
         return out
 
     @property
@@ -720,17 +853,26 @@ class RawEpisode:
     @property
     def instruction(self) -> str:
         """The language instruction: ``lang.txt`` beside the file if present (the released pipeline's), else
-        the ``current_task`` attribute."""
+        the ``current_task`` attribute, else the metadata's ``current_task``."""
         lang = self.path / "lang.txt"
         if lang.is_file():
             return lang.read_text().strip()
         v = self._f.attrs.get("current_task", "")
-        return (v.decode() if isinstance(v, bytes) else str(v)).strip()
+        text = (v.decode() if isinstance(v, bytes) else str(v)).strip()
+        return text or str(self.metadata.get("current_task", "")).strip()
 
     @property
     def success(self) -> bool | None:
         v = self._f.attrs.get("success")
+        if v is None:
+            v = self.metadata.get("success")
         return None if v is None else bool(v)
+
+    @property
+    def episode_keys(self) -> list[str]:
+        """Names an extrinsics override may use for this episode: the metadata uuid, then the folder name."""
+        keys = [str(self.metadata["uuid"])] if self.metadata.get("uuid") else []
+        return [*keys, self.path.name]
 
     # -- low-dim arrays
     def array(self, key: str) -> np.ndarray:
@@ -753,7 +895,17 @@ class RawEpisode:
 
     @property
     def action_cartesian_position(self) -> np.ndarray:
-        return self.array("action/cartesian_position").astype(np.float64).reshape(self.length, 6)
+        """(T, 6) target flange pose; for a joint-space episode, forward kinematics of ``action/joint_position``
+        (the Panda model of :mod:`robot.kinematics`)."""
+        if "action/cartesian_position" in self._f:
+            return self.array("action/cartesian_position").astype(np.float64).reshape(self.length, 6)
+        if self._fk_cache is None:
+            from robot.kinematics import default_kinematics
+
+            q = self.array("action/joint_position").astype(np.float64).reshape(self.length, 7)
+            kin = default_kinematics()
+            self._fk_cache = np.stack([pose_to_droid6(kin.forward(qt)) for qt in q])
+        return self._fk_cache.copy()
 
     @property
     def action_gripper_position(self) -> np.ndarray:
@@ -767,15 +919,45 @@ class RawEpisode:
             return np.ones(self.length, dtype=bool)
         return self.array(key).astype(bool).reshape(self.length)
 
+    def overridden(self, role: str) -> bool:
+        """True when ``role``'s extrinsics come from the override, not the file."""
+        return self._serial(role) in self._override
+
     def T_base_cam(self, role: str) -> np.ndarray:
-        """(T, 4, 4) pose of ``role``'s left camera in the base frame, per step."""
+        """(T, 4, 4) pose of ``role``'s left camera in the base frame, per step (the override's when given: an
+        exterior camera's ``T_base_cam``, the wrist's ``T_flange_cam`` composed with each step's flange pose)."""
         serial = self._serial(role)
+        if serial in self._override:
+            T = self._override[serial]
+            if role == "wrist":
+                return droid6_to_pose(self.cartesian_position) @ T
+            return np.broadcast_to(T, (self.length, 4, 4)).copy()
         return droid6_to_pose(
             self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6)
         )
 
+    def T_base_right(self, role: str) -> np.ndarray | None:
+        """(T, 4, 4) pose of ``role``'s right eye, or None when the file has no ``<serial>_right``."""
+        serial = self._serial(role)
+        key = f"observation/camera_extrinsics/{serial}_right"
+        if key not in self._f:
+            return None
+        return droid6_to_pose(self.array(key).reshape(self.length, 6))
+
+    def stereo_baseline(self, role: str) -> float | None:
+        """The baseline (m) between the ``_left`` and ``_right`` extrinsics (median over steps), or None."""
+        from fp3.data.frames import stereo_baseline
+
+        right = self.T_base_right(role)
+        if right is None:
+            return None
+        serial = self._serial(role)
+        left = droid6_to_pose(self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6))
+        what = f"{self.file_path} {serial}"
+        return float(np.median([stereo_baseline(left[t], right[t], what=what) for t in range(self.length)]))
+
     def intrinsics(self, role: str) -> np.ndarray | None:
-        """(T, 3, 3) K of the left camera at its native resolution, or None when the file has none."""
+        """(T, 3, 3) K of the left camera at :attr:`intrinsics_resolution`, or None when the file has none."""
         key = f"observation/camera_intrinsics/{self._serial(role)}_left"
         if key not in self._f:
             return None
@@ -791,70 +973,92 @@ class RawEpisode:
 
     # -- frames
     def frame_source(self, role: str) -> str:
-        """``"rgbd"`` (our recordings), ``"svo"`` (a ZED recording) or ``"none"``."""
+        """The source ``role``'s frames are read from (``rgbd``, ``svo``, ``mp4-depth``, ``stereo-mp4``), or
+        ``"none"`` when the episode has no recording for it."""
+        from fp3.data.frames import available_sources, choose_source
+
         serial = self._serial(role)
-        if (self.path / RGBD_DIR / f"{serial}.h5").is_file():
-            return "rgbd"
-        if (self.path / SVO_DIR / f"{serial}.svo").is_file() or (
-            self.path / SVO_DIR / f"{serial}.svo2"
-        ).is_file():
-            return "svo"
-        return "none"
+        if serial in self._sources:
+            return self._sources[serial].name
+        if not available_sources(self.path, serial):
+            return "none"
+        return choose_source(self.path, serial, self.frames_wanted)
+
+    def _source(self, role: str):
+        from fp3.data.frames import align_to_steps, choose_source, open_source
+
+        serial = self._serial(role)
+        src = self._sources.get(serial)
+        if src is None:
+            name = choose_source(self.path, serial, self.frames_wanted)
+            src = open_source(
+                name,
+                self.path,
+                serial,
+                ours=self.ours,
+                svo_resolution=self.svo_resolution,
+                baseline=self.stereo_baseline(role) if name == "stereo-mp4" else None,
+                stereo=self.stereo,
+                png_depth_units=self.png_depth_units,
+            )
+            self._sources[serial] = src
+            stamps = self._step_stamps(serial, src.stamp_key)
+            if src.frame_stamps is not None and stamps is None and src.stamp_key == "timestamp_ns":
+                stamps = self._step_stamps(serial, "frame_received")
+                frame_stamps = src.frame_stamps // 1_000_000
+            else:
+                frame_stamps = src.frame_stamps
+            if name == "svo":
+                # the SDK's stamps are only known frame by frame: frame t is read for step t and checked there
+                self._alignment[serial] = align_to_steps(None, None, n_steps=self.length, n_frames=src.n_frames)
+                self._alignment[serial] = (self._alignment[serial][0], "timestamps (checked per frame)")
+            else:
+                self._alignment[serial] = align_to_steps(
+                    stamps, frame_stamps, n_steps=self.length, n_frames=src.n_frames, tolerance=src.stamp_tolerance
+                )
+        return src
+
+    def _step_stamps(self, serial: str, kind: str) -> np.ndarray | None:
+        key = f"observation/timestamp/cameras/{serial}_{kind}"
+        return self.array(key).reshape(-1)[: self.length] if key in self._f else None
+
+    def alignment(self, role: str) -> tuple[np.ndarray, str]:
+        """(frame index per step, -1 where the step has no frame; how they were matched)."""
+        self._source(role)
+        return self._alignment[self._serial(role)]
 
     def frame(self, role: str, t: int) -> RawFrame:
-        """The ``role`` camera's frame at step ``t``."""
+        """The ``role`` camera's frame at step ``t``; :class:`fp3.data.frames.FrameMismatchError` when the
+        recording has no frame for that step."""
+        from fp3.data.frames import FrameMismatchError
+
         if not 0 <= t < self.length:
             raise IndexError(f"{self.file_path}: step {t} out of range [0, {self.length})")
-        src = self.frame_source(role)
         serial = self._serial(role)
-        if src == "rgbd":
-            f = self._rgbd.get(serial)
-            if f is None:
-                import h5py
-
-                fp = self.path / RGBD_DIR / f"{serial}.h5"
-                try:
-                    f = h5py.File(fp, "r")
-                except OSError as e:
-                    raise EpisodeFormatError(f"{fp}: cannot open as HDF5 ({e})") from e
-                if f["rgb"].shape[0] < self.length or f["depth"].shape[0] < self.length:
-                    raise EpisodeFormatError(f"{fp}: {f['rgb'].shape[0]} frames for {self.length} steps")
-                self._rgbd[serial] = f
-            K = self.intrinsics(role)
-            if K is None:
-                raise EpisodeFormatError(f"{self.file_path}: no observation/camera_intrinsics/{serial}_left")
-            return RawFrame(
-                rgb=np.asarray(f["rgb"][t]),
-                depth=np.asarray(f["depth"][t], dtype=np.float32),
-                K=np.array(K[t]),
-            )
-        if src == "svo":
-            reader = self._svo.get(serial)
-            if reader is None:
-                from fp3.data.svo import SvoReader
-
-                path = self.path / SVO_DIR / f"{serial}.svo"
-                if not path.is_file():
-                    path = path.with_suffix(".svo2")
-                reader = SvoReader(path, resolution=self.svo_resolution)
-                self._svo[serial] = reader
-            rgb, depth, K = reader.read(t)
-            return RawFrame(rgb=rgb, depth=depth, K=K)
-        raise EpisodeFormatError(
-            f"{self.path}: no frames for the {role} camera {serial} (neither {RGBD_DIR}/{serial}.h5 nor {SVO_DIR}/{serial}.svo)"
+        src = self._source(role)
+        j = int(self._alignment[serial][0][t])
+        if j < 0:
+            raise FrameMismatchError(f"{self.path}: no {src.name} frame of camera {serial} matches step {t}")
+        K = self.intrinsics(role)
+        if K is None and src.name != "svo":
+            raise EpisodeFormatError(f"{self.file_path}: no observation/camera_intrinsics/{serial}_left")
+        stamps = self._step_stamps(serial, "frame_received")
+        data = src.read(
+            j,
+            K=None if K is None else np.array(K[t]),
+            K_size=self.intrinsics_resolution[serial],
+            step_stamp=None if stamps is None else float(stamps[t]),
         )
+        return RawFrame(rgb=data.rgb, depth=data.depth, K=data.K, source=src.name)
 
     def frames(self, role: str) -> Iterator[RawFrame]:
         for t in range(self.length):
             yield self.frame(role, t)
 
     def close(self) -> None:
-        for f in self._rgbd.values():
-            f.close()
-        for r in self._svo.values():
-            r.close()
-        self._rgbd.clear()
-        self._svo.clear()
+        for s in self._sources.values():
+            s.close()
+        self._sources.clear()
         if self._f.id.valid:
             self._f.close()
 

@@ -3,7 +3,9 @@
 pyzed (the ZED SDK's Python API) is imported only here and only when an SVO is read; without it a clear error
 says how to install it. Settings follow the released converter (``svo_reader.py``): playback not in real time,
 ``DEPTH_MODE.ULTRA``, metres, images and depth retrieved at a resize resolution (320 x 180 there). SVO frame
-``i`` is trajectory step ``i`` (DROID grabs once per control step, reference/droid-stack.md 2.3).
+``i`` is read for trajectory step ``i`` (DROID grabs once per control step, reference/droid-stack.md 2.3) and its
+image timestamp (ms) is returned so the caller can check it against the step's ``frame_received``, as DROID's
+``SVOReader.read_camera`` (droid/camera_utils/recording_readers/svo_reader.py) does.
 """
 
 from __future__ import annotations
@@ -69,6 +71,11 @@ class SvoReader:
 
     def read(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 m with NaN invalid, K (3, 3)) of frame ``index``."""
+        return self.read_with_timestamp(index)[:3]
+
+    def read_with_timestamp(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | None]:
+        """:meth:`read` plus the frame's image timestamp in ms (``get_timestamp(TIME_REFERENCE.IMAGE)``), or
+        None when the SDK build has no timestamps."""
         sl = self.sl
         if not 0 <= index < self.n_frames:
             raise EpisodeFormatError(f"{self.path}: frame {index} not in the SVO ({self.n_frames} frames)")
@@ -84,7 +91,10 @@ class SvoReader:
         rgb = np.ascontiguousarray(bgra[..., 2::-1][..., :3]).astype(np.uint8)
         depth = np.array(self._depth.get_data(), dtype=np.float32)
         depth[~np.isfinite(depth)] = np.nan
-        return rgb, depth, self.K.copy()
+        stamp = None
+        if hasattr(sl, "TIME_REFERENCE") and hasattr(self.cam, "get_timestamp"):
+            stamp = int(self.cam.get_timestamp(sl.TIME_REFERENCE.IMAGE).get_milliseconds())
+        return rgb, depth, self.K.copy(), stamp
 
     def close(self) -> None:
         self.cam.close()
