@@ -164,6 +164,8 @@ class StereoConfig:
             ``speckle_range`` (in 1/16 px units times 16, as OpenCV takes it).
         lr_check: ``disp12MaxDiff`` (px): the left-right consistency check; -1 turns it off.
         mode: ``"sgbm"`` (5 directions), ``"3way"`` (faster) or ``"hh"`` (8 directions, slowest).
+        min_texture: pixels whose 7 x 7 neighbourhood varies by less than this (standard deviation, grey
+            levels) get no depth: semi-global matching invents disparities on blank surfaces and in empty sky.
         scale: match on images resized by this factor (1 = full size); depth is returned at full size.
     """
 
@@ -175,6 +177,7 @@ class StereoConfig:
     speckle_range: int = 2
     lr_check: int = 1
     mode: str = "sgbm"
+    min_texture: float = 2.0
     scale: float = 1.0
 
     def __post_init__(self) -> None:
@@ -229,6 +232,11 @@ def stereo_depth(
     )
     disp = sgbm.compute(gl, gr).astype(np.float32) / 16.0
     valid = disp > 0.5
+    if config.min_texture > 0:
+        g = gl.astype(np.float32)
+        mean = cv2.blur(g, (7, 7))
+        var = cv2.blur(g * g, (7, 7)) - mean * mean
+        valid &= var > config.min_texture**2
     depth = np.full(disp.shape, np.nan, dtype=np.float32)
     depth[valid] = (f * baseline / disp[valid]).astype(np.float32)
     if s != 1.0:

@@ -56,6 +56,23 @@ INCOMPLETE_DIR = ".incomplete"
 CAMERA_TYPE_WRIST = 0
 CAMERA_TYPE_EXTERIOR = 1
 ROLE_TO_CAMERA_TYPE = {"wrist": CAMERA_TYPE_WRIST, "third_person": CAMERA_TYPE_EXTERIOR}
+#: more exterior cameras (DROID's rig has two) take roles ``exterior_2``, ``exterior_3``, ...
+EXTRA_EXTERIOR_PREFIX = "exterior_"
+#: DROID's ``RobotIKSolver`` limits (droid/robot_ik/robot_ik_solver.py): one control step moves at most this
+#: far; its velocities are deltas divided by them
+DROID_MAX_LIN_DELTA = 0.075
+DROID_MAX_ROT_DELTA = 0.15
+DROID_MAX_JOINT_DELTA = 0.2
+DROID_MAX_GRIPPER_DELTA = 0.25
+
+
+def camera_type_of(role: str) -> int:
+    """DROID's ``camera_type`` code of a role (0 wrist, 1 exterior)."""
+    if role in ROLE_TO_CAMERA_TYPE:
+        return ROLE_TO_CAMERA_TYPE[role]
+    if role.startswith(EXTRA_EXTERIOR_PREFIX) and role[len(EXTRA_EXTERIOR_PREFIX):].isdigit():
+        return CAMERA_TYPE_EXTERIOR
+    raise ValueError(f"unknown camera role {role!r} (wrist, third_person, {EXTRA_EXTERIOR_PREFIX}<n>)")
 WRITER_VERSION = "fp3-raw-1"
 
 
@@ -101,14 +118,94 @@ class EpisodeMetadata:
 
 @dataclasses.dataclass(frozen=True)
 class CameraSpec:
-    """A camera in an episode: its serial and role (``wrist`` or ``third_person``)."""
+    """A camera in an episode: its serial, role (``wrist``, ``third_person``, or ``exterior_<n>`` for more
+    exterior cameras) and, for a stereo camera, the baseline (m) of its rectified pair (ZED 2: 0.12, ZED mini:
+    0.063); with a baseline the writer also records DROID's ``_right`` extrinsics and intrinsics."""
 
     serial: str
     role: str
+    baseline: float | None = None
 
 
 def _episode_name(now: float) -> str:
     return time.asctime(time.localtime(now)).replace(" ", "_").replace("__", "_")
+
+
+#: the Panda's modified (Craig) Denavit-Hartenberg parameters (a_{i-1}, d_i, alpha_{i-1}) from Franka's
+#: "Robot and interface specifications"; the flange is 0.107 m along joint 7's z. The same arm as the twin's
+#: MJCF (tests/test_raw_episode.py checks FK and Jacobian against robot.kinematics), without importing torch
+#: into every recording process.
+_PANDA_DH = (
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -np.pi / 2),
+    (0.0, 0.316, np.pi / 2),
+    (0.0825, 0.0, np.pi / 2),
+    (-0.0825, 0.384, -np.pi / 2),
+    (0.0, 0.0, np.pi / 2),
+    (0.088, 0.0, np.pi / 2),
+)
+_PANDA_FLANGE = 0.107
+
+
+def panda_fk_jacobian(q: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """(``T_base_flange`` (4, 4), the flange's geometric Jacobian (6, 7) in the base frame, rows [v; w]) of the
+    Panda at joint positions ``q`` (7,) rad."""
+    q = np.asarray(q, dtype=np.float64).reshape(7)
+    T = np.eye(4)
+    origins, axes = [], []
+    for (a, d, alpha), qi in zip(_PANDA_DH, q):
+        ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(qi), np.sin(qi)
+        T = T @ np.array(
+            [[ct, -st, 0.0, a], [st * ca, ct * ca, -sa, -d * sa], [st * sa, ct * sa, ca, d * ca], [0, 0, 0, 1.0]]
+        )
+        origins.append(T[:3, 3].copy())
+        axes.append(T[:3, 2].copy())
+    F = np.eye(4)
+    F[2, 3] = _PANDA_FLANGE
+    T = T @ F
+    p = T[:3, 3]
+    J = np.zeros((6, 7))
+    for i in range(7):
+        J[:3, i] = np.cross(axes[i], p - origins[i])
+        J[3:, i] = axes[i]
+    return T, J
+
+
+def droid_action_rows(rows: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """DROID's derived action keys from an absolute target, as ``FrankaRobot.create_action_dict`` makes them
+    for its ``cartesian_position`` action space (droid/franka/robot.py): ``cartesian_velocity`` (the pose
+    difference over DROID's per-step limits), ``joint_velocity`` and ``joint_position`` (one damped
+    least-squares step of the Panda's Jacobian towards the target, DROID's velocity IK, clipped to its joint
+    step), ``gripper_velocity`` and DROID's ``gripper_delta`` (the same number, DROID's name in position mode).
+    Keys already in ``rows`` (given by the caller) are not returned."""
+    from scipy.spatial.transform import Rotation
+
+    target = np.asarray(rows["action/cartesian_position"], np.float64)
+    current = np.asarray(rows["observation/robot_state/cartesian_position"], np.float64)
+    q = np.asarray(rows["observation/robot_state/joint_positions"], np.float64)
+    R_t, R_c = Rotation.from_euler("xyz", target[3:6]), Rotation.from_euler("xyz", current[3:6])
+    lin = target[:3] - current[:3]
+    rot_euler = (R_t * R_c.inv()).as_euler("xyz")  # DROID's angle_diff
+    cart_vel = np.r_[lin / DROID_MAX_LIN_DELTA, rot_euler / DROID_MAX_ROT_DELTA]
+    # DROID's IK sees the step clipped to one step's reach (cartesian_velocity_to_delta)
+    lin_step = lin * min(1.0, DROID_MAX_LIN_DELTA / max(np.linalg.norm(lin), 1e-12))
+    rotvec = (R_t * R_c.inv()).as_rotvec()
+    rot_step = rotvec * min(1.0, DROID_MAX_ROT_DELTA / max(np.linalg.norm(rotvec), 1e-12))
+    J = panda_fk_jacobian(q)[1]
+    # damping as robot.kinematics.IKConfig's default (0.05): robust near singularities
+    dq = J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(6), np.r_[lin_step, rot_step])
+    dq = dq * min(1.0, DROID_MAX_JOINT_DELTA / max(float(np.abs(dq).max()), 1e-12))
+    grip_vel = (float(rows["action/gripper_position"]) - float(rows["observation/robot_state/gripper_position"])) / (
+        DROID_MAX_GRIPPER_DELTA
+    )
+    out = {
+        "action/cartesian_velocity": cart_vel,
+        "action/joint_velocity": dq / DROID_MAX_JOINT_DELTA,
+        "action/joint_position": q + dq,
+        "action/gripper_velocity": np.float64(grip_vel),
+        "action/gripper_delta": np.float64(grip_vel),
+    }
+    return {k: v for k, v in out.items() if k not in rows}
 
 
 STEPS_KEY = "fp3/steps_written"
@@ -214,9 +311,16 @@ class RawEpisodeWriter:
         now: float | None = None,
     ) -> None:
         roles = [c.role for c in cameras]
-        bad = [r for r in roles if r not in ROLE_TO_CAMERA_TYPE]
-        if bad or len(set(roles)) != len(roles):
-            raise ValueError(f"cameras need distinct roles among {sorted(ROLE_TO_CAMERA_TYPE)}, got {roles}")
+        try:
+            for r in roles:
+                camera_type_of(r)
+        except ValueError as e:
+            raise ValueError(f"cameras {roles}: {e}") from e
+        if len(set(roles)) != len(roles):
+            raise ValueError(f"cameras need distinct roles, got {roles}")
+        for c in cameras:
+            if c.baseline is not None and not (np.isfinite(c.baseline) and c.baseline > 0):
+                raise ValueError(f"camera {c.serial}: a stereo baseline must be a positive number of metres")
         self.root = Path(root)
         self.metadata = metadata
         self.cameras = list(cameras)
@@ -259,7 +363,10 @@ class RawEpisodeWriter:
         cls, root: str | os.PathLike, env, *, metadata: EpisodeMetadata, **kwargs: Any
     ) -> RawEpisodeWriter:
         """A writer recording every camera of a ``robot.RobotEnv`` (serials and roles from its cameras)."""
-        cams = [CameraSpec(serial=str(c.serial), role=c.role.value) for c in env.cameras]
+        cams = [
+            CameraSpec(serial=str(c.serial), role=c.role.value, baseline=getattr(c, "baseline", None))
+            for c in env.cameras
+        ]
         return cls(root, metadata=metadata, cameras=cams, **kwargs)
 
     def _date(self) -> str:
@@ -332,6 +439,7 @@ class RawEpisodeWriter:
             state.timestamp_ns % 1_000_000_000
         )
         rows["observation/controller_info/movement_enabled"] = np.bool_(movement_enabled)
+        rows["observation/timestamp/skip_action"] = np.bool_(not movement_enabled)
         rows["observation/controller_info/controller_on"] = np.bool_(True)
         rows["observation/controller_info/success"] = np.bool_(False)
         rows["observation/controller_info/failure"] = np.bool_(False)
@@ -356,7 +464,18 @@ class RawEpisodeWriter:
                     T_inv_flange @ poses[role]
                 )
             rows[f"observation/camera_intrinsics/{s}_left"] = np.array(frame.K, np.float64)
-            rows[f"observation/camera_type/{s}"] = np.int64(ROLE_TO_CAMERA_TYPE[role])
+            if cam.baseline is not None:
+                # a rectified pair: the right eye sits on the left's x axis and shares its K
+                T_left_right = np.eye(4)
+                T_left_right[0, 3] = cam.baseline
+                T_right = np.asarray(poses[role], np.float64) @ T_left_right
+                rows[f"observation/camera_extrinsics/{s}_right"] = pose_to_droid6(T_right)
+                if role == "wrist":
+                    rows[f"observation/camera_extrinsics/{s}_right_gripper_offset"] = pose_to_droid6(
+                        T_inv_flange @ T_right
+                    )
+                rows[f"observation/camera_intrinsics/{s}_right"] = np.array(frame.K, np.float64)
+            rows[f"observation/camera_type/{s}"] = np.int64(camera_type_of(role))
             rows[f"observation/timestamp/cameras/{s}_frame_received"] = np.int64(
                 frame.timestamp_ns // 1_000_000
             )
@@ -389,12 +508,18 @@ class RawEpisodeWriter:
     def _write_step(
         self, index: int, rows: dict[str, np.ndarray], frames_rows: dict[str, dict[str, np.ndarray]]
     ) -> None:
+        rows = {**droid_action_rows(rows), **rows}
         if index == 0:
+            sizes = {}
             for serial, fr in frames_rows.items():
                 app = self._frames[serial]
                 for key, value in fr.items():
                     app.create(key, value, compress=key != "timestamp_ns")
+                app.datasets["depth"].attrs["units"] = "m"
+                app.file.attrs["intrinsics_resolution"] = [fr["rgb"].shape[1], fr["rgb"].shape[0]]
+                sizes[serial] = [int(fr["rgb"].shape[1]), int(fr["rgb"].shape[0])]
                 app.start_swmr()
+            self._traj.file.attrs["fp3_intrinsics_resolution"] = json.dumps(sizes)
             for key, value in rows.items():
                 self._traj.create(key, value)
             self._traj.create(STEPS_KEY, np.zeros((), np.int64))
@@ -783,12 +908,23 @@ class RawEpisode:
         return int(n)
 
     def _read_cameras(self, third_person: str | None) -> dict[str, str]:
-        """{role: serial} for the wrist camera and one exterior camera."""
-        if "fp3_camera_roles" in self._f.attrs and third_person is None:
-            roles = json.loads(self._f.attrs["fp3_camera_roles"])
-            return {role: serial for serial, role in roles.items()}
+        """{role: serial} for the wrist camera and the chosen exterior camera.
+
+        ``ext1``/``ext2`` are the metadata's ``ext1_cam_serial``/``ext2_cam_serial`` when it has them; else, for
+        our episodes, the ``third_person`` then ``exterior_2`` roles; else the exterior serials sorted (DROID's
+        parse.py order)."""
         wrist, exterior = [], []
-        if "observation/camera_type" in self._f:
+        named: dict[str, str] = {}
+        if "fp3_camera_roles" in self._f.attrs:
+            roles = json.loads(self._f.attrs["fp3_camera_roles"])
+            by_role = {role: serial for serial, role in roles.items()}
+            wrist = [by_role["wrist"]] if "wrist" in by_role else []
+            extra = sorted(
+                (r for r in by_role if r.startswith(EXTRA_EXTERIOR_PREFIX)),
+                key=lambda r: int(r[len(EXTRA_EXTERIOR_PREFIX):]),
+            )
+            exterior = [by_role[r] for r in (["third_person"] if "third_person" in by_role else []) + extra]
+        elif "observation/camera_type" in self._f:
             types = self._f["observation/camera_type"]
             for serial in sorted(types.keys()):
                 code = (
@@ -797,28 +933,25 @@ class RawEpisode:
                     else int(np.asarray(types[serial][()]))
                 )
                 (wrist if code == CAMERA_TYPE_WRIST else exterior).append(serial)
-        elif "fp3_camera_roles" in self._f.attrs:
-            for serial, role in json.loads(self._f.attrs["fp3_camera_roles"]).items():
-                (wrist if role == "wrist" else exterior).append(serial)
-            exterior.sort()
         else:
             raise EpisodeFormatError(f"{self.file_path}: missing key 'observation/camera_type'")
+        if wrist:
+            named["wrist"] = wrist[0]
+        for k, serial in zip(EXTERIOR_NAMES, exterior):
+            named[k] = serial
         md = self.metadata
-        named = {"wrist": md.get("wrist_cam_serial"), "ext1": md.get("ext1_cam_serial"), "ext2": md.get("ext2_cam_serial")}
-        named = {k: str(v) for k, v in named.items() if v not in (None, "")}
-        for k in EXTERIOR_NAMES:
-            if k not in named and len(exterior) > EXTERIOR_NAMES.index(k):
-                named[k] = exterior[EXTERIOR_NAMES.index(k)]
+        for k in ("wrist", *EXTERIOR_NAMES):
+            v = md.get(f"{k}_cam_serial")
+            if v not in (None, ""):
+                named[k] = str(v)
         out = {}
         if "wrist" in named:
             out["wrist"] = named["wrist"]
-        elif wrist:
-            out["wrist"] = wrist[0]
         choice = third_person or "ext1"
         if choice in EXTERIOR_NAMES:
             if choice in named:
                 out["third_person"] = named[choice]
-            elif third_person is not None:
+            elif third_person is not None and choice != "ext1":
                 raise EpisodeFormatError(
                     f"{self.file_path}: no {choice} camera (exterior cameras: {exterior or 'none'})"
                 )
@@ -896,15 +1029,12 @@ class RawEpisode:
     @property
     def action_cartesian_position(self) -> np.ndarray:
         """(T, 6) target flange pose; for a joint-space episode, forward kinematics of ``action/joint_position``
-        (the Panda model of :mod:`robot.kinematics`)."""
+        (:func:`panda_fk_jacobian`)."""
         if "action/cartesian_position" in self._f:
             return self.array("action/cartesian_position").astype(np.float64).reshape(self.length, 6)
         if self._fk_cache is None:
-            from robot.kinematics import default_kinematics
-
             q = self.array("action/joint_position").astype(np.float64).reshape(self.length, 7)
-            kin = default_kinematics()
-            self._fk_cache = np.stack([pose_to_droid6(kin.forward(qt)) for qt in q])
+            self._fk_cache = np.stack([pose_to_droid6(panda_fk_jacobian(qt)[0]) for qt in q])
         return self._fk_cache.copy()
 
     @property
