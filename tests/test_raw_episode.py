@@ -352,7 +352,8 @@ def build_droid_episode(
 def fake_svo_pyzed() -> types.ModuleType:
     """A pyzed.sl with only SVO playback (the documented calls, reference/droid-stack.md 2.3-2.4): each fake
     .svo is JSON {frames, depth_m}; frame i sees a wall at depth_m + 0.01 i (in the units asked for), with the SDK's
-    invalid values in three pixels; the left image is BGRA (10, 20, 30 + i); calibration is at 1280 x 720."""
+    invalid values in three pixels; the left image is BGRA (10, 20, 30 + i); calibration is at 1280 x 720; frame i's
+    image timestamp is 66 i ms, or ``stamps[i]`` of the JSON."""
     import enum
 
     sl = types.ModuleType("pyzed.sl")
@@ -369,6 +370,14 @@ def fake_svo_pyzed() -> types.ModuleType:
     sl.VIEW = enum.Enum("VIEW", "LEFT RIGHT")
     sl.MEASURE = enum.Enum("MEASURE", "DEPTH XYZ XYZRGBA")
     sl.MEM = enum.Enum("MEM", "CPU")
+    sl.TIME_REFERENCE = enum.Enum("TIME_REFERENCE", "IMAGE CURRENT")
+
+    class Timestamp:
+        def __init__(self, ms):
+            self.ms = ms
+
+        def get_milliseconds(self):
+            return self.ms
 
     class Resolution:
         def __init__(self, width=0, height=0):
@@ -415,6 +424,10 @@ def fake_svo_pyzed() -> types.ModuleType:
                 return ERROR_CODE.END_OF_SVOFILE_REACHED
             self.grabbed, self.pos = self.pos, self.pos + 1
             return ERROR_CODE.SUCCESS
+
+        def get_timestamp(self, reference):
+            # frame i was grabbed at 66 i ms (build_droid_episode's frame_received), or at meta["stamps"][i]
+            return Timestamp(self.meta.get("stamps", [66 * i for i in range(self.meta["frames"])])[self.grabbed])
 
         def get_camera_information(self):
             left = types.SimpleNamespace(**NATIVE_K)

@@ -378,6 +378,15 @@ class RawEpisodeWriter:
         md = self.metadata
         for key in ("current_task", "scene_id", "user", "building", "robot_serial_number"):
             a[key] = str(getattr(md, key))
+        scene = str(md.scene_id).strip()
+        if not scene:
+            # DROID's schema reads int(attrs.get("scene_id", -1)) outside its error handling: "" would crash it
+            del a["scene_id"]
+        elif not scene.lstrip("-").isdigit():
+            log.warning(
+                "scene_id %r is not an integer: DROID's parse_trajectory (int(scene_id)) will crash on this episode",
+                scene,
+            )
         a["time"] = time.asctime(time.localtime(self.started))
         a["version_number"] = "1.3"
         a["fp3_writer"] = WRITER_VERSION

@@ -1,0 +1,469 @@
+"""DROID's data as DROID users hold it: every frame source (stereo MP4, MP4 + depth PNGs, SVO, RGB-D), the
+geometry checks (K scaled or refused, depth units from the source, timestamp alignment, out-of-box flag),
+metadata and camera choice, extrinsics overrides, joint-space episodes, and our episodes through mirrors of
+DROID's own tools (droid/postprocessing/parse.py, droid/trajectory_utils/trajectory_reader.py and misc.py)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from test_raw_episode import (  # noqa: F401 - svo_pyzed is a fixture
+    EXT1,
+    EXT2,
+    HAND,
+    NATIVE_K,
+    T_TP,
+    build_droid_episode,
+    make_action,
+    make_obs,
+    svo_pyzed,
+)
+
+from fp3.data.convert import ConvertSettings, convert_episode, run_convert
+from fp3.data.errors import EpisodeFormatError
+from fp3.data.frames import (
+    FrameMismatchError,
+    align_to_steps,
+    scale_intrinsics,
+    stereo_depth,
+    write_depth_png,
+    write_video,
+)
+from fp3.data.processed import ProcessedFile
+from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisode, RawEpisodeWriter, panda_fk_jacobian, pose_to_droid6
+from fp3.perception import PerceptionConfig
+
+SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))
+K_NATIVE = np.array([[NATIVE_K["fx"], 0, NATIVE_K["cx"]], [0, NATIVE_K["fy"], NATIVE_K["cy"]], [0, 0, 1.0]])
+EP = "success/2023-02-16/Thu_Feb_16_16:27:00_2023"
+
+
+def smooth_texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A grey-level texture with structure at several scales (survives mp4v, gives stereo something to match)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    acc = np.zeros((h, w), np.float32)
+    for cell in (2, 4, 8):
+        small = rng.random((h // cell + 1, w // cell + 1), dtype=np.float32)
+        acc += cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    acc = (acc - acc.min()) / np.ptp(acc)
+    return np.repeat((40 + 180 * acc).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def droid_without_svo(folder: Path, n: int = 5, **kw) -> Path:
+    ep = build_droid_episode(folder, n=n, idle=(), **kw)
+    shutil.rmtree(ep / "recordings" / "SVO")
+    return ep
+
+
+def pose6_of(T: np.ndarray) -> np.ndarray:
+    return np.r_[T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_euler("xyz")]
+
+
+def set_right_eyes(ep: Path, serial: str, baseline: float) -> None:
+    """Give ``serial`` a right eye ``baseline`` m along its left eye's x axis, as DROID's _right extrinsics."""
+    with h5py.File(ep / "trajectory.h5", "a") as f:
+        left = f[f"observation/camera_extrinsics/{serial}_left"][()]
+        right = []
+        for v in left:
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_euler("xyz", v[3:]).as_matrix()
+            T[:3, 3] = v[:3]
+            T_r = T.copy()
+            T_r[:3, 3] = T[:3, 3] + T[:3, 0] * baseline
+            right.append(pose_to_droid6(T_r))
+        f[f"observation/camera_extrinsics/{serial}_right"][...] = np.asarray(right)
+
+
+# ------------------------------------------------------------------------------------------------ geometry
+
+
+def test_k_is_scaled_to_the_frame_or_refused():
+    K = scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 180))
+    # pixel-centre convention: f scales, c' = (c + 0.5) s - 0.5
+    np.testing.assert_allclose(K, [[132.5, 0, 159.625], [0, 132.5, 89.625], [0, 0, 1]])
+    with pytest.raises(EpisodeFormatError, match="cannot be a resize"):
+        scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 240))
+    with pytest.raises(EpisodeFormatError, match="principal point"):
+        scale_intrinsics(K_NATIVE, from_size=(320, 180), to_size=(320, 180))  # a 1280x720 K said to be for 320x180
+
+
+def write_rgbd(ep: Path, serial: str, depth: np.ndarray, *, units: str | None, n: int) -> None:
+    p = ep / "recordings" / "RGBD" / f"{serial}.h5"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(p, "w") as f:
+        f["rgb"] = np.full((n, *depth.shape, 3), 128, np.uint8)
+        d = f.create_dataset("depth", data=np.broadcast_to(depth, (n, *depth.shape)))
+        if units is not None:
+            d.attrs["units"] = units
+
+
+def test_droid_k_with_small_frames_gives_the_true_wall(tmp_path):
+    """DROID's K is for 1280x720; 320x180 frames of a flat wall 1 m away must span x = +-(w/2)/f, not a
+    quarter of it (the issue's [-0.72, -0.36] m)."""
+    ep = droid_without_svo(tmp_path / EP)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 1.0, np.float32), units="m", n=5)
+    with RawEpisode(ep) as raw:
+        fr = raw.frame("third_person", 0)
+        assert fr.source == "rgbd"
+    from fp3.perception.cloud import backproject
+
+    pts, _ = backproject(fr.depth, fr.K)
+    half = 0.5 * 1280 / NATIVE_K["fx"]
+    assert pts[:, 0].min() == pytest.approx(-half, abs=0.01) and pts[:, 0].max() == pytest.approx(half, abs=0.01)
+
+
+def test_depth_units_come_from_the_source(tmp_path):
+    ep = droid_without_svo(tmp_path / EP)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 600, np.uint16), units="mm", n=5)
+    with RawEpisode(ep) as raw:
+        np.testing.assert_allclose(raw.frame("third_person", 2).depth, 0.6)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 600, np.uint16), units=None, n=5)
+    with RawEpisode(ep) as raw, pytest.raises(EpisodeFormatError, match="no 'units' attribute"):
+        raw.frame("third_person", 2)
+    # refused by the converter too, with the file named, and nothing written
+    out = tmp_path / "out.h5"
+    with pytest.raises(EpisodeFormatError, match="RGBD"):
+        convert_episode(ep, out, settings=SMALL)
+    assert not out.exists()
+
+
+def test_alignment_by_timestamp_drops_and_counts():
+    idx, how = align_to_steps([0, 66, 133, 200, 266], [0, 66, 200, 266, 333], n_steps=5, n_frames=5)
+    assert how == "timestamps" and idx.tolist() == [0, 1, -1, 2, 3]
+    idx, how = align_to_steps(None, None, n_steps=5, n_frames=4)  # DROID issue #54: one frame fewer
+    assert how == "index" and idx.tolist() == [0, 1, 2, 3, -1]
+    # a repeated stamp serves its steps in turn
+    assert align_to_steps([5, 5, 9], [5, 5, 9], n_steps=3, n_frames=3)[0].tolist() == [0, 1, 2]
+
+
+def test_svo_frames_whose_timestamp_does_not_match_are_dropped(tmp_path, svo_pyzed):
+    ep = build_droid_episode(tmp_path / "raw" / EP, n=5, idle=())
+    meta = json.loads((ep / "recordings/SVO" / f"{EXT1}.svo").read_text())
+    meta["stamps"] = [0, 66, 140, 198, 264]  # steps 2..4 were recorded at 132, 198, 264 ms: step 2 misses
+    (ep / "recordings/SVO" / f"{EXT1}.svo").write_text(json.dumps(meta))
+    with RawEpisode(ep) as raw:
+        with pytest.raises(FrameMismatchError, match="140"):
+            raw.frame("third_person", 2)
+    s = run_convert(tmp_path / "raw", tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert (s.converted, s.frames, s.unmatched_dropped) == (1, 4, 1)
+    assert s.sources == {"svo": 2}
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f:
+        assert json.loads(f._f.attrs["fp3_kept_steps"]) == [0, 1, 3, 4]
+        assert f._f.attrs["fp3_unmatched_steps"] == 1
+
+
+# ------------------------------------------------------------------------------------------------ MP4 sources
+
+
+def stereo_pair(h: int, w: int, disparity: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A rectified pair of a fronto-parallel textured plane: the right image is the left shifted by d."""
+    tex = smooth_texture(h, w + disparity, seed)
+    return tex[:, :w], tex[:, disparity : disparity + w]
+
+
+def test_stereo_depth_of_a_plane():
+    K = scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 180))
+    left, right = stereo_pair(180, 320, 24)
+    d = stereo_depth(left, right, K=K, baseline=0.12)
+    z = K[0, 0] * 0.12 / 24
+    valid = np.isfinite(d[:, 60:])  # the leftmost columns have no match in the right image
+    assert valid.mean() > 0.9
+    assert np.nanmedian(d) == pytest.approx(z, rel=0.01)
+
+
+def test_an_mp4_only_droid_episode_converts_with_stereo_depth(tmp_path):
+    """Only recordings/MP4/<serial>-stereo.mp4 (DROID's raw release): depth from SGBM with the baseline of the
+    _left/_right extrinsics, K scaled from 1280x720, the source named in the summary and the file."""
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=3)
+    for serial, base, d in ((HAND, 0.063, 16), (EXT1, 0.12, 24), (EXT2, 0.12, 24)):
+        set_right_eyes(ep, serial, base)
+        left, right = stereo_pair(180, 320, d, seed=len(serial))
+        write_video(ep / "recordings/MP4" / f"{serial}-stereo.mp4", [np.concatenate([left, right], 1)] * 3)
+    with RawEpisode(ep) as r:
+        assert r.frame_source("third_person") == "stereo-mp4"
+        assert r.stereo_baseline("third_person") == pytest.approx(0.12, abs=1e-9)
+        fr = r.frame("third_person", 1)
+        np.testing.assert_allclose(fr.K[0, 0], 132.5)
+        assert np.nanmedian(fr.depth) == pytest.approx(132.5 * 0.12 / 24, rel=0.02)
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert (s.converted, s.frames, s.failed) == (1, 3, []), s.lines()
+    assert s.sources == {"stereo-mp4": 2} and any("stereo-mp4 2" in line for line in s.lines())
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f:
+        assert json.loads(f._f.attrs["fp3_frame_sources"]) == {"wrist": "stereo-mp4", "third_person": "stereo-mp4"}
+        tp = f.clouds("third_person", 0, 3)
+        # the exterior camera looks straight down from z = 0.9 at the plane 0.6625 m away
+        assert np.median(tp[:, :, 2]) == pytest.approx(0.9 - 132.5 * 0.12 / 24, abs=0.01)
+
+
+def test_stereo_needs_a_rectified_pair(tmp_path):
+    ep = droid_without_svo(tmp_path / EP, n=3)  # build_droid_episode's _right equals _left: no baseline
+    left, right = stereo_pair(180, 320, 24)
+    write_video(ep / "recordings/MP4" / f"{EXT1}-stereo.mp4", [np.concatenate([left, right], 1)] * 3)
+    with RawEpisode(ep) as r, pytest.raises(EpisodeFormatError, match="rectified pair"):
+        r.frame("third_person", 0)
+
+
+def test_mp4_with_depth_pngs(tmp_path):
+    """recordings/MP4/<serial>.mp4 (640x360) + recordings/Depth/<serial>/<i>.png (uint16 mm, 320x180): the
+    colour is resized to the depth, K scaled twice, 0 is invalid; an 8-bit PNG is refused."""
+    ep = droid_without_svo(tmp_path / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(360, 640)] * 3)
+        for i in range(3):
+            d = np.full((180, 320), 0.7 + 0.01 * i, np.float32)
+            d[0, 0] = np.nan
+            write_depth_png(ep / "recordings/Depth" / serial / f"{i}.png", d)
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        fr = r.frame("third_person", 2)
+        assert fr.source == "mp4-depth" and fr.rgb.shape == (180, 320, 3)
+        np.testing.assert_allclose(fr.depth[1:], 0.72, atol=5e-4)
+        assert np.isnan(fr.depth[0, 0])
+        np.testing.assert_allclose(fr.K, scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 180)))
+    import cv2
+
+    cv2.imwrite(str(ep / "recordings/Depth" / EXT1 / "1.png"), np.full((180, 320), 7, np.uint8))
+    with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="16-bit"):
+        r.frame("third_person", 1)
+
+
+def test_auto_prefers_the_best_source_and_a_named_source_must_exist(tmp_path):
+    ep = droid_without_svo(tmp_path / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 0.8, np.float32), units="m", n=3)
+        left, right = stereo_pair(180, 320, 24)
+        write_video(ep / "recordings/MP4" / f"{serial}-stereo.mp4", [np.concatenate([left, right], 1)] * 3)
+    with RawEpisode(ep) as r:
+        assert r.frame_source("wrist") == "rgbd"
+    with RawEpisode(ep, frames="stereo-mp4") as r:
+        assert r.frame_source("wrist") == "stereo-mp4"
+    with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="no mp4-depth"):
+        r.frame("wrist", 0)
+
+
+def test_an_episode_without_frames_names_what_it_looked_for(tmp_path):
+    ep = droid_without_svo(tmp_path / EP, n=3)
+    with RawEpisode(ep) as r:
+        assert r.frame_source("wrist") == "none"
+        with pytest.raises(EpisodeFormatError, match="stereo.mp4"):
+            r.frame("wrist", 0)
+
+
+# ------------------------------------------------------------------------------------------------ metadata, cameras
+
+
+def test_metadata_names_the_cameras_and_third_person_picks_ext2(tmp_path):
+    ep = droid_without_svo(tmp_path / EP, n=3, task="")
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 0.8, np.float32), units="m", n=3)
+    md = {"uuid": "LAB+abc+2023-02-16-16h-27m-00s", "lab": "LAB", "wrist_cam_serial": HAND,
+          "ext1_cam_serial": EXT2, "ext2_cam_serial": EXT1, "current_task": "open the drawer", "success": True}
+    (ep / f"metadata_{md['uuid']}.json").write_text(json.dumps(md))
+    with RawEpisode(ep) as r:
+        assert r.cameras == {"wrist": HAND, "third_person": EXT2}  # ext1 as the metadata says, not by serial
+        assert r.instruction == "open the drawer" and r.metadata["lab"] == "LAB"
+    with RawEpisode(ep, third_person="ext2") as r:
+        assert r.cameras["third_person"] == EXT1
+    (ep / f"metadata_{md['uuid']}.json").unlink()
+    with RawEpisode(ep, third_person="ext2") as r:
+        assert r.cameras["third_person"] == EXT2  # without metadata: exterior serials sorted (parse.py)
+    with pytest.raises(EpisodeFormatError, match="no exterior camera"):
+        RawEpisode(ep, third_person="nope")
+
+
+def test_extrinsics_override_replaces_the_files_per_episode_and_serial(tmp_path):
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 0.8, np.float32), units="m", n=3)
+    moved = T_TP.copy()
+    moved[:3, 3] += [0.0, 0.2, 0.0]
+    override = tmp_path / "extrinsics.json"
+    override.write_text(json.dumps({ep.name: {EXT1: pose_to_droid6(moved).tolist()}, "other": {EXT1: [0] * 6}}))
+    s0 = run_convert(raw, tmp_path / "a", settings=SMALL, workers=1, progress=False)
+    s1 = run_convert(
+        raw, tmp_path / "b",
+        settings=ConvertSettings(perception=PerceptionConfig(n_points=64), extrinsics_override=str(override)),
+        workers=1, progress=False,
+    )
+    assert s0.converted == s1.converted == 1
+    with ProcessedFile(tmp_path / "a" / EP / "trajectory_pcd.h5") as a, ProcessedFile(
+        tmp_path / "b" / EP / "trajectory_pcd.h5"
+    ) as b:
+        from fp3.data.processed import VIEW_NAMES
+
+        key = f"observation/camera/extrinsics/{VIEW_NAMES['third_person']}"
+        np.testing.assert_allclose(b._f[key][()], np.tile(pose6_of(moved), (3, 1)), atol=1e-12)
+        np.testing.assert_allclose(a._f[key][()], np.tile(pose6_of(T_TP), (3, 1)), atol=1e-12)
+        # the wall seen from the moved camera starts 0.2 m further along y (its other edge is cut by the box)
+        ya, yb = a.clouds("third_person", 0, 1)[0, :, 1], b.clouds("third_person", 0, 1)[0, :, 1]
+        assert yb.min() - ya.min() == pytest.approx(0.2, abs=0.02)
+        assert json.loads(b._f.attrs["fp3_extrinsics"]) == {"wrist": "file", "third_person": "override"}
+        np.testing.assert_allclose(a.clouds("wrist", 0, 1), b.clouds("wrist", 0, 1))
+
+
+def test_joint_space_episode_gets_cartesian_actions_from_forward_kinematics(tmp_path):
+    ep = droid_without_svo(tmp_path / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 0.8, np.float32), units="m", n=3)
+    q = np.array([[0.0, -0.6, 0.0, -2.4, 0.0, 1.9, 0.7], [0.1, -0.5, 0.1, -2.3, 0.1, 1.8, 0.6], [0.2] * 7])
+    with h5py.File(ep / "trajectory.h5", "a") as f:
+        del f["action/cartesian_position"]
+        f["action/joint_position"][...] = q
+    with RawEpisode(ep) as r:
+        assert r.action_space == "joint_position"
+        np.testing.assert_allclose(r.action_cartesian_position[1], pose_to_droid6(panda_fk_jacobian(q[1])[0]))
+    assert convert_episode(ep, tmp_path / "o.h5", settings=SMALL)["frames"] == 3
+
+
+def test_numpy_panda_kinematics_match_the_twins_model():
+    from robot.kinematics import default_kinematics
+
+    kin = default_kinematics()
+    for q in np.random.default_rng(0).uniform(-1.5, 1.5, (3, 7)):
+        T, J = panda_fk_jacobian(q)
+        np.testing.assert_allclose(T, kin.forward(q), atol=1e-6)
+        np.testing.assert_allclose(J, kin.jacobian(q), atol=1e-6)
+
+
+def test_a_cloud_outside_the_box_for_most_frames_is_flagged(tmp_path):
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        # 600 (mm) read as metres would put the cloud 600 m away: here, a file that says "m" for such values
+        write_rgbd(ep, serial, np.full((180, 320), 600.0, np.float32), units="m", n=3)
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert s.converted == 1 and len(s.flagged) == 2
+    assert any(line.startswith("FLAGGED") and "crop box" in line for line in s.lines())
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f:
+        assert len(json.loads(f._f.attrs["fp3_flags"])) == 2
+
+
+# ------------------------------------------------------------------------------------------------ DROID's tools
+
+
+def droid_parse_trajectory(trajectory_dir: Path) -> tuple[bool, dict | None]:
+    """The reads of droid/postprocessing/parse.py ``parse_trajectory`` and schema.py, step by step."""
+    try:
+        with h5py.File(trajectory_dir / "trajectory.h5", "r") as h5:
+            assert "action" in h5.keys()
+            attrs, length = h5.attrs, int(h5["action"]["joint_position"].shape[0])
+            exts = ["ext1", "ext2"]
+            types, extr = h5["observation"]["camera_type"], h5["observation"]["camera_extrinsics"]
+            c2e = {
+                "wrist" if types[s][0] == 0 else exts.pop(0): {"serial": s, "extrinsics": extr[f"{s}_left"][0]}
+                for s in sorted(types.keys())
+            }
+            record = {
+                "building": attrs.get("building", "N/A"),
+                "scene_id": int(attrs.get("scene_id", -1)),
+                "success": bool(attrs["success"]) if "success" in attrs else None,
+                "robot_serial": attrs.get("robot_serial_number", "unknown"),
+                "droid_version": str(attrs.get("version_number", "-1.0")),
+                "current_task": attrs["current_task"],
+                "trajectory_length": length,
+                **{f"{k}_cam_serial": c2e[k]["serial"] for k in ("wrist", "ext1", "ext2")},
+                **{f"{k}_cam_extrinsics": c2e[k]["extrinsics"].tolist() for k in ("wrist", "ext1", "ext2")},
+            }
+            return True, record
+    except (AssertionError, KeyError, OSError, RuntimeError):
+        return False, None
+
+
+def droid_reader_timesteps(path: Path) -> list[dict]:
+    """droid/trajectory_utils/trajectory_reader.py: get_hdf5_length asserts one length, then per-index dicts."""
+
+    def length(g):
+        n = None
+        for k in g.keys():
+            m = length(g[k]) if isinstance(g[k], h5py.Group) else len(g[k])
+            assert n is None or m == n, k
+            n = m
+        return n
+
+    def load(g, i):
+        return {k: load(g[k], i) if isinstance(g[k], h5py.Group) else g[k][i] for k in g.keys()}
+
+    with h5py.File(path, "r") as f:
+        return [load(f, i) for i in range(length(f))]
+
+
+def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
+    """With DROID's rig (wrist + two exterior ZEDs) our episode parses; every action space replay_trajectory
+    can ask for is there; the _right eyes sit one baseline to the right."""
+    from robot import CameraRole
+
+    cams = [CameraSpec("tp01", "third_person", baseline=0.12), CameraSpec("wr01", "wrist", baseline=0.063),
+            CameraSpec("ex02", "exterior_2", baseline=0.12)]
+    w = RawEpisodeWriter(
+        tmp_path,
+        metadata=EpisodeMetadata(current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"),
+        cameras=cams,
+    )
+    for t in range(4):
+        obs = make_obs(t)
+        tp = obs.frames[CameraRole.THIRD_PERSON]
+        frames = {**obs.frames, "exterior_2": tp}
+        poses = {**obs.T_base_cam, "exterior_2": T_TP}
+        w.add_step(observation=type(obs)(obs.robot, frames, poses, obs.timestamp_ns), action=make_action(t))
+    ep = w.close(success=True)
+    ok, record = droid_parse_trajectory(ep)
+    assert ok, "DROID's parse_trajectory rejected the episode"
+    assert (record["wrist_cam_serial"], record["ext1_cam_serial"], record["ext2_cam_serial"]) == ("wr01", "ex02", "tp01")
+    assert record["trajectory_length"] == 4 and record["current_task"] == "stack the cups" and record["success"]
+    steps = droid_reader_timesteps(ep / "trajectory.h5")
+    assert len(steps) == 4
+    for step in steps:
+        obs = step["observation"]
+        for key in ("joint_positions", "gripper_position", "cartesian_position"):
+            assert key in obs["robot_state"]
+        assert "movement_enabled" in obs["controller_info"]
+        for space in ("cartesian_position", "cartesian_velocity", "joint_position", "joint_velocity"):
+            gripper = "gripper_velocity" if "velocity" in space else "gripper_position"
+            np.concatenate([step["action"][space], [step["action"][gripper]]])  # replay_trajectory's action
+    # the values follow DROID's create_action_dict: velocity = delta / DROID's per-step limits
+    s1 = steps[1]
+    lin = s1["action"]["cartesian_position"][:3] - s1["observation"]["robot_state"]["cartesian_position"][:3]
+    np.testing.assert_allclose(s1["action"]["cartesian_velocity"][:3], lin / 0.075)
+    grip = s1["action"]["gripper_position"] - s1["observation"]["robot_state"]["gripper_position"]
+    assert s1["action"]["gripper_velocity"] == pytest.approx(grip / 0.25)
+    # the joint target is one velocity-IK step (DROID's) towards the Cartesian target: to first order the
+    # flange moves by the step's twist (here 10 mm and 0.1 rad, under DROID's 75 mm / 0.15 rad per step)
+    q, q_next = s1["observation"]["robot_state"]["joint_positions"], s1["action"]["joint_position"]
+    R_t = Rotation.from_euler("xyz", s1["action"]["cartesian_position"][3:])
+    R_c = Rotation.from_euler("xyz", s1["observation"]["robot_state"]["cartesian_position"][3:])
+    twist = np.r_[lin, (R_t * R_c.inv()).as_rotvec()]
+    done = panda_fk_jacobian(q)[1] @ (q_next - q)  # damped (as DROID's IK is), so not exactly the twist
+    assert np.dot(done, twist) / (np.linalg.norm(done) * np.linalg.norm(twist)) > 0.99
+    assert np.linalg.norm(done) == pytest.approx(np.linalg.norm(twist), rel=0.1)
+    np.testing.assert_allclose(s1["action"]["joint_velocity"], (q_next - q) / 0.2)
+    with RawEpisode(ep) as r:
+        assert r.stereo_baseline("third_person") == pytest.approx(0.12)
+        assert r.stereo_baseline("wrist") == pytest.approx(0.063)
+        assert r.cameras == {"wrist": "wr01", "third_person": "tp01"}
+    with RawEpisode(ep, third_person="ext2") as r:
+        assert r.cameras["third_person"] == "ex02"
+
+
+def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
+    """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails there with KeyError,
+    whoever wrote the file; everything else it reads is present."""
+    w = RawEpisodeWriter(tmp_path, metadata=EpisodeMetadata(current_task="x"),
+                         cameras=[CameraSpec("tp01", "third_person"), CameraSpec("wr01", "wrist")])
+    for t in range(2):
+        w.add_step(observation=make_obs(t), action=make_action(t))
+    ep = w.close(success=True)
+    assert droid_parse_trajectory(ep) == (False, None)
+    with h5py.File(ep / "trajectory.h5", "r") as f:
+        assert "action/joint_position" in f and f["observation/camera_type/tp01"][0] == 1
