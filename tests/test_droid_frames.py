@@ -467,3 +467,29 @@ def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
     assert droid_parse_trajectory(ep) == (False, None)
     with h5py.File(ep / "trajectory.h5", "r") as f:
         assert "action/joint_position" in f and f["observation/camera_type/tp01"][0] == 1
+
+
+def test_convert_command_frames_third_person_and_override_options(tmp_path, capsys):
+    from fp3.commands.convert import Config, main
+    from fp3.data.processed import VIEW_NAMES
+
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 0.8, np.float32), units="m", n=3)
+    base = dict(input=str(raw), output=str(tmp_path / "out"), n_points=64, workers=1, progress=False)
+    assert main(Config(**base, frames="jpeg")) == 2
+    assert "--frames must be one of auto, rgbd, svo, mp4-depth, stereo-mp4" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    assert main(Config(**base, extrinsics_override=str(tmp_path / "bad.json"))) == 2
+    assert "must be a JSON object" in capsys.readouterr().err
+    assert main(Config(**base, frames="rgbd", third_person="ext2")) == 0
+    assert "frame sources (camera views): rgbd 2" in capsys.readouterr().out
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f, h5py.File(ep / "trajectory.h5") as h:
+        key = f"observation/camera/extrinsics/{VIEW_NAMES['third_person']}"
+        got, want = f._f[key][()], h[f"observation/camera_extrinsics/{EXT2}_left"][()]
+        np.testing.assert_allclose(got[:, :3], want[:, :3])  # ext2's position; its Euler angles come back wrapped
+        np.testing.assert_allclose(
+            Rotation.from_euler("xyz", got[:, 3:]).as_matrix(), Rotation.from_euler("xyz", want[:, 3:]).as_matrix(),
+            atol=1e-12,
+        )
