@@ -4,18 +4,28 @@ Layout (DROID's, reference/droid-stack.md 5.1)::
 
     <root>/{success|failure}/<YYYY-MM-DD>/<asctime, spaces -> '_'>/
         trajectory.h5                    DROID's keys (below), one row per control step
-        recordings/RGBD/<serial>.h5      ours: rgb (T, H, W, 3) uint8, depth (T, H, W) float32 m, timestamp_ns (T,)
+        metadata_<uuid>.json             DROID's post-processing record (read when present)
+        recordings/RGBD/<serial>.h5      ours: rgb (T, H, W, 3) uint8, depth (T, H, W) float32 (attribute
+                                         units = "m"), timestamp_ns (T,)
         recordings/SVO/<serial>.svo      when a real ZED recorded (DROID's; read through pyzed)
+        recordings/MP4/<serial>.mp4, <serial>-stereo.mp4, recordings/Depth/<serial>/<i>.png   DROID's release
 
-Keys written in ``trajectory.h5`` (the subset of DROID's this setup has): ``action/{cartesian_position (6),
-gripper_position}``, ``observation/robot_state/{cartesian_position (6), gripper_position, joint_positions (7),
-joint_velocities (7)}``, ``observation/camera_extrinsics/<serial>_left (6)`` (T_base_cam as xyz + scipy extrinsic
-Euler "xyz"; the wrist camera also ``<serial>_left_gripper_offset``, T_flange_cam), ``observation/
-camera_intrinsics/<serial>_left (3, 3)``, ``observation/camera_type/<serial>`` (0 wrist, 1 exterior),
-``observation/controller_info/{movement_enabled, controller_on, success, failure}``, ``observation/timestamp/
-{robot_state/{robot_timestamp_seconds, robot_timestamp_nanos}, cameras/<serial>_{frame_received,
-estimated_capture} (ms), cameras/<serial>_timestamp_ns, control/{step_start, step_end} (ms)}``; file attributes
-``user, building, scene_id, current_task, time, robot_serial_number, version_number, success, failure``.
+The reader takes frames from any of these (:mod:`fp3.data.frames`).
+
+Keys written in ``trajectory.h5`` (DROID's, as its ``FrankaRobot.create_action_dict`` and ``RobotEnv`` make
+them, less the torque and timing keys this setup does not measure): ``action/{cartesian_position (6),
+cartesian_velocity (6), joint_position (7), joint_velocity (7), gripper_position, gripper_velocity,
+gripper_delta}`` (the velocities and joint targets derived from the absolute target as DROID derives them:
+:func:`droid_action_rows`), ``observation/robot_state/{cartesian_position (6), gripper_position, joint_positions
+(7), joint_velocities (7)}``, ``observation/camera_extrinsics/<serial>_left (6)`` (T_base_cam as xyz + scipy
+extrinsic Euler "xyz"; the wrist camera also ``<serial>_left_gripper_offset``, T_flange_cam) and, for a stereo
+camera, ``<serial>_right`` (+ ``_right_gripper_offset``), ``observation/camera_intrinsics/<serial>_{left,right}
+(3, 3)``, ``observation/camera_type/<serial>`` (0 wrist, 1 exterior), ``observation/controller_info/
+{movement_enabled, controller_on, success, failure}``, ``observation/timestamp/{robot_state/
+{robot_timestamp_seconds, robot_timestamp_nanos}, cameras/<serial>_{frame_received, estimated_capture} (ms),
+cameras/<serial>_timestamp_ns, control/{step_start, step_end} (ms), skip_action}``; file attributes ``user,
+building, scene_id (omitted when empty), current_task, time, robot_serial_number, version_number, success,
+failure``.
 
 Crash safety: an episode is written under ``<root>/.incomplete/<name>/``; every step is written to SWMR HDF5
 files and flushed (frames first, then trajectory.h5, then a step counter), so a killed writer leaves files that
@@ -209,6 +219,7 @@ def droid_action_rows(rows: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 STEPS_KEY = "fp3/steps_written"
+_WARNED_SCENES: set[str] = set()
 _INITIAL_ROWS = 64
 
 
@@ -382,9 +393,10 @@ class RawEpisodeWriter:
         if not scene:
             # DROID's schema reads int(attrs.get("scene_id", -1)) outside its error handling: "" would crash it
             del a["scene_id"]
-        elif not scene.lstrip("-").isdigit():
+        elif not scene.lstrip("-").isdigit() and scene not in _WARNED_SCENES:
+            _WARNED_SCENES.add(scene)
             log.warning(
-                "scene_id %r is not an integer: DROID's parse_trajectory (int(scene_id)) will crash on this episode",
+                "scene_id %r is not an integer: DROID's parse_trajectory (int(scene_id)) will crash on its episodes",
                 scene,
             )
         a["time"] = time.asctime(time.localtime(self.started))
