@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -22,9 +22,17 @@ from scipy.spatial.transform import Rotation
 from calibration.board import BoardConfig
 from calibration.detect import BoardDetection, BoardDetector, DetectConfig
 from calibration.errors import CalibrationError, NotEnoughViewsError
+from calibration.scale import (
+    MAX_SCALE_ERROR,
+    ScaleEstimate,
+    corner_depth_ratios,
+    estimate_scale,
+    scale_refusal,
+    scale_unchecked,
+)
 from calibration.solve import HandEyeResult, Pair, Setup, SolveConfig, solve_hand_eye
 from robot.env import RobotEnv
-from robot.geometry import FloatArray, make_pose, pose_error
+from robot.geometry import FloatArray, invert_pose, make_pose, pose_error
 from robot.safety import SafetyConfig
 from robot.types import Action, CameraRole
 
@@ -54,27 +62,30 @@ class PoseSetConfig:
     seed: int = 0
 
 
-def pose_set(
+def default_pivot(setup: Setup) -> FloatArray:
+    """The pivot (flange frame) when nothing better is known: DROID's gripper board, a camera looking along z."""
+    return np.array([0.0, 0.0, 0.07]) if setup is Setup.EYE_TO_HAND else np.array([0.0, 0.0, 0.4])
+
+
+def pose_candidates(
     T_start: FloatArray,
     *,
     setup: Setup,
     config: PoseSetConfig | None = None,
     safety: SafetyConfig | None = None,
-) -> list[FloatArray]:
-    """``n_views`` flange targets ``T_base_flange`` around ``T_start``, all inside the safety box."""
+) -> Iterator[FloatArray]:
+    """Endless flange targets ``T_base_flange`` around ``T_start`` about the pivot, inside the safety box.
+
+    Gives up (raises :class:`NotEnoughViewsError`) only when 200 draws in a row all fall outside the box.
+    """
     config = config or PoseSetConfig()
     safety = safety or SafetyConfig()
     rng = np.random.default_rng(config.seed)
-    if config.pivot_in_flange is not None:
-        pivot = np.asarray(config.pivot_in_flange, float)
-    else:
-        pivot = np.array([0.0, 0.0, 0.07]) if setup is Setup.EYE_TO_HAND else np.array([0.0, 0.0, 0.4])
+    pivot = np.asarray(config.pivot_in_flange, float) if config.pivot_in_flange is not None else default_pivot(setup)
     lo = np.asarray(safety.workspace_min) + config.safety_margin
     hi = np.asarray(safety.workspace_max) - config.safety_margin
-    poses: list[FloatArray] = []
-    for _ in range(200 * config.n_views):
-        if len(poses) == config.n_views:
-            break
+    misses = 0
+    while True:
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         angle = config.max_rotation * rng.uniform(0.5, 1.0)
@@ -84,12 +95,35 @@ def pose_set(
         T = T_start @ local
         T[:3, 3] += rng.uniform(-1.0, 1.0, 3) * np.asarray(config.max_translation)
         if np.all(T[:3, 3] >= lo) and np.all(T[:3, 3] <= hi):
+            misses = 0
+            yield T
+        else:
+            misses += 1
+            if misses >= 200:
+                raise NotEnoughViewsError(
+                    f"poses around the start pose do not fit inside the safety box {lo.tolist()}..{hi.tolist()}; "
+                    "start nearer its centre or shrink max_translation"
+                )
+
+
+def pose_set(
+    T_start: FloatArray,
+    *,
+    setup: Setup,
+    config: PoseSetConfig | None = None,
+    safety: SafetyConfig | None = None,
+) -> list[FloatArray]:
+    """``n_views`` flange targets ``T_base_flange`` around ``T_start``, all inside the safety box (the first
+    ones of :func:`pose_candidates`)."""
+    config = config or PoseSetConfig()
+    poses: list[FloatArray] = []
+    try:
+        for T in pose_candidates(T_start, setup=setup, config=config, safety=safety):
+            if len(poses) == config.n_views:
+                break
             poses.append(T)
-    if len(poses) < config.n_views:
-        raise NotEnoughViewsError(
-            f"only {len(poses)} of {config.n_views} poses around the start pose fit inside the safety box "
-            f"{lo.tolist()}..{hi.tolist()}; start nearer its centre or shrink max_translation"
-        )
+    except NotEnoughViewsError as exc:
+        raise NotEnoughViewsError(f"only {len(poses)} of {config.n_views} poses: {exc}") from None
     return poses
 
 
@@ -169,6 +203,9 @@ class View:
         T_base_flange: the measured flange pose when the frame was taken (None when the pose was not reached).
         detection: the board in that frame (None when the pose was not reached).
         reason: why the view is unusable ("" when usable).
+        depth_ratios: per corner with valid depth, measured depth / the depth the board pose implies (the
+            printed scale, see :mod:`calibration.scale`); None without a depth image.
+        spare: a replacement drawn because a planned view was lost.
     """
 
     index: int
@@ -176,6 +213,8 @@ class View:
     T_base_flange: FloatArray | None
     detection: BoardDetection | None
     reason: str
+    depth_ratios: FloatArray | None = None
+    spare: bool = False
 
     @property
     def ok(self) -> bool:
@@ -214,10 +253,25 @@ class Collected:
             and v.detection.T_cam_board is not None
         ]
 
+    def scale(self) -> ScaleEstimate:
+        """The board's printed size over its declared size, from the depth at the corners of the usable views."""
+        ratios = [v.depth_ratios for v in self.views if v.ok and v.depth_ratios is not None]
+        return estimate_scale(np.concatenate(ratios) if ratios else np.zeros(0))
+
     def report(self) -> str:
         bad = [v for v in self.views if not v.ok]
-        lines = [f"{len(self.views) - len(bad)} of {len(self.views)} views usable ({self.seconds:.1f} s)"]
+        spares = sum(v.spare for v in self.views)
+        lines = [
+            f"{len(self.views) - len(bad)} of {len(self.views)} views usable ({self.seconds:.1f} s)"
+            + (f", {spares} of them drawn to replace lost views" if spares else "")
+        ]
         lines += [f"  view {v.index}: rejected, {v.reason}" for v in bad]
+        s = self.scale()
+        if s.n_corners:
+            lines.append(
+                f"  board scale from depth: {s.scale:.4f} of the declared size ({s.n_corners} corners, "
+                f"IQR {s.spread:.4f})"
+            )
         return "\n".join(lines)
 
 
@@ -231,8 +285,15 @@ def collect(
     move: MoveConfig | None = None,
     dist: FloatArray | None = None,
     on_view: Callable[[View], None] | None = None,
+    spares: Iterator[FloatArray] | None = None,
+    max_spares: int | None = None,
 ) -> Collected:
-    """Visit ``targets`` with ``env``'s arm and detect the board in the ``role`` camera at each stop."""
+    """Visit ``targets`` with ``env``'s arm and detect the board in the ``role`` camera at each stop.
+
+    With ``spares`` (more targets around the same pivot, e.g. the rest of :func:`pose_candidates`), every
+    view lost (unreachable, or the board not usable there) is made up by the next spare until as many views
+    are usable as there are ``targets``, trying at most ``max_spares`` (default: as many as ``targets``).
+    """
     detector = BoardDetector(board or BoardConfig(), detect)
     camera = next((c for c in env.cameras if c.role is role), None)
     if camera is None:
@@ -242,9 +303,25 @@ def collect(
     K = np.eye(3)
     size = (0, 0)
     home = env.robot.state().T_base_flange.copy()  # where the procedure started: known to be reachable
-    for i, target in enumerate(targets):
+    queue = list(targets)
+    budget = len(targets) if max_spares is None else max_spares
+    usable = 0
+    while True:
+        spare = False
+        if queue:
+            target = queue.pop(0)
+        elif spares is not None and usable < len(targets) and budget > 0:
+            try:
+                target = next(spares)
+            except (StopIteration, NotEnoughViewsError):
+                break
+            budget -= 1
+            spare = True
+        else:
+            break
+        i = len(views)
         if not move_to(env, target, move):
-            view = View(i, target, None, None, "the arm did not reach the pose (joint limits or IK)")
+            view = View(i, target, None, None, "the arm did not reach the pose (joint limits or IK)", spare=spare)
             # an arm left at a joint limit can drag the next moves into a bad branch: start them afresh
             move_to(env, home, move)
         else:
@@ -252,12 +329,218 @@ def collect(
             frame = camera.read()
             K, size = frame.K, (frame.width, frame.height)
             det = detector.detect(frame.rgb, frame.K, dist)
-            view = View(i, target, state.T_base_flange.copy(), det, "" if det.ok else det.reason)
+            ratios = corner_depth_ratios(det, frame.depth) if det.ok and frame.depth is not None else None
+            view = View(
+                i, target, state.T_base_flange.copy(), det, "" if det.ok else det.reason, ratios, spare
+            )
+        usable += view.ok
         views.append(view)
-        log.info("view %d/%d: %s", i + 1, len(targets), "ok" if view.ok else view.reason)
+        log.info("view %d (%d usable of %d): %s", i + 1, usable, len(targets), "ok" if view.ok else view.reason)
         if on_view is not None:
             on_view(view)
     return Collected(role, camera.serial, K, size, views, time.monotonic() - start)
+
+
+#: The smallest square (px, at the image's focal length) in which the 5x5-bit markers of DROID's board are
+#: still found in the twin's 1280x720 renders (its 20 mm squares are lost beyond about 0.6 m).
+MIN_SQUARE_PX = 17.0
+
+
+def detection_range(board: BoardConfig, K: FloatArray) -> float:
+    """How far (m) from a camera with intrinsics ``K`` the board can be and still be detected, roughly."""
+    return float(K[1, 1]) * board.square_length / MIN_SQUARE_PX
+
+
+def board_for_distance(distance: float, K: FloatArray, board: BoardConfig) -> BoardConfig:
+    """A board of about ``board``'s outer size whose squares are large enough at ``distance`` (m)."""
+    need = distance * MIN_SQUARE_PX / float(K[1, 1]) * 1.15  # a margin: views tilt away from square-on
+    square = float(np.ceil(need / 0.005) * 0.005)
+    w, h = board.size
+    sx, sy = max(5, int(w // square)), max(4, int(h // square))
+    return dataclasses.replace(
+        board, squares_x=sx, squares_y=sy, square_length=square, marker_length=round(0.75 * square, 4)
+    )
+
+
+def out_of_range_message(distance: float, K: FloatArray, board: BoardConfig, role: CameraRole) -> str:
+    """What to do when the camera is farther from the board than the board can be detected."""
+    big = board_for_distance(distance, K, board)
+    w, h = (1000 * v for v in big.size)
+    return (
+        f"the {role.value} camera is {distance:.2f} m from the nearest place the arm can hold the board, but "
+        f"this board ({board.square_length * 1000:g} mm squares) is detectable only to about "
+        f"{detection_range(board, K):.2f} m at {int(round(2 * K[0, 2] + 1))}x{int(round(2 * K[1, 2] + 1))}. "
+        f"A board of {big.squares_x} x {big.squares_y} squares of {big.square_length * 1000:g} mm "
+        f"({w:.0f} x {h:.0f} mm) would work: print it with `fp3 calibrate board --board.squares-x "
+        f"{big.squares_x} --board.squares-y {big.squares_y} --board.square-length {big.square_length:g} "
+        f"--board.marker-length {big.marker_length:g} --out board.pdf` (at 100 %), and give the same --board.* "
+        "options to `fp3 calibrate run`"
+    )
+
+
+class BoardOutOfRangeError(NotEnoughViewsError):
+    """The camera is beyond the detection range of the board wherever the arm can hold it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StartConfig:
+    """How the start pose is chosen from a rough prior of the camera's pose.
+
+    Attributes:
+        distance: wanted distance (m) from the camera to the board's centre.
+        min_distance: nearest acceptable (m; the ZED's depth starts at 0.3 m).
+        safety_margin: the start flange position is kept this far (m) inside the safety box, so the views
+            around it fit too.
+        reference: the flange orientation (base frame) the start stays closest to (pointing down; the arm
+            reaches it comfortably), among those that face the board to the camera.
+    """
+
+    distance: float = 0.45
+    min_distance: float = 0.3
+    safety_margin: float = 0.06
+    reference: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
+
+
+def _closest_about(R: FloatArray, axis: FloatArray, reference: FloatArray) -> FloatArray:
+    """``R`` turned about ``axis`` (base frame) to the orientation closest to ``reference``."""
+    best, best_angle = R, np.inf
+    for theta in np.linspace(-np.pi, np.pi, 144, endpoint=False):
+        Rt = Rotation.from_rotvec(axis * theta).as_matrix() @ R
+        angle = Rotation.from_matrix(Rt.T @ reference).magnitude()
+        if angle < best_angle:
+            best, best_angle = Rt, angle
+    return best
+
+
+def _align(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The smallest rotation taking unit vector ``a`` onto unit vector ``b``."""
+    v = np.cross(a, b)
+    s, c = np.linalg.norm(v), float(np.dot(a, b))
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(np.pi * perp / np.linalg.norm(perp)).as_matrix()
+    return Rotation.from_rotvec(v / s * np.arctan2(s, c)).as_matrix()
+
+
+def start_facing_camera(
+    T_base_cam: FloatArray,
+    *,
+    board_centre_in_flange: FloatArray,
+    board_normal_in_flange: FloatArray,
+    K: FloatArray,
+    board: BoardConfig,
+    config: StartConfig | None = None,
+    safety: SafetyConfig | None = None,
+    position: FloatArray | None = None,
+) -> FloatArray:
+    """Eye-to-hand: a start ``T_base_flange`` that holds the board square-on to the camera of (rough) pose
+    ``T_base_cam``, about ``config.distance`` along its optical axis, inside the safety box.
+
+    With ``position`` the flange goes there, turned so the board faces the camera. Raises
+    :class:`BoardOutOfRangeError` (naming a board that would work) when the nearest reachable place is beyond
+    the board's detection range.
+    """
+    config = config or StartConfig()
+    safety = safety or SafetyConfig()
+    ref = np.asarray(config.reference, float)
+    c_f = np.asarray(board_centre_in_flange, float)
+    n_f = np.asarray(board_normal_in_flange, float) / np.linalg.norm(board_normal_in_flange)
+    eye, axis = T_base_cam[:3, 3], T_base_cam[:3, 2]
+    lo = np.asarray(safety.workspace_min) + config.safety_margin
+    hi = np.asarray(safety.workspace_max) - config.safety_margin
+
+    def facing(b: FloatArray) -> FloatArray:
+        to_cam = (eye - b) / np.linalg.norm(eye - b)
+        R = _align(ref @ n_f, to_cam) @ ref
+        return _closest_about(R, to_cam, ref)
+
+    if position is not None:
+        p = np.asarray(position, float)
+        R = facing(p + ref @ c_f)
+        for _ in range(3):  # the board centre moves with the orientation: settle it
+            R = facing(p + R @ c_f)
+        b = p + R @ c_f
+    else:
+        reach = max(config.distance, detection_range(board, K))
+        best: tuple[float, FloatArray, FloatArray] | None = None
+        for t in np.linspace(config.min_distance, max(reach, 2.5), 120):
+            b = eye + t * axis
+            R = facing(b)
+            p = b - R @ c_f
+            outside = float(np.linalg.norm(p - np.clip(p, lo, hi)))
+            score = outside * 10.0 + abs(t - config.distance)
+            if best is None or score < best[0]:
+                best = (score, p, R)
+        assert best is not None
+        p = np.clip(best[1], lo, hi)
+        R = best[2]
+        for _ in range(3):  # clipped off the axis: face the camera from where the board now is
+            R = facing(p + R @ c_f)
+        b = p + R @ c_f
+    distance = float(np.linalg.norm(b - eye))
+    if distance > detection_range(board, K):
+        raise BoardOutOfRangeError(out_of_range_message(distance, K, board, CameraRole.THIRD_PERSON))
+    return make_pose(R, p)
+
+
+def start_above_board(
+    T_flange_cam: FloatArray,
+    *,
+    board_centre: FloatArray,
+    K: FloatArray,
+    board: BoardConfig,
+    config: StartConfig | None = None,
+    safety: SafetyConfig | None = None,
+    position: FloatArray | None = None,
+) -> FloatArray:
+    """Eye-in-hand: a start ``T_base_flange`` that puts the wrist camera (rough mount ``T_flange_cam``) about
+    ``config.distance`` above the board's centre (base frame, on the table), looking straight down at it.
+
+    With ``position`` the flange goes there, turned so the camera looks at the board's centre.
+    """
+    config = config or StartConfig()
+    safety = safety or SafetyConfig()
+    ref = np.asarray(config.reference, float)
+    b = np.asarray(board_centre, float)
+    lo = np.asarray(safety.workspace_min) + config.safety_margin
+    hi = np.asarray(safety.workspace_max) - config.safety_margin
+    R_fc, t_fc = T_flange_cam[:3, :3], T_flange_cam[:3, 3]
+
+    def flange_for(eye: FloatArray) -> FloatArray:
+        look = (b - eye) / np.linalg.norm(b - eye)
+        # camera z along ``look``; the roll about it that leaves the flange closest to the reference
+        R_cam = _align(ref @ R_fc[:, 2], look) @ ref @ R_fc
+        R_cam = _closest_about(R_cam, look, ref @ R_fc)
+        R = R_cam @ R_fc.T
+        return make_pose(R, eye - R @ t_fc)
+
+    if position is not None:
+        p = np.asarray(position, float)
+        T = make_pose(ref, p)
+        for _ in range(3):  # the camera moves with the orientation: settle it
+            eye = p + T[:3, :3] @ t_fc
+            T = flange_for(eye)
+            T[:3, 3] = p
+        eye = p + T[:3, :3] @ t_fc
+    else:
+        best: tuple[float, FloatArray] | None = None
+        for t in np.linspace(config.min_distance, max(config.distance, detection_range(board, K)), 60):
+            T = flange_for(b + np.array([0.0, 0.0, t]))
+            p = T[:3, 3]
+            outside = float(np.linalg.norm(p - np.clip(p, lo, hi)))
+            score = outside * 10.0 + abs(t - config.distance)
+            if best is None or score < best[0]:
+                best = (score, T)
+        assert best is not None
+        T = best[1]
+        T[:3, 3] = np.clip(T[:3, 3], lo, hi)
+        eye = T[:3, 3] + T[:3, :3] @ t_fc
+    distance = float(np.linalg.norm(b - eye))
+    if distance > detection_range(board, K):
+        raise BoardOutOfRangeError(out_of_range_message(distance, K, board, CameraRole.WRIST))
+    return T
 
 
 def calibrate(
@@ -271,8 +554,20 @@ def calibrate(
     move: MoveConfig | None = None,
     solve: SolveConfig | None = None,
     safety: SafetyConfig | None = None,
+    prior: FloatArray | None = None,
+    max_scale_error: float = MAX_SCALE_ERROR,
+    replace_lost_views: bool = True,
 ) -> tuple[Collected, HandEyeResult]:
-    """The whole procedure for one camera: move to the start pose, collect the views, solve and validate."""
+    """The whole procedure for one camera: move to the start pose, collect the views, solve and validate.
+
+    ``prior`` is a rough camera pose (``T_base_cam`` for the third-person camera, ``T_flange_cam`` for the
+    wrist camera; a few cm and degrees off is fine): with it the views pivot on the board's centre as the
+    first detection places it, instead of on a fixed point of the flange. Lost views are replaced by others
+    around the same pivot (``replace_lost_views``). The board's printed size is checked against the depth at
+    its corners; beyond ``max_scale_error`` the result is refused.
+    """
+    board = board or BoardConfig()
+    poses = poses or PoseSetConfig()
     setup = SETUP_OF_ROLE[role]
     if not move_to(env, T_start, move):
         raise NotEnoughViewsError("the arm could not reach the calibration start pose")
@@ -280,17 +575,40 @@ def calibrate(
     if camera is None:
         raise NotEnoughViewsError(f"the environment has no {role.value} camera")
     frame = camera.read()
-    first = BoardDetector(board or BoardConfig(), detect).detect(frame.rgb, frame.K)
+    first = BoardDetector(board, detect).detect(frame.rgb, frame.K)
     if not first.ok:
         where = "on the gripper" if setup is Setup.EYE_TO_HAND else "on the table"
         raise NotEnoughViewsError(
             f"the board is not usable in the {role.value} camera ({camera.serial}) at the start pose: {first.reason}. "
-            f"Put the board {where} and the arm where the camera sees all of it, about 0.3-0.6 m away"
+            f"Put the board {where} and the arm where the camera sees all of it, about 0.3-"
+            f"{min(0.6, detection_range(board, frame.K)):.1f} m away (this board is detectable to about "
+            f"{detection_range(board, frame.K):.2f} m at this resolution; a farther camera needs larger squares)"
         )
-    targets = pose_set(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
-    collected = collect(env, role, targets, board=board, detect=detect, move=move)
+    if poses.pivot_in_flange is None and prior is not None:
+        w, h = board.size
+        assert first.T_cam_board is not None
+        centre_cam = first.T_cam_board @ np.array([w / 2, h / 2, 0.0, 1.0])
+        if setup is Setup.EYE_TO_HAND:
+            T_flange_base = invert_pose(env.robot.state().T_base_flange)
+            pivot = (T_flange_base @ np.asarray(prior, float) @ centre_cam)[:3]
+        else:
+            pivot = (np.asarray(prior, float) @ centre_cam)[:3]
+        poses = dataclasses.replace(poses, pivot_in_flange=tuple(float(v) for v in pivot))
+        log.info("views pivot on the board's centre, %s m in the flange frame", np.round(pivot, 3).tolist())
+    candidates = pose_candidates(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
+    targets = [next(candidates) for _ in range(poses.n_views)]
+    collected = collect(
+        env, role, targets, board=board, detect=detect, move=move, spares=candidates if replace_lost_views else None
+    )
     try:
         result = solve_hand_eye(collected.pairs(), setup=setup, K=collected.K, config=solve)
     except CalibrationError as exc:  # say which views were lost, and why
         raise type(exc)(f"{exc}\n{collected.report()}") from None
+    scale = collected.scale()
+    unchecked = scale_unchecked(scale, declared_square_m=board.square_length)
+    if unchecked:
+        log.warning(unchecked)
+    refusal = scale_refusal(scale, declared_square_m=board.square_length, max_error=max_scale_error)
+    if refusal:
+        result = dataclasses.replace(result, refusals=(*result.refusals, refusal))
     return collected, result

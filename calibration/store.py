@@ -14,7 +14,8 @@ Layout::
                               "pose": [x, y, z, rx, ry, rz], "method": "daniilidis+refine", "n_views": 24,
                               "n_inliers": 23, "residuals": {"validation": {...}, ...}, "K": [[...] x3],
                               "image_size": [1280, 720], "timestamp": 1765612345.0, "duration_s": 81.2,
-                              "forced": false, "refusals": []}}}
+                              "forced": false, "refusals": [],
+                              "twin_pose": [x, y, z, rx, ry, rz]}}}    # twin only: the scene's placement
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ class CalibrationEntry:
         duration_s: how long the procedure took (s).
         forced: saved although outside the thresholds.
         refusals: the thresholds it failed (when forced).
+        twin_pose: the twin only: where the twin's scene placed this camera (6 numbers, as ``pose``), so
+            that ``verify --robot sim`` builds the same scene; None for a real camera.
     """
 
     serial: str
@@ -76,6 +79,7 @@ class CalibrationEntry:
     duration_s: float
     forced: bool = False
     refusals: tuple[str, ...] = ()
+    twin_pose: tuple[float, ...] | None = None
 
     @property
     def parent(self) -> str:
@@ -88,7 +92,7 @@ class CalibrationEntry:
         return CameraMount(role=self.role, T_parent_cam=self.T_parent_cam.copy(), source=source)
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out = {
             "role": self.role.value,
             "parent": self.parent,
             "T_parent_cam": np.asarray(self.T_parent_cam).tolist(),
@@ -104,6 +108,9 @@ class CalibrationEntry:
             "forced": self.forced,
             "refusals": list(self.refusals),
         }
+        if self.twin_pose is not None:
+            out["twin_pose"] = [float(v) for v in self.twin_pose]
+        return out
 
     @classmethod
     def from_json(cls, serial: str, d: dict[str, Any], *, where: str) -> CalibrationEntry:
@@ -136,6 +143,16 @@ class CalibrationEntry:
                 f"{where}: camera {serial!r}: timestamp must be unix seconds"
             ) from None
         size = d.get("image_size", [0, 0])
+        twin_pose = d.get("twin_pose")
+        if twin_pose is not None:
+            try:
+                twin_pose = tuple(float(v) for v in twin_pose)
+            except (TypeError, ValueError):
+                twin_pose = ()
+            if len(twin_pose) != 6 or not all(math.isfinite(v) for v in twin_pose):
+                raise CalibrationFileError(
+                    f"{where}: camera {serial!r}: twin_pose must be 6 numbers (x y z m, Euler xyz rad)"
+                )
         return cls(
             serial=serial,
             role=role,
@@ -153,6 +170,7 @@ class CalibrationEntry:
             duration_s=float(d.get("duration_s", 0.0)),
             forced=bool(d.get("forced", False)),
             refusals=tuple(d.get("refusals", ())),
+            twin_pose=twin_pose,
         )
 
 
@@ -173,6 +191,7 @@ def entry_from_result(
     duration_s: float,
     force: bool = False,
     timestamp: float | None = None,
+    twin_pose: tuple[float, ...] | None = None,
 ) -> CalibrationEntry:
     """The store entry of a solved calibration; raises :class:`CalibrationRejectedError` when the result is
     outside the thresholds, unless ``force``."""
@@ -201,6 +220,7 @@ def entry_from_result(
         duration_s=float(duration_s),
         forced=not result.accepted,
         refusals=result.refusals,
+        twin_pose=None if twin_pose is None else tuple(float(v) for v in twin_pose),
     )
 
 

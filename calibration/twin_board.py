@@ -37,12 +37,25 @@ class TwinBoardConfig:
         pixels_per_square: texture resolution (a square of 20 mm at 48 px is 0.4 mm per texel).
         margin_squares: white border around the chessboard, in squares (real boards have one).
         thickness: of the box (m).
+        print_scale: the printed board's size over ``board``'s (a board printed at 97 % is 0.97), to show
+            what a misprint does; the true board frame is then that of the printed board.
     """
 
     board: BoardConfig = dataclasses.field(default_factory=BoardConfig)
     pixels_per_square: int = 48
     margin_squares: float = 1.0
     thickness: float = 0.002
+    print_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.5 <= self.print_scale <= 2.0:
+            raise ValueError(f"twin board print_scale must be within 0.5..2, got {self.print_scale}")
+
+    @property
+    def printed_size(self) -> tuple[float, float]:
+        """(width, height) of the printed squares (m)."""
+        w, h = self.board.size
+        return w * self.print_scale, h * self.print_scale
 
 
 def _texture(config: TwinBoardConfig) -> tuple[npt.NDArray[np.uint8], float, float]:
@@ -50,8 +63,8 @@ def _texture(config: TwinBoardConfig) -> tuple[npt.NDArray[np.uint8], float, flo
     image = board_image(config.board, pixels_per_square=config.pixels_per_square)
     margin_px = int(round(config.margin_squares * config.pixels_per_square))
     image = np.pad(image, margin_px, constant_values=255)
-    margin_m = margin_px / config.pixels_per_square * config.board.square_length
-    w, h = config.board.size
+    margin_m = margin_px / config.pixels_per_square * config.board.square_length * config.print_scale
+    w, h = config.printed_size
     return np.repeat(image[..., None], 3, axis=2), w / 2 + margin_m, h / 2 + margin_m
 
 
@@ -70,7 +83,7 @@ def _add_board(spec, parent, T_parent_board: FloatArray, config: TwinBoardConfig
     tex.data = rgb.tobytes()
     material = spec.add_material(name=_TEXTURE)
     material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = _TEXTURE
-    w, h = config.board.size
+    w, h = config.printed_size
     half_t = config.thickness / 2
     T_parent_geom = T_parent_board @ invert_pose(_T_geom_board(w, h, half_t))
     x, y, z, qw = Rotation.from_matrix(T_parent_geom[:3, :3]).as_quat()
@@ -117,9 +130,19 @@ class GripperBoard:
         x = along
         y = np.cross(z, x)
         R = np.stack([x, y, z], axis=1)
-        w, h = self.config.board.size
+        w, h = self.config.printed_size
         centre = self.offset * out + np.array([0.0, 0.0, self.depth])
         return make_pose(R, centre - R @ np.array([w / 2, h / 2, 0.0]))
+
+    @property
+    def centre_in_flange(self) -> FloatArray:
+        """The board's centre (m, flange frame)."""
+        return self.offset * np.array([1.0, -1.0, 0.0]) / np.sqrt(2.0) + np.array([0.0, 0.0, self.depth])
+
+    @property
+    def normal_in_flange(self) -> FloatArray:
+        """The unit normal out of the printed face (flange frame)."""
+        return -self.T_flange_board[:3, 2]
 
     def edit(self, spec) -> None:
         """The ``edit_spec`` hook: adds the board under the flange body."""
@@ -150,7 +173,7 @@ class TableBoard:
         R = Rotation.from_euler("z", self.yaw).as_matrix() @ np.array(
             [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
         )
-        w, h = self.config.board.size
+        w, h = self.config.printed_size
         centre = np.array([self.centre[0], self.centre[1], self.config.thickness])
         return make_pose(R, centre - R @ np.array([w / 2, h / 2, 0.0]))
 

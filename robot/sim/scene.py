@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from robot import panda
 from robot.assets import panda_xml_path
+from robot.errors import ConfigError
 from robot.sim.meshes import use_decimated_visual_meshes
 
 #: Vertical fields of view (deg) of the ZED 2 and the ZED mini at 16:9 (Stereolabs datasheets: 70 and 60).
@@ -39,8 +40,13 @@ class SceneConfig:
     Attributes:
         third_person_position: camera centre (m, base frame), front-left of the table.
         third_person_target: the point (m, base frame) the third-person camera looks at.
+        third_person_pose: the third-person camera's ``T_base_cam`` as DROID's 6 numbers (xyz in m, extrinsic
+            Euler "xyz" in rad, OpenCV camera axes: the calibration file's ``pose``); when given it replaces
+            the position and target above (a look-at cannot roll the camera).
         wrist_position_in_flange: wrist camera centre (m) in the flange frame.
         wrist_target_in_flange: the point (m, flange frame) the wrist camera looks at.
+        wrist_pose_in_flange: the wrist camera's ``T_flange_cam`` as 6 numbers (as ``third_person_pose``);
+            when given it replaces the wrist position and target.
         table_size: table half-extents x, y (m); its top is z = 0.
         table_center: table centre x, y (m).
         table_rgba: table colour.
@@ -58,6 +64,8 @@ class SceneConfig:
     third_person_target: tuple[float, float, float] = (0.4, 0.0, 0.15)
     wrist_position_in_flange: tuple[float, float, float] = (0.085, 0.0, 0.03)
     wrist_target_in_flange: tuple[float, float, float] = (0.0, 0.0, 0.40)
+    third_person_pose: tuple[float, float, float, float, float, float] | None = None
+    wrist_pose_in_flange: tuple[float, float, float, float, float, float] | None = None
     table_size: tuple[float, float] = (0.6, 0.8)
     table_center: tuple[float, float] = (0.45, 0.0)
     table_rgba: tuple[float, float, float, float] = (0.55, 0.42, 0.30, 1.0)
@@ -67,6 +75,14 @@ class SceneConfig:
     servo_kp: tuple[float, ...] = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
     max_resolution: tuple[int, int] = (1280, 720)
     visual_mesh_cell: float | None = 0.004
+
+    def __post_init__(self) -> None:
+        for name in ("third_person_pose", "wrist_pose_in_flange"):
+            pose = getattr(self, name)
+            if pose is not None and (len(pose) != 6 or not np.all(np.isfinite(np.asarray(pose, float)))):
+                raise ConfigError(
+                    f"scene.{name} must be 6 finite numbers (x y z in m, Euler xyz in rad), got {pose!r}"
+                )
 
 
 def look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
@@ -84,6 +100,23 @@ def look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array(
     R = np.stack([right, cam_up, -forward], axis=1)
     x, y, z, w = Rotation.from_matrix(R).as_quat()
     return np.array([w, x, y, z])
+
+
+#: OpenCV camera axes (x right, y down, z forward) from MuJoCo's (x right, y up, z backward)
+_R_MJCAM_CVCAM = np.diag([1.0, -1.0, -1.0])
+
+
+def _camera_pos_quat(
+    pose: tuple[float, ...] | None, eye: tuple[float, ...], target: tuple[float, ...], up: np.ndarray
+) -> tuple[list[float], list[float]]:
+    """MuJoCo camera ``pos`` and ``quat`` (w, x, y, z) from a 6-number OpenCV pose, or from a look-at."""
+    if pose is None:
+        eye_a = np.asarray(eye, float)
+        return eye_a.tolist(), look_at_quat(eye_a, np.asarray(target, float), up=up).tolist()
+    p = np.asarray(pose, dtype=np.float64)
+    R_mj = Rotation.from_euler("xyz", p[3:]).as_matrix() @ _R_MJCAM_CVCAM
+    x, y, z, w = Rotation.from_matrix(R_mj).as_quat()
+    return p[:3].tolist(), [w, x, y, z]
 
 
 def build_spec(config: SceneConfig) -> mujoco.MjSpec:
@@ -116,13 +149,13 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
     link7 = spec.body("link7")
     flange = link7.add_body(name="flange_body", pos=[0, 0, panda.FLANGE_OFFSET])
     flange.add_site(name=FLANGE_SITE, size=[0.005, 0.005, 0.005], group=4)
-    eye = np.asarray(config.wrist_position_in_flange)
-    flange.add_camera(
-        name=WRIST_CAMERA,
-        pos=eye.tolist(),
-        quat=look_at_quat(eye, np.asarray(config.wrist_target_in_flange), up=np.array([1.0, 0.0, 0.0])).tolist(),
-        fovy=ZED_MINI_FOVY_DEG,
+    pos, quat = _camera_pos_quat(
+        config.wrist_pose_in_flange,
+        config.wrist_position_in_flange,
+        config.wrist_target_in_flange,
+        up=np.array([1.0, 0.0, 0.0]),
     )
+    flange.add_camera(name=WRIST_CAMERA, pos=pos, quat=quat, fovy=ZED_MINI_FOVY_DEG)
     # Drop gym-hil's own hand cameras; ours stand in for the ZED mini.
     for name in ("handcam_depth", "handcam_rgb"):
         spec.delete(spec.camera(name))
@@ -153,13 +186,13 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
         friction=[1.0, 0.01, 0.001],
         condim=4,
     )
-    eye = np.asarray(config.third_person_position)
-    world.add_camera(
-        name=THIRD_PERSON_CAMERA,
-        pos=eye.tolist(),
-        quat=look_at_quat(eye, np.asarray(config.third_person_target)).tolist(),
-        fovy=ZED2_FOVY_DEG,
+    pos, quat = _camera_pos_quat(
+        config.third_person_pose,
+        config.third_person_position,
+        config.third_person_target,
+        up=np.array([0.0, 0.0, 1.0]),
     )
+    world.add_camera(name=THIRD_PERSON_CAMERA, pos=pos, quat=quat, fovy=ZED2_FOVY_DEG)
     return spec
 
 
