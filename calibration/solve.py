@@ -77,8 +77,9 @@ class SolveConfig:
     outlier_factor: a pair is an outlier when its residual exceeds this many times the median residual ...
     outlier_floor_mm, outlier_floor_deg: ... and these floors (so clean data loses no pairs).
     max_outlier_fraction: refuse when more pairs than this are outliers.
-    max_translation_mm: accept only when the held-out flange-position RMS error is below this.
-    max_rotation_deg: ... and the held-out flange-rotation RMS error below this ...
+    max_translation_mm: accept only when the held-out flange-position RMS error is below this (5 mm: the
+        accuracy a calibration is held to; DROID's threshold is an MSE of 1e-3 m^2, 32 mm RMS) ...
+    max_rotation_deg: ... and the held-out flange-rotation RMS error below this (0.5 deg) ...
     max_reprojection_px: ... and the held-out reprojection RMS below this (DROID: 3 px).
     min_rotation_deg: the pose set is degenerate when the relative rotations span less than this about
         their second principal axis (hand-eye needs rotations about two non-parallel axes).
@@ -93,8 +94,8 @@ class SolveConfig:
     outlier_floor_mm: float = 5.0
     outlier_floor_deg: float = 0.5
     max_outlier_fraction: float = 0.25
-    max_translation_mm: float = 10.0
-    max_rotation_deg: float = 1.0
+    max_translation_mm: float = 5.0
+    max_rotation_deg: float = 0.5
     max_reprojection_px: float = 3.0
     min_rotation_deg: float = 5.0
 

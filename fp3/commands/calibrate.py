@@ -16,6 +16,7 @@ from typing import Annotated, Literal, Union
 import tyro
 
 from calibration.board import BoardConfig
+from fp3.commands._placement import TwinPlacement
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,7 @@ class Board:
 
 
 @dataclasses.dataclass(frozen=True)
-class Run:
+class Run(TwinPlacement):
     """Calibrate one camera: the arm moves through poses with the board in view; solve; validate; save."""
 
     robot: Literal["sim", "real"] = "sim"
@@ -62,10 +63,23 @@ class Run:
     """largest flange rotation from the start pose (rad)"""
     method: str = "auto"
     """hand-eye method: auto (compare all, keep the most consistent), tsai, park, horaud, andreff, daniilidis, shah, li"""
-    max_translation_mm: float = 10.0
+    max_translation_mm: float = 5.0
     """refuse when the held-out flange-position RMS error exceeds this (mm)"""
-    max_rotation_deg: float = 1.0
+    max_rotation_deg: float = 0.5
     """refuse when the held-out flange-rotation RMS error exceeds this (deg)"""
+    max_scale_error: float = 0.01
+    """refuse when the board's printed size (measured by the depth camera, or with a ruler) differs from the
+    declared one by more than this fraction"""
+    square_measured_mm: float | None = None
+    """real: the length of one printed square as measured with a ruler (mm); without it `run` asks"""
+    prior_pose: tuple[float, float, float, float, float, float] | None = None
+    """a rough pose of the camera (6 numbers, as a calibration file's "pose"; T_base_cam or T_flange_cam; a
+    few cm and degrees off is fine): the views then pivot on the board's centre. sim: default the twin's
+    placement"""
+    start_distance: float = 0.45
+    """sim: the start pose puts the board this far (m) from the camera, facing it"""
+    twin_print_scale: float = 1.0
+    """sim: render the board printed at this fraction of its declared size (to see the scale check refuse)"""
     force: bool = False
     """save even when outside the thresholds (the file records that it was forced)"""
     width: int = 1280
@@ -73,14 +87,17 @@ class Run:
     height: int = 720
     """sim: render height"""
     start: tuple[float, float, float] | None = None
-    """start flange position (m, base frame), flange pointing down; default: a pose that shows the board"""
+    """sim: start flange position (m, base frame), turned so the board faces the camera; default: the board
+    --start-distance from the camera along its optical axis (third_person) or the camera that far above
+    the table's board (wrist)"""
     seed: int = 0
     """of the pose set and the validation split"""
 
 
 @dataclasses.dataclass(frozen=True)
-class Verify:
-    """Check the saved calibration: each cloud against the gripper model, and the two clouds against each other."""
+class Verify(TwinPlacement):
+    """Check the saved calibration: PASS or FAIL per camera, from each cloud against the robot model, the board
+    seen by both cameras, and the two clouds against each other (exits 1 on FAIL)."""
 
     robot: Literal["sim", "real"] = "sim"
     """``sim``: the twin moves the gripper into view; ``real``: the robot of ``--config`` is only read (put the
@@ -117,6 +134,13 @@ def main(config: Config) -> int:
     cmd = config.command
     if isinstance(cmd, Board):
         return _board(cmd)
+    if cmd.robot == "real" and (cmd.placement_given() or (isinstance(cmd, Run) and cmd.twin_print_scale != 1.0)):
+        print(
+            "fp3 calibrate: --third-person-pose, --wrist-mount, --scene and --twin-print-scale place the twin's "
+            "cameras and board (--robot sim); the real ones are where they are",
+            file=sys.stderr,
+        )
+        return 2
     if isinstance(cmd, Run):
         return _run_real(cmd) if cmd.robot == "real" else _run_sim(cmd)
     return _verify_real(cmd) if cmd.robot == "real" else _verify_sim(cmd)
@@ -135,28 +159,36 @@ def _board(cmd: Board) -> int:
     return 0
 
 
-# sim start poses that show the board well: the gripper's board ~0.5 m from the third-person camera, the
-# wrist camera ~0.4 m above the table's board
-_SIM_START = {"third_person": (0.60, 0.28, 0.50), "wrist": (0.50, 0.0, 0.42)}
-
-
 def _run_sim(cmd: Run) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
-    from calibration.procedure import MoveConfig, PoseSetConfig, calibrate
+    from calibration.procedure import (
+        MoveConfig,
+        PoseSetConfig,
+        StartConfig,
+        calibrate,
+        start_above_board,
+        start_facing_camera,
+    )
     from calibration.solve import SolveConfig
     from calibration.twin_board import GripperBoard, TableBoard, TwinBoardConfig
-    from robot.geometry import make_pose, pose_error
+    from fp3.commands._placement import PlacementError
+    from robot.errors import ConfigError
+    from robot.geometry import cartesian_position_from_pose, pose_error, pose_from_cartesian_position
     from robot.sim import Twin, TwinConfig
     from robot.types import CameraRole
 
     role = CameraRole(cmd.camera)
-    twin_board = TwinBoardConfig(board=cmd.board)
+    try:
+        scene = cmd.scene_config()
+        twin_board = TwinBoardConfig(board=cmd.board, print_scale=cmd.twin_print_scale)
+    except (PlacementError, ValueError) as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return 2
     placement = (
         GripperBoard(config=twin_board) if role is CameraRole.THIRD_PERSON else TableBoard(config=twin_board)
     )
-    start = make_pose(np.diag([1.0, -1.0, -1.0]), cmd.start or _SIM_START[cmd.camera])
     solve = SolveConfig(
         method=cmd.method,
         seed=cmd.seed,
@@ -165,24 +197,67 @@ def _run_sim(cmd: Run) -> int:
     )
     poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
     move = MoveConfig(settle_ticks=max(1, round(cmd.settle_s * 15.0)))
-    with Twin(TwinConfig(width=cmd.width, height=cmd.height), edit_spec=placement.edit) as twin:
+    try:
+        twin = Twin(TwinConfig(width=cmd.width, height=cmd.height, scene=scene), edit_spec=placement.edit)
+    except ConfigError as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return 2
+    with twin:
+        true = twin.true_T_base_cam(role) if role is CameraRole.THIRD_PERSON else twin.true_T_flange_cam()
+        # the prior a user gives of where they put the camera; in the twin, its placement
+        prior = pose_from_cartesian_position(cmd.prior_pose) if cmd.prior_pose is not None else true
+        camera = next(c for c in twin.cameras if c.role is role)
+        start_config = StartConfig(distance=cmd.start_distance)
+        position = None if cmd.start is None else np.asarray(cmd.start, float)
         with twin.env(roles=(role,)) as env:
             try:
+                if role is CameraRole.THIRD_PERSON:
+                    start = start_facing_camera(
+                        prior,
+                        board_centre_in_flange=placement.centre_in_flange,
+                        board_normal_in_flange=placement.normal_in_flange,
+                        K=camera.K,
+                        board=cmd.board,
+                        config=start_config,
+                        safety=env.robot.safety.config,
+                        position=position,
+                    )
+                else:
+                    w, h = twin_board.printed_size
+                    centre = (placement.T_base_board @ np.array([w / 2, h / 2, 0.0, 1.0]))[:3]
+                    start = start_above_board(
+                        prior,
+                        board_centre=centre,
+                        K=camera.K,
+                        board=cmd.board,
+                        config=start_config,
+                        safety=env.robot.safety.config,
+                        position=position,
+                    )
                 collected, result = calibrate(
-                    env, role, start, board=cmd.board, poses=poses, solve=solve, move=move
+                    env,
+                    role,
+                    start,
+                    board=cmd.board,
+                    poses=poses,
+                    solve=solve,
+                    move=move,
+                    prior=prior,
+                    max_scale_error=cmd.max_scale_error,
                 )
             except CalibrationError as exc:
                 print(f"fp3 calibrate: {exc}", file=sys.stderr)
                 return REFUSED
-            true = twin.true_T_base_cam(role) if role is CameraRole.THIRD_PERSON else twin.true_T_flange_cam()
     print(collected.report())
     print(result.report())
     dp, dr = pose_error(result.X, true)
     print(f"twin ground truth: error {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
-    return _save(cmd, collected, result, cmd.file or "calibration.json")
+    return _save(
+        cmd, collected, result, cmd.file or "calibration.json", twin_pose=tuple(cartesian_position_from_pose(true))
+    )
 
 
-def _save(cmd: Run, collected, result, file: str) -> int:
+def _save(cmd: Run, collected, result, file: str, twin_pose=None) -> int:
     from calibration.errors import CalibrationError
     from calibration.store import CalibrationStore, entry_from_result
 
@@ -194,6 +269,7 @@ def _save(cmd: Run, collected, result, file: str) -> int:
             image_size=collected.image_size,
             duration_s=collected.seconds,
             force=cmd.force,
+            twin_pose=twin_pose,
         )
         store = CalibrationStore.load_or_empty(file)
     except CalibrationError as exc:
