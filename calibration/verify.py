@@ -21,7 +21,7 @@ from collections.abc import Mapping
 import numpy as np
 import numpy.typing as npt
 
-from robot.geometry import FloatArray, make_pose
+from robot.geometry import FloatArray, invert_pose, make_pose, pose_error, rotation_angle
 from robot.types import CameraFrame, CameraRole, Observation
 
 F32 = npt.NDArray[np.float32]
@@ -177,6 +177,35 @@ class CloudAgreement:
     icp_rotation_deg: float
 
 
+def icp(
+    source: FloatArray, target: FloatArray, *, tree=None, max_distance: float = 0.02, iterations: int = 30
+) -> FloatArray:
+    """The rigid ``T`` (base frame) that a trimmed point-to-point ICP finds to move ``source`` onto ``target``."""
+    from scipy.spatial import cKDTree
+
+    tree = tree if tree is not None else cKDTree(target)
+    T = np.eye(4)
+    moved = np.asarray(source, dtype=np.float64).copy()
+    for _ in range(iterations):
+        d, idx = tree.query(moved, distance_upper_bound=max_distance)
+        sel = np.isfinite(d)
+        if sel.sum() < 10:
+            break
+        keep = d[sel] <= np.percentile(d[sel], 90)  # trimmed: the worst tenth are not correspondences
+        a = moved[sel][keep]
+        b = target[idx[sel][keep]]
+        ca, cb = a.mean(0), b.mean(0)
+        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        step = make_pose(R, cb - R @ ca)
+        moved = moved @ R.T + step[:3, 3]
+        T = step @ T
+        if np.linalg.norm(step[:3, 3]) < 1e-7 and rotation_angle(R) < 1e-7:
+            break
+    return T
+
+
 def cloud_agreement(
     source_xyz: npt.ArrayLike,
     target_xyz: npt.ArrayLike,
@@ -201,25 +230,7 @@ def cloud_agreement(
     if ok.sum() < 10:
         return CloudAgreement(int(ok.sum()), float("nan"), float("nan"), float("nan"))
     median = 1000.0 * float(np.median(d[ok]))
-    T = np.eye(4)
-    moved = src.copy()
-    for _ in range(iterations):
-        d, idx = tree.query(moved, distance_upper_bound=max_distance)
-        sel = np.isfinite(d)
-        if sel.sum() < 10:
-            break
-        keep = d[sel] <= np.percentile(d[sel], 90)  # trimmed: the worst tenth are not correspondences
-        a = moved[sel][keep]
-        b = tgt[idx[sel][keep]]
-        ca, cb = a.mean(0), b.mean(0)
-        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        R = Vt.T @ D @ U.T
-        step = make_pose(R, cb - R @ ca)
-        moved = moved @ R.T + step[:3, 3]
-        T = step @ T
-        if np.linalg.norm(step[:3, 3]) < 1e-6:
-            break
+    T = icp(src, tgt, tree=tree, max_distance=max_distance, iterations=iterations)
     return CloudAgreement(
         int(ok.sum()),
         median,
@@ -229,14 +240,220 @@ def cloud_agreement(
 
 
 @dataclasses.dataclass(frozen=True)
+class VerifyThresholds:
+    """When a calibration fails verification (half the 5 mm / 0.5 deg it is held to, so an error of that size
+    fails with margin; the true twin calibrations measure 0.1-0.3 mm and 0.01-0.06 deg).
+
+    Attributes:
+        max_translation_mm: the largest error a check may imply (mm) ...
+        max_rotation_deg: ... and the largest rotation (deg).
+        min_robot_points: fewest cloud points on the robot for the robot-model check.
+        min_board_corners: fewest board corners in each camera for the board check.
+    """
+
+    max_translation_mm: float = 2.5
+    max_rotation_deg: float = 0.25
+    min_robot_points: int = 500
+    min_board_corners: int = 10
+
+    def describe(self) -> str:
+        return f"limits {self.max_translation_mm:g} mm / {self.max_rotation_deg:g} deg"
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtrinsicCheck:
+    """One check's figure: the error it implies.
+
+    Attributes:
+        name: ``robot model`` (one camera's cloud ICP-fitted to the robot model: the camera's extrinsic error),
+            ``board`` (the board seen by both cameras: where each puts it), ``clouds`` (the wrist cloud
+            ICP-fitted to the third-person cloud and the robot model: the wrist extrinsic error that implies).
+        n: points (or corners) it used.
+        translation_mm, rotation_deg: the implied error: at the camera (robot model, clouds) or between the
+            two cameras' board poses, at the board's centre (board).
+        note: what the figure misses, if anything.
+    """
+
+    name: str
+    n: int
+    translation_mm: float
+    rotation_deg: float
+    note: str = ""
+
+    def within(self, t: VerifyThresholds) -> bool:
+        return self.translation_mm <= t.max_translation_mm and self.rotation_deg <= t.max_rotation_deg
+
+    def describe(self) -> str:
+        what = {
+            "robot model": "cloud vs robot model: ICP implies an extrinsic error of",
+            "board": "the board seen by both cameras: their poses of it differ by",
+            "clouds": "wrist vs third-person cloud + robot model: ICP implies a wrist error of",
+        }[self.name]
+        return f"{what} {self.translation_mm:.2f} mm / {self.rotation_deg:.3f} deg ({self.n} points)"
+
+
+def _error_at_camera(C: FloatArray, role: CameraRole, T_parent_cam: FloatArray, T_base_flange: FloatArray):
+    """(mm, deg) of the extrinsic correction that the base-frame cloud correction ``C`` stands for."""
+    if role is CameraRole.THIRD_PERSON:
+        corrected = C @ T_parent_cam
+    else:  # the wrist cloud moves with T_base_flange @ T_flange_cam
+        corrected = invert_pose(T_base_flange) @ C @ T_base_flange @ T_parent_cam
+    dp, dr = pose_error(corrected, T_parent_cam)
+    return 1000.0 * dp, float(np.rad2deg(dr))
+
+
+def robot_check(
+    cloud_xyz: npt.ArrayLike,
+    robot_points: FloatArray,
+    *,
+    role: CameraRole,
+    T_parent_cam: FloatArray,
+    T_base_flange: FloatArray,
+    radius: float = 0.03,
+    min_height: float = 0.01,
+    tree=None,
+) -> ExtrinsicCheck:
+    """The camera's cloud points on the robot (within ``radius`` of the model, above the table top) fitted
+    to the robot model by ICP: the fit is the extrinsic error, whatever part of the arm is in view."""
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(cloud_xyz, dtype=np.float64)[:, :3]
+    tree = tree if tree is not None else cKDTree(robot_points)
+    d, _ = tree.query(xyz, distance_upper_bound=radius)
+    near = xyz[np.isfinite(d) & (xyz[:, 2] > min_height)]  # the table under link0 is not the robot
+    if len(near) < 10:
+        return ExtrinsicCheck("robot model", len(near), float("nan"), float("nan"))
+    C = icp(near, robot_points, tree=tree, max_distance=radius, iterations=40)
+    t, r = _error_at_camera(C, role, T_parent_cam, T_base_flange)
+    return ExtrinsicCheck("robot model", len(near), t, r)
+
+
+def board_check(
+    T_base_board_third_person: FloatArray, T_base_board_wrist: FloatArray, centre: npt.ArrayLike, n: int
+) -> ExtrinsicCheck:
+    """The board's pose through each camera (``T_base_cam @ T_cam_board``): how far apart at its centre."""
+    c = np.append(np.asarray(centre, float), 1.0)
+    dp = float(np.linalg.norm((T_base_board_third_person @ c)[:3] - (T_base_board_wrist @ c)[:3]))
+    _, dr = pose_error(T_base_board_third_person, T_base_board_wrist)
+    return ExtrinsicCheck("board", n, 1000.0 * dp, float(np.rad2deg(dr)))
+
+
+def clouds_check(
+    wrist_xyz: npt.ArrayLike,
+    reference_xyz: npt.ArrayLike,
+    *,
+    T_flange_cam: FloatArray,
+    T_base_flange: FloatArray,
+    max_distance: float = 0.02,
+    max_points: int = 30000,
+    seed: int = 0,
+) -> ExtrinsicCheck:
+    """The whole wrist cloud ICP-fitted to the reference (the third-person cloud and the robot model)."""
+    rng = np.random.default_rng(seed)
+    src = np.asarray(wrist_xyz, dtype=np.float64)[:, :3]
+    if len(src) > max_points:
+        src = src[rng.choice(len(src), max_points, replace=False)]
+    tgt = np.asarray(reference_xyz, dtype=np.float64)[:, :3]
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(tgt)
+    d, _ = tree.query(src, distance_upper_bound=max_distance)
+    n = int(np.isfinite(d).sum())
+    if n < 100:
+        return ExtrinsicCheck("clouds", n, float("nan"), float("nan"))
+    C = icp(src, tgt, tree=tree, max_distance=max_distance, iterations=40)
+    t, r = _error_at_camera(C, CameraRole.WRIST, T_flange_cam, T_base_flange)
+    return ExtrinsicCheck(
+        "clouds", n, t, r, note="a scene that is mostly the table plane lets ICP slide along it: the board check "
+        "covers that"
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """PASS or FAIL for one camera, and why."""
+
+    role: CameraRole
+    passed: bool
+    reasons: tuple[str, ...]
+
+    def line(self) -> str:
+        head = f"{self.role.value}: {'PASS' if self.passed else 'FAIL'}"
+        return head + "".join(f"\n    {r}" for r in self.reasons)
+
+
+@dataclasses.dataclass(frozen=True)
 class VerifyReport:
     """Attributes:
     gripper: per camera role, its cloud's agreement with the gripper model.
     cross: the wrist cloud's agreement with the third-person cloud (None unless both cameras are there).
+    robot: per camera role, its cloud fitted to the robot model.
+    board: the board seen by both cameras (None when one of them did not see it, or with one camera).
+    clouds: the wrist cloud fitted to the third-person cloud and the robot model (None with one camera).
+    thresholds: the limits of the verdicts.
+    board_note: why there is no board figure, when there is none.
     """
 
     gripper: dict[CameraRole, GripperAgreement]
     cross: CloudAgreement | None
+    robot: dict[CameraRole, ExtrinsicCheck] = dataclasses.field(default_factory=dict)
+    board: ExtrinsicCheck | None = None
+    clouds: ExtrinsicCheck | None = None
+    thresholds: VerifyThresholds = dataclasses.field(default_factory=VerifyThresholds)
+    board_note: str = ""
+
+    def verdicts(self) -> dict[CameraRole, Verdict]:
+        """Per camera: PASS when every check that can tell its error is within the thresholds.
+
+        The third-person camera is judged by its fit to the robot model (the arm is the one absolute reference
+        both setups share). The wrist camera sees too little of the robot (the fingertips) for that, so it is
+        judged against the third-person camera once that one passed: the board seen by both (which also
+        catches errors along the table plane) and the ICP fit of the whole clouds.
+        """
+        t = self.thresholds
+        lim = t.describe()
+        out: dict[CameraRole, Verdict] = {}
+        tp_ok = False
+        if CameraRole.THIRD_PERSON in self.gripper:
+            check = self.robot.get(CameraRole.THIRD_PERSON)
+            if check is None or check.n < t.min_robot_points:
+                n = 0 if check is None else check.n
+                reasons = (
+                    f"not verified: {n} of its cloud points lie on the robot (< {t.min_robot_points}); put the arm "
+                    "where the camera sees it",
+                )
+            else:
+                tp_ok = check.within(t)
+                reasons = (f"{check.describe()} ({lim})",)
+            out[CameraRole.THIRD_PERSON] = Verdict(CameraRole.THIRD_PERSON, tp_ok, reasons)
+        if CameraRole.WRIST in self.gripper:
+            reasons_w: list[str] = []
+            ok = True
+            if CameraRole.THIRD_PERSON not in self.gripper:
+                ok = False
+                reasons_w.append("not verified: it is checked against the third-person camera, which is not there")
+            elif not tp_ok:
+                ok = False
+                reasons_w.append(
+                    "not verified: it is checked against the third-person camera, which did not pass"
+                )
+            for check in (self.board, self.clouds):
+                if check is not None and np.isfinite(check.translation_mm):
+                    ok = ok and check.within(t)
+                    reasons_w.append(f"{check.describe()} ({lim})")
+            if self.board is None:
+                ok = False
+                reasons_w.append(
+                    "not verified along the table plane: "
+                    + (self.board_note or "the board was not seen by both cameras")
+                    + "; lay the board flat where both cameras see it"
+                )
+            out[CameraRole.WRIST] = Verdict(CameraRole.WRIST, ok, tuple(reasons_w))
+        return out
+
+    @property
+    def passed(self) -> bool:
+        return all(v.passed for v in self.verdicts().values())
 
     def lines(self) -> list[str]:
         out = []
@@ -254,24 +471,86 @@ class VerifyReport:
         return out
 
 
+def detect_board_in(
+    observation: Observation, board
+) -> tuple[dict[CameraRole, FloatArray], int, str]:  # board: calibration.board.BoardConfig
+    """The board's pose in the base frame through each camera that sees it, the fewest corners, and a note."""
+    from calibration.detect import BoardDetector
+
+    detector = BoardDetector(board)
+    poses: dict[CameraRole, FloatArray] = {}
+    notes, counts = [], []
+    for role, frame in observation.frames.items():
+        det = detector.detect(frame.rgb, frame.K)
+        if det.ok and det.T_cam_board is not None:
+            poses[role] = observation.T_base_cam[role] @ det.T_cam_board
+            counts.append(det.n_corners)
+        else:
+            notes.append(f"the {role.value} camera does not see the board ({det.reason})")
+    return poses, min(counts) if counts else 0, "; ".join(notes)
+
+
 def verify_observation(
-    observation: Observation, model: RobotModel, *, stride: int = 1, radius: float = 0.03
+    observation: Observation,
+    model: RobotModel,
+    *,
+    stride: int = 1,
+    radius: float = 0.03,
+    board=None,  # calibration.board.BoardConfig: also compare the board's pose through both cameras
+    thresholds: VerifyThresholds | None = None,
 ) -> tuple[VerifyReport, dict[CameraRole, F32]]:
-    """Both figures for one observation (the extrinsics it carries are the ones checked)."""
+    """Every figure for one observation (the extrinsics it carries are the ones checked)."""
+    from scipy.spatial import cKDTree
+
+    thresholds = thresholds or VerifyThresholds()
     clouds = observation_clouds(observation, stride=stride)
     grip, robot_pts = model.split(observation.robot.joint_positions)
     gripper = {r: gripper_agreement(c, grip, robot_pts, radius=radius) for r, c in clouds.items()}
-    cross = None
+    tree = cKDTree(robot_pts)
+    T_bf = observation.robot.T_base_flange
+    T_parent = {
+        r: observation.T_base_cam[r] if r is CameraRole.THIRD_PERSON else invert_pose(T_bf) @ observation.T_base_cam[r]
+        for r in clouds
+    }
+    robot = {
+        r: robot_check(
+            c,
+            robot_pts,
+            role=r,
+            T_parent_cam=T_parent[r],
+            T_base_flange=T_bf,
+            radius=radius,
+            tree=tree,
+        )
+        for r, c in clouds.items()
+    }
+    cross = clouds_fit = None
+    board_fig, board_note = None, ""
     if CameraRole.WRIST in clouds and CameraRole.THIRD_PERSON in clouds:
         # the robot's own points are not the static scene the two views share: leave them out
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(robot_pts)
         static = {
             r: c[~np.isfinite(tree.query(c[:, :3], distance_upper_bound=0.02)[0])] for r, c in clouds.items()
         }
         cross = cloud_agreement(static[CameraRole.WRIST], static[CameraRole.THIRD_PERSON])
-    return VerifyReport(gripper, cross), clouds
+        clouds_fit = clouds_check(
+            clouds[CameraRole.WRIST],
+            np.concatenate([clouds[CameraRole.THIRD_PERSON][:, :3], robot_pts]),
+            T_flange_cam=T_parent[CameraRole.WRIST],
+            T_base_flange=T_bf,
+        )
+        if board is not None:
+            poses, corners, board_note = detect_board_in(observation, board)
+            if len(poses) == 2 and corners >= thresholds.min_board_corners:
+                w, h = board.size
+                board_fig = board_check(
+                    poses[CameraRole.THIRD_PERSON], poses[CameraRole.WRIST], [w / 2, h / 2, 0.0], corners
+                )
+            elif len(poses) == 2:
+                board_note = f"only {corners} board corners in one camera (< {thresholds.min_board_corners})"
+        else:
+            board_note = "no board was given to look for"
+    report = VerifyReport(gripper, cross, robot, board_fig, clouds_fit, thresholds, board_note)
+    return report, clouds
 
 
 def show(

@@ -59,6 +59,18 @@ class TwinPlacement:
     def placement_given(self) -> bool:
         return self.third_person_pose is not None or self.wrist_mount is not None or bool(self.scene)
 
+    def placement_problem(self, prog: str, *, sim: bool = True) -> str:
+        """The error line for placement options that cannot be used ("" when they can)."""
+        if not self.placement_given():
+            return ""
+        if not sim:
+            return f"{prog}: --third-person-pose, --wrist-mount and --scene place the twin's cameras (--robot sim)"
+        try:
+            self.scene_config()
+        except PlacementError as exc:
+            return f"{prog}: {exc}"
+        return ""
+
     def scene_config(self, base: Any = None) -> Any:  # -> robot.sim.SceneConfig
         """``base`` (default: ``SceneConfig()``) with the cameras placed as the options say."""
         from robot.errors import ConfigError

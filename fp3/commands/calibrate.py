@@ -100,8 +100,9 @@ class Verify(TwinPlacement):
     seen by both cameras, and the two clouds against each other (exits 1 on FAIL)."""
 
     robot: Literal["sim", "real"] = "sim"
-    """``sim``: the twin moves the gripper into view; ``real``: the robot of ``--config`` is only read (put the
-    gripper where both cameras see it first; nothing moves)"""
+    """``sim``: the twin of the calibration file's camera placements, the arm moved so the wrist camera looks
+    at a board that the third-person camera sees too; ``real``: the robot of ``--config`` is only read (lay
+    the board flat where both cameras see it and put the arm in the third-person view first; nothing moves)"""
     config: str = ""
     """real: the site config (TOML)"""
     file: str = ""
@@ -112,6 +113,13 @@ class Verify(TwinPlacement):
     """sim: render width"""
     height: int = 720
     """sim: render height"""
+    board: BoardConfig = dataclasses.field(default_factory=BoardConfig)
+    """the board both cameras see (real: the one on the table; sim: when too small for the third-person camera's
+    distance, a board with larger squares is laid on the twin's table instead, and named)"""
+    max_translation_mm: float = 2.5
+    """FAIL a camera whose checks imply an error above this (mm; half the 5 mm a calibration is held to)"""
+    max_rotation_deg: float = 0.25
+    """FAIL a camera whose checks imply a rotation error above this (deg)"""
     view: bool = False
     """serve the fused cloud over the robot model in viser and wait for Ctrl-C"""
     port: int = 8080
@@ -379,7 +387,8 @@ def _load_mounts(cmd: Verify, file: str, serials=None):
     return store.mounts(roles, serials=serials, max_age_s=cmd.max_age_hours * 3600)
 
 
-def _print_report(report) -> None:
+def _print_report(report) -> int:
+    """Print the figures and the verdict per camera; the exit status (REFUSED on any FAIL)."""
     for line in report.lines():
         print(line)
     for role, g in report.gripper.items():
@@ -387,6 +396,12 @@ def _print_report(report) -> None:
             print(
                 f"note: no {role.value} cloud point lies near the gripper model: is the gripper in that view?"
             )
+    verdicts = report.verdicts()
+    for verdict in verdicts.values():
+        print(verdict.line())
+    failed = [v.role.value for v in verdicts.values() if not v.passed]
+    print("verify: FAIL (" + ", ".join(failed) + ")" if failed else "verify: PASS")
+    return REFUSED if failed else 0
 
 
 def _verify_real(cmd: Verify) -> int:
@@ -425,12 +440,22 @@ def _verify_real(cmd: Verify) -> int:
         return REFUSED
     model = RobotModel()
     report, clouds = verify_observation(
-        obs, model, stride=2 if max(f.width for f in obs.frames.values()) > 640 else 1
+        obs,
+        model,
+        stride=2 if max(f.width for f in obs.frames.values()) > 640 else 1,
+        board=cmd.board,
+        thresholds=_thresholds(cmd),
     )
-    _print_report(report)
+    rc = _print_report(report)
     if cmd.view:
         _serve(show(clouds, model.points(obs.robot.joint_positions), port=cmd.port), cmd.port)
-    return 0
+    return rc
+
+
+def _thresholds(cmd: Verify):
+    from calibration.verify import VerifyThresholds
+
+    return VerifyThresholds(max_translation_mm=cmd.max_translation_mm, max_rotation_deg=cmd.max_rotation_deg)
 
 
 def _serve(server, port: int) -> None:
@@ -446,35 +471,119 @@ def _serve(server, port: int) -> None:
         server.stop()
 
 
+def _verify_scene(cmd: Verify, store):
+    """The twin's scene: the placements the calibration file recorded (or the options'); and where it came from."""
+    import dataclasses as dc
+
+    from robot.sim.scene import SceneConfig
+    from robot.types import CameraRole
+
+    if cmd.placement_given():
+        return cmd.scene_config(), "the command-line placement"
+    changes, said = {}, []
+    for entry in store.entries.values():
+        if entry.twin_pose is not None:
+            field = "third_person_pose" if entry.role is CameraRole.THIRD_PERSON else "wrist_pose_in_flange"
+            changes[field] = tuple(entry.twin_pose)
+            said.append(entry.role.value)
+    where = f"the calibration file's twin placement ({', '.join(said)})" if said else "the default placement"
+    return dc.replace(SceneConfig(), **changes), where
+
+
+def _board_spot(twin, board, margin: float = 0.15):
+    """Table spots (centre x, y) for the verify board that the third-person camera sees, nearest first, with
+    the board to use there (``board`` or one with larger squares when the camera is too far for it)."""
+    import numpy as np
+
+    from calibration.procedure import board_for_distance, detection_range
+    from robot.types import CameraRole
+
+    cam = next(c for c in twin.cameras if c.role is CameraRole.THIRD_PERSON)
+    K, W, H = cam.K, cam.config.width, cam.config.height
+    T_cam_base = np.linalg.inv(twin.true_T_base_cam(CameraRole.THIRD_PERSON))
+    spots = []
+    for x in np.arange(0.35, 0.71, 0.05):
+        for y in np.arange(-0.35, 0.36, 0.05):
+            p = T_cam_base @ np.array([x, y, 0.0, 1.0])
+            if p[2] <= 0.3:
+                continue
+            u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+            if margin * W < u < (1 - margin) * W and margin * H < v < (1 - margin) * H:
+                spots.append((float(np.linalg.norm(p[:3])), float(x), float(y)))
+    out = []
+    for d, x, y in sorted(spots):
+        use = board if detection_range(board, K) >= 1.1 * d else board_for_distance(1.1 * d, K, board)
+        out.append(((x, y), use))
+    return out
+
+
 def _verify_sim(cmd: Verify) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
-    from calibration.procedure import move_to
+    from calibration.procedure import BoardOutOfRangeError, move_to, start_above_board
+    from calibration.store import CalibrationStore
+    from calibration.twin_board import TableBoard, TwinBoardConfig
     from calibration.verify import RobotModel, show, verify_observation
-    from robot.geometry import make_pose, pose_error
+    from fp3.commands._placement import PlacementError
+    from robot.errors import ConfigError
+    from robot.geometry import pose_error
     from robot.sim import Twin, TwinConfig
+    from robot.types import CameraRole
 
+    file = cmd.file or "calibration.json"
     try:
-        mounts = _load_mounts(cmd, cmd.file or "calibration.json")
+        mounts = _load_mounts(cmd, file)
+        scene, where = _verify_scene(cmd, CalibrationStore.load(file))
         roles = tuple(mounts)
-    except CalibrationError as exc:
+        with Twin(TwinConfig(width=cmd.width, height=cmd.height, scene=scene)) as bare:
+            spots = _board_spot(bare, cmd.board)
+    except (CalibrationError, PlacementError, ConfigError) as exc:
         print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
-        return REFUSED
+        return REFUSED if isinstance(exc, CalibrationError) else 2
+    print(f"twin scene: cameras at {where}")
     model = RobotModel()
-    with Twin(TwinConfig(width=cmd.width, height=cmd.height)) as twin:
-        with twin.env(mounts=mounts, roles=roles) as env:
-            # the gripper in view of the third-person camera, fingertips in view of the wrist camera
-            move_to(env, make_pose(np.diag([1.0, -1.0, -1.0]), [0.5, 0.1, 0.35]))
-            obs = env.observe()
+    attempt = None
+    for (x, y), board in spots[:3] or [((0.5, 0.0), cmd.board)]:
+        placement = TableBoard(config=TwinBoardConfig(board=board), centre=(x, y))
+        with Twin(TwinConfig(width=cmd.width, height=cmd.height, scene=scene), edit_spec=placement.edit) as twin:
             truth = twin.true_mounts()
-        report, clouds = verify_observation(obs, model, stride=1 if cmd.width <= 640 else 2)
+            wrist = next(c for c in twin.cameras if c.role is CameraRole.WRIST)
+            with twin.env(mounts=mounts, roles=roles) as env:
+                if CameraRole.WRIST in mounts:
+                    # the wrist camera (as calibrated) looking down at the board; the arm in the third-person view
+                    try:
+                        target = start_above_board(
+                            mounts[CameraRole.WRIST].T_parent_cam,
+                            board_centre=[x, y, 0.0],
+                            K=wrist.K,
+                            board=board,
+                            safety=env.robot.safety.config,
+                        )
+                    except BoardOutOfRangeError as exc:
+                        print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
+                        continue
+                else:
+                    target = np.array([[1.0, 0, 0, 0.5], [0, -1.0, 0, 0.1], [0, 0, -1.0, 0.35], [0, 0, 0, 1.0]])
+                move_to(env, target)
+                obs = env.observe()
+            report, clouds = verify_observation(
+                obs, model, stride=1 if cmd.width <= 640 else 2, board=board, thresholds=_thresholds(cmd)
+            )
+        attempt = (report, clouds, obs, board, (x, y), truth)
+        if report.board is not None or len(roles) < 2:
+            break
+    if attempt is None:
+        return REFUSED
+    report, clouds, obs, board, (x, y), truth = attempt
+    if len(roles) == 2:
+        print(f"board on the twin's table at ({x:.2f}, {y:.2f}) m: {board.describe()}")
     for role, mount in mounts.items():
         dp, dr = pose_error(mount.T_parent_cam, truth[role].T_parent_cam)
         print(
             f"{role.value:>12s} calibration vs twin ground truth: {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg"
         )
-    _print_report(report)
+    rc = _print_report(report)
     if cmd.view:
         _serve(show(clouds, model.points(obs.robot.joint_positions), port=cmd.port), cmd.port)
-    return 0
+    return rc

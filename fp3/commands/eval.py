@@ -19,9 +19,11 @@ import dataclasses
 import sys
 from typing import Literal
 
+from fp3.commands._placement import TwinPlacement
+
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(TwinPlacement):
     checkpoint: str = ""
     """policy checkpoint (our checkpoint folder or a released FP3 .pth); needed with --policy checkpoint"""
     task: str = "clean_table"
@@ -67,6 +69,10 @@ def main(config: Config) -> int:
     from robot.errors import ConfigError, RobotError
     from robot.sim.tasks import TASKS
 
+    placement_error = config.placement_problem("fp3 eval")
+    if placement_error:
+        print(placement_error, file=sys.stderr)
+        return 2
     if config.task not in TASKS:
         print(f"fp3 eval: unknown task {config.task!r}; tasks: {sorted(TASKS)}", file=sys.stderr)
         return 2
@@ -82,6 +88,7 @@ def main(config: Config) -> int:
             width=config.width,
             height=config.height,
             record_rollouts=config.record_rollouts,
+            scene=config.scene_config() if config.placement_given() else None,
             # the scripted policies read the true state: render only when something looks at the frames
             cameras=("third_person", "wrist")
             if config.policy == "checkpoint" or config.record_rollouts

@@ -14,11 +14,13 @@ import sys
 from pathlib import Path
 from typing import Literal
 
+from fp3.commands._placement import TwinPlacement
+
 log = logging.getLogger("fp3.run")
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(TwinPlacement):
     robot: Literal["sim", "franka"] = "sim"
     """sim: the MuJoCo twin; franka: the real robot (needs a site config)"""
     checkpoint: str = ""
@@ -90,6 +92,10 @@ def main(config: Config) -> int:
             "calibration file)",
             file=sys.stderr,
         )
+        return 2
+    placement_error = config.placement_problem("fp3 run", sim=config.robot == "sim")
+    if placement_error:
+        print(placement_error, file=sys.stderr)
         return 2
     if not config.scripted and not config.checkpoint:
         print(
@@ -189,7 +195,15 @@ def _sim_env(config: Config, stack: contextlib.ExitStack):  # noqa: ANN202 - rob
     from robot.sim import Twin, TwinConfig
 
     twin = stack.enter_context(
-        Twin(TwinConfig(width=config.width, height=config.height, realtime=config.realtime, seed=config.seed))
+        Twin(
+            TwinConfig(
+                width=config.width,
+                height=config.height,
+                realtime=config.realtime,
+                seed=config.seed,
+                scene=config.scene_config(),
+            )
+        )
     )
     return twin.env()
 

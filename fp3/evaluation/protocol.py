@@ -56,6 +56,8 @@ class EvalConfig:
         record_rollouts: also write each trial as a raw episode (with frames) under ``out/rollouts``.
         realtime: pace the twin to wall time (15 Hz), for a person watching; the scores do not depend on it
             in sync mode, while in async mode they do (the chunk's latency is then real time).
+        scene: a ``robot.sim.SceneConfig`` placing the cameras elsewhere (camera-angle robustness); None: the
+            default layout.
     """
 
     task: str = "clean_table"
@@ -71,6 +73,7 @@ class EvalConfig:
     cameras: tuple[str, ...] = ("third_person", "wrist")
     record_rollouts: bool = False
     realtime: bool = False
+    scene: Any = None
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.trials_per_scene < 1:
@@ -218,7 +221,13 @@ class Evaluation:
         roles = tuple(CameraRole(r) for r in cfg.cameras)
         twin = self.task.make_twin(
             scene,
-            TwinConfig(width=cfg.width, height=cfg.height, realtime=cfg.realtime, seed=specs[0].seed % (2**31)),
+            TwinConfig(
+                width=cfg.width,
+                height=cfg.height,
+                realtime=cfg.realtime,
+                seed=specs[0].seed % (2**31),
+                **({} if cfg.scene is None else {"scene": cfg.scene}),
+            ),
         )
         max_seconds = cfg.max_seconds if cfg.max_seconds is not None else self.task.max_seconds
         runner_config = RunnerConfig(
