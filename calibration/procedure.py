@@ -351,12 +351,15 @@ def detection_range(board: BoardConfig, K: FloatArray) -> float:
     return float(K[1, 1]) * board.square_length / MIN_SQUARE_PX
 
 
-def board_for_distance(distance: float, K: FloatArray, board: BoardConfig) -> BoardConfig:
-    """A board of about ``board``'s outer size whose squares are large enough at ``distance`` (m)."""
+def board_for_distance(
+    distance: float, K: FloatArray, board: BoardConfig, *, min_squares: tuple[int, int] = (5, 4)
+) -> BoardConfig:
+    """A board of about ``board``'s outer size (at least ``min_squares``) whose squares are large enough at
+    ``distance`` (m)."""
     need = distance * MIN_SQUARE_PX / float(K[1, 1]) * 1.15  # a margin: views tilt away from square-on
     square = float(np.ceil(need / 0.005) * 0.005)
     w, h = board.size
-    sx, sy = max(5, int(w // square)), max(4, int(h // square))
+    sx, sy = max(min_squares[0], int(w // square)), max(min_squares[1], int(h // square))
     return dataclasses.replace(
         board, squares_x=sx, squares_y=sy, square_length=square, marker_length=round(0.75 * square, 4)
     )

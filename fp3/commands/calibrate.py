@@ -298,8 +298,10 @@ def _run_real(cmd: Run) -> int:
 
     from calibration.errors import CalibrationError
     from calibration.procedure import MoveConfig, PoseSetConfig, calibrate, move_to
+    from calibration.scale import check_ruler
     from calibration.solve import SolveConfig
     from robot.env import EnvConfig, RobotEnv
+    from robot.geometry import pose_from_cartesian_position
     from robot.errors import RobotError
     from robot.mounts import CameraMount
     from robot.site_config import load_site_config
@@ -344,6 +346,27 @@ def _run_real(cmd: Run) -> int:
         if answer.strip().lower() not in ("y", "yes"):
             print("nothing was done")
             return REFUSED
+    measured = cmd.square_measured_mm
+    if measured is None and not cmd.yes:
+        try:
+            text = input(
+                f"measure one printed square with a ruler: its length in mm (Enter: it is "
+                f"{cmd.board.square_length * 1000:g} mm)? "
+            ).strip()
+        except EOFError:
+            text = ""
+        try:
+            measured = float(text) if text else cmd.board.square_length * 1000
+        except ValueError:
+            print(f"fp3 calibrate: {text!r} is not a length in mm; nothing was done", file=sys.stderr)
+            return 2
+    if measured is not None:
+        why = check_ruler(measured, declared_square_m=cmd.board.square_length, max_error=cmd.max_scale_error)
+        if why:
+            print(f"fp3 calibrate: {why}; nothing was done", file=sys.stderr)
+            return REFUSED
+    else:
+        print("note: no ruler measurement (--square-measured-mm): the board's size is checked by depth only")
     # the camera's pose is what is being found: the env needs a placeholder that no observation uses here
     env = RobotEnv(
         robot=site.make_robot(),
@@ -363,7 +386,15 @@ def _run_real(cmd: Run) -> int:
         with env:
             start = env.robot.state().T_base_flange.copy()
             collected, result = calibrate(
-                env, role, start, board=cmd.board, poses=poses, solve=solve, move=move
+                env,
+                role,
+                start,
+                board=cmd.board,
+                poses=poses,
+                solve=solve,
+                move=move,
+                prior=None if cmd.prior_pose is None else pose_from_cartesian_position(cmd.prior_pose),
+                max_scale_error=cmd.max_scale_error,
             )
             move_to(env, start, move)  # back where the operator left it
     except (CalibrationError, RobotError) as exc:
@@ -512,7 +543,8 @@ def _board_spot(twin, board, margin: float = 0.15):
                 spots.append((float(np.linalg.norm(p[:3])), float(x), float(y)))
     out = []
     for d, x, y in sorted(spots):
-        use = board if detection_range(board, K) >= 1.1 * d else board_for_distance(1.1 * d, K, board)
+        # a table board can be large: enough squares that a few hidden by the arm still leave plenty
+        use = board if detection_range(board, K) >= 1.1 * d else board_for_distance(1.1 * d, K, board, min_squares=(7, 5))
         out.append(((x, y), use))
     return out
 
