@@ -208,3 +208,97 @@ def test_lost_views_are_replaced_around_the_same_pivot(monkeypatch):
     assert sum(v.ok for v in collected.views) == 6
     assert sum(v.spare for v in collected.views) == 2 + 1  # two lost planned views, one lost spare
     assert "drawn to replace lost views" in collected.report()
+
+
+# ---- the CLI at placements other than the default (1280x720: the DROID board needs it) --------------------
+
+TOL_MM, TOL_DEG = 1.0, 0.1
+
+
+def _yawed(deg: float) -> tuple[float, ...]:
+    eye = np.array([1.0, 0.65, 0.65])
+    d = np.array([0.4, 0.0, 0.15]) - eye
+    return look_at_pose(eye, eye + Rotation.from_euler("z", deg, degrees=True).as_matrix() @ d)
+
+
+_X0 = pose_from_cartesian_position((0.085, 0.0, 0.03, -0.2258, 0.0, 1.5708))  # the default wrist mount
+PLACEMENTS = {
+    "third_person right side": ("third_person", "--third-person-pose", look_at_pose((1.0, -0.65, 0.65), (0.4, 0.0, 0.15))),
+    "third_person 30 cm sideways and up": ("third_person", "--third-person-pose", look_at_pose((1.0, 0.95, 0.95), (0.4, 0.0, 0.15))),
+    "third_person yawed 30 deg": ("third_person", "--third-person-pose", _yawed(30.0)),
+    "wrist turned 90 deg": (
+        "wrist",
+        "--wrist-mount",
+        tuple(cartesian_position_from_pose(make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0, 0, 0]) @ _X0)),
+    ),
+    "wrist tilted 25 deg": (
+        "wrist",
+        "--wrist-mount",
+        tuple(cartesian_position_from_pose(_X0 @ make_pose(Rotation.from_euler("x", 25, degrees=True).as_matrix(), [0, 0, 0]))),
+    ),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(PLACEMENTS))
+def test_cli_calibrates_a_moved_camera(name, tmp_path, capsys):
+    import re
+
+    from calibration.store import CalibrationStore
+    from fp3.cli import main as fp3_main
+
+    camera, option, pose = PLACEMENTS[name]
+    path = tmp_path / "calibration.json"
+    args = ["calibrate", "run", "--robot", "sim", "--camera", camera, "--views", "10", "--file", str(path)]
+    rc = fp3_main(args + [option, *map(str, pose)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.out + captured.err
+    mm, deg = map(float, re.search(r"twin ground truth: error ([\d.]+) mm, ([\d.]+) deg", captured.out).groups())
+    assert mm < TOL_MM and deg < TOL_DEG, captured.out
+    entry = CalibrationStore.load(path).entry(CameraRole(camera))
+    # the file says where the twin had the camera, so verify builds the same scene
+    np.testing.assert_allclose(pose_from_cartesian_position(entry.twin_pose), pose_from_cartesian_position(pose), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_cli_refuses_a_board_printed_at_97_percent(tmp_path, capsys):
+    from fp3.cli import main as fp3_main
+
+    path = tmp_path / "calibration.json"
+    rc = fp3_main(
+        ["calibrate", "run", "--robot", "sim", "--views", "10", "--twin-print-scale", "0.97", "--file", str(path)]
+    )
+    captured = capsys.readouterr()
+    assert rc == 1, captured.out
+    assert "printed at 97.0% of its declared size" in captured.err and "19.40 mm squares" in captured.err
+    assert not path.exists()
+
+
+@pytest.mark.slow
+def test_cli_verify_builds_the_files_placement_and_fails_a_5mm_wrist_error(tmp_path, capsys):
+    from calibration.store import CalibrationEntry, CalibrationStore
+    from fp3.cli import main as fp3_main
+
+    tp = look_at_pose((1.0, -0.65, 0.65), (0.4, 0.0, 0.15))  # not the default: verify must build it
+    wrong_wrist = _X0 @ make_pose(np.eye(3), [0.005, 0.0, 0.0])
+    store = CalibrationStore(path=tmp_path / "calibration.json")
+    import time
+
+    for serial, role, T, twin_pose in [
+        ("sim_third_person", CameraRole.THIRD_PERSON, pose_from_cartesian_position(tp), tp),
+        ("sim_wrist", CameraRole.WRIST, wrong_wrist, tuple(cartesian_position_from_pose(_X0))),
+    ]:
+        store.put(
+            CalibrationEntry(serial, role, T, "test", 10, 10, {}, K_720, (1280, 720), time.time(), 1.0, twin_pose=twin_pose)
+        )
+    store.save()
+    rc = fp3_main(
+        ["calibrate", "verify", "--robot", "sim", "--file", str(store.path), "--width", "640", "--height", "360"]
+    )
+    out = capsys.readouterr().out
+    assert rc == 1, out
+    assert "cameras at the calibration file's twin placement (third_person, wrist)" in out
+    assert "third_person calibration vs twin ground truth: 0.00 mm, 0.000 deg" in out
+    assert "wrist calibration vs twin ground truth: 5.00 mm" in out
+    assert "third_person: PASS" in out and "wrist: FAIL" in out and "verify: FAIL (wrist)" in out
+    assert "limits 2.5 mm / 0.25 deg" in out

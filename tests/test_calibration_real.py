@@ -86,8 +86,11 @@ def test_real_verify_reads_once_moves_nothing_and_reports(fake_polymetis, fake_z
     (tmp_path / "calib.json").write_text(json.dumps({"format": FORMAT, "cameras": cameras}))
     rc = fp3_main(["calibrate", "verify", "--robot", "real", "--config", str(write_fake_site(tmp_path))])
     out = capsys.readouterr().out
-    assert rc == 0, out
     assert "warning: the third_person calibration" in out and "3.0 h old" in out
-    # a flat wall 1.25 m away: no cloud point is near the gripper, and the report says so
+    # a flat wall 1.25 m away: no cloud point is near the gripper, and the report says so; nothing could be
+    # verified, so nothing passes
     assert "no third_person cloud point lies near the gripper model" in out
+    assert rc == 1, out
+    assert "third_person: FAIL" in out and "not verified: 0 of its cloud points lie on the robot" in out
+    assert "verify: FAIL" in out
     assert robot.commands == []

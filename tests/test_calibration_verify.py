@@ -98,3 +98,89 @@ def test_viewer_serves_the_fused_cloud_on_loopback():
             assert r.status == 200
     finally:
         server.stop()
+
+
+# ---- the verdict: 5 mm or 0.5 deg on either camera fails, the truth passes -------------------------------
+
+
+@pytest.fixture(scope="module")
+def both_see_the_board():
+    """One observation at 640x360 as `verify --robot sim` makes it: a board on the table that the third-person
+    camera sees, the wrist camera above it. The frames do not depend on the extrinsics checked, so each
+    perturbation below reuses them."""
+    from calibration.board import BoardConfig
+    from calibration.procedure import start_above_board
+    from calibration.twin_board import TableBoard, TwinBoardConfig
+    from fp3.commands.calibrate import _board_spot
+    from robot.sim import Twin, TwinConfig
+
+    with Twin(TwinConfig(width=640, height=360)) as bare:
+        (x, y), board = _board_spot(bare, BoardConfig())[0]
+    placement = TableBoard(config=TwinBoardConfig(board=board), centre=(x, y))
+    with Twin(TwinConfig(width=640, height=360), edit_spec=placement.edit) as twin:
+        mounts = twin.true_mounts()
+        with twin.env() as env:
+            wrist_K = twin.cameras[1].K
+            move_to(env, start_above_board(mounts[CameraRole.WRIST].T_parent_cam, board_centre=[x, y, 0.0], K=wrist_K, board=board))
+            obs = env.observe()
+    return obs, board
+
+
+def _perturbed(obs, role, E):
+    import dataclasses
+
+    T = dict(obs.T_base_cam)
+    T[role] = T[role] @ E  # an extrinsic error in the camera frame (T_parent_cam @ E)
+    return dataclasses.replace(obs, T_base_cam=T)
+
+
+def _rot(axis, deg):
+    return make_pose(Rotation.from_rotvec(np.deg2rad(deg) * np.asarray(axis, float)).as_matrix(), [0, 0, 0])
+
+
+@pytest.mark.slow
+def test_verify_passes_the_truth_and_fails_5mm_or_half_a_degree_on_either_camera(both_see_the_board, model):
+    obs, board = both_see_the_board
+    report, _ = verify_observation(obs, model, board=board)
+    assert report.board is not None and report.board.n >= 10, report.board_note
+    verdicts = report.verdicts()
+    assert all(v.passed for v in verdicts.values()), [v.line() for v in verdicts.values()]
+    assert report.robot[CameraRole.THIRD_PERSON].translation_mm < 1.0
+    assert report.board.translation_mm < 1.0 and report.board.rotation_deg < 0.15
+    T_bf = obs.robot.T_base_flange
+    R_wrist = (T_bf @ np.linalg.inv(T_bf) @ obs.T_base_cam[CameraRole.WRIST])[:3, :3]
+    in_plane = R_wrist.T @ np.array([0.6, 0.8, 0.0])  # along the table: the clouds' ICP slides there
+    cases = [
+        (CameraRole.THIRD_PERSON, make_pose(np.eye(3), [0.0, 0.0, 0.005])),  # along its optical axis
+        (CameraRole.THIRD_PERSON, _rot([0, 0, 1], 0.5)),  # about its optical axis
+        (CameraRole.WRIST, make_pose(np.eye(3), 0.005 * in_plane)),
+        (CameraRole.WRIST, _rot([0, 0, 1], 0.5)),  # a yaw over the table plane
+    ]
+    for role, E in cases:
+        report, _ = verify_observation(_perturbed(obs, role, E), model, board=board)
+        verdicts = report.verdicts()
+        assert not verdicts[role].passed, verdicts[role].line()
+        if role is CameraRole.WRIST:  # the third-person camera is not blamed for the wrist's error
+            assert verdicts[CameraRole.THIRD_PERSON].passed
+        # the figure that judges the camera grows with the error: it reads most of it
+        fig = report.robot[role] if role is CameraRole.THIRD_PERSON else report.board
+        assert fig.translation_mm > 3.0 or fig.rotation_deg > 0.35, verdicts[role].line()
+
+
+def test_verdicts_say_why_a_camera_is_not_verified():
+    from calibration.verify import ExtrinsicCheck, GripperAgreement, VerifyReport
+
+    g = GripperAgreement(100, 1.0, 2.0)
+    good = ExtrinsicCheck("robot model", 5000, 0.2, 0.01)
+    report = VerifyReport({CameraRole.THIRD_PERSON: g, CameraRole.WRIST: g}, None, {CameraRole.THIRD_PERSON: good})
+    v = report.verdicts()
+    assert v[CameraRole.THIRD_PERSON].passed and not v[CameraRole.WRIST].passed
+    assert "not verified along the table plane" in v[CameraRole.WRIST].line()
+    few = ExtrinsicCheck("robot model", 12, 0.2, 0.01)
+    v = VerifyReport({CameraRole.THIRD_PERSON: g}, None, {CameraRole.THIRD_PERSON: few}).verdicts()
+    assert not v[CameraRole.THIRD_PERSON].passed and "12 of its cloud points lie on the robot" in v[CameraRole.THIRD_PERSON].line()
+    bad = ExtrinsicCheck("robot model", 5000, 3.0, 0.01)
+    board = ExtrinsicCheck("board", 20, 0.1, 0.01)
+    v = VerifyReport({CameraRole.THIRD_PERSON: g, CameraRole.WRIST: g}, None, {CameraRole.THIRD_PERSON: bad}, board).verdicts()
+    assert not v[CameraRole.THIRD_PERSON].passed and "limits 2.5 mm / 0.25 deg" in v[CameraRole.THIRD_PERSON].line()
+    assert not v[CameraRole.WRIST].passed and "which did not pass" in v[CameraRole.WRIST].line()
