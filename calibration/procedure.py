@@ -81,7 +81,11 @@ def pose_candidates(
     config = config or PoseSetConfig()
     safety = safety or SafetyConfig()
     rng = np.random.default_rng(config.seed)
-    pivot = np.asarray(config.pivot_in_flange, float) if config.pivot_in_flange is not None else default_pivot(setup)
+    pivot = (
+        np.asarray(config.pivot_in_flange, float)
+        if config.pivot_in_flange is not None
+        else default_pivot(setup)
+    )
     lo = np.asarray(safety.workspace_min) + config.safety_margin
     hi = np.asarray(safety.workspace_max) - config.safety_margin
     misses = 0
@@ -101,8 +105,8 @@ def pose_candidates(
             misses += 1
             if misses >= 200:
                 raise NotEnoughViewsError(
-                    f"poses around the start pose do not fit inside the safety box {lo.tolist()}..{hi.tolist()}; "
-                    "start nearer its centre or shrink max_translation"
+                    f"poses around the start pose do not fit inside the safety box {lo.tolist()}.."
+                    f"{hi.tolist()}; start nearer its centre or shrink max_translation"
                 )
 
 
@@ -321,7 +325,9 @@ def collect(
             break
         i = len(views)
         if not move_to(env, target, move):
-            view = View(i, target, None, None, "the arm did not reach the pose (joint limits or IK)", spare=spare)
+            view = View(
+                i, target, None, None, "the arm did not reach the pose (joint limits or IK)", spare=spare
+            )
             # an arm left at a joint limit can drag the next moves into a bad branch: start them afresh
             move_to(env, home, move)
         else:
@@ -335,7 +341,9 @@ def collect(
             )
         usable += view.ok
         views.append(view)
-        log.info("view %d (%d usable of %d): %s", i + 1, usable, len(targets), "ok" if view.ok else view.reason)
+        log.info(
+            "view %d (%d usable of %d): %s", i + 1, usable, len(targets), "ok" if view.ok else view.reason
+        )
         if on_view is not None:
             on_view(view)
     return Collected(role, camera.serial, K, size, views, time.monotonic() - start)
@@ -580,12 +588,13 @@ def calibrate(
     frame = camera.read()
     first = BoardDetector(board, detect).detect(frame.rgb, frame.K)
     if not first.ok:
+        reach = detection_range(board, frame.K)
         where = "on the gripper" if setup is Setup.EYE_TO_HAND else "on the table"
         raise NotEnoughViewsError(
-            f"the board is not usable in the {role.value} camera ({camera.serial}) at the start pose: {first.reason}. "
-            f"Put the board {where} and the arm where the camera sees all of it, about 0.3-"
-            f"{min(0.6, detection_range(board, frame.K)):.1f} m away (this board is detectable to about "
-            f"{detection_range(board, frame.K):.2f} m at this resolution; a farther camera needs larger squares)"
+            f"the board is not usable in the {role.value} camera ({camera.serial}) at the start pose: "
+            f"{first.reason}. Put the board {where} and the arm where the camera sees all of it, about 0.3-"
+            f"{min(0.6, reach):.1f} m away (this board is detectable to about {reach:.2f} m at this "
+            "resolution; a farther camera needs larger squares)"
         )
     if poses.pivot_in_flange is None and prior is not None:
         w, h = board.size
@@ -601,7 +610,13 @@ def calibrate(
     candidates = pose_candidates(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
     targets = [next(candidates) for _ in range(poses.n_views)]
     collected = collect(
-        env, role, targets, board=board, detect=detect, move=move, spares=candidates if replace_lost_views else None
+        env,
+        role,
+        targets,
+        board=board,
+        detect=detect,
+        move=move,
+        spares=candidates if replace_lost_views else None,
     )
     try:
         result = solve_hand_eye(collected.pairs(), setup=setup, K=collected.K, config=solve)

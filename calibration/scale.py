@@ -59,7 +59,9 @@ def corner_depth_ratios(
     out = []
     for (u, v), z in zip(detection.image_points, z_pnp):
         c, r = int(round(u)), int(round(v))
-        patch = depth[max(0, r - window) : min(h, r + window + 1), max(0, c - window) : min(w, c + window + 1)]
+        patch = depth[
+            max(0, r - window) : min(h, r + window + 1), max(0, c - window) : min(w, c + window + 1)
+        ]
         patch = patch[np.isfinite(patch) & (patch > 0)]
         if len(patch) and z > 0:
             out.append(float(np.median(patch)) / float(z))
@@ -87,7 +89,11 @@ def scale_unchecked(estimate: ScaleEstimate, *, declared_square_m: float, min_co
 
 
 def scale_refusal(
-    estimate: ScaleEstimate, *, declared_square_m: float, max_error: float = MAX_SCALE_ERROR, min_corners: int = 20
+    estimate: ScaleEstimate,
+    *,
+    declared_square_m: float,
+    max_error: float = MAX_SCALE_ERROR,
+    min_corners: int = 20,
 ) -> str:
     """Why the board's measured size is refused ("" when within ``max_error`` of the declared one, or when too
     few corners had depth to tell: see :func:`scale_unchecked`)."""

@@ -364,8 +364,11 @@ def clouds_check(
     C = icp(src, tgt, tree=tree, max_distance=max_distance, iterations=40)
     t, r = _error_at_camera(C, CameraRole.WRIST, T_flange_cam, T_base_flange)
     return ExtrinsicCheck(
-        "clouds", n, t, r, note="a scene that is mostly the table plane lets ICP slide along it: the board check "
-        "covers that"
+        "clouds",
+        n,
+        t,
+        r,
+        note="a scene that is mostly the table plane lets ICP slide along it: the board check covers that",
     )
 
 
@@ -419,8 +422,10 @@ class VerifyReport:
             if check is None or check.n < t.min_robot_points:
                 n = 0 if check is None else check.n
                 reasons = (
-                    f"not verified: {n} of its cloud points lie on the robot (< {t.min_robot_points}); put the arm "
-                    "where the camera sees it",
+                    (
+                        f"not verified: {n} of its cloud points lie on the robot (< {t.min_robot_points}); "
+                        "put the arm where the camera sees it"
+                    ),
                 )
             else:
                 tp_ok = check.within(t)
@@ -431,7 +436,9 @@ class VerifyReport:
             ok = True
             if CameraRole.THIRD_PERSON not in self.gripper:
                 ok = False
-                reasons_w.append("not verified: it is checked against the third-person camera, which is not there")
+                reasons_w.append(
+                    "not verified: it is checked against the third-person camera, which is not there"
+                )
             elif not tp_ok:
                 ok = False
                 reasons_w.append(
@@ -509,7 +516,9 @@ def verify_observation(
     tree = cKDTree(robot_pts)
     T_bf = observation.robot.T_base_flange
     T_parent = {
-        r: observation.T_base_cam[r] if r is CameraRole.THIRD_PERSON else invert_pose(T_bf) @ observation.T_base_cam[r]
+        r: observation.T_base_cam[r]
+        if r is CameraRole.THIRD_PERSON
+        else invert_pose(T_bf) @ observation.T_base_cam[r]
         for r in clouds
     }
     robot = {

@@ -38,7 +38,11 @@ def test_scene_places_the_cameras_at_the_poses_given():
     from robot.sim import Twin, TwinConfig
 
     tp = look_at_pose([0.9, -0.7, 0.8], [0.45, 0.05, 0.1])
-    wrist = tuple(cartesian_position_from_pose(make_pose(Rotation.from_euler("xyz", [0.3, -0.2, 1.2]).as_matrix(), [0.07, 0.03, 0.02])))
+    wrist = tuple(
+        cartesian_position_from_pose(
+            make_pose(Rotation.from_euler("xyz", [0.3, -0.2, 1.2]).as_matrix(), [0.07, 0.03, 0.02])
+        )
+    )
     with Twin(TwinConfig(scene=SceneConfig(third_person_pose=tp, wrist_pose_in_flange=wrist))) as twin:
         dp, dr = pose_error(twin.true_T_base_cam(CameraRole.THIRD_PERSON), pose_from_cartesian_position(tp))
         assert dp < 1e-9 and dr < 1e-6
@@ -156,12 +160,16 @@ def test_scale_from_depth_and_ruler():
     det = BoardDetection(True, "", np.arange(len(obj), dtype=np.int32), uv, obj, T, 0.1)
     depth = np.full((720, 1280), np.nan, np.float32)
     for (u, v), z in zip(uv, cam[:, 2]):  # a board printed at 97 %: really 3 % nearer than PnP thinks
-        depth[int(round(v)) - 2 : int(round(v)) + 3, int(round(u)) - 2 : int(round(u)) + 3] = 0.97 * z + rng.normal(0, 1e-4)
+        depth[int(round(v)) - 2 : int(round(v)) + 3, int(round(u)) - 2 : int(round(u)) + 3] = (
+            0.97 * z + rng.normal(0, 1e-4)
+        )
     est = estimate_scale(corner_depth_ratios(det, depth))
     assert est.n_corners == len(obj) and est.scale == pytest.approx(0.97, abs=0.001)
     assert "97.0% of its declared size" in scale_refusal(est, declared_square_m=0.02)
     assert scale_refusal(estimate_scale(np.full(50, 1.005)), declared_square_m=0.02) == ""
-    assert scale_refusal(estimate_scale(np.full(5, 0.9)), declared_square_m=0.02) == ""  # unmeasured: no refusal
+    assert (
+        scale_refusal(estimate_scale(np.full(5, 0.9)), declared_square_m=0.02) == ""
+    )  # unmeasured: no refusal
     assert check_ruler(20.1, declared_square_m=0.02) == ""
     assert "19.4 mm but 20 mm are declared" in check_ruler(19.4, declared_square_m=0.02)
 
@@ -176,7 +184,14 @@ def test_lost_views_are_replaced_around_the_same_pivot(monkeypatch):
         role, serial = CameraRole.WRIST, "w"
 
         def read(self):
-            return CameraFrame("w", CameraRole.WRIST, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3), 0)
+            return CameraFrame(
+                "w",
+                CameraRole.WRIST,
+                np.zeros((4, 4, 3), np.uint8),
+                np.zeros((4, 4), np.float32),
+                np.eye(3),
+                0,
+            )
 
     class Robot:
         def state(self):
@@ -194,13 +209,19 @@ def test_lost_views_are_replaced_around_the_same_pivot(monkeypatch):
             pass
 
         def detect(self, *a):
-            return BoardDetection(True, "", np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros((0, 3)), np.eye(4), 0.1)
+            return BoardDetection(
+                True, "", np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros((0, 3)), np.eye(4), 0.1
+            )
 
     targets = [make_pose(np.eye(3), [0.5, 0, 0.4 + 0.001 * i]) for i in range(6)]
     spares = iter([make_pose(np.eye(3), [0.5, 0.1, 0.4 + 0.001 * i]) for i in range(20)])
 
     def reachable(env, target, config=None):  # planned views 0 and 3 and the first spare are not
-        return target is not targets[0] and target is not targets[3] and not (target[1, 3] > 0 and target[2, 3] < 0.4005)
+        return (
+            target is not targets[0]
+            and target is not targets[3]
+            and not (target[1, 3] > 0 and target[2, 3] < 0.4005)
+        )
 
     monkeypatch.setattr(proc, "move_to", reachable)
     monkeypatch.setattr(proc, "BoardDetector", Detector)
@@ -223,18 +244,34 @@ def _yawed(deg: float) -> tuple[float, ...]:
 
 _X0 = pose_from_cartesian_position((0.085, 0.0, 0.03, -0.2258, 0.0, 1.5708))  # the default wrist mount
 PLACEMENTS = {
-    "third_person right side": ("third_person", "--third-person-pose", look_at_pose((1.0, -0.65, 0.65), (0.4, 0.0, 0.15))),
-    "third_person 30 cm sideways and up": ("third_person", "--third-person-pose", look_at_pose((1.0, 0.95, 0.95), (0.4, 0.0, 0.15))),
+    "third_person right side": (
+        "third_person",
+        "--third-person-pose",
+        look_at_pose((1.0, -0.65, 0.65), (0.4, 0.0, 0.15)),
+    ),
+    "third_person 30 cm sideways and up": (
+        "third_person",
+        "--third-person-pose",
+        look_at_pose((1.0, 0.95, 0.95), (0.4, 0.0, 0.15)),
+    ),
     "third_person yawed 30 deg": ("third_person", "--third-person-pose", _yawed(30.0)),
     "wrist turned 90 deg": (
         "wrist",
         "--wrist-mount",
-        tuple(cartesian_position_from_pose(make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0, 0, 0]) @ _X0)),
+        tuple(
+            cartesian_position_from_pose(
+                make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0, 0, 0]) @ _X0
+            )
+        ),
     ),
     "wrist tilted 25 deg": (
         "wrist",
         "--wrist-mount",
-        tuple(cartesian_position_from_pose(_X0 @ make_pose(Rotation.from_euler("x", 25, degrees=True).as_matrix(), [0, 0, 0]))),
+        tuple(
+            cartesian_position_from_pose(
+                _X0 @ make_pose(Rotation.from_euler("x", 25, degrees=True).as_matrix(), [0, 0, 0])
+            )
+        ),
     ),
 }
 
@@ -253,11 +290,15 @@ def test_cli_calibrates_a_moved_camera(name, tmp_path, capsys):
     rc = fp3_main(args + [option, *map(str, pose)])
     captured = capsys.readouterr()
     assert rc == 0, captured.out + captured.err
-    mm, deg = map(float, re.search(r"twin ground truth: error ([\d.]+) mm, ([\d.]+) deg", captured.out).groups())
+    mm, deg = map(
+        float, re.search(r"twin ground truth: error ([\d.]+) mm, ([\d.]+) deg", captured.out).groups()
+    )
     assert mm < TOL_MM and deg < TOL_DEG, captured.out
     entry = CalibrationStore.load(path).entry(CameraRole(camera))
     # the file says where the twin had the camera, so verify builds the same scene
-    np.testing.assert_allclose(pose_from_cartesian_position(entry.twin_pose), pose_from_cartesian_position(pose), atol=1e-6)
+    np.testing.assert_allclose(
+        pose_from_cartesian_position(entry.twin_pose), pose_from_cartesian_position(pose), atol=1e-6
+    )
 
 
 @pytest.mark.slow
@@ -266,7 +307,18 @@ def test_cli_refuses_a_board_printed_at_97_percent(tmp_path, capsys):
 
     path = tmp_path / "calibration.json"
     rc = fp3_main(
-        ["calibrate", "run", "--robot", "sim", "--views", "10", "--twin-print-scale", "0.97", "--file", str(path)]
+        [
+            "calibrate",
+            "run",
+            "--robot",
+            "sim",
+            "--views",
+            "10",
+            "--twin-print-scale",
+            "0.97",
+            "--file",
+            str(path),
+        ]
     )
     captured = capsys.readouterr()
     assert rc == 1, captured.out
@@ -289,11 +341,24 @@ def test_cli_verify_builds_the_files_placement_and_fails_a_5mm_wrist_error(tmp_p
         ("sim_wrist", CameraRole.WRIST, wrong_wrist, tuple(cartesian_position_from_pose(_X0))),
     ]:
         store.put(
-            CalibrationEntry(serial, role, T, "test", 10, 10, {}, K_720, (1280, 720), time.time(), 1.0, twin_pose=twin_pose)
+            CalibrationEntry(
+                serial, role, T, "test", 10, 10, {}, K_720, (1280, 720), time.time(), 1.0, twin_pose=twin_pose
+            )
         )
     store.save()
     rc = fp3_main(
-        ["calibrate", "verify", "--robot", "sim", "--file", str(store.path), "--width", "640", "--height", "360"]
+        [
+            "calibrate",
+            "verify",
+            "--robot",
+            "sim",
+            "--file",
+            str(store.path),
+            "--width",
+            "640",
+            "--height",
+            "360",
+        ]
     )
     out = capsys.readouterr().out
     assert rc == 1, out

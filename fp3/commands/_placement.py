@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 Pose6 = tuple[float, float, float, float, float, float]
 
@@ -34,7 +35,11 @@ _FILE_KEYS: dict[str, dict[str, str]] = {
         "position": "third_person_position",
         "target": "third_person_target",
     },
-    "wrist": {"pose": "wrist_pose_in_flange", "position": "wrist_position_in_flange", "target": "wrist_target_in_flange"},
+    "wrist": {
+        "pose": "wrist_pose_in_flange",
+        "position": "wrist_position_in_flange",
+        "target": "wrist_target_in_flange",
+    },
 }
 _LENGTHS = {"pose": 6, "position": 3, "target": 3}
 
@@ -109,7 +114,9 @@ def read_scene_file(path: str | Path) -> dict[str, Any]:
     try:
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise PlacementError(f"scene file {path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}") from None
+        raise PlacementError(
+            f"scene file {path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}"
+        ) from None
     if not isinstance(data, dict):
         raise PlacementError(f"scene file {path}: must be a table of [third_person] and [wrist]")
     unknown = sorted(set(data) - set(_FILE_KEYS))
@@ -122,9 +129,13 @@ def read_scene_file(path: str | Path) -> dict[str, Any]:
             raise PlacementError(f"scene file {path}: [{table}] must be a table")
         bad = sorted(set(section) - set(keys))
         if bad:
-            raise PlacementError(f"scene file {path}: [{table}] has unknown key(s) {bad}; known: {sorted(keys)}")
+            raise PlacementError(
+                f"scene file {path}: [{table}] has unknown key(s) {bad}; known: {sorted(keys)}"
+            )
         if "pose" in section and ({"position", "target"} & set(section)):
-            raise PlacementError(f"scene file {path}: [{table}] gives a pose or a position and target, not both")
+            raise PlacementError(
+                f"scene file {path}: [{table}] gives a pose or a position and target, not both"
+            )
         if ("position" in section) != ("target" in section):
             raise PlacementError(f"scene file {path}: [{table}] needs both position and target")
         for key, field in keys.items():

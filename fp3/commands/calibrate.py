@@ -142,7 +142,8 @@ def main(config: Config) -> int:
     cmd = config.command
     if isinstance(cmd, Board):
         return _board(cmd)
-    if cmd.robot == "real" and (cmd.placement_given() or (isinstance(cmd, Run) and cmd.twin_print_scale != 1.0)):
+    misprint = isinstance(cmd, Run) and cmd.twin_print_scale != 1.0
+    if cmd.robot == "real" and (cmd.placement_given() or misprint):
         print(
             "fp3 calibrate: --third-person-pose, --wrist-mount, --scene and --twin-print-scale place the twin's "
             "cameras and board (--robot sim); the real ones are where they are",
@@ -260,9 +261,8 @@ def _run_sim(cmd: Run) -> int:
     print(result.report())
     dp, dr = pose_error(result.X, true)
     print(f"twin ground truth: error {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
-    return _save(
-        cmd, collected, result, cmd.file or "calibration.json", twin_pose=tuple(cartesian_position_from_pose(true))
-    )
+    twin_pose = tuple(cartesian_position_from_pose(true))
+    return _save(cmd, collected, result, cmd.file or "calibration.json", twin_pose=twin_pose)
 
 
 def _save(cmd: Run, collected, result, file: str, twin_pose=None) -> int:
@@ -301,8 +301,8 @@ def _run_real(cmd: Run) -> int:
     from calibration.scale import check_ruler
     from calibration.solve import SolveConfig
     from robot.env import EnvConfig, RobotEnv
-    from robot.geometry import pose_from_cartesian_position
     from robot.errors import RobotError
+    from robot.geometry import pose_from_cartesian_position
     from robot.mounts import CameraMount
     from robot.site_config import load_site_config
     from robot.types import CameraRole
@@ -544,7 +544,11 @@ def _board_spot(twin, board, margin: float = 0.15):
     out = []
     for d, x, y in sorted(spots):
         # a table board can be large: enough squares that a few hidden by the arm still leave plenty
-        use = board if detection_range(board, K) >= 1.1 * d else board_for_distance(1.1 * d, K, board, min_squares=(7, 5))
+        use = (
+            board
+            if detection_range(board, K) >= 1.1 * d
+            else board_for_distance(1.1 * d, K, board, min_squares=(7, 5))
+        )
         out.append(((x, y), use))
     return out
 
@@ -553,13 +557,19 @@ def _verify_sim(cmd: Verify) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
-    from calibration.procedure import BoardOutOfRangeError, move_to, start_above_board
+    from calibration.procedure import (
+        BoardOutOfRangeError,
+        StartConfig,
+        move_to,
+        start_above_board,
+        start_facing_camera,
+    )
     from calibration.store import CalibrationStore
-    from calibration.twin_board import TableBoard, TwinBoardConfig
+    from calibration.twin_board import GripperBoard, TableBoard, TwinBoardConfig
     from calibration.verify import RobotModel, show, verify_observation
     from fp3.commands._placement import PlacementError
     from robot.errors import ConfigError
-    from robot.geometry import pose_error
+    from robot.geometry import make_pose, pose_error
     from robot.sim import Twin, TwinConfig
     from robot.types import CameraRole
 
@@ -578,7 +588,8 @@ def _verify_sim(cmd: Verify) -> int:
     attempt = None
     for (x, y), board in spots[:3] or [((0.5, 0.0), cmd.board)]:
         placement = TableBoard(config=TwinBoardConfig(board=board), centre=(x, y))
-        with Twin(TwinConfig(width=cmd.width, height=cmd.height, scene=scene), edit_spec=placement.edit) as twin:
+        config = TwinConfig(width=cmd.width, height=cmd.height, scene=scene)
+        with Twin(config, edit_spec=placement.edit) as twin:
             truth = twin.true_mounts()
             wrist = next(c for c in twin.cameras if c.role is CameraRole.WRIST)
             with twin.env(mounts=mounts, roles=roles) as env:
@@ -595,8 +606,20 @@ def _verify_sim(cmd: Verify) -> int:
                     except BoardOutOfRangeError as exc:
                         print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
                         continue
-                else:
-                    target = np.array([[1.0, 0, 0, 0.5], [0, -1.0, 0, 0.1], [0, 0, -1.0, 0.35], [0, 0, 0, 1.0]])
+                else:  # the gripper facing the third-person camera (as calibrated), well inside its view
+                    gb = GripperBoard()
+                    try:
+                        target = start_facing_camera(
+                            mounts[CameraRole.THIRD_PERSON].T_parent_cam,
+                            board_centre_in_flange=gb.centre_in_flange,
+                            board_normal_in_flange=gb.normal_in_flange,
+                            K=next(c for c in twin.cameras if c.role is CameraRole.THIRD_PERSON).K,
+                            board=board,
+                            config=StartConfig(distance=0.6),
+                            safety=env.robot.safety.config,
+                        )
+                    except BoardOutOfRangeError:  # only the arm has to be seen: any pose in the view does
+                        target = make_pose(np.diag([1.0, -1.0, -1.0]), [0.5, 0.1, 0.35])
                 move_to(env, target)
                 obs = env.observe()
             report, clouds = verify_observation(
