@@ -445,11 +445,13 @@ def start_facing_camera(
     config: StartConfig | None = None,
     safety: SafetyConfig | None = None,
     position: FloatArray | None = None,
+    reachable: Callable[[FloatArray], bool] | None = None,
 ) -> FloatArray:
     """Eye-to-hand: a start ``T_base_flange`` that holds the board square-on to the camera of (rough) pose
     ``T_base_cam``, about ``config.distance`` along its optical axis, inside the safety box.
 
-    With ``position`` the flange goes there, turned so the board faces the camera. Raises
+    With ``position`` the flange goes there, turned so the board faces the camera. ``reachable`` (e.g. an IK
+    check) picks, among the places near the wanted distance, the first the arm can reach. Raises
     :class:`BoardOutOfRangeError` (naming a board that would work) when the nearest reachable place is beyond
     the board's detection range.
     """
@@ -475,21 +477,22 @@ def start_facing_camera(
         b = p + R @ c_f
     else:
         reach = max(config.distance, detection_range(board, K))
-        best: tuple[float, FloatArray, FloatArray] | None = None
-        for t in np.linspace(config.min_distance, max(reach, 2.5), 120):
+        candidates: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        for t in np.linspace(config.min_distance, max(reach, 2.5), 60):
             b = eye + t * axis
             R = facing(b)
             p = b - R @ c_f
-            outside = float(np.linalg.norm(p - np.clip(p, lo, hi)))
-            score = outside * 10.0 + abs(t - config.distance)
-            if best is None or score < best[0]:
-                best = (score, p, R)
-        assert best is not None
-        p = np.clip(best[1], lo, hi)
-        R = best[2]
-        for _ in range(3):  # clipped off the axis: face the camera from where the board now is
-            R = facing(p + R @ c_f)
-        b = p + R @ c_f
+            inside = np.clip(p, lo, hi)
+            outside = float(np.linalg.norm(p - inside))
+            for _ in range(3):  # clipped off the axis: face the camera from where the board now is
+                R = facing(inside + R @ c_f)
+            b = inside + R @ c_f
+            candidates.append((outside * 10.0 + abs(float(np.linalg.norm(b - eye)) - config.distance), inside, R, b))
+        candidates.sort(key=lambda c: c[0])
+        chosen = candidates[0]
+        if reachable is not None:  # the first the arm can reach, in order of preference
+            chosen = next((c for c in candidates[:12] if reachable(make_pose(c[2], c[1]))), chosen)
+        _, p, R, b = chosen
     distance = float(np.linalg.norm(b - eye))
     if distance > detection_range(board, K):
         raise BoardOutOfRangeError(out_of_range_message(distance, K, board, CameraRole.THIRD_PERSON))
@@ -505,11 +508,13 @@ def start_above_board(
     config: StartConfig | None = None,
     safety: SafetyConfig | None = None,
     position: FloatArray | None = None,
+    reachable: Callable[[FloatArray], bool] | None = None,
 ) -> FloatArray:
     """Eye-in-hand: a start ``T_base_flange`` that puts the wrist camera (rough mount ``T_flange_cam``) about
     ``config.distance`` above the board's centre (base frame, on the table), looking straight down at it.
 
-    With ``position`` the flange goes there, turned so the camera looks at the board's centre.
+    With ``position`` the flange goes there, turned so the camera looks at the board's centre. ``reachable``
+    as for :func:`start_facing_camera`.
     """
     config = config or StartConfig()
     safety = safety or SafetyConfig()
@@ -536,17 +541,17 @@ def start_above_board(
             T[:3, 3] = p
         eye = p + T[:3, :3] @ t_fc
     else:
-        best: tuple[float, FloatArray] | None = None
-        for t in np.linspace(config.min_distance, max(config.distance, detection_range(board, K)), 60):
+        options: list[tuple[float, FloatArray]] = []
+        for t in np.linspace(config.min_distance, max(config.distance, detection_range(board, K)), 40):
             T = flange_for(b + np.array([0.0, 0.0, t]))
-            p = T[:3, 3]
-            outside = float(np.linalg.norm(p - np.clip(p, lo, hi)))
-            score = outside * 10.0 + abs(t - config.distance)
-            if best is None or score < best[0]:
-                best = (score, T)
-        assert best is not None
-        T = best[1]
-        T[:3, 3] = np.clip(T[:3, 3], lo, hi)
+            inside = np.clip(T[:3, 3], lo, hi)
+            outside = float(np.linalg.norm(T[:3, 3] - inside))
+            T[:3, 3] = inside
+            options.append((outside * 10.0 + abs(t - config.distance), T))
+        options.sort(key=lambda o: o[0])
+        T = options[0][1]
+        if reachable is not None:
+            T = next((o[1] for o in options[:12] if reachable(o[1])), T)
         eye = T[:3, 3] + T[:3, :3] @ t_fc
     distance = float(np.linalg.norm(b - eye))
     if distance > detection_range(board, K):

@@ -254,7 +254,7 @@ PLACEMENTS = {
         "--third-person-pose",
         look_at_pose((1.0, 0.95, 0.95), (0.4, 0.0, 0.15)),
     ),
-    "third_person yawed 30 deg": ("third_person", "--third-person-pose", _yawed(30.0)),
+    "third_person yawed 30 deg": ("third_person", "--third-person-pose", _yawed(-30.0)),
     "wrist turned 90 deg": (
         "wrist",
         "--wrist-mount",

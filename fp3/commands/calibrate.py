@@ -168,6 +168,16 @@ def _board(cmd: Board) -> int:
     return 0
 
 
+def _reachable(twin):
+    """An IK check from the twin's current joints (more iterations than one control tick gets): can the arm
+    get its flange to ``T``?"""
+    from robot.kinematics import IKConfig, PandaKinematics
+
+    kinematics = PandaKinematics(IKConfig(max_iterations=300))
+    q0 = twin.world.q_arm.copy()
+    return lambda T: kinematics.inverse(T, q0).converged
+
+
 def _run_sim(cmd: Run) -> int:
     import numpy as np
 
@@ -230,6 +240,7 @@ def _run_sim(cmd: Run) -> int:
                         config=start_config,
                         safety=env.robot.safety.config,
                         position=position,
+                        reachable=_reachable(twin),
                     )
                 else:
                     w, h = twin_board.printed_size
@@ -242,6 +253,7 @@ def _run_sim(cmd: Run) -> int:
                         config=start_config,
                         safety=env.robot.safety.config,
                         position=position,
+                        reachable=_reachable(twin),
                     )
                 collected, result = calibrate(
                     env,
@@ -602,6 +614,7 @@ def _verify_sim(cmd: Verify) -> int:
                             K=wrist.K,
                             board=board,
                             safety=env.robot.safety.config,
+                            reachable=_reachable(twin),
                         )
                     except BoardOutOfRangeError as exc:
                         print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
