@@ -91,6 +91,9 @@ def test_real_verify_reads_once_moves_nothing_and_reports(fake_polymetis, fake_z
     # verified, so nothing passes
     assert "no third_person cloud point lies near the gripper model" in out
     assert rc == 1, out
-    assert "third_person: FAIL" in out and "not verified: 0 of its cloud points lie on the robot" in out
+    import re
+
+    assert "third_person: FAIL" in out
+    assert re.search(r"not verified: \d+ of its cloud points lie on the robot \(< 500\)", out), out
     assert "verify: FAIL" in out
     assert robot.commands == []
