@@ -16,6 +16,7 @@ from typing import Annotated, Literal, Union
 import tyro
 
 from calibration.board import BoardConfig
+from fp3.commands._placement import TwinPlacement
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +41,7 @@ class Board:
 
 
 @dataclasses.dataclass(frozen=True)
-class Run:
+class Run(TwinPlacement):
     """Calibrate one camera: the arm moves through poses with the board in view; solve; validate; save."""
 
     robot: Literal["sim", "real"] = "sim"
@@ -64,10 +65,23 @@ class Run:
     """largest flange rotation from the start pose (rad)"""
     method: str = "auto"
     """hand-eye method: auto (compare all, keep the most consistent), tsai, park, horaud, andreff, daniilidis, shah, li"""
-    max_translation_mm: float = 10.0
+    max_translation_mm: float = 5.0
     """refuse when the held-out flange-position RMS error exceeds this (mm)"""
-    max_rotation_deg: float = 1.0
+    max_rotation_deg: float = 0.5
     """refuse when the held-out flange-rotation RMS error exceeds this (deg)"""
+    max_scale_error: float = 0.01
+    """refuse when the board's printed size (measured by the depth camera, or with a ruler) differs from the
+    declared one by more than this fraction"""
+    square_measured_mm: float | None = None
+    """real: the length of one printed square as measured with a ruler (mm); without it `run` asks"""
+    prior_pose: tuple[float, float, float, float, float, float] | None = None
+    """a rough pose of the camera (6 numbers, as a calibration file's "pose"; T_base_cam or T_flange_cam; a
+    few cm and degrees off is fine): the views then pivot on the board's centre. sim: default the twin's
+    placement"""
+    start_distance: float = 0.45
+    """sim: the start pose puts the board this far (m) from the camera, facing it"""
+    twin_print_scale: float = 1.0
+    """sim: render the board printed at this fraction of its declared size (to see the scale check refuse)"""
     force: bool = False
     """save even when outside the thresholds (the file records that it was forced)"""
     width: int = 1280
@@ -75,7 +89,9 @@ class Run:
     height: int = 720
     """sim: render height"""
     start: tuple[float, float, float] | None = None
-    """start flange position (m, base frame), flange pointing down; default: a pose that shows the board"""
+    """sim: start flange position (m, base frame), turned so the board faces the camera; default: the board
+    --start-distance from the camera along its optical axis (third_person) or the camera that far above
+    the table's board (wrist)"""
     seed: int = 0
     """of the pose set and the validation split"""
 
@@ -101,12 +117,14 @@ def _check_run_options(cmd: Run) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
-class Verify:
-    """Check the saved calibration: each cloud against the gripper model, and the two clouds against each other."""
+class Verify(TwinPlacement):
+    """Check the saved calibration: PASS or FAIL per camera, from each cloud against the robot model, the board
+    seen by both cameras, and the two clouds against each other (exits 1 on FAIL)."""
 
     robot: Literal["sim", "real"] = "sim"
-    """``sim``: the twin moves the gripper into view; ``real``: the robot of ``--config`` is only read (put the
-    gripper where both cameras see it first; nothing moves)"""
+    """``sim``: the twin of the calibration file's camera placements, the arm moved so the wrist camera looks
+    at a board that the third-person camera sees too; ``real``: the robot of ``--config`` is only read (lay
+    the board flat where both cameras see it and put the arm in the third-person view first; nothing moves)"""
     config: str = ""
     """real: the site config (TOML)"""
     file: str = ""
@@ -117,6 +135,13 @@ class Verify:
     """sim: render width"""
     height: int = 720
     """sim: render height"""
+    board: BoardConfig = dataclasses.field(default_factory=BoardConfig)
+    """the board both cameras see (real: the one on the table; sim: when too small for the third-person camera's
+    distance, a board with larger squares is laid on the twin's table instead, and named)"""
+    max_translation_mm: float = 2.5
+    """FAIL a camera whose checks imply an error above this (mm; half the 5 mm a calibration is held to)"""
+    max_rotation_deg: float = 0.25
+    """FAIL a camera whose checks imply a rotation error above this (deg)"""
     view: bool = False
     """serve the fused cloud over the robot model in viser and wait for Ctrl-C"""
     port: int = 8080
@@ -139,6 +164,14 @@ def main(config: Config) -> int:
     cmd = config.command
     if isinstance(cmd, Board):
         return _board(cmd)
+    misprint = isinstance(cmd, Run) and cmd.twin_print_scale != 1.0
+    if cmd.robot == "real" and (cmd.placement_given() or misprint):
+        print(
+            "fp3 calibrate: --third-person-pose, --wrist-mount, --scene and --twin-print-scale place the twin's "
+            "cameras and board (--robot sim); the real ones are where they are",
+            file=sys.stderr,
+        )
+        return 2
     if isinstance(cmd, Run):
         if problem := _check_run_options(cmd):
             print(f"fp3 calibrate: {problem}; nothing was moved", file=sys.stderr)
@@ -162,30 +195,48 @@ def _board(cmd: Board) -> int:
     return 0
 
 
-# sim start poses that show the board well: the gripper's board ~0.5 m from the third-person camera, the
-# wrist camera ~0.4 m above the table's board
-_SIM_START = {"third_person": (0.60, 0.28, 0.50), "wrist": (0.50, 0.0, 0.42)}
+def _reachable(twin):
+    """An IK check from the twin's current joints (more iterations than one control tick gets): can the arm
+    get its flange to ``T``?"""
+    from robot.kinematics import IKConfig, PandaKinematics
+
+    kinematics = PandaKinematics(IKConfig(max_iterations=300))
+    q0 = twin.world.q_arm.copy()
+    return lambda T: kinematics.inverse(T, q0).converged
 
 
 def _run_sim(cmd: Run) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
-    from calibration.procedure import MoveConfig, PoseSetConfig, calibrate
+    from calibration.procedure import (
+        MoveConfig,
+        PoseSetConfig,
+        StartConfig,
+        calibrate,
+        start_above_board,
+        start_facing_camera,
+    )
     from calibration.solve import SolveConfig
     from calibration.twin_board import GripperBoard, TableBoard, TwinBoardConfig
-    from robot.geometry import make_pose, pose_error
+    from fp3.commands._placement import PlacementError
+    from robot.errors import ConfigError
+    from robot.geometry import cartesian_position_from_pose, pose_error, pose_from_cartesian_position
     from robot.sim import Twin, TwinConfig
     from robot.types import CameraRole
 
     role = CameraRole(cmd.camera)
     if _check_file(cmd.file or "calibration.json") is None:
         return 2
-    twin_board = TwinBoardConfig(board=cmd.board)
+    try:
+        scene = cmd.scene_config()
+        twin_board = TwinBoardConfig(board=cmd.board, print_scale=cmd.twin_print_scale)
+    except (PlacementError, ValueError) as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return 2
     placement = (
         GripperBoard(config=twin_board) if role is CameraRole.THIRD_PERSON else TableBoard(config=twin_board)
     )
-    start = make_pose(np.diag([1.0, -1.0, -1.0]), cmd.start or _SIM_START[cmd.camera])
     solve = SolveConfig(
         method=cmd.method,
         seed=cmd.seed,
@@ -194,21 +245,65 @@ def _run_sim(cmd: Run) -> int:
     )
     poses = PoseSetConfig(n_views=cmd.views, max_rotation=cmd.max_rotation, seed=cmd.seed)
     move = MoveConfig(settle_ticks=max(1, round(cmd.settle_s * 15.0)))
-    with Twin(TwinConfig(width=cmd.width, height=cmd.height), edit_spec=placement.edit) as twin:
+    try:
+        twin = Twin(TwinConfig(width=cmd.width, height=cmd.height, scene=scene), edit_spec=placement.edit)
+    except ConfigError as exc:
+        print(f"fp3 calibrate: {exc}", file=sys.stderr)
+        return 2
+    with twin:
+        true = twin.true_T_base_cam(role) if role is CameraRole.THIRD_PERSON else twin.true_T_flange_cam()
+        # the prior a user gives of where they put the camera; in the twin, its placement
+        prior = pose_from_cartesian_position(cmd.prior_pose) if cmd.prior_pose is not None else true
+        camera = next(c for c in twin.cameras if c.role is role)
+        start_config = StartConfig(distance=cmd.start_distance)
+        position = None if cmd.start is None else np.asarray(cmd.start, float)
         with twin.env(roles=(role,)) as env:
             try:
+                if role is CameraRole.THIRD_PERSON:
+                    start = start_facing_camera(
+                        prior,
+                        board_centre_in_flange=placement.centre_in_flange,
+                        board_normal_in_flange=placement.normal_in_flange,
+                        K=camera.K,
+                        board=cmd.board,
+                        config=start_config,
+                        safety=env.robot.safety.config,
+                        position=position,
+                        reachable=_reachable(twin),
+                    )
+                else:
+                    w, h = twin_board.printed_size
+                    centre = (placement.T_base_board @ np.array([w / 2, h / 2, 0.0, 1.0]))[:3]
+                    start = start_above_board(
+                        prior,
+                        board_centre=centre,
+                        K=camera.K,
+                        board=cmd.board,
+                        config=start_config,
+                        safety=env.robot.safety.config,
+                        position=position,
+                        reachable=_reachable(twin),
+                    )
                 collected, result = calibrate(
-                    env, role, start, board=cmd.board, poses=poses, solve=solve, move=move
+                    env,
+                    role,
+                    start,
+                    board=cmd.board,
+                    poses=poses,
+                    solve=solve,
+                    move=move,
+                    prior=prior,
+                    max_scale_error=cmd.max_scale_error,
                 )
             except CalibrationError as exc:
                 print(f"fp3 calibrate: {exc}", file=sys.stderr)
                 return REFUSED
-            true = twin.true_T_base_cam(role) if role is CameraRole.THIRD_PERSON else twin.true_T_flange_cam()
     print(collected.report())
     print(result.report())
     dp, dr = pose_error(result.X, true)
     print(f"twin ground truth: error {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg")
-    return _save(cmd, collected, result, cmd.file or "calibration.json")
+    twin_pose = tuple(cartesian_position_from_pose(true))
+    return _save(cmd, collected, result, cmd.file or "calibration.json", twin_pose=twin_pose)
 
 
 def _check_file(file: str):
@@ -227,7 +322,7 @@ def _check_file(file: str):
         return None
 
 
-def _save(cmd: Run, collected, result, file: str) -> int:
+def _save(cmd: Run, collected, result, file: str, twin_pose=None) -> int:
     from calibration.errors import CalibrationError
     from calibration.store import CalibrationStore, entry_from_result
 
@@ -239,6 +334,7 @@ def _save(cmd: Run, collected, result, file: str) -> int:
             image_size=collected.image_size,
             duration_s=collected.seconds,
             force=cmd.force,
+            twin_pose=twin_pose,
         )
         store = CalibrationStore.load_or_empty(file)
     except CalibrationError as exc:
@@ -270,9 +366,11 @@ def _run_real(cmd: Run) -> int:
 
     from calibration.errors import CalibrationError
     from calibration.procedure import MoveConfig, PoseSetConfig, calibrate, move_to
+    from calibration.scale import check_ruler
     from calibration.solve import SolveConfig
     from robot.env import EnvConfig, RobotEnv
     from robot.errors import RobotError
+    from robot.geometry import pose_from_cartesian_position
     from robot.mounts import CameraMount
     from robot.site_config import load_site_config
     from robot.types import CameraRole
@@ -318,6 +416,27 @@ def _run_real(cmd: Run) -> int:
         if answer.strip().lower() not in ("y", "yes"):
             print("nothing was done")
             return REFUSED
+    measured = cmd.square_measured_mm
+    if measured is None and not cmd.yes:
+        try:
+            text = input(
+                f"measure one printed square with a ruler: its length in mm (Enter: it is "
+                f"{cmd.board.square_length * 1000:g} mm)? "
+            ).strip()
+        except EOFError:
+            text = ""
+        try:
+            measured = float(text) if text else cmd.board.square_length * 1000
+        except ValueError:
+            print(f"fp3 calibrate: {text!r} is not a length in mm; nothing was done", file=sys.stderr)
+            return 2
+    if measured is not None:
+        why = check_ruler(measured, declared_square_m=cmd.board.square_length, max_error=cmd.max_scale_error)
+        if why:
+            print(f"fp3 calibrate: {why}; nothing was done", file=sys.stderr)
+            return REFUSED
+    else:
+        print("note: no ruler measurement (--square-measured-mm): the board's size is checked by depth only")
     # the camera's pose is what is being found: the env needs a placeholder that no observation uses here
     env = RobotEnv(
         robot=site.make_robot(),
@@ -337,7 +456,15 @@ def _run_real(cmd: Run) -> int:
         with env:
             start = env.robot.state().T_base_flange.copy()
             collected, result = calibrate(
-                env, role, start, board=cmd.board, poses=poses, solve=solve, move=move
+                env,
+                role,
+                start,
+                board=cmd.board,
+                poses=poses,
+                solve=solve,
+                move=move,
+                prior=None if cmd.prior_pose is None else pose_from_cartesian_position(cmd.prior_pose),
+                max_scale_error=cmd.max_scale_error,
             )
             move_to(env, start, move)  # back where the operator left it
     except (CalibrationError, RobotError) as exc:
@@ -376,7 +503,8 @@ def _load_mounts(cmd: Verify, file: str, serials=None):
     return store.mounts(roles, serials=serials, max_age_s=cmd.max_age_hours * 3600)
 
 
-def _print_report(report) -> None:
+def _print_report(report) -> int:
+    """Print the figures and the verdict per camera; the exit status (REFUSED on any FAIL)."""
     for line in report.lines():
         print(line)
     for role, g in report.gripper.items():
@@ -384,6 +512,12 @@ def _print_report(report) -> None:
             print(
                 f"note: no {role.value} cloud point lies near the gripper model: is the gripper in that view?"
             )
+    verdicts = report.verdicts()
+    for verdict in verdicts.values():
+        print(verdict.line())
+    failed = [v.role.value for v in verdicts.values() if not v.passed]
+    print("verify: FAIL (" + ", ".join(failed) + ")" if failed else "verify: PASS")
+    return REFUSED if failed else 0
 
 
 def _verify_real(cmd: Verify) -> int:
@@ -422,12 +556,22 @@ def _verify_real(cmd: Verify) -> int:
         return REFUSED
     model = RobotModel()
     report, clouds = verify_observation(
-        obs, model, stride=2 if max(f.width for f in obs.frames.values()) > 640 else 1
+        obs,
+        model,
+        stride=2 if max(f.width for f in obs.frames.values()) > 640 else 1,
+        board=cmd.board,
+        thresholds=_thresholds(cmd),
     )
-    _print_report(report)
+    rc = _print_report(report)
     if cmd.view:
         _serve(show(clouds, model.points(obs.robot.joint_positions), port=cmd.port), cmd.port)
-    return 0
+    return rc
+
+
+def _thresholds(cmd: Verify):
+    from calibration.verify import VerifyThresholds
+
+    return VerifyThresholds(max_translation_mm=cmd.max_translation_mm, max_rotation_deg=cmd.max_rotation_deg)
 
 
 def _serve(server, port: int) -> None:
@@ -443,35 +587,144 @@ def _serve(server, port: int) -> None:
         server.stop()
 
 
+def _verify_scene(cmd: Verify, store):
+    """The twin's scene: the placements the calibration file recorded (or the options'); and where it came from."""
+    import dataclasses as dc
+
+    from robot.sim.scene import SceneConfig
+    from robot.types import CameraRole
+
+    if cmd.placement_given():
+        return cmd.scene_config(), "the command-line placement"
+    changes, said = {}, []
+    for entry in store.entries.values():
+        if entry.twin_pose is not None:
+            field = "third_person_pose" if entry.role is CameraRole.THIRD_PERSON else "wrist_pose_in_flange"
+            changes[field] = tuple(entry.twin_pose)
+            said.append(entry.role.value)
+    where = f"the calibration file's twin placement ({', '.join(said)})" if said else "the default placement"
+    return dc.replace(SceneConfig(), **changes), where
+
+
+def _board_spot(twin, board, margin: float = 0.15):
+    """Table spots (centre x, y) for the verify board that the third-person camera sees, nearest first, with
+    the board to use there (``board`` or one with larger squares when the camera is too far for it)."""
+    import numpy as np
+
+    from calibration.procedure import board_for_distance, detection_range
+    from robot.types import CameraRole
+
+    cam = next(c for c in twin.cameras if c.role is CameraRole.THIRD_PERSON)
+    K, W, H = cam.K, cam.config.width, cam.config.height
+    T_cam_base = np.linalg.inv(twin.true_T_base_cam(CameraRole.THIRD_PERSON))
+    spots = []
+    for x in np.arange(0.35, 0.71, 0.05):
+        for y in np.arange(-0.35, 0.36, 0.05):
+            p = T_cam_base @ np.array([x, y, 0.0, 1.0])
+            if p[2] <= 0.3:
+                continue
+            u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+            if margin * W < u < (1 - margin) * W and margin * H < v < (1 - margin) * H:
+                spots.append((float(np.linalg.norm(p[:3])), float(x), float(y)))
+    out = []
+    for d, x, y in sorted(spots):
+        # a table board can be large: enough squares that a few hidden by the arm still leave plenty
+        use = (
+            board
+            if detection_range(board, K) >= 1.1 * d
+            else board_for_distance(1.1 * d, K, board, min_squares=(7, 5))
+        )
+        out.append(((x, y), use))
+    return out
+
+
 def _verify_sim(cmd: Verify) -> int:
     import numpy as np
 
     from calibration.errors import CalibrationError
-    from calibration.procedure import move_to
+    from calibration.procedure import (
+        BoardOutOfRangeError,
+        StartConfig,
+        move_to,
+        start_above_board,
+        start_facing_camera,
+    )
+    from calibration.store import CalibrationStore
+    from calibration.twin_board import GripperBoard, TableBoard, TwinBoardConfig
     from calibration.verify import RobotModel, show, verify_observation
+    from fp3.commands._placement import PlacementError
+    from robot.errors import ConfigError
     from robot.geometry import make_pose, pose_error
     from robot.sim import Twin, TwinConfig
+    from robot.types import CameraRole
 
+    file = cmd.file or "calibration.json"
     try:
-        mounts = _load_mounts(cmd, cmd.file or "calibration.json")
+        mounts = _load_mounts(cmd, file)
+        scene, where = _verify_scene(cmd, CalibrationStore.load(file))
         roles = tuple(mounts)
-    except CalibrationError as exc:
+        with Twin(TwinConfig(width=cmd.width, height=cmd.height, scene=scene)) as bare:
+            spots = _board_spot(bare, cmd.board)
+    except (CalibrationError, PlacementError, ConfigError) as exc:
         print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
-        return REFUSED
+        return REFUSED if isinstance(exc, CalibrationError) else 2
+    print(f"twin scene: cameras at {where}")
     model = RobotModel()
-    with Twin(TwinConfig(width=cmd.width, height=cmd.height)) as twin:
-        with twin.env(mounts=mounts, roles=roles) as env:
-            # the gripper in view of the third-person camera, fingertips in view of the wrist camera
-            move_to(env, make_pose(np.diag([1.0, -1.0, -1.0]), [0.5, 0.1, 0.35]))
-            obs = env.observe()
+    attempt = None
+    for (x, y), board in spots[:3] or [((0.5, 0.0), cmd.board)]:
+        placement = TableBoard(config=TwinBoardConfig(board=board), centre=(x, y))
+        config = TwinConfig(width=cmd.width, height=cmd.height, scene=scene)
+        with Twin(config, edit_spec=placement.edit) as twin:
             truth = twin.true_mounts()
-        report, clouds = verify_observation(obs, model, stride=1 if cmd.width <= 640 else 2)
+            wrist = next(c for c in twin.cameras if c.role is CameraRole.WRIST)
+            with twin.env(mounts=mounts, roles=roles) as env:
+                if CameraRole.WRIST in mounts:
+                    # the wrist camera (as calibrated) looking down at the board; the arm in the third-person view
+                    try:
+                        target = start_above_board(
+                            mounts[CameraRole.WRIST].T_parent_cam,
+                            board_centre=[x, y, 0.0],
+                            K=wrist.K,
+                            board=board,
+                            safety=env.robot.safety.config,
+                            reachable=_reachable(twin),
+                        )
+                    except BoardOutOfRangeError as exc:
+                        print(f"fp3 calibrate verify: {exc}", file=sys.stderr)
+                        continue
+                else:  # the gripper facing the third-person camera (as calibrated), well inside its view
+                    gb = GripperBoard()
+                    try:
+                        target = start_facing_camera(
+                            mounts[CameraRole.THIRD_PERSON].T_parent_cam,
+                            board_centre_in_flange=gb.centre_in_flange,
+                            board_normal_in_flange=gb.normal_in_flange,
+                            K=next(c for c in twin.cameras if c.role is CameraRole.THIRD_PERSON).K,
+                            board=board,
+                            config=StartConfig(distance=0.6),
+                            safety=env.robot.safety.config,
+                        )
+                    except BoardOutOfRangeError:  # only the arm has to be seen: any pose in the view does
+                        target = make_pose(np.diag([1.0, -1.0, -1.0]), [0.5, 0.1, 0.35])
+                move_to(env, target)
+                obs = env.observe()
+            report, clouds = verify_observation(
+                obs, model, stride=1 if cmd.width <= 640 else 2, board=board, thresholds=_thresholds(cmd)
+            )
+        attempt = (report, clouds, obs, board, (x, y), truth)
+        if report.board is not None or len(roles) < 2:
+            break
+    if attempt is None:
+        return REFUSED
+    report, clouds, obs, board, (x, y), truth = attempt
+    if len(roles) == 2:
+        print(f"board on the twin's table at ({x:.2f}, {y:.2f}) m: {board.describe()}")
     for role, mount in mounts.items():
         dp, dr = pose_error(mount.T_parent_cam, truth[role].T_parent_cam)
         print(
             f"{role.value:>12s} calibration vs twin ground truth: {dp * 1000:.2f} mm, {np.rad2deg(dr):.3f} deg"
         )
-    _print_report(report)
+    rc = _print_report(report)
     if cmd.view:
         _serve(show(clouds, model.points(obs.robot.joint_positions), port=cmd.port), cmd.port)
-    return 0
+    return rc

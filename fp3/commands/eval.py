@@ -19,12 +19,14 @@ import dataclasses
 import sys
 from typing import Literal
 
+from fp3.commands._placement import TwinPlacement
+
 #: what an eval writes into --out (an --out holding any of them is an earlier eval)
 EVAL_FILES = ("trials.jsonl", "trials.csv", "results.md", "results.csv")
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(TwinPlacement):
     checkpoint: str = ""
     """policy checkpoint (our checkpoint folder or a released FP3 .pth); needed with --policy checkpoint"""
     task: str = "clean_table"
@@ -73,6 +75,10 @@ def main(config: Config) -> int:
     from robot.paths import check_output_dir
     from robot.sim.tasks import TASKS
 
+    placement_error = config.placement_problem("fp3 eval")
+    if placement_error:
+        print(placement_error, file=sys.stderr)
+        return 2
     if config.task not in TASKS:
         print(f"fp3 eval: unknown task {config.task!r}; tasks: {sorted(TASKS)}", file=sys.stderr)
         return 2
@@ -90,6 +96,7 @@ def main(config: Config) -> int:
             width=config.width,
             height=config.height,
             record_rollouts=config.record_rollouts,
+            scene=config.scene_config() if config.placement_given() else None,
             # the scripted policies read the true state: render only when something looks at the frames
             cameras=("third_person", "wrist")
             if config.policy == "checkpoint" or config.record_rollouts
