@@ -166,7 +166,7 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
         a = model.sample(_obs(), noise=noise)
         b = merged.sample(_obs(), noise=noise)
     assert torch.allclose(a, b, atol=2e-5), (a - b).abs().max()
-    assert main(["export", "--checkpoint", str(ck), "--out", str(tmp_path / "x")]) == 1  # needs --merge-lora
+    assert main(["export", "--checkpoint", str(ck), "--out", str(tmp_path / "x")]) == 2  # needs --merge-lora
 
 
 @pytest.mark.slow

@@ -241,11 +241,11 @@ def test_cli_reports_an_empty_manifest_without_a_traceback(tmp_path, capsys):
 
     m = tmp_path / "manifest.json"
     m.write_text("[]")
-    assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 1
+    assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 2
     err = capsys.readouterr().err
     assert "lists no episodes" in err and "Traceback" not in err
     m.write_text(json.dumps([{"path": "gone/trajectory_pcd.h5", "lang": "x", "train": True}]))
-    assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 1
+    assert main(["train", "--manifest", str(m), "--out", str(tmp_path / "run"), "--model", "tiny"]) == 2
     err = capsys.readouterr().err
     assert "missing: " in err and "gone/trajectory_pcd.h5" in err and "Traceback" not in err
 

@@ -104,7 +104,7 @@ def main(config: Config) -> int:
         out = export(config)
     except (TrainingError, CheckpointError, ValueError) as e:
         print(f"fp3 export: {e}", file=sys.stderr)
-        return 1
+        return 2
     import json
     from pathlib import Path
 

@@ -46,8 +46,9 @@ def run(config, *, command: str) -> int:
     try:
         result = run_training(train_config(config), base=config.base, allow_pickle=config.allow_pickle)
     except (TrainingError, DataError, CheckpointError, ConfigError, ValueError) as e:
+        # the CLI's exit status for a refusal with a one-line reason (fp3.cli)
         print(f"fp3 {command}: {e}", file=sys.stderr)
-        return 1
+        return 2
     except KeyboardInterrupt:
         print(
             f"fp3 {command}: interrupted; the last complete checkpoint in {config.out}/checkpoints is intact "
