@@ -145,7 +145,14 @@ def test_two_processes_match_one(reference, mode):
     w1 = load_file(str(root / "one" / "checkpoints" / "step_00000003" / "model.safetensors"))
     w2 = load_file(str(out / "checkpoints" / "step_00000003" / "model.safetensors"))
     # parameters agree; BatchNorm running statistics do not have to (each process sees its own micro-batches)
-    params = [k for k in w1 if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    # nor do the biases of the convolutions right before a BatchNorm: the BatchNorm removes them, so their exact
+    # gradient is zero and what they get is rounding noise, which AdamW scales up to full steps
+    params = [
+        k
+        for k in w1
+        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))
+        and not k.endswith(("first_conv.0.bias", "second_conv.0.bias"))
+    ]
     assert len(params) > 100
     assert max(float((w1[k] - w2[k]).abs().max()) for k in params) < 1e-5
 

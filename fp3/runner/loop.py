@@ -224,7 +224,12 @@ class _InferenceWorker:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        self._thread.join(timeout=0.5)
+        # a chunk in flight cannot be interrupted: let it finish (one chunk's time), or the interpreter may exit
+        # while the thread is inside torch, which aborts the process ("terminate called without an active
+        # exception", seen on a loaded machine with the old 0.5 s bound)
+        self._thread.join(timeout=30.0)
+        if self._thread.is_alive():
+            log.warning("the inference thread did not finish its chunk within 30 s of the loop's end")
 
     def _run(self) -> None:
         while True:
