@@ -1,7 +1,8 @@
 """Benchmark of an FP3 training step: samples per second, peak memory, and the paper's run time extrapolated.
 
 Run: python bench/train.py [--quick]; python bench/train.py --recipe [--quick] for the clean_table recipe, whole
-(data loading included), before and after issue 14, idle and beside a CPU-bound process.
+(data loading included): before issue 14 on the code before it, and now, as the machine is and beside a
+CPU-bound process.
 
 A "sample" is one dataset window (To = 2 frames of two 4000-point clouds, a 16-step chunk) noised K = 8 times,
 as in pre-training. Each row times the whole optimiser step the loop runs (per-item noise, forward, backward,
@@ -117,7 +118,7 @@ def bench(
 
 
 def conv1d_patch_forward(net, groups: torch.Tensor) -> torch.Tensor:
-    """Point-BERT's / Uni3D's own MiniPointNet forward: kernel-1 Conv1d on (B*G, C, M), the baseline."""
+    """Point-BERT's / Uni3D's own MiniPointNet forward: kernel-1 Conv1d on (B*G, C, M), the first baseline."""
     B, G, M, C = groups.shape
     f = net.first_conv(groups.reshape(B * G, M, C).transpose(1, 2))
     g = f.max(dim=2, keepdim=True).values
@@ -125,28 +126,71 @@ def conv1d_patch_forward(net, groups: torch.Tensor) -> torch.Tensor:
     return f.max(dim=2).values.reshape(B, G, net.out_dim)
 
 
-def bench_patch_encoder(*, repeats: int) -> tuple[float, float, float]:
-    """(ms ours, ms Conv1d baseline, max |difference|): forward + backward of tiny's mini-PointNet on one
-    micro-batch of 16 items (16 x 2 frames x 2 views = 64 clouds of 64 groups x 16 points), train mode."""
+def concat_patch_forward(net, groups: torch.Tensor) -> torch.Tensor:
+    """Our forward before the split of ``second_conv``'s first layer: matmuls on (rows, channels), with the
+    group's max concatenated to every point (the second baseline)."""
+    from fp3.model.uni3d import _pointwise
+
+    B, G, M, C = groups.shape
+    f = _pointwise(net.first_conv, groups.reshape(B * G * M, C)).reshape(B * G, M, -1)
+    g = f.max(dim=1, keepdim=True).values
+    f = torch.cat([g.expand(-1, M, -1), f], dim=2).reshape(B * G * M, -1)
+    f = _pointwise(net.second_conv, f).reshape(B * G, M, net.out_dim)
+    return f.max(dim=1).values.reshape(B, G, net.out_dim)
+
+
+def bench_patch_encoder(*, repeats: int) -> tuple[dict[str, float], float]:
+    """({variant: ms}, max |difference| to the Conv1d forward): forward + backward of tiny's mini-PointNet on
+    one micro-batch of 64 items (64 x 2 frames x 2 views = 256 clouds of 64 groups x 16 points), train mode."""
     from fp3.model import get_config
     from fp3.model.uni3d import MiniPointNet
 
     pe = get_config("tiny").point_encoder
     torch.manual_seed(0)
     net = MiniPointNet(pe.pointnet_dims).train()
-    groups = torch.randn(64, pe.num_group, pe.group_size, 6)
-    diff = (net(groups) - conv1d_patch_forward(net, groups)).abs().max().item()
+    groups = torch.randn(256, pe.num_group, pe.group_size, 6)
+    variants = {
+        "ours": net,
+        "concat": lambda x: concat_patch_forward(net, x),
+        "conv1d": lambda x: conv1d_patch_forward(net, x),
+    }
+    diff = max((f(groups) - conv1d_patch_forward(net, groups)).abs().max().item() for f in variants.values())
 
-    def ours() -> None:
-        net.zero_grad(set_to_none=True)
-        net(groups).square().mean().backward()
+    def step(forward):
+        def run() -> None:
+            net.zero_grad(set_to_none=True)
+            forward(groups).square().mean().backward()
 
-    def conv() -> None:
-        net.zero_grad(set_to_none=True)
-        conv1d_patch_forward(net, groups).square().mean().backward()
+        return run
 
-    t_ours, t_conv = time_steps([ours, conv], lambda: None, repeats=repeats, warmup=2)
-    return 1000 * t_ours, 1000 * t_conv, diff
+    ms = time_steps([step(f) for f in variants.values()], lambda: None, repeats=repeats, warmup=1)
+    return {k: 1000 * t for k, t in zip(variants, ms)}, diff
+
+
+def bench_fps(*, repeats: int) -> tuple[float, float]:
+    """(ms ours, ms the linalg.vector_norm loop before): FPS of tiny's 64 centres in one micro-batch's 256
+    clouds of 1024 points, and checks that both pick the same points."""
+    from fp3.model.uni3d import farthest_point_sample
+
+    def norm_fps(xyz: torch.Tensor, n: int) -> torch.Tensor:
+        B, N, _ = xyz.shape
+        dist = torch.full((B, N), 1e10)
+        farthest = torch.zeros(B, 1, 1, dtype=torch.long)
+        picks = []
+        for _ in range(n):
+            picks.append(farthest)
+            centre = torch.gather(xyz, 1, farthest.expand(B, 1, 3))
+            torch.minimum(dist, torch.linalg.vector_norm(xyz - centre, dim=-1), out=dist)
+            farthest = dist.argmax(-1).view(B, 1, 1)
+        return torch.cat(picks, dim=1).view(B, n)
+
+    xyz = torch.rand(256, 1024, 3, generator=torch.Generator().manual_seed(0))
+    if not torch.equal(farthest_point_sample(xyz, 64), norm_fps(xyz, 64)):
+        raise AssertionError("farthest_point_sample picks other points than the vector_norm loop")
+    t_ours, t_norm = time_steps(
+        [lambda: farthest_point_sample(xyz, 64), lambda: norm_fps(xyz, 64)], lambda: None, repeats=repeats, warmup=1
+    )
+    return 1000 * t_ours, 1000 * t_norm
 
 
 def fit_micro(name: str, device: torch.device, precision: str, sizes=(32, 16, 8, 4, 2)):
@@ -212,14 +256,26 @@ def main() -> None:
     )
     print("ratio: tiny vs the baseline in the same run; GPU rows vs large fp32 in the same run")
     print(headline)
-    t_ours, t_conv, diff = bench_patch_encoder(repeats=reps)
+    ms, diff = bench_patch_encoder(repeats=reps)
     print()
     print_table(
-        [("matmul on (rows, channels) (ours)", f"{t_ours:.1f}", f"{t_conv / t_ours:.2f}"),
-         ("kernel-1 Conv1d (Point-BERT, baseline)", f"{t_conv:.1f}", "1.00")],
-        ("tiny mini-PointNet, forward + backward, 64 clouds", "ms", "speed-up"),
+        [
+            ("(rows, channels) matmuls, global half once per group (ours)", f"{ms['ours']:.0f}", "1.00"),
+            ("(rows, channels) matmuls, max concatenated per point (before)", f"{ms['concat']:.0f}",
+             f"{ms['concat'] / ms['ours']:.2f}"),
+            ("kernel-1 Conv1d (Point-BERT)", f"{ms['conv1d']:.0f}", f"{ms['conv1d'] / ms['ours']:.2f}"),
+        ],
+        ("tiny mini-PointNet, forward + backward, 256 clouds", "ms", "x ours"),
     )
     print(f"same outputs: max |difference| {diff:.1e}")
+    t_fps, t_norm = bench_fps(repeats=reps)
+    print()
+    print_table(
+        [("squared distances on (B, 3, N) (ours)", f"{t_fps:.0f}", "1.00"),
+         ("linalg.vector_norm on (B, N, 3) (before)", f"{t_norm:.0f}", f"{t_norm / t_fps:.2f}")],
+        ("FPS, 64 of 1024 points, 256 clouds", "ms", "x ours"),
+    )
+    print("same picks")
 
 
 # ------------------------------------------------------------------------------------------ the recipe, whole
@@ -228,6 +284,8 @@ def main() -> None:
 RECIPE_BEFORE = {"n_points": 4000, "noise_samples": 8, "micro_batch": 32, "threads": "cores"}
 #: the recipe now: clouds converted at the 1024 points tiny encodes, K = 4, one micro-batch, threads from the load
 RECIPE_NOW = {"n_points": 1024, "noise_samples": 4, "micro_batch": 64, "threads": "auto"}
+#: the code before issue 14 (the parent of its first commit): "today's code" of the issue, the baseline
+CODE_BEFORE = "d8b4b52"
 
 
 def _burn(stop) -> None:  # pragma: no cover - runs in a child process
@@ -236,35 +294,64 @@ def _burn(stop) -> None:  # pragma: no cover - runs in a child process
         x = (x * 1103515245 + 12345) % 2**31
 
 
-def recipe_samples_per_s(recipe: dict, manifest: Path, out: Path, *, steps: int) -> float:
-    """Median samples/s of the logged windows after the first of a real ``fp3 train`` run (data loading,
-    per-item noise, forward, backward, AdamW, EMA), in a fresh process so the thread setting takes effect."""
+def checkout_code(ref: str, dest: Path) -> Path | None:
+    """The packages of commit ``ref`` of this repository extracted under ``dest`` (``git archive``), or None
+    when there is no git history here (a tarball) or no such commit."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        archive = subprocess.run(
+            ["git", "-C", str(repo), "archive", ref, "fp3", "robot", "teleop", "calibration", "viewer"],
+            check=True, capture_output=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    dest.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
+    return dest
+
+
+def recipe_samples_per_s(
+    recipe: dict, manifest: Path, out: Path, *, steps: int, code: Path | None = None
+) -> tuple[float, int]:
+    """(median samples/s of the logged steps after the first, CPU threads it ran on) of a real ``fp3 train``
+    run (data loading, per-item noise, forward, backward, AdamW, EMA) in a fresh process, so the thread setting
+    takes effect; ``code`` runs another version of the packages (put first on PYTHONPATH)."""
     import json
     import os
+    import re
     import subprocess
 
     env = dict(os.environ)
     env.pop("OMP_NUM_THREADS", None)
+    cores = len(os.sched_getaffinity(0))
     if recipe["threads"] == "cores":
-        env["OMP_NUM_THREADS"] = str(len(os.sched_getaffinity(0)))
+        env["OMP_NUM_THREADS"] = str(cores)
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
     cmd = [
         sys.executable, "-m", "fp3.cli", "train", "--manifest", str(manifest), "--out", str(out),
         "--model", "tiny", "--model-overrides",
         json.dumps({"proprio_angles": "sincos", "point_encoder": {"patch_dropout": 0.25}}),
         "--noise-samples", str(recipe["noise_samples"]), "--steps", str(steps), "--global-batch", "64",
-        "--micro-batch", str(recipe["micro_batch"]), "--num-workers", "1", "--ema", "--log-every", "3",
+        "--micro-batch", str(recipe["micro_batch"]), "--num-workers", "1", "--ema", "--log-every", "1",
         "--val-every", "0", "--action-eval-every", "0", "--save-every", str(steps), "--no-progress",
         "--no-tensorboard",
     ]  # fmt: skip
-    subprocess.run(cmd, check=True, env=env, capture_output=True)
+    run = subprocess.run(cmd, check=True, env=env, capture_output=True, text=True, cwd=code or None)
     rates = [json.loads(x)["train/samples_per_s"] for x in (out / "metrics.jsonl").read_text().splitlines()]
-    return float(np.median(rates[1:]))
+    threads = re.search(r"training on (\d+) CPU thread", run.stderr)
+    return float(np.median(rates[1:])), int(threads.group(1)) if threads else cores
 
 
-def bench_recipe(*, steps: int) -> None:
-    """The clean_table recipe before and now, side by side, on an idle machine and with one CPU-bound process
-    beside it (what a shared machine does), alternating so that load changes hit both alike."""
+def bench_recipe(*, steps: int, repeats: int) -> None:
+    """The clean_table recipe before issue 14 on the code before it (the baseline), the same recipe on
+    today's code, and the recipe now, side by side: as the machine is and with one CPU-bound process added
+    beside it (what a shared machine does), alternating so that load changes hit all alike. Each row prints
+    the 1-minute load average before it ran: "nothing added" is an idle machine only when that reads ~0."""
     import multiprocessing as mp
+    import os
     import tempfile
 
     from fp3.training.synthetic import write_synthetic_dataset
@@ -276,32 +363,48 @@ def bench_recipe(*, steps: int) -> None:
             n: write_synthetic_dataset(root / f"data{n}", n_train=8, n_val=0, length=40, n_points=n, seed=0)
             for n in (RECIPE_BEFORE["n_points"], RECIPE_NOW["n_points"])
         }
-        for load in ("idle", "one CPU-bound process beside it"):
+        old = checkout_code(CODE_BEFORE, root / "code-before")
+        variants = [
+            (f"before: code {CODE_BEFORE}, 4000 pts, K 8, micro 32, threads = cores", RECIPE_BEFORE, old),
+            ("before's recipe on today's code", RECIPE_BEFORE, None),
+            ("now: today's code, 1024 pts, K 4, micro 64, threads from load", RECIPE_NOW, None),
+        ]
+        if old is None:
+            print(f"no git history with {CODE_BEFORE} here: the baseline row is left out")
+            variants = variants[1:]
+        for added in ("nothing added", "one CPU-bound process added"):
+            load = f"{added} (load {os.getloadavg()[0]:.1f})"
             stop = mp.Event()
-            burner = mp.Process(target=_burn, args=(stop,), daemon=True) if load != "idle" else None
+            burner = mp.Process(target=_burn, args=(stop,), daemon=True) if added != "nothing added" else None
             if burner is not None:
                 burner.start()
             try:
-                got: dict[str, list[float]] = {"before": [], "now": []}
-                for rep in range(2):
-                    for name, recipe in (("before", RECIPE_BEFORE), ("now", RECIPE_NOW)):
-                        out = root / f"run-{name}-{rep}-{len(rows)}"
-                        got[name].append(
-                            recipe_samples_per_s(recipe, manifests[recipe["n_points"]], out, steps=steps)
+                got: list[list[float]] = [[] for _ in variants]
+                threads: list[set[int]] = [set() for _ in variants]
+                for rep in range(repeats):
+                    for i, (_, recipe, code) in enumerate(variants):
+                        out = root / f"run-{i}-{rep}-{len(rows)}"
+                        rate, n = recipe_samples_per_s(
+                            recipe, manifests[recipe["n_points"]], out, steps=steps, code=code
                         )
+                        got[i].append(rate)
+                        threads[i].add(n)
             finally:
                 if burner is not None:
                     stop.set()
                     burner.join()
-            before, now = float(np.median(got["before"])), float(np.median(got["now"]))
-            rows.append((load, "before (4000 pts, K 8, micro 32, threads = cores)", f"{before:.1f}", "1.00"))
-            rows.append((load, "now (1024 pts, K 4, micro 64, threads from load)", f"{now:.1f}", f"{now / before:.2f}"))
+            base = float(np.median(got[0]))
+            for (name, _, _), rates, ns in zip(variants, got, threads):
+                rate = float(np.median(rates))
+                rows.append((load, name, "/".join(map(str, sorted(ns))), f"{rate:.1f}", f"{rate / base:.2f}"))
     print()
-    print_table(rows, ("machine", "clean_table recipe, whole fp3 train step", "samples/s", "ratio"))
+    print_table(rows, ("machine", "clean_table recipe, whole fp3 train step", "threads", "samples/s", "ratio"))
+    print("ratio: against the first row of the same machine state")
 
 
 if __name__ == "__main__":
     if "--recipe" in sys.argv:
-        bench_recipe(steps=7 if "--quick" in sys.argv else 13)
+        quick = "--quick" in sys.argv
+        bench_recipe(steps=4 if quick else 8, repeats=1 if quick else 2)
     else:
         main()

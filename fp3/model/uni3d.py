@@ -32,7 +32,9 @@ def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool =
     if n > N:
         raise ValueError(f"farthest_point_sample: asked for {n} centres from a cloud of {N} points")
     xyz = xyz.float()
-    # distances (not squared: same argmax, one kernel fewer per step, which matters for the GPU launch count)
+    # squared distances (same argmax as the kernel's) summed over a (B, 3, N) copy: on CPU this is 2.2x faster
+    # than linalg.vector_norm over the last axis of size 3 (bench/train.py: FPS is ~12% of a tiny training step)
+    xyz_t = xyz.transpose(1, 2).contiguous()
     dist = torch.full((B, N), 1e10, device=xyz.device, dtype=xyz.dtype)
     if skip_near_origin:
         # -1 is below every real distance, so these points never win the argmax
@@ -41,8 +43,8 @@ def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool =
     picks = []
     for _ in range(n):
         picks.append(farthest)
-        centre = torch.gather(xyz, 1, farthest.expand(B, 1, 3))
-        torch.minimum(dist, torch.linalg.vector_norm(xyz - centre, dim=-1), out=dist)
+        offset = xyz_t - torch.gather(xyz_t, 2, farthest.view(B, 1, 1).expand(B, 3, 1))
+        torch.minimum(dist, offset.mul_(offset).sum(1), out=dist)
         farthest = dist.argmax(-1).view(B, 1, 1)
     return torch.cat(picks, dim=1).view(B, n)
 
@@ -111,9 +113,15 @@ class MiniPointNet(nn.Module):
         """(B, G, M, C) groups -> (B, G, out) tokens."""
         B, G, M, C = groups.shape
         f = _pointwise(self.first_conv, groups.reshape(B * G * M, C)).reshape(B * G, M, -1)
-        g = f.max(dim=1, keepdim=True).values
-        f = torch.cat([g.expand(-1, M, -1), f], dim=2).reshape(B * G * M, -1)
-        f = _pointwise(self.second_conv, f).reshape(B * G, M, self.out_dim)
+        g = f.max(dim=1).values
+        # The first conv of second_conv sees [global max, point feature]: W [g; f] + b = W_g g + W_f f + b. The
+        # global half is computed once per group, not once per point, and the (rows, 2 d1) concatenation is
+        # never built: the same maths in about 3/4 of the matmul work (bench/train.py, the mini-PointNet table).
+        conv, *rest = self.second_conv
+        w = conv.weight.squeeze(-1)
+        d1 = g.shape[-1]
+        f = F.linear(f, w[:, d1:]) + F.linear(g, w[:, :d1], conv.bias).unsqueeze(1)
+        f = _pointwise(nn.Sequential(*rest), f.reshape(B * G * M, -1)).reshape(B * G, M, self.out_dim)
         return f.max(dim=1).values.reshape(B, G, self.out_dim)
 
 
