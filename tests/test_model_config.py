@@ -153,3 +153,21 @@ def test_uni3d_l_names_map_onto_the_large_encoder(large_meta):
     assert ignored == ["logit_scale", "point_encoder.visual.head.weight"]
     assert set(mapped) == set(large_meta.point_encoders["wrist"].state_dict())
     assert "visual_blocks.23.mlp.fc1_g.weight" in mapped and mapped["cls_pos"].dtype == torch.float32
+
+
+def test_meta_build_gives_timm_eva_its_drop_path_floats_and_keeps_weights_on_meta():
+    """timm's EVA up to at least 1.0.19 calls ``Tensor.item()`` on ``torch.linspace`` while building: the meta build
+    gives that linspace a CPU tensor and nothing else (what timm 1.0.8 needs; checked by hand against it)."""
+    from fp3.model.uni3d import _linspace_on_cpu
+
+    with torch.device("meta"):
+        with pytest.raises(RuntimeError, match="meta"):
+            [x.item() for x in torch.linspace(0, 0.1, 4)]
+        with _linspace_on_cpu():
+            rates = [x.item() for x in torch.linspace(0, 0.1, 4)]
+            weight = torch.nn.Linear(3, 3).weight
+    assert rates == pytest.approx([0.0, 0.1 / 3, 0.2 / 3, 0.1])
+    assert weight.device.type == "meta"
+    with torch.device("meta"):
+        model = FP3Model(get_config("tiny"))
+    assert {p.device.type for p in model.parameters()} == {"meta"}

@@ -13,9 +13,12 @@ its state-dict keys and Uni3D's (after FP3's ``visual.`` -> ``visual_`` rename) 
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import nn
 import torch.nn.functional as F
+from torch.overrides import TorchFunctionMode
 
 from fp3.model.config import ConfigError, PointEncoderConfig
 
@@ -137,6 +140,18 @@ def _pointwise(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+class _linspace_on_cpu(TorchFunctionMode):
+    """``torch.linspace`` on the CPU inside a ``torch.device("meta")`` build: timm's EVA up to at least 1.0.19
+    turns its stochastic-depth rates into floats with ``Tensor.item()``, which a meta tensor cannot give (1.0.8,
+    1.0.12, 1.0.15 and 1.0.19 were seen to fail; 1.0.31 does not call it). Every other tensor stays on meta."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = dict(kwargs or {})
+        if func is torch.linspace:
+            kwargs["device"] = "cpu"
+        return func(*args, **kwargs)
+
+
 def build_timm_trunk(cfg: PointEncoderConfig) -> nn.Module:
     """The timm EVA/EVA02 model whose blocks and norms Uni3D uses (built without 2D weights).
 
@@ -151,7 +166,8 @@ def build_timm_trunk(cfg: PointEncoderConfig) -> nn.Module:
     if cfg.depth is not None:
         kwargs["depth"] = cfg.depth
     try:
-        trunk = timm.create_model(cfg.timm_model, **kwargs)
+        with _linspace_on_cpu() if torch.empty(()).device.type == "meta" else contextlib.nullcontext():
+            trunk = timm.create_model(cfg.timm_model, **kwargs)
     except TypeError as e:  # an unexpected keyword: not an EVA model
         raise ConfigError(
             f"point_encoder.timm_model {cfg.timm_model!r} is not a timm EVA/EVA02 model ({e})"
