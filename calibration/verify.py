@@ -7,8 +7,12 @@ Two figures, both in millimetres, measurable on the real robot as well as in the
   (sampled from the twin's MJCF of the Panda + 2F-85 at the measured joint positions); the median distance
   is about the depth noise when the extrinsics are right, and grows with their error.
 - **cross-camera agreement**: the median distance from each point of the wrist cloud to the nearest
-  point of the third-person cloud, over the points both see, and the rigid correction that a trimmed
-  point-to-point ICP (scipy KD-tree) would apply between them (open3d is not needed).
+  point of the third-person cloud, over the points both see, and the rigid correction that ICP would apply
+  between them.
+
+The ICP is open3d's (:func:`icp`): point-to-plane, with the robot model's own surface normals (from its
+meshes) and normals open3d estimates on a camera cloud, point-to-point where a target has too few points to
+estimate them. open3d is imported inside :func:`icp` only.
 
 :func:`show` puts the fused cloud over the robot model in a viser scene (127.0.0.1 by default).
 """
@@ -53,7 +57,8 @@ def observation_clouds(observation: Observation, *, stride: int = 1) -> dict[Cam
 
 
 class RobotModel:
-    """Surface points of the Panda + 2F-85 (the twin's MJCF) at given joint positions, gripper open.
+    """Surface points of the Panda + 2F-85 (the twin's MJCF) at given joint positions, gripper open, with
+    the mesh's normal at each (what point-to-plane ICP fits a camera cloud to).
 
     Only kinematics is used (no physics), so it serves the real robot too.
     """
@@ -81,29 +86,35 @@ class RobotModel:
                 body = m.body_parentid[body]
             return False
 
-        self._geoms: list[tuple[int, F32, bool]] = []  # geom id, local points, on the gripper
+        # geom id, local points, local unit normals, on the gripper
+        self._geoms: list[tuple[int, F32, F32, bool]] = []
         for g in range(m.ngeom):
             b = m.geom_bodyid[g]
             if not (under(b, robot_root) or under(b, gripper_root)):
                 continue
             if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
                 continue
-            pts = _sample_mesh(m, int(m.geom_dataid[g]), spacing, rng)
-            self._geoms.append((g, pts, under(b, gripper_root)))
+            pts, normals = _sample_mesh(m, int(m.geom_dataid[g]), spacing, rng)
+            self._geoms.append((g, pts, normals, under(b, gripper_root)))
 
-    def points(self, q_arm: npt.ArrayLike, *, gripper_only: bool = False) -> FloatArray:
-        """(N, 3) surface points in the base frame at joint positions ``q_arm`` (gripper open)."""
+    def surface(self, q_arm: npt.ArrayLike, *, gripper_only: bool = False) -> tuple[FloatArray, FloatArray]:
+        """(N, 3) surface points and their (N, 3) unit normals, base frame, at joint positions ``q_arm``."""
         mj = self._mujoco
         self.data.qpos[:] = self.model.qpos0
         self.data.qpos[self.arm_qadr] = np.asarray(q_arm, dtype=np.float64)
         mj.mj_kinematics(self.model, self.data)
-        out = []
-        for g, local, on_gripper in self._geoms:
+        pts, nrm = [], []
+        for g, local, local_n, on_gripper in self._geoms:
             if gripper_only and not on_gripper:
                 continue
             R = self.data.geom_xmat[g].reshape(3, 3)
-            out.append(local @ R.T + self.data.geom_xpos[g])
-        return np.concatenate(out).astype(np.float64)
+            pts.append(local @ R.T + self.data.geom_xpos[g])
+            nrm.append(local_n @ R.T)
+        return np.concatenate(pts).astype(np.float64), np.concatenate(nrm).astype(np.float64)
+
+    def points(self, q_arm: npt.ArrayLike, *, gripper_only: bool = False) -> FloatArray:
+        """(N, 3) surface points in the base frame at joint positions ``q_arm`` (gripper open)."""
+        return self.surface(q_arm, gripper_only=gripper_only)[0]
 
     def split(self, q_arm: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
         """(gripper points, all robot points) in the base frame."""
@@ -118,21 +129,29 @@ def _has_body(model, name: str) -> bool:
         return False
 
 
-def _sample_mesh(model, mesh_id: int, spacing: float, rng: np.random.Generator) -> F32:
-    """Points on a mesh's surface (geom frame) at about one per ``spacing**2`` of area, plus its vertices."""
+def _sample_mesh(model, mesh_id: int, spacing: float, rng: np.random.Generator) -> tuple[F32, F32]:
+    """Points on a mesh's surface (geom frame) at about one per ``spacing**2`` of area, plus its vertices,
+    and a unit normal at each (its face's; a vertex takes one of its faces')."""
     va, vn = model.mesh_vertadr[mesh_id], model.mesh_vertnum[mesh_id]
     fa, fn = model.mesh_faceadr[mesh_id], model.mesh_facenum[mesh_id]
     verts = model.mesh_vert[va : va + vn].astype(np.float64)
     faces = model.mesh_face[fa : fa + fn]
     tri = verts[faces]  # (F, 3, 3)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    face_n = cross / np.maximum(2.0 * area, 1e-300)[:, None]
+    vert_n = np.zeros_like(verts)
+    vert_n[faces.ravel()] = np.repeat(face_n, 3, axis=0)  # a vertex of no face keeps a zero normal
     n = max(1, int(area.sum() / spacing**2))
     pick = rng.choice(len(tri), size=n, p=area / area.sum())
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
     a, b, c = tri[pick, 0], tri[pick, 1], tri[pick, 2]
     pts = (1 - s)[:, None] * a + (s * (1 - r2))[:, None] * b + (s * r2)[:, None] * c
-    return np.concatenate([verts, pts]).astype(np.float32)
+    return (
+        np.concatenate([verts, pts]).astype(np.float32),
+        np.concatenate([vert_n, face_n[pick]]).astype(np.float32),
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,33 +196,46 @@ class CloudAgreement:
     icp_rotation_deg: float
 
 
-def icp(
-    source: FloatArray, target: FloatArray, *, tree=None, max_distance: float = 0.02, iterations: int = 30
-) -> FloatArray:
-    """The rigid ``T`` (base frame) that a trimmed point-to-point ICP finds to move ``source`` onto ``target``."""
-    from scipy.spatial import cKDTree
+#: fewest target points for normals to be estimated (open3d fits a plane to up to this many neighbours)
+NORMAL_NEIGHBOURS = 30
 
-    tree = tree if tree is not None else cKDTree(target)
-    T = np.eye(4)
-    moved = np.asarray(source, dtype=np.float64).copy()
-    for _ in range(iterations):
-        d, idx = tree.query(moved, distance_upper_bound=max_distance)
-        sel = np.isfinite(d)
-        if sel.sum() < 10:
-            break
-        keep = d[sel] <= np.percentile(d[sel], 90)  # trimmed: the worst tenth are not correspondences
-        a = moved[sel][keep]
-        b = target[idx[sel][keep]]
-        ca, cb = a.mean(0), b.mean(0)
-        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        R = Vt.T @ D @ U.T
-        step = make_pose(R, cb - R @ ca)
-        moved = moved @ R.T + step[:3, 3]
-        T = step @ T
-        if np.linalg.norm(step[:3, 3]) < 1e-7 and rotation_angle(R) < 1e-7:
-            break
-    return T
+
+def icp(
+    source: FloatArray,
+    target: FloatArray,
+    *,
+    target_normals: FloatArray | None = None,
+    max_distance: float = 0.02,
+    iterations: int = 30,
+    point_to_plane: bool = True,
+) -> FloatArray:
+    """The rigid ``T`` (base frame) that open3d's ICP finds to move ``source`` onto ``target`` (both (N, 3)).
+
+    Point-to-plane (``point_to_plane``, the default) uses ``target_normals`` where given (the robot model's
+    mesh normals) and otherwise estimates them from the target's ``NORMAL_NEIGHBOURS`` nearest points (within
+    ``max_distance``); with fewer target points than that, or with ``point_to_plane=False``, it is
+    point-to-point. Pairs further apart than ``max_distance`` are not correspondences, and a Tukey loss of
+    half that scale down-weights the far ones that are (what the worst-tenth trim of a hand-made ICP did).
+    """
+    from robot.cloud_io import require_open3d, to_open3d
+
+    o3d = require_open3d()
+    reg = o3d.pipelines.registration
+    src = to_open3d(np.asarray(source, dtype=np.float64)[:, :3])
+    tgt_xyz = np.asarray(target, dtype=np.float64)[:, :3]
+    tgt = to_open3d(tgt_xyz, normals=target_normals)
+    if point_to_plane and target_normals is None and len(tgt_xyz) >= NORMAL_NEIGHBOURS:
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max_distance, max_nn=NORMAL_NEIGHBOURS))
+    plane = point_to_plane and tgt.has_normals()
+    kernel = reg.TukeyLoss(k=max_distance / 2)
+    estimation = (
+        reg.TransformationEstimationPointToPlane(kernel)
+        if plane
+        else reg.TransformationEstimationPointToPoint(False)
+    )
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iterations)
+    result = reg.registration_icp(src, tgt, max_distance, np.eye(4), estimation, criteria)
+    return np.array(result.transformation, dtype=np.float64)
 
 
 def cloud_agreement(
@@ -230,7 +262,7 @@ def cloud_agreement(
     if ok.sum() < 10:
         return CloudAgreement(int(ok.sum()), float("nan"), float("nan"), float("nan"))
     median = 1000.0 * float(np.median(d[ok]))
-    T = icp(src, tgt, tree=tree, max_distance=max_distance, iterations=iterations)
+    T = icp(src, tgt, max_distance=max_distance, iterations=iterations)
     return CloudAgreement(
         int(ok.sum()),
         median,
@@ -312,9 +344,13 @@ def robot_check(
     radius: float = 0.03,
     min_height: float = 0.01,
     tree=None,
+    robot_normals: FloatArray | None = None,
 ) -> ExtrinsicCheck:
     """The camera's cloud points on the robot (within ``radius`` of the model, above the table top) fitted
-    to the robot model by ICP: the fit is the extrinsic error, whatever part of the arm is in view."""
+    to the robot model by ICP: the fit is the extrinsic error, whatever part of the arm is in view.
+
+    ``tree``: a ``scipy.spatial.cKDTree`` of ``robot_points`` to reuse; ``robot_normals``: the model's
+    (N, 3) surface normals (:meth:`RobotModel.surface`), for point-to-plane ICP without estimating them."""
     from scipy.spatial import cKDTree
 
     xyz = np.asarray(cloud_xyz, dtype=np.float64)[:, :3]
@@ -323,7 +359,7 @@ def robot_check(
     near = xyz[np.isfinite(d) & (xyz[:, 2] > min_height)]  # the table under link0 is not the robot
     if len(near) < 10:
         return ExtrinsicCheck("robot model", len(near), float("nan"), float("nan"))
-    C = icp(near, robot_points, tree=tree, max_distance=radius, iterations=40)
+    C = icp(near, robot_points, target_normals=robot_normals, max_distance=radius, iterations=40)
     t, r = _error_at_camera(C, role, T_parent_cam, T_base_flange)
     return ExtrinsicCheck("robot model", len(near), t, r)
 
@@ -361,7 +397,7 @@ def clouds_check(
     n = int(np.isfinite(d).sum())
     if n < 100:
         return ExtrinsicCheck("clouds", n, float("nan"), float("nan"))
-    C = icp(src, tgt, tree=tree, max_distance=max_distance, iterations=40)
+    C = icp(src, tgt, max_distance=max_distance, iterations=40)
     t, r = _error_at_camera(C, CameraRole.WRIST, T_flange_cam, T_base_flange)
     return ExtrinsicCheck(
         "clouds",
@@ -512,6 +548,7 @@ def verify_observation(
     thresholds = thresholds or VerifyThresholds()
     clouds = observation_clouds(observation, stride=stride)
     grip, robot_pts = model.split(observation.robot.joint_positions)
+    robot_normals = model.surface(observation.robot.joint_positions)[1]
     gripper = {r: gripper_agreement(c, grip, robot_pts, radius=radius) for r, c in clouds.items()}
     tree = cKDTree(robot_pts)
     T_bf = observation.robot.T_base_flange
@@ -530,6 +567,7 @@ def verify_observation(
             T_base_flange=T_bf,
             radius=radius,
             tree=tree,
+            robot_normals=robot_normals,
         )
         for r, c in clouds.items()
     }

@@ -66,6 +66,13 @@ class Config(TwinPlacement):
     """record each rollout here in the raw episode layout, with the predicted chunks (empty: no recording)"""
     record_frames: bool = True
     """with --record-dir: also store the camera frames"""
+    save_clouds: str = ""
+    """write the point clouds the policy was fed (each chunk's newest tick, per camera, base frame, m) here
+    as PLY or PCD files, episode_NNN/tickTTTTTT_ROLE.ply (empty: none)"""
+    save_clouds_format: Literal["ply", "pcd"] = "ply"
+    """with --save-clouds: the file type"""
+    save_clouds_every: int = 1
+    """with --save-clouds: save the clouds of every this-many-th chunk"""
     realtime: bool = True
     """sim: pace the loop to wall time (off: as fast as the machine allows)"""
     width: int = 320
@@ -118,6 +125,11 @@ def main(config: Config) -> int:
         from robot.paths import check_output_dir
 
         check_output_dir(config.record_dir, option="--record-dir")
+    if config.save_clouds:
+        problem = _save_clouds_problem(config)
+        if problem:
+            print(f"fp3 run: {problem}", file=sys.stderr)
+            return 2
     franka_env = None
     if config.robot == "franka":
         franka_env = _franka_env(config)
@@ -184,6 +196,9 @@ def main(config: Config) -> int:
                 record_frames=config.record_frames,
                 home_on_start=config.home,
                 robot_serial="sim" if config.robot == "sim" else f"panda-{config.site_config}",
+                save_clouds=config.save_clouds or None,
+                save_clouds_format=config.save_clouds_format,
+                save_clouds_every=config.save_clouds_every,
             )
             try:
                 session.serve(config.instruction, autostart=config.autostart, linger=config.linger)
@@ -191,6 +206,8 @@ def main(config: Config) -> int:
                 print("fp3 run: interrupted; holding pose and shutting down", file=sys.stderr)
             for path in session.recordings:
                 print(f"recorded: {path}")
+            if config.save_clouds:
+                print(f"saved {len(session.saved_clouds)} clouds under {config.save_clouds}")
             last = session.results[-1] if session.results else None
             if last is not None:
                 print(
@@ -204,6 +221,24 @@ def main(config: Config) -> int:
     finally:
         if viewer is not None:
             viewer.close()
+
+
+def _save_clouds_problem(config: Config) -> str:
+    """Why --save-clouds cannot work (empty: it can); open3d is imported here, not on the first tick."""
+    from robot.cloud_io import require_open3d
+    from robot.errors import MissingDependencyError
+    from robot.paths import check_output_dir
+
+    if config.scripted:
+        return "--save-clouds saves the clouds a policy is fed; the scripted policy is fed none"
+    if config.save_clouds_every < 1:
+        return f"--save-clouds-every must be >= 1, got {config.save_clouds_every}"
+    check_output_dir(config.save_clouds, option="--save-clouds")
+    try:
+        require_open3d()
+    except MissingDependencyError as exc:
+        return f"--save-clouds: {exc}"
+    return ""
 
 
 def _sim_env(config: Config, stack: contextlib.ExitStack):  # noqa: ANN202 - robot.env.RobotEnv

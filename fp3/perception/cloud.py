@@ -31,6 +31,30 @@ F32 = npt.NDArray[np.float32]
 
 
 @dataclasses.dataclass(frozen=True)
+class StatisticalOutlierConfig:
+    """open3d's statistical outlier removal (``remove_statistical_outlier``), an optional perception step
+    against stereo depth's flying pixels (the ones between a near and a far surface at a depth edge).
+
+    A point is removed when its mean distance to its ``nb_neighbors`` nearest points exceeds the cloud's mean
+    of that figure by more than ``std_ratio`` of its standard deviation. Its cost and its effect on a twin
+    cloud with the ZED-like depth-noise model are measured in bench/perception.py (docs/data.md).
+
+    Attributes:
+        nb_neighbors: neighbours per point (open3d's ``nb_neighbors``).
+        std_ratio: the threshold in standard deviations (open3d's ``std_ratio``); smaller removes more.
+    """
+
+    nb_neighbors: int = 20
+    std_ratio: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.nb_neighbors < 1:
+            raise ValueError(f"outlier_removal.nb_neighbors must be >= 1, got {self.nb_neighbors}")
+        if not self.std_ratio > 0:
+            raise ValueError(f"outlier_removal.std_ratio must be > 0, got {self.std_ratio}")
+
+
+@dataclasses.dataclass(frozen=True)
 class PerceptionConfig:
     """How a depth image becomes one FP3 view cloud.
 
@@ -48,6 +72,9 @@ class PerceptionConfig:
             (K is scaled to match). 1 (default) uses every pixel; 2 or 4 make 1280x720 depth cost about what
             640x360 or 320x180 does, at a small coverage cost (measured in bench/perception.py).
         seed: seeds the FPS start point, so a cloud is a deterministic function of its inputs.
+        outlier_removal: if given, open3d's statistical outlier removal runs on the in-box points before FPS
+            (which otherwise favours isolated points: a flying pixel is far from everything); None (default)
+            keeps every point, as released. A dict (a config read back from JSON) is accepted.
     """
 
     n_points: int = 4000
@@ -57,8 +84,11 @@ class PerceptionConfig:
     voxel_size: float = 0.0
     pixel_stride: int = 1
     seed: int = 0
+    outlier_removal: StatisticalOutlierConfig | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.outlier_removal, Mapping):  # asdict -> JSON -> back (extra.json, convert settings)
+            object.__setattr__(self, "outlier_removal", StatisticalOutlierConfig(**self.outlier_removal))
         if self.n_points < 1:
             raise ValueError(f"perception.n_points must be >= 1, got {self.n_points}")
         if len(self.crop_min) != 3 or len(self.crop_max) != 3:
@@ -82,12 +112,14 @@ class ViewCloud:
         n_valid: distinct points in ``points`` (min of N and the valid, in-box points).
         n_in_box: valid points inside the crop box before FPS.
         padded: True when fewer than N valid points remained and the rule in the module docstring filled it.
+        n_outliers: in-box points that the outlier removal took out before FPS (0 without it).
     """
 
     points: F32
     n_valid: int
     n_in_box: int
     padded: bool
+    n_outliers: int = 0
 
 
 @functools.lru_cache(maxsize=16)
@@ -179,6 +211,20 @@ def voxel_representatives(points: npt.ArrayLike, voxel_size: float) -> npt.NDArr
     return np.sort(first)
 
 
+def statistical_inliers(
+    points: npt.ArrayLike, *, nb_neighbors: int = 20, std_ratio: float = 2.0
+) -> npt.NDArray[np.intp]:
+    """Indices (ascending) of the points (M, >=3) that open3d's statistical outlier removal keeps (see
+    :class:`StatisticalOutlierConfig`); every index when there are too few points to judge."""
+    p = np.asarray(points)[:, :3]
+    if p.shape[0] <= nb_neighbors:
+        return np.arange(p.shape[0], dtype=np.intp)
+    from robot.cloud_io import to_open3d  # open3d is imported only when the step is configured
+
+    _, kept = to_open3d(p).remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
+    return np.sort(np.asarray(kept, dtype=np.intp))
+
+
 def farthest_point_indices(
     points: npt.ArrayLike, n: int, *, seed: int = 0, h: int | None = None, voxel_size: float = 0.0
 ) -> npt.NDArray[np.intp]:
@@ -256,6 +302,12 @@ def cloud_from_depth(
     keep = crop_mask(pts, cfg.crop_min, cfg.crop_max)
     pts = pts[keep]
     pix = pix[keep]
+    n_in_box = int(pts.shape[0])
+    if cfg.outlier_removal is not None:
+        inl = statistical_inliers(
+            pts, nb_neighbors=cfg.outlier_removal.nb_neighbors, std_ratio=cfg.outlier_removal.std_ratio
+        )
+        pts, pix = pts[inl], pix[inl]
     idx = farthest_point_indices(
         pts, cfg.n_points, seed=cfg.seed if seed is None else seed, h=cfg.fps_h, voxel_size=cfg.voxel_size
     )
@@ -269,8 +321,9 @@ def cloud_from_depth(
     return ViewCloud(
         points=pad_by_repeat(cloud, cfg.n_points),
         n_valid=int(n_valid),
-        n_in_box=int(pts.shape[0]),
+        n_in_box=n_in_box,
         padded=n_valid < cfg.n_points,
+        n_outliers=n_in_box - int(pts.shape[0]),
     )
 
 

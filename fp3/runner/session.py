@@ -34,6 +34,11 @@ class RunSession:
         record_frames: with ``record_dir``, also store the camera frames.
         home_on_start: home the robot before each episode.
         robot_serial: recorded as DROID's ``robot_serial_number``.
+        save_clouds: write the clouds each chunk was predicted from (the policy's input at its newest
+            tick, per camera, base frame) under this folder, as ``episode_NNN/tickTTTTTT_ROLE.{ply,pcd}``;
+            None saves none. A policy that is fed no clouds (the scripted one) leaves nothing to save.
+        save_clouds_format: ``ply`` or ``pcd``.
+        save_clouds_every: save the clouds of every this-many-th chunk (1: every chunk).
     """
 
     def __init__(
@@ -47,7 +52,14 @@ class RunSession:
         record_frames: bool = True,
         home_on_start: bool = True,
         robot_serial: str = "",
+        save_clouds: str | Path | None = None,
+        save_clouds_format: str = "ply",
+        save_clouds_every: int = 1,
     ) -> None:
+        if save_clouds_format not in ("ply", "pcd"):
+            raise ValueError(f"save_clouds_format must be ply or pcd, got {save_clouds_format!r}")
+        if save_clouds_every < 1:
+            raise ValueError(f"save_clouds_every must be >= 1, got {save_clouds_every}")
         self.env = env
         self.runner = Runner(env, policy, config, on_tick=self._on_tick)
         self.viewer = viewer
@@ -63,6 +75,12 @@ class RunSession:
         self._quit = threading.Event()
         self._instruction = ""
         self._recorder: RolloutRecorder | None = None
+        self.save_clouds = None if save_clouds is None else Path(save_clouds)
+        self.save_clouds_format = save_clouds_format
+        self.save_clouds_every = save_clouds_every
+        self.saved_clouds: list[Path] = []
+        self._cloud_folder: Path | None = None
+        self._last_saved_chunk = 0
 
     # Controls ------------------------------------------------------------------------------------
 
@@ -105,6 +123,10 @@ class RunSession:
                 record_frames=self.record_frames,
                 pred_horizon=self.runner.config.pred_horizon,
             )
+        if self.save_clouds is not None:
+            self._cloud_folder = self.save_clouds / f"episode_{len(self.results):03d}"
+            self._cloud_folder.mkdir(parents=True, exist_ok=True)
+            self._last_saved_chunk = 0
         try:
             result = self.runner.run_episode(instruction)
         finally:
@@ -157,8 +179,24 @@ class RunSession:
                 chunk_index=record.chunk_index,
                 hold=record.hold,
             )
+        if self._cloud_folder is not None and current is not None:
+            self._save_chunk_clouds(current)
         if self.viewer is not None:
             self.viewer.publish(viewer_frame(self.runner, record, obs, current))
+
+    def _save_chunk_clouds(self, current: PlannedChunk) -> None:
+        """Write a chunk's input clouds once, on the first tick it is current (chunk ids count from 1)."""
+        if current.chunk_id <= self._last_saved_chunk or current.chunk.clouds is None:
+            return
+        self._last_saved_chunk = current.chunk_id
+        if (current.chunk_id - 1) % self.save_clouds_every:
+            return
+        from robot.cloud_io import write_cloud
+
+        assert self._cloud_folder is not None
+        for role, cloud in current.chunk.clouds.items():
+            path = self._cloud_folder / f"tick{current.obs_tick:06d}_{role}.{self.save_clouds_format}"
+            self.saved_clouds.append(write_cloud(path, cloud))
 
     def _publish_idle(self) -> None:
         if self.viewer is None:
