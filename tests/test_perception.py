@@ -256,3 +256,71 @@ def test_parallel_perception_gives_the_same_clouds(twin_obs):
     assert set(got) == set(want)
     for role in want:
         np.testing.assert_array_equal(got[role], want[role])
+
+
+# ---- the optional statistical outlier removal (open3d) -----------------------------------------------------
+
+
+def test_statistical_inliers_drop_the_isolated_points_of_a_surface():
+    from fp3.perception import statistical_inliers
+
+    g = np.linspace(0.0, 0.3, 40)
+    plane = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    plane = np.concatenate([plane, np.zeros((len(plane), 1))], axis=1)  # 1600 points, 7.7 mm apart
+    rng = np.random.default_rng(0)
+    flying = rng.uniform([0, 0, 0.08], [0.3, 0.3, 0.3], (12, 3))  # well off the plane, far from each other
+    kept = statistical_inliers(np.concatenate([plane, flying]), nb_neighbors=20, std_ratio=2.0)
+    assert set(range(len(plane), len(plane) + 12)).isdisjoint(kept)
+    # every point of the plane away from its border stays (the border's points have half the neighbours)
+    inner = np.flatnonzero(np.all((plane[:, :2] > 0.03) & (plane[:, :2] < 0.27), axis=1))
+    assert len(inner) == 1024 and set(inner) <= set(kept.tolist())
+    # too few points to judge: every one is kept
+    np.testing.assert_array_equal(statistical_inliers(flying, nb_neighbors=20), np.arange(12))
+
+
+def test_outlier_removal_is_off_by_default_and_survives_a_json_round_trip():
+    import dataclasses
+    import json
+
+    from fp3.perception import StatisticalOutlierConfig
+
+    assert PerceptionConfig().outlier_removal is None
+    cfg = PerceptionConfig(outlier_removal=StatisticalOutlierConfig(nb_neighbors=12, std_ratio=1.5))
+    back = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    back["crop_min"], back["crop_max"] = tuple(back["crop_min"]), tuple(back["crop_max"])
+    assert PerceptionConfig(**back) == cfg
+    with pytest.raises(ValueError, match="std_ratio"):
+        StatisticalOutlierConfig(std_ratio=0.0)
+
+
+@pytest.mark.slow
+def test_outlier_removal_takes_the_flying_pixels_out_of_a_noisy_twin_cloud():
+    """The twin with the ZED-like depth-noise model: the share of the policy's points further than 20 mm
+    from the true surface (the twin's exact depth of the same instant) falls by more than 4x (measured:
+    5.9% -> 0.5% third-person, 1.8% -> 0% wrist, 320x180), and few real points go."""
+    from fp3.perception import StatisticalOutlierConfig, cloud_from_frame
+    from robot.sim import DepthNoiseConfig, Twin, TwinConfig
+
+    with Twin(TwinConfig(depth_noise=DepthNoiseConfig(), seed=0)) as twin:
+        with twin.env() as env:
+            obs = env.observe()
+        truth = {c.role: twin.world.render(c.camera, c.config.width, c.config.height)[1] for c in twin.cameras}
+    plain = PerceptionConfig()
+    sor = PerceptionConfig(outlier_removal=StatisticalOutlierConfig())
+    off = {"plain": [], "sor": []}
+    for role, frame in obs.frames.items():
+        T = obs.T_base_cam[role]
+        exact, _ = backproject(truth[role], frame.K)
+        tree = cKDTree(transform_points(T, exact))
+        for name, cfg in (("plain", plain), ("sor", sor)):
+            view = cloud_from_frame(frame, T, cfg)
+            assert view.n_valid == cfg.n_points
+            d = tree.query(view.points[:, :3])[0]
+            off[name].append(float((d > 0.02).mean()))
+            if name == "sor":
+                assert 0 < view.n_outliers < 0.05 * view.n_in_box, (role, view.n_outliers, view.n_in_box)
+            else:
+                assert view.n_outliers == 0
+    # the noise model does put flying pixels into the plain cloud (FPS favours them: they are isolated)
+    assert sum(off["plain"]) > 0.03, off
+    assert sum(off["sor"]) < 0.25 * sum(off["plain"]), off

@@ -122,9 +122,12 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
         record_frames=False,
         device="cpu",
         inference_timeout_s=30.0,
+        save_clouds=str(tmp_path / "clouds"),
     )
     assert main(config) == 0, capsys.readouterr().err
-    assert "zero language embedding" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "zero language embedding" in captured.err
+    assert f"saved 4 clouds under {tmp_path / 'clouds'}" in captured.out
     (folder,) = (tmp_path / "rec" / "failure").glob("*/*")
     data = read_rollout(folder)
     np.testing.assert_array_equal(data["policy/chunk_index"], list(range(1, 9)) * 2)
@@ -132,6 +135,40 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
     assert T.shape == (2, 16, 4, 4) and np.all(np.isfinite(T))
     # The network's targets are un-normalised into the stats' box.
     assert np.all((T[:, :, 0, 3] > 0.35 - 1e-3) & (T[:, :, 0, 3] < 0.6 + 1e-3))
+    # --save-clouds: the two chunks' input clouds (ticks 0 and 8) per camera, as PLY files; the first is the
+    # cloud of the twin at home, as perception makes it from a fresh twin's observation there
+    saved = sorted(p.name for p in (tmp_path / "clouds" / "episode_000").iterdir())
+    assert saved == [f"tick{t:06d}_{r}.ply" for t in (0, 8) for r in ("third_person", "wrist")]
+    from fp3.perception import clouds_from_observation
+    from robot.cloud_io import read_cloud
+    from robot.sim import Twin, TwinConfig
+
+    with Twin(TwinConfig(width=96, height=54, realtime=False, scene=config.scene_config())) as twin:
+        with twin.env() as env:
+            env.reset()
+            expected = clouds_from_observation(env.observe())
+    for role, cloud in expected.items():
+        xyz, rgb = read_cloud(tmp_path / "clouds" / "episode_000" / f"tick000000_{role}.ply")
+        assert xyz.shape == (4000, 3) and rgb is not None
+        np.testing.assert_allclose(xyz, cloud[:, :3], atol=1e-6)
+        np.testing.assert_allclose(rgb, cloud[:, 3:], atol=0.5 / 255 + 1e-6)
+
+
+def test_fp3_run_save_clouds_refuses_what_it_cannot_save(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from fp3.commands.run import Config, main
+
+    assert main(Config(scripted=True, save_clouds=str(tmp_path / "c"), viewer=False)) == 2
+    assert "the scripted policy is fed none" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    from robot.paths import OutputPathError
+
+    with pytest.raises(OutputPathError, match="--save-clouds"):
+        main(Config(checkpoint=str(ckpt), save_clouds=str(tmp_path / "file"), viewer=False))
+    assert not (tmp_path / "c").exists()
 
 
 @pytest.mark.browser
