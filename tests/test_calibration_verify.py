@@ -68,6 +68,53 @@ def test_icp_finds_a_known_offset_between_two_clouds():
     assert c.icp_rotation_deg == pytest.approx(0.5, abs=0.15)
 
 
+@pytest.mark.parametrize("variant", ["given normals", "estimated normals", "point to point"])
+def test_open3d_icp_recovers_a_known_motion_in_each_variant(variant):
+    """Noise-free points on three planes moved by a known T: each ICP variant gives T back (point-to-plane
+    with the true normals to a micrometre; estimated normals and point-to-point to well under the verify
+    thresholds)."""
+    from calibration.verify import icp
+
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0, 0.3, (6000, 3))
+    normals = np.zeros_like(a)
+    for k in range(3):
+        a[2000 * k : 2000 * (k + 1), k] = 0.0
+        normals[2000 * k : 2000 * (k + 1), k] = 1.0
+    T_true = make_pose(Rotation.from_rotvec([0.004, -0.003, 0.008]).as_matrix(), [0.003, -0.002, 0.004])
+    target = a @ T_true[:3, :3].T + T_true[:3, 3]
+    kw = {
+        "given normals": {"target_normals": normals @ T_true[:3, :3].T},
+        "estimated normals": {},
+        "point to point": {"point_to_plane": False},
+    }[variant]
+    T = icp(a, target, max_distance=0.02, iterations=60, **kw)
+    dp = np.linalg.norm(T[:3, 3] - T_true[:3, 3])
+    dr = np.rad2deg(Rotation.from_matrix(T[:3, :3] @ T_true[:3, :3].T).magnitude())
+    tol_mm, tol_deg = (0.001, 1e-4) if variant == "given normals" else (0.3, 0.05)
+    assert 1000 * dp < tol_mm and dr < tol_deg, (variant, 1000 * dp, dr)
+
+
+def test_robot_model_normals_are_unit_and_perpendicular_to_its_surface(model):
+    """Each sampled point's normal is its face's: a point moved along it leaves the surface, one moved across
+    it (in the face's plane) stays at about the sampling spacing from the other samples."""
+    from scipy.spatial import cKDTree
+
+    pts, nrm = model.surface(np.zeros(7))
+    assert pts.shape == nrm.shape
+    length = np.linalg.norm(nrm, axis=1)
+    assert np.mean(np.abs(length - 1.0) < 1e-5) > 0.99  # only vertices of no face keep a zero normal
+    tree = cKDTree(pts)
+    sample = np.random.default_rng(0).choice(np.flatnonzero(np.abs(length - 1) < 1e-5), 2000, replace=False)
+    n = nrm[sample]
+    tangent = np.cross(n, [0.0, 0.0, 1.0])
+    tangent[np.linalg.norm(tangent, axis=1) < 0.1] = np.cross(n[np.linalg.norm(tangent, axis=1) < 0.1], [1, 0, 0])
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    d_along = tree.query(pts[sample] + 0.004 * n)[0]
+    d_across = tree.query(pts[sample] + 0.004 * tangent)[0]
+    assert np.median(d_across) < 0.5 * np.median(d_along), (np.median(d_across), np.median(d_along))
+
+
 def test_frame_cloud_backprojects_with_the_pinhole_model():
     from robot.types import CameraFrame
 
