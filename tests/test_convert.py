@@ -222,3 +222,16 @@ def test_a_worker_that_dies_fails_only_its_episode(tmp_path, monkeypatch):
     assert s.converted == 3
     assert [p for p, _ in s.failed] == [str(crasher)] and "worker process died" in s.failed[0][1]
     assert len(read_manifest(tmp_path / "out" / "manifest.json")) == len(good)
+
+
+def test_settings_record_the_outlier_removal_only_when_it_is_on():
+    """Off (the default), the recorded settings are those of files converted before the option existed, so
+    old and new files pass the dataset's same-settings check together; on, they round-trip."""
+    from fp3.data.convert import _settings_from_json
+    from fp3.perception import StatisticalOutlierConfig
+
+    assert "outlier_removal" not in json.loads(SMALL.to_json())["perception"]
+    assert _settings_from_json(SMALL.to_json()) == SMALL
+    on = ConvertSettings(perception=PerceptionConfig(n_points=64, outlier_removal=StatisticalOutlierConfig()))
+    assert json.loads(on.to_json())["perception"]["outlier_removal"] == {"nb_neighbors": 20, "std_ratio": 2.0}
+    assert _settings_from_json(on.to_json()) == on

@@ -88,6 +88,10 @@ class ConvertSettings:
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
+        if d["perception"].get("outlier_removal") is None:
+            # off (the default): recorded as files converted before the option existed were, so that the
+            # dataset's same-settings check does not tell the two apart
+            d["perception"].pop("outlier_removal", None)
         if self.extrinsics_override:
             import hashlib
 
