@@ -155,7 +155,9 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=12, help="control ticks at 320x180")
     ap.add_argument("--hd-ticks", type=int, default=3, help="control ticks at 1280x720 (0 to skip)")
     ap.add_argument("--n-points", type=int, default=4000)
-    ap.add_argument("--outlier-ticks", type=int, default=8, help="noisy ticks for the outlier removal (0: skip)")
+    ap.add_argument(
+        "--outlier-ticks", type=int, default=8, help="noisy ticks for the outlier removal (0: skip)"
+    )
     ap.add_argument("--only-outliers", action="store_true", help="only the outlier removal section")
     args = ap.parse_args()
 

@@ -25,7 +25,7 @@ from collections.abc import Mapping
 import numpy as np
 import numpy.typing as npt
 
-from robot.geometry import FloatArray, invert_pose, make_pose, pose_error, rotation_angle
+from robot.geometry import FloatArray, invert_pose, pose_error
 from robot.types import CameraFrame, CameraRole, Observation
 
 F32 = npt.NDArray[np.float32]
@@ -225,7 +225,8 @@ def icp(
     tgt_xyz = np.asarray(target, dtype=np.float64)[:, :3]
     tgt = to_open3d(tgt_xyz, normals=target_normals)
     if point_to_plane and target_normals is None and len(tgt_xyz) >= NORMAL_NEIGHBOURS:
-        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max_distance, max_nn=NORMAL_NEIGHBOURS))
+        search = o3d.geometry.KDTreeSearchParamHybrid(radius=max_distance, max_nn=NORMAL_NEIGHBOURS)
+        tgt.estimate_normals(search)
     plane = point_to_plane and tgt.has_normals()
     kernel = reg.TukeyLoss(k=max_distance / 2)
     estimation = (

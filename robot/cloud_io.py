@@ -43,7 +43,10 @@ def require_open3d() -> Any:
 
 
 def to_open3d(
-    points_xyz: npt.ArrayLike, colors_rgb: npt.ArrayLike | None = None, *, normals: npt.ArrayLike | None = None
+    points_xyz: npt.ArrayLike,
+    colors_rgb: npt.ArrayLike | None = None,
+    *,
+    normals: npt.ArrayLike | None = None,
 ) -> Any:
     """An ``open3d.geometry.PointCloud`` of ``(N, 3)`` points (optional ``(N, 3)`` rgb in [0, 1], normals)."""
     o3d = require_open3d()
@@ -61,7 +64,9 @@ def to_open3d(
     return pcd
 
 
-def _split(points_xyz: npt.ArrayLike, colors_rgb: npt.ArrayLike | None) -> tuple[np.ndarray, np.ndarray | None]:
+def _split(
+    points_xyz: npt.ArrayLike, colors_rgb: npt.ArrayLike | None
+) -> tuple[np.ndarray, np.ndarray | None]:
     p = np.asarray(points_xyz)
     if p.ndim != 2 or p.shape[1] not in (3, 6):
         raise ValueError(f"a cloud is (N, 3) xyz or (N, 6) xyz + rgb, got shape {p.shape}")
@@ -75,7 +80,8 @@ def _split(points_xyz: npt.ArrayLike, colors_rgb: npt.ArrayLike | None) -> tuple
 def _suffix(path: Path) -> str:
     s = path.suffix.lower()
     if s not in CLOUD_SUFFIXES:
-        raise ValueError(f"{path}: a cloud file must end in {' or '.join(CLOUD_SUFFIXES)}, not {s or 'nothing'}")
+        ends = " or ".join(CLOUD_SUFFIXES)
+        raise ValueError(f"{path}: a cloud file must end in {ends}, not {s or 'nothing'}")
     return s
 
 
@@ -88,7 +94,7 @@ def write_cloud(path: str | Path, points_xyz: npt.ArrayLike, colors_rgb: npt.Arr
         colors_rgb: ``(N, 3)`` rgb in [0, 1] for an ``(N, 3)`` cloud (clipped to [0, 1]); None: no colours.
 
     Raises:
-        ValueError: a wrong suffix or shape, or an empty or non-finite cloud (neither format has a use for it).
+        ValueError: a wrong suffix or shape, or an empty or non-finite cloud.
         OSError: open3d could not write the file.
     """
     p = Path(path)

@@ -27,12 +27,12 @@ if [ "$torch_ok" != "True" ]; then
   "$vpy" -m pip install -q --disable-pip-version-check torch==2.14.1 torchvision==0.29.1
 fi
 
-# open3d's CPU build links Debian's libusb-1.0 (it ships no copy): install it as root, as test.sh does chromium.
+# open3d's CPU build links Debian's libusb-1.0 (it ships no copy): installed as root, as test.sh does chromium.
 if ! { ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null; } | grep -q 'libusb-1\.0\.so\.0'; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
     echo "[setup] installing Debian's libusb-1.0-0 for open3d"
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null) \
-      || echo "[setup] libusb-1.0-0 could not be installed; open3d (ICP, outlier removal, PLY) will not import"
+      || echo "[setup] libusb-1.0-0 could not be installed; open3d (ICP, PLY, ...) will not import"
   else
     echo "[setup] libusb-1.0 is missing and this user cannot install it; open3d will not import"
   fi

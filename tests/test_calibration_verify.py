@@ -108,7 +108,8 @@ def test_robot_model_normals_are_unit_and_perpendicular_to_its_surface(model):
     sample = np.random.default_rng(0).choice(np.flatnonzero(np.abs(length - 1) < 1e-5), 2000, replace=False)
     n = nrm[sample]
     tangent = np.cross(n, [0.0, 0.0, 1.0])
-    tangent[np.linalg.norm(tangent, axis=1) < 0.1] = np.cross(n[np.linalg.norm(tangent, axis=1) < 0.1], [1, 0, 0])
+    near_z = np.linalg.norm(tangent, axis=1) < 0.1  # a normal along z: take a tangent across x instead
+    tangent[near_z] = np.cross(n[near_z], [1.0, 0.0, 0.0])
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
     d_along = tree.query(pts[sample] + 0.004 * n)[0]
     d_across = tree.query(pts[sample] + 0.004 * tangent)[0]

@@ -304,7 +304,9 @@ def test_outlier_removal_takes_the_flying_pixels_out_of_a_noisy_twin_cloud():
     with Twin(TwinConfig(depth_noise=DepthNoiseConfig(), seed=0)) as twin:
         with twin.env() as env:
             obs = env.observe()
-        truth = {c.role: twin.world.render(c.camera, c.config.width, c.config.height)[1] for c in twin.cameras}
+        truth = {
+            c.role: twin.world.render(c.camera, c.config.width, c.config.height)[1] for c in twin.cameras
+        }
     plain = PerceptionConfig()
     sor = PerceptionConfig(outlier_removal=StatisticalOutlierConfig())
     off = {"plain": [], "sor": []}

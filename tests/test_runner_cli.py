@@ -143,10 +143,10 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
     from robot.cloud_io import read_cloud
     from robot.sim import Twin, TwinConfig
 
-    with Twin(TwinConfig(width=96, height=54, realtime=False, scene=config.scene_config())) as twin:
-        with twin.env() as env:
-            env.reset()
-            expected = clouds_from_observation(env.observe())
+    twin_config = TwinConfig(width=96, height=54, realtime=False, scene=config.scene_config())
+    with Twin(twin_config) as twin, twin.env() as env:
+        env.reset()
+        expected = clouds_from_observation(env.observe())
     for role, cloud in expected.items():
         xyz, rgb = read_cloud(tmp_path / "clouds" / "episode_000" / f"tick000000_{role}.ply")
         assert xyz.shape == (4000, 3) and rgb is not None

@@ -179,23 +179,23 @@ class RunSession:
                 chunk_index=record.chunk_index,
                 hold=record.hold,
             )
-        if self._cloud_folder is not None and current is not None:
+        if current is not None:
             self._save_chunk_clouds(current)
         if self.viewer is not None:
             self.viewer.publish(viewer_frame(self.runner, record, obs, current))
 
     def _save_chunk_clouds(self, current: PlannedChunk) -> None:
         """Write a chunk's input clouds once, on the first tick it is current (chunk ids count from 1)."""
-        if current.chunk_id <= self._last_saved_chunk or current.chunk.clouds is None:
+        folder = self._cloud_folder
+        if folder is None or current.chunk_id <= self._last_saved_chunk or current.chunk.clouds is None:
             return
         self._last_saved_chunk = current.chunk_id
         if (current.chunk_id - 1) % self.save_clouds_every:
             return
         from robot.cloud_io import write_cloud
 
-        assert self._cloud_folder is not None
         for role, cloud in current.chunk.clouds.items():
-            path = self._cloud_folder / f"tick{current.obs_tick:06d}_{role}.{self.save_clouds_format}"
+            path = folder / f"tick{current.obs_tick:06d}_{role}.{self.save_clouds_format}"
             self.saved_clouds.append(write_cloud(path, cloud))
 
     def _publish_idle(self) -> None:
