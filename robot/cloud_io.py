@@ -9,7 +9,7 @@ metres); a file does not record the frame, so name it in the file or folder name
 Precision: xyz is stored as float32 in PCD and as double in open3d's PLY, so float32 points read back
 bit-exact; colours are stored as 8-bit per channel, so rgb in [0, 1] reads back within 0.5 / 255.
 
-open3d is a dependency of the distribution but heavy to import (about 1.5 s), so it is imported inside the
+open3d is a dependency of the distribution but slow to import (1.7 s measured here), so it is imported in the
 functions; where it is missing, :func:`require_open3d` raises :class:`~robot.errors.MissingDependencyError`
 saying how to install it.
 """

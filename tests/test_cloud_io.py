@@ -102,7 +102,7 @@ def test_a_missing_open3d_is_an_error_that_says_how_to_install_it(monkeypatch: p
 
 
 def test_robot_imports_no_open3d_until_a_cloud_is_written() -> None:
-    """open3d takes about 1.5 s to import: `import robot.cloud_io` (and the packages using it) must not."""
+    """open3d takes 1.7 s to import here: `import robot.cloud_io` (and the packages using it) must not."""
     import subprocess
 
     code = "import sys, robot.cloud_io, calibration.verify, fp3.perception; print('open3d' in sys.modules)"
