@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "finetune": ("finetune", "LoRA-fine-tune a pre-trained FP3 on a few demos"),
     "run": ("run", "run a policy in closed loop on the twin or the robot, with the live viewer"),
     "eval": ("eval", "score a checkpoint with the paper's protocol in the twin"),
+    "view": ("view", "browse recorded episodes, converted files or eval rollouts in the viewer (timeline, 15 Hz)"),
     "check-hardware": ("check_hardware", "connect to the robot and cameras named in a site config and report"),
     "info": ("info", "print a model config's parameter count, by component"),
     "convert-checkpoint": ("convert_checkpoint", "convert a released FP3 or Uni3D checkpoint into our format"),

@@ -405,6 +405,13 @@ class LiveViewer:
                 hint="latch the robot's stop: every command is refused until restart",
             )
             self._readout = gui.add_markdown(self._status_markdown(ViewerStatus()))
+        for kind, button in (*run_buttons, ("estop", self._estop_btn)):
+            button.on_click(self._make_handler(kind))
+        self._build_display_gui()
+
+    def _build_display_gui(self) -> None:
+        """The "Display" folder: per-camera cloud toggles, colour mode, point size, robot and chunk toggles."""
+        gui = self.server.gui
         with gui.add_folder("Display"):
             self._camera_boxes = {
                 role.value: gui.add_checkbox(f"{role.value} cloud", True) for role in CameraRole
@@ -418,9 +425,7 @@ class LiveViewer:
             self._point_size = gui.add_slider("Point size (mm)", 0.5, 10.0, 0.5, self.config.point_size_mm)
             self._robot_box = gui.add_checkbox("Robot", self.config.draw_robot)
             self._chunk_box = gui.add_checkbox("Action chunk", True)
-
-        for kind, button in (*run_buttons, ("estop", self._estop_btn)):
-            button.on_click(self._make_handler(kind))
+            self._extra_display_widgets()
 
         for role, box in self._camera_boxes.items():
             box.on_update(self._make_toggle(role))
@@ -440,9 +445,15 @@ class LiveViewer:
 
         @self._chunk_box.on_update
         def _(_event) -> None:  # noqa: ANN001
-            for handle in (self._chunk_done, self._chunk_todo, self._chunk_axes, self._chunk_grip):
-                if handle is not None:
-                    handle.visible = self._chunk_box.value
+            self._chunk_visible(self._chunk_box.value)
+
+    def _extra_display_widgets(self) -> None:
+        """More widgets at the end of the "Display" folder (none here; the replay viewer adds its own)."""
+
+    def _chunk_visible(self, visible: bool) -> None:
+        for handle in (self._chunk_done, self._chunk_todo, self._chunk_axes, self._chunk_grip):
+            if handle is not None:
+                handle.visible = visible
 
     def _build_teleop(self, teleop: TeleopControls) -> None:
         from viser import TransformControlsEvent
@@ -551,13 +562,17 @@ class LiveViewer:
 
     # Drawing thread -------------------------------------------------------------------------------
 
-    def _run(self) -> None:
+    def _prepare_robot(self) -> None:
+        """Load the robot meshes into the scene (in the viewer thread: it takes a few seconds)."""
         if self.config.draw_robot:
             try:
                 self._load_robot()
             except Exception:  # noqa: BLE001 - the viewer works without the meshes
                 log.exception("viewer: could not load the robot meshes; drawing without them")
         self._robot_ready.set()
+
+    def _run(self) -> None:
+        self._prepare_robot()
         min_dt = 1.0 / self.config.max_update_hz
         last = 0.0
         while self._running.is_set():
@@ -604,36 +619,48 @@ class LiveViewer:
 
     def _draw_robot(self, obs: Observation) -> None:
         state = obs.robot
-        self._flange.wxyz, self._flange.position = _wxyz_xyz(state.T_base_flange)
+        self._pose_robot(state.T_base_flange, state.joint_positions, state.gripper_position)
+
+    def _pose_robot(
+        self, T_base_flange: FloatArray, joint_positions: FloatArray | None, gripper_position: float
+    ) -> None:
+        """Put the flange frame at ``T_base_flange`` and, given joint positions (7, rad), the meshes there."""
+        self._flange.wxyz, self._flange.position = _wxyz_xyz(T_base_flange)
         self._flange.visible = True
-        if self._robot_model is None or not self._bodies:
+        if self._robot_model is None or not self._bodies or joint_positions is None:
             return
-        poses = self._robot_model.body_poses(state.joint_positions, state.gripper_position)
+        poses = self._robot_model.body_poses(joint_positions, gripper_position)
         for body, handle in self._bodies.items():
             handle.wxyz, handle.position = _wxyz_xyz(poses[body])
 
     def _draw_cameras(self, obs: Observation) -> None:
         for role, T in obs.T_base_cam.items():
             frame = obs.frames.get(role)
-            key = role.value
-            wxyz, xyz = _wxyz_xyz(T)
-            if key not in self._frustums:
-                if frame is None:
-                    continue
-                fov = 2.0 * math.atan(0.5 * frame.height / frame.K[1, 1])
-                self._frustums[key] = self.server.scene.add_camera_frustum(
-                    f"/cameras/{key}",
-                    fov=fov,
-                    aspect=frame.width / frame.height,
-                    scale=0.06,
-                    thickness=0.002,
-                    color=CAMERA_TINTS.get(key, (20, 20, 20)),
-                    wxyz=wxyz,
-                    position=xyz,
-                )
-            else:
-                handle = self._frustums[key]
-                handle.wxyz, handle.position = wxyz, xyz
+            if frame is None and role.value not in self._frustums:
+                continue
+            self._draw_frustum(role.value, T, None if frame is None else frame.K, frame)
+
+    def _draw_frustum(self, key: str, T_base_cam: FloatArray, K: FloatArray | None, size: object) -> None:
+        """Place camera ``key``'s frustum at ``T_base_cam`` (OpenCV camera frame); the first call, with ``K``
+        and ``size`` (anything with ``width`` and ``height`` in pixels), creates it."""
+        wxyz, xyz = _wxyz_xyz(T_base_cam)
+        if key in self._frustums:
+            handle = self._frustums[key]
+            handle.wxyz, handle.position = wxyz, xyz
+            return
+        if K is None or size is None:
+            return
+        fov = 2.0 * math.atan(0.5 * size.height / K[1, 1])
+        self._frustums[key] = self.server.scene.add_camera_frustum(
+            f"/cameras/{key}",
+            fov=fov,
+            aspect=size.width / size.height,
+            scale=0.06,
+            thickness=0.002,
+            color=CAMERA_TINTS.get(key, (20, 20, 20)),
+            wxyz=wxyz,
+            position=xyz,
+        )
 
     def _draw_clouds(self, obs: Observation, clouds: Mapping[str, npt.ArrayLike] | None) -> None:
         now = time.monotonic()

@@ -23,6 +23,8 @@ from fp3.commands._placement import TwinPlacement
 
 #: what an eval writes into --out (an --out holding any of them is an earlier eval)
 EVAL_FILES = ("trials.jsonl", "trials.csv", "results.md", "results.csv")
+#: OUT/policy.json: which policy ran and the perception settings of its clouds (read by ``fp3 view OUT``)
+POLICY_FILE = "policy.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +125,7 @@ def main(config: Config) -> int:
     factory, name = _policy_factory(config)
     if factory is None:
         return 2 if name != "unavailable" else 3
+    _write_policy_record(out, config, name)
     # the runner logs every early end (each success ends its episode) as a warning; the table says it all
     logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
     evaluation = Evaluation(eval_config, factory, out=out, policy_name=name)
@@ -197,3 +200,19 @@ def _policy_factory(config: Config):
         print(f"fp3 eval: could not load checkpoint {config.checkpoint}: {e}", file=sys.stderr)
         return None, "usage"
     return (lambda twin, rng: policy), f"FP3 {Path(config.checkpoint).name}"
+
+
+def _write_policy_record(out, config: Config, name: str) -> None:  # noqa: ANN001
+    """OUT/policy.json: the policy and the perception settings its clouds were made with, so that ``fp3 view
+    OUT`` shows the rollouts' clouds as the policy saw them."""
+    import json
+    from pathlib import Path
+
+    record = {"policy": config.policy, "name": name, "checkpoint": "", "perception": None}
+    if config.policy == "checkpoint":
+        from fp3.runner.policies import checkpoint_perception
+
+        record["checkpoint"] = str(Path(config.checkpoint).resolve())
+        record["perception"] = dataclasses.asdict(checkpoint_perception(config.checkpoint))
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / POLICY_FILE).write_text(json.dumps(record, indent=2) + "\n")
