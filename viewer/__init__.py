@@ -2,7 +2,8 @@
 
 ``viewer.server.LiveViewer`` is the viewer; ``viewer.queue.LatestQueue`` the drop-stale hand-off from the
 control loop; ``viewer.robot_model.RobotModel`` the Panda + 2F-85 drawn from the twin's MJCF;
-``viewer.browser`` drives headless Chromium for tests. Names are imported lazily, so ``import viewer`` does
+``viewer.browser`` drives headless Chromium for tests; ``viewer.replay.ReplayViewer`` plays recorded episodes
+(``fp3 view``). Names are imported lazily, so ``import viewer`` does
 not load viser.
 """
 
@@ -18,6 +19,10 @@ _EXPORTS = {
     "ViewerStatus": "viewer.server",
     "ViewerCommand": "viewer.server",
     "ChunkView": "viewer.server",
+    "ReplayViewer": "viewer.replay",
+    "EpisodeEntry": "viewer.replay",
+    "EpisodeStep": "viewer.replay",
+    "StepCamera": "viewer.replay",
     "LatestQueue": "viewer.queue",
     "RobotModel": "viewer.robot_model",
     "HeadlessBrowser": "viewer.browser",

@@ -58,7 +58,6 @@ def perception_for(config: Config):  # noqa: ANN201 - PerceptionConfig, imported
 
     from fp3.commands.eval import POLICY_FILE
     from fp3.perception.cloud import PerceptionConfig
-    from fp3.runner.policies import checkpoint_perception
 
     origin = "fp3 convert's defaults"
     cfg = PerceptionConfig()
@@ -66,6 +65,8 @@ def perception_for(config: Config):  # noqa: ANN201 - PerceptionConfig, imported
     if config.checkpoint:
         if not Path(config.checkpoint).exists():
             raise FileNotFoundError(f"--checkpoint {config.checkpoint}: no such file or folder")
+        from fp3.runner.policies import checkpoint_perception  # the runner (torch) only when asked for
+
         cfg, origin = checkpoint_perception(config.checkpoint), f"checkpoint {config.checkpoint}"
     elif record.is_file():
         recorded = json.loads(record.read_text())
@@ -117,8 +118,13 @@ def main(config: Config) -> int:
     import threading
     import time
 
+    from pathlib import Path
+
     from fp3.data.frames import FRAME_CHOICES
 
+    if not Path(config.path).exists():
+        print(f"fp3 view: {config.path}: no such file or folder", file=sys.stderr)
+        return 2
     if config.frames not in FRAME_CHOICES:
         print(f"fp3 view: --frames must be one of {', '.join(FRAME_CHOICES)}, got {config.frames!r}", file=sys.stderr)
         return 2
