@@ -28,7 +28,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def demos(twin, tmp_path_factory):
-    """Two twin demos (a success of 6 steps with the arm moving, a failure of 3), recorded as fp3 collect does."""
+    """Two twin demos (a success of 6 steps with the arm moving, a failure of 3), written as fp3 collect
+    writes them."""
     from robot import Action
 
     root = tmp_path_factory.mktemp("view_raw")
@@ -77,7 +78,9 @@ def test_raw_demo_shows_what_fp3_convert_writes(demos, tmp_path) -> None:
             for role in a.clouds:
                 assert a.clouds[role].shape == (128, 6)
                 # the converter's FPS seed is seed + t: the same points, stored as float16
-                np.testing.assert_allclose(a.clouds[role], b.clouds[role], atol=2e-3, err_msg=f"{role} step {t}")
+                np.testing.assert_allclose(
+                    a.clouds[role], b.clouds[role], atol=2e-3, err_msg=f"{role} step {t}"
+                )
                 assert a.clouds[role][:, 2].min() >= 0.01 - 1e-6  # the checkpoint-style crop box
             np.testing.assert_allclose(a.joint_positions, q[t])
             np.testing.assert_allclose(b.joint_positions, q[t])
@@ -88,7 +91,10 @@ def test_raw_demo_shows_what_fp3_convert_writes(demos, tmp_path) -> None:
             for role, cam in a.cameras.items():
                 np.testing.assert_allclose(cam.T_base_cam, b.cameras[role].T_base_cam, atol=1e-6)
                 # the converted file has no image size: it is estimated from the principal point
-                assert abs(cam.width - b.cameras[role].width) <= 1 and abs(cam.height - b.cameras[role].height) <= 1
+                assert (
+                    abs(cam.width - b.cameras[role].width) <= 1
+                    and abs(cam.height - b.cameras[role].height) <= 1
+                )
         # the arm moved between the steps, and the wrist cloud moved with it
         assert np.linalg.norm(raw.step(5).T_base_flange[:3, 3] - raw.step(0).T_base_flange[:3, 3]) > 0.02
         with pytest.raises(IndexError):
@@ -102,7 +108,9 @@ def test_droid_episode_shows_what_fp3_convert_writes(tmp_path, svo_pyzed) -> Non
     from fp3.data.convert import ConvertSettings, convert_episode
     from fp3.data.replay import ProcessedEpisodeReplay, browse
 
-    ep_dir = build_droid_episode(tmp_path / "droid/success/2023-02-16/Thu_Feb_16_16:27:00_2023", n=5, idle=(1,))
+    ep_dir = build_droid_episode(
+        tmp_path / "droid/success/2023-02-16/Thu_Feb_16_16:27:00_2023", n=5, idle=(1,)
+    )
     out = tmp_path / "out.h5"
     convert_episode(ep_dir, out, settings=ConvertSettings(perception=SMALL))
     found = browse(tmp_path / "droid", perception=SMALL)
@@ -127,7 +135,7 @@ def test_browse_lists_each_kind_of_input(demos, tmp_path) -> None:
     from fp3.data.errors import EpisodeFormatError
     from fp3.data.replay import browse
 
-    root, (good, bad) = demos
+    root, (good, _) = demos
     one = browse(good, perception=SMALL)
     assert one.kind == "raw" and [e.success for e in one.entries] == [True]
     folder = browse(root, perception=SMALL)
@@ -153,12 +161,21 @@ def test_browse_lists_each_kind_of_input(demos, tmp_path) -> None:
     shutil.copytree(root, ev / "rollouts")
     moved = sorted(p for p in (ev / "rollouts").rglob("trajectory.h5"))
     records = [
-        {"setting": "in_domain", "scene_id": "s0", "trial": i, "success": i == 0, "rollout": f"/gone/rollouts/{rel}"}
+        {
+            "setting": "in_domain",
+            "scene_id": "s0",
+            "trial": i,
+            "success": i == 0,
+            "rollout": f"/gone/rollouts/{rel}",
+        }
         for i, rel in enumerate(str(p.parent.relative_to(ev / "rollouts")) for p in moved)
     ]
     (ev / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     found = browse(ev, perception=SMALL)
-    assert found.kind == "eval" and [e.name for e in found.entries] == ["in_domain s0 trial 0", "in_domain s0 trial 1"]
+    assert found.kind == "eval" and [e.name for e in found.entries] == [
+        "in_domain s0 trial 0",
+        "in_domain s0 trial 1",
+    ]
     assert [e.success for e in found.entries] == [True, False]  # the trial's flag, not the folder's
     ep = found.entries[0].open()
     try:
@@ -194,7 +211,9 @@ def test_fp3_view_serves_the_page_and_exits(demos) -> None:
     port = free_port()
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "fp3.cli", "view", str(root), "--port", str(port), "--max-seconds", "600"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, env=env
+    )
     try:
         lines = []
         while not any(line.startswith("viewer: ") for line in lines):
@@ -213,15 +232,20 @@ def test_fp3_view_serves_the_page_and_exits(demos) -> None:
             proc.wait()
     bad = subprocess.run(
         [sys.executable, "-m", "fp3.cli", "view", str(root / "missing")],
-        capture_output=True, text=True, cwd=REPO, env=env, timeout=600,
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=600,
+        check=False,
     )
     assert bad.returncode == 2 and bad.stderr.strip().startswith("fp3 view: ") and "missing" in bad.stderr
 
 
 @pytest.fixture(scope="module")
 def shipped_eval(tmp_path_factory):
-    """``fp3 eval`` of the shipped checkpoint, 2 trials of 1 s with their rollouts recorded, and every chunk the
-    policy returned (with the clouds it was given)."""
+    """``fp3 eval`` of the shipped checkpoint, 2 trials of 1 s with their rollouts recorded, and every chunk
+    the policy returned (with the clouds it was given)."""
     from fp3.checkpoints import shipped_checkpoint
     from fp3.commands.eval import Config, main
     from fp3.runner import FP3ChunkPolicy
@@ -230,7 +254,7 @@ def shipped_eval(tmp_path_factory):
     chunks = []
     original = FP3ChunkPolicy.predict_chunk
 
-    def recording(self, history, instruction):  # noqa: ANN001, ANN202
+    def recording(self, history, instruction):
         chunk = original(self, history, instruction)
         chunks.append(chunk)
         return chunk
@@ -279,7 +303,9 @@ def test_rollout_clouds_and_chunks_are_the_policys(shipped_eval) -> None:
                 step = ep.step(s)
                 assert set(step.clouds) == set(policy_chunk.clouds) == {"wrist", "third_person"}
                 for role, cloud in policy_chunk.clouds.items():
-                    np.testing.assert_array_equal(step.clouds[role], cloud, err_msg=f"{entry.name} {role} {s}")
+                    np.testing.assert_array_equal(
+                        step.clouds[role], cloud, err_msg=f"{entry.name} {role} {s}"
+                    )
                 np.testing.assert_allclose(step.chunk.T_base_flange, policy_chunk.T_base_flange, atol=1e-12)
                 np.testing.assert_allclose(step.chunk.gripper, policy_chunk.gripper, atol=1e-12)
             later = ep.step(5)
@@ -292,8 +318,8 @@ def test_rollout_clouds_and_chunks_are_the_policys(shipped_eval) -> None:
 @pytest.mark.browser
 @pytest.mark.slow
 def test_browser_plays_a_shipped_checkpoint_rollout(shipped_eval) -> None:
-    from PIL import Image
     from browser_geometry import project_to_page
+    from PIL import Image
 
     from fp3.commands.view import Config, build_viewer
     from viewer.browser import HeadlessBrowser, find_chromium
@@ -339,11 +365,16 @@ def test_browser_plays_a_shipped_checkpoint_rollout(shipped_eval) -> None:
             uv = project_to_page(pts, client, w, h)
             uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)]
             assert len(uv) > 0.5 * len(pts), "the clouds must be in view"
-            u0, v0 = np.floor(uv.min(0)).astype(int) - 8
-            u1, v1 = np.ceil(uv.max(0)).astype(int) + 8
-            inside = changed[max(v0, 0):v1, max(u0, 0):u1].sum()
-            assert inside > 3000, f"hiding the clouds changed only {inside} pixels where they project"
-            assert changed.sum() - inside < 0.05 * inside, "pixels changed outside the clouds' box"
+            near = np.zeros((h, w), bool)  # within 6 px of a projected cloud point
+            iu, iv = np.round(uv).astype(int).T
+            for du in range(-6, 7):
+                for dv in range(-6, 7):
+                    near[np.clip(iv + dv, 0, h - 1), np.clip(iu + du, 0, w - 1)] = True
+            inside = (changed & near).sum()
+            assert inside > 0.5 * len(uv), (
+                f"hiding {len(uv)} cloud points changed only {inside} pixels near them"
+            )
+            assert (changed & ~near).sum() < 0.05 * inside, "pixels changed away from the clouds' points"
             for box in viewer._camera_boxes.values():
                 box.value = True
 
@@ -364,7 +395,7 @@ def test_browser_plays_a_shipped_checkpoint_rollout(shipped_eval) -> None:
             uv = project_to_page(box_pts, client, w, h)
             u0, v0 = np.floor(uv.min(0)).astype(int) - 40
             u1, v1 = np.ceil(uv.max(0)).astype(int) + 40
-            moved = (np.abs(last - first).sum(-1) > 60)[max(v0, 0):v1, max(u0, 0):u1].sum()
+            moved = (np.abs(last - first).sum(-1) > 60)[max(v0, 0) : v1, max(u0, 0) : u1].sum()
             assert moved > 1500, f"only {moved} pixels changed around the flange between steps 0 and 14"
             browser.wait_for("document.body.innerText.includes('Step 14 / 14')")
 

@@ -79,8 +79,8 @@ class EpisodeStep:
 
 
 class Episode(Protocol):
-    """One open episode. ``length`` steps at the control rate; ``success`` None when unknown; ``summary`` a few
-    markdown lines (what the file is, how its clouds were made)."""
+    """One open episode. ``length`` steps at the control rate; ``success`` None when unknown; ``summary``
+    a few markdown lines (what the file is, how its clouds were made)."""
 
     length: int
     instruction: str
@@ -183,7 +183,7 @@ class ReplayViewer(LiveViewer):
         @self._timeline.on_update
         def _(_event: object) -> None:
             if not self._setting_widget:
-                self.seek(int(round(self._timeline.value)))
+                self.seek(round(self._timeline.value))
 
         self._play_btn.on_click(lambda _e: self.play())
         self._pause_btn.on_click(lambda _e: self.pause())
@@ -200,7 +200,9 @@ class ReplayViewer(LiveViewer):
     def _build_scene(self) -> None:
         super()._build_scene()
         scene = self.server.scene
-        self._action_frame = scene.add_frame("/action/target", axes_length=0.05, axes_radius=0.006, visible=False)
+        self._action_frame = scene.add_frame(
+            "/action/target", axes_length=0.05, axes_radius=0.006, visible=False
+        )
         self._action_dot = scene.add_point_cloud(
             "/action/gripper",
             np.zeros((1, 3), np.float32),
@@ -268,7 +270,7 @@ class ReplayViewer(LiveViewer):
             self._wake.clear()
             try:
                 self._tick()
-            except Exception:  # noqa: BLE001 - a bad step must not stop the viewer
+            except Exception:
                 log.exception("viewer: could not show the step")
                 with self._state:
                     self._playing = False
@@ -305,7 +307,7 @@ class ReplayViewer(LiveViewer):
         self._set_widget(self._episode_list, self.labels[index])
         try:
             self.episode = entry.open()
-        except Exception as e:  # noqa: BLE001 - shown on the page; the other episodes still open
+        except Exception as e:
             log.exception("viewer: could not open %s", entry.name)
             self.open_error = f"{entry.name}: {e}"
             self._episode_info.content = f"**Could not open this episode:** {e}"

@@ -6,9 +6,9 @@ raw and converted), a converted file (``trajectory_pcd.h5``) or manifest, or an 
 both views' clouds as the policy sees them (cropped and farthest-point sampled), the robot at the recorded
 joint positions, the recorded action and, for rollouts, the chunk being executed. See docs/viewer.md.
 
-The clouds of a raw episode are made with the perception settings of, in this order: ``--checkpoint``; for an
-eval folder, the checkpoint it evaluated (its ``policy.json``); else ``fp3 convert``'s defaults. ``--n-points``,
-``--crop-min`` and ``--crop-max`` override them. A converted file shows the clouds it stores.
+The clouds of a raw episode are made with the perception settings of, in this order: ``--checkpoint``; for
+an eval folder, the checkpoint it evaluated (its ``policy.json``); else ``fp3 convert``'s defaults.
+``--n-points``, ``--crop-min`` and ``--crop-max`` override them. A converted file shows the clouds it stores.
 
 Examples::
 
@@ -51,7 +51,7 @@ class Config:
     """serve this long, then exit (scripts and tests); default: until Ctrl-C"""
 
 
-def perception_for(config: Config):  # noqa: ANN201 - PerceptionConfig, imported lazily
+def perception_for(config: Config):
     """(PerceptionConfig, where it came from) for the raw episodes of ``config.path``."""
     import json
     from pathlib import Path
@@ -76,7 +76,11 @@ def perception_for(config: Config):  # noqa: ANN201 - PerceptionConfig, imported
             origin = f"the evaluated checkpoint {recorded.get('checkpoint', '')}"
     changes = {
         k: v
-        for k, v in (("n_points", config.n_points), ("crop_min", config.crop_min), ("crop_max", config.crop_max))
+        for k, v in (
+            ("n_points", config.n_points),
+            ("crop_min", config.crop_min),
+            ("crop_max", config.crop_max),
+        )
         if v is not None
     }
     if changes:
@@ -85,7 +89,7 @@ def perception_for(config: Config):  # noqa: ANN201 - PerceptionConfig, imported
     return cfg, origin
 
 
-def build_viewer(config: Config):  # noqa: ANN201 - viewer.replay.ReplayViewer
+def build_viewer(config: Config):
     """The replay viewer of ``config.path``'s episodes (not started)."""
     from fp3.data.replay import browse
     from viewer.replay import ReplayViewer
@@ -117,7 +121,6 @@ def main(config: Config) -> int:
     import signal
     import threading
     import time
-
     from pathlib import Path
 
     from fp3.data.frames import FRAME_CHOICES
@@ -126,7 +129,10 @@ def main(config: Config) -> int:
         print(f"fp3 view: {config.path}: no such file or folder", file=sys.stderr)
         return 2
     if config.frames not in FRAME_CHOICES:
-        print(f"fp3 view: --frames must be one of {', '.join(FRAME_CHOICES)}, got {config.frames!r}", file=sys.stderr)
+        print(
+            f"fp3 view: --frames must be one of {', '.join(FRAME_CHOICES)}, got {config.frames!r}",
+            file=sys.stderr,
+        )
         return 2
     if config.max_seconds is not None and not config.max_seconds > 0:
         print(f"fp3 view: --max-seconds must be > 0, got {config.max_seconds}", file=sys.stderr)

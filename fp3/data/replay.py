@@ -47,8 +47,8 @@ ROLES = ("wrist", "third_person")
 
 @dataclasses.dataclass(frozen=True)
 class Browse:
-    """What a path holds: ``kind`` (``raw``, ``processed``, ``eval``, ``folder``), the episodes, and where they
-    were found."""
+    """What a path holds: ``kind`` (``raw``, ``processed``, ``eval``, ``folder``), the episodes, and where
+    they were found."""
 
     kind: str
     entries: list[EpisodeEntry]
@@ -58,7 +58,8 @@ class Browse:
 def _perception_text(cfg: PerceptionConfig, origin: str) -> str:
     return (
         f"clouds: {cfg.n_points} points per view, crop {tuple(cfg.crop_min)} .. {tuple(cfg.crop_max)} m, "
-        f"FPS seed {cfg.seed}" + (f", voxel {cfg.voxel_size} m" if cfg.voxel_size else "")
+        f"FPS seed {cfg.seed}"
+        + (f", voxel {cfg.voxel_size} m" if cfg.voxel_size else "")
         + (f", pixel stride {cfg.pixel_stride}" if cfg.pixel_stride > 1 else "")
         + f" ({origin})"
     )
@@ -120,7 +121,9 @@ class RawEpisodeReplay:
         if self.roles:
             sources = ", ".join(f"{r} {ep.frame_source(r)}" for r in self.roles)
             seeding = "as the running policy" if self.rollout else "as fp3 convert"
-            lines.append(_perception_text(self.perception, origin) + f"; frames: {sources}; sampled {seeding}")
+            lines.append(
+                _perception_text(self.perception, origin) + f"; frames: {sources}; sampled {seeding}"
+            )
         else:
             lines.append("no camera frames recorded: robot and actions only")
         if self._q is None:
@@ -155,7 +158,9 @@ class RawEpisodeReplay:
             clouds[role] = view.points
             cameras[role] = StepCamera(T, np.asarray(fr.K, np.float64), fr.depth.shape[1], fr.depth.shape[0])
             if view.padded:
-                notes.append(f"{role}: only {view.n_valid} points in the crop box (repeated to {cfg.n_points})")
+                notes.append(
+                    f"{role}: only {view.n_valid} points in the crop box (repeated to {cfg.n_points})"
+                )
         chunk = None
         if self.rollout and "chunk_T_base_flange" in self._policy:
             T_chunk = np.asarray(self._policy["chunk_T_base_flange"][t], np.float64)
@@ -263,8 +268,8 @@ class ProcessedEpisodeReplay:
         clouds = {role: self._f.clouds(role, t, t + 1)[0] for role in self.roles}
         cameras = {}
         for role, (T, K) in self._cams.items():
-            # the file keeps K but not the image size; the principal point is at about (W - 1) / 2, (H - 1) / 2
-            w, h = max(int(round(2 * K[t, 0, 2] + 1)), 1), max(int(round(2 * K[t, 1, 2] + 1)), 1)
+            # the file keeps K but not the image size; the principal point is at about ((W-1)/2, (H-1)/2)
+            w, h = max(round(2 * K[t, 0, 2] + 1), 1), max(round(2 * K[t, 1, 2] + 1), 1)
             cameras[role] = StepCamera(T[t], K[t], w, h)
         return EpisodeStep(
             clouds=clouds,
@@ -320,7 +325,7 @@ def _rollout_path(record: dict[str, Any], eval_dir: Path) -> Path | None:
         return p
     parts = p.parts
     if ROLLOUTS_DIR in parts:
-        moved = eval_dir.joinpath(*parts[parts.index(ROLLOUTS_DIR):])
+        moved = eval_dir.joinpath(*parts[parts.index(ROLLOUTS_DIR) :])
         if (moved / TRAJECTORY_FILE).is_file():
             return moved
     if not p.is_absolute() and (eval_dir / p / TRAJECTORY_FILE).is_file():
@@ -358,7 +363,9 @@ def browse(
         return EpisodeEntry(name=name, open=open_, success=flag)
 
     def processed(file: Path, name: str) -> EpisodeEntry:
-        return EpisodeEntry(name=name, open=lambda: ProcessedEpisodeReplay(file), success=_processed_success(file))
+        return EpisodeEntry(
+            name=name, open=lambda: ProcessedEpisodeReplay(file), success=_processed_success(file)
+        )
 
     if p.is_file():
         if p.suffix == ".json":
@@ -375,13 +382,16 @@ def browse(
             name = f"{record.get('setting', '')} {record.get('scene_id', '')} trial {record.get('trial', '')}"
             label = (
                 f"eval trial: {record.get('task', '')}, {record.get('setting', '')}, scene "
-                f"{record.get('scene_id', '')}, object {record.get('object_id', '')}, seed {record.get('seed', '')}, "
+                f"{record.get('scene_id', '')}, object {record.get('object_id', '')}, "
+                f"seed {record.get('seed', '')}, "
                 f"{record.get('ticks', '')} ticks, end {record.get('end_state', '')}"
                 + (f" ({record['message']})" if record.get("message") else "")
             )
             entries.append(raw(folder, name.strip(), success=bool(record.get("success")), label=label))
         if not entries and (p / ROLLOUTS_DIR).is_dir():
-            entries = [raw(e, _relative_name(e, p)) for e in find_episodes(p / ROLLOUTS_DIR, include_failure=True)]
+            entries = [
+                raw(e, _relative_name(e, p)) for e in find_episodes(p / ROLLOUTS_DIR, include_failure=True)
+            ]
         if not entries:
             raise EpisodeFormatError(
                 f"{p}: an eval output without recorded rollouts (run fp3 eval with --record-rollouts)"
@@ -401,11 +411,13 @@ def browse(
     return Browse("folder", entries, p)
 
 
-def _manifest_entries(manifest: Path, processed) -> list[EpisodeEntry]:  # noqa: ANN001
+def _manifest_entries(manifest: Path, processed) -> list[EpisodeEntry]:
     entries = []
     for e in read_manifest(manifest):
         f = Path(e.path)
-        entries.append(processed(f, _relative_name(f.parent, manifest.parent) + ("" if e.train else " (val)")))
+        entries.append(
+            processed(f, _relative_name(f.parent, manifest.parent) + ("" if e.train else " (val)"))
+        )
     if not entries:
         raise EpisodeFormatError(f"{manifest}: the manifest lists no episodes")
     return entries
