@@ -402,6 +402,7 @@ def test_browser_plays_a_shipped_checkpoint_rollout(shipped_eval) -> None:
             # the episode list: Next episode opens trial 1 at its first step
             browser.click_button("Next episode")
             assert viewer.wait_shown(1, 0, 60)
-            browser.wait_for("document.body.innerText.includes('trial 1')")
+            seed = json.loads((out / "trials.jsonl").read_text().splitlines()[1])["seed"]
+            browser.wait_for(f"document.body.innerText.includes('seed {seed},')")  # trial 1's record
     finally:
         viewer.close()
