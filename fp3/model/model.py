@@ -77,6 +77,12 @@ class FP3Model(nn.Module):
         """The parameters' floating dtype (float32 as trained; bf16 autocast does not change it)."""
         return self.state_emb[0].weight.dtype
 
+    @property
+    def input_dtype(self) -> torch.dtype:
+        """The dtype observations are cast to: the parameters', but at least float32, so that a bf16 copy of
+        the model (the fast inference path) still groups its points and embeds its proprio from fp32 inputs."""
+        return torch.promote_types(self.dtype, torch.float32)
+
     # ----------------------------------------------------------------------------------------------- encoding
     def _view_clouds(self, point_clouds: torch.Tensor | Mapping[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -103,7 +109,7 @@ class FP3Model(nn.Module):
             raise ValueError(
                 f"point_clouds must be (B, To={cfg.obs_horizon}, V={len(cfg.views)}, N, 6), got {tuple(pcs.shape)}"
             )
-        return torch.nan_to_num(pcs.to(self.dtype), nan=0.0, posinf=0.0, neginf=0.0)
+        return torch.nan_to_num(pcs.to(self.input_dtype), nan=0.0, posinf=0.0, neginf=0.0)
 
     def encode_points(self, point_clouds: torch.Tensor | Mapping[str, torch.Tensor]) -> torch.Tensor:
         """(B, To, V, N, 6) clouds -> (B, To * V, D) camera tokens ordered time-major: [v0(t-1), v1(t-1), v0(t), ...]."""
@@ -134,7 +140,7 @@ class FP3Model(nn.Module):
         for key in ("point_clouds", "proprio", "lang"):
             if key not in obs:
                 raise KeyError(f"observation batch lacks {key!r} (has {sorted(obs)})")
-        dtype = self.dtype
+        dtype = self.input_dtype
         proprio = torch.nan_to_num(torch.as_tensor(obs["proprio"]).to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
         lang = torch.nan_to_num(torch.as_tensor(obs["lang"]).to(dtype), nan=0.0, posinf=0.0, neginf=0.0)
         if proprio.ndim != 3 or proprio.shape[1:] != (cfg.obs_horizon, cfg.proprio_dim):

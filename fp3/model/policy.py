@@ -14,6 +14,9 @@ positions, un-normalised with the checkpoint's stats. The release executes indic
 The point encoders and the fusion encoder run once per chunk; only the decoder runs per denoising step. On a
 CUDA device the model runs under bf16 autocast; ``cuda_graph=True`` captures the whole chunk (encoders,
 FPS loop and denoising loop) in one CUDA graph, ``compile=True`` wraps the per-step denoiser in torch.compile.
+``inference=InferenceConfig(...)`` selects the fast path instead (:mod:`fp3.model.fast`: bf16 weights, packed
+decoder with its modulations computed once per chunk, SDPA backend, compiled decoder layer, one CUDA graph with
+static buffers, Triton FPS); the eager fp32 path above stays the reference.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from fp3.model.fast import ChunkRunner, InferenceConfig
 from fp3.model.model import FP3Model
 from fp3.model.normalization import NormStats
 
@@ -84,6 +88,7 @@ class FP3Policy:
         bf16: bool | None = None,
         compile: bool = False,
         cuda_graph: bool = False,
+        inference: InferenceConfig | None = None,
     ) -> None:
         if stats is None:
             raise ValueError(
@@ -103,6 +108,12 @@ class FP3Policy:
         self.cuda_graph = cuda_graph
         self._graphs: dict[tuple, tuple] = {}
         self._denoise = torch.compile(self.model.denoiser.denoise) if compile else self.model.denoiser.denoise
+        self.inference = inference
+        self._runner: ChunkRunner | None = None
+        if inference is not None:
+            if bf16 is not None or compile or cuda_graph:
+                raise ValueError("give either inference=InferenceConfig(...) or bf16/compile/cuda_graph, not both")
+            self._runner = ChunkRunner(self.model, config=inference, num_inference_steps=self.num_inference_steps)
 
     @classmethod
     def from_checkpoint(
@@ -221,6 +232,8 @@ class FP3Policy:
         gen = None
         if seed is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
+        if self._runner is not None:  # the noise is drawn into the runner's static buffer, same draw as below
+            return self._runner(pc, pr, le, generator=gen)[0].float().cpu().numpy()
         noise = torch.randn(
             (1, self.cfg.pred_horizon, self.cfg.action_dim), device=self.device, generator=gen
         )

@@ -31,6 +31,10 @@ def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool =
     B, N, _ = xyz.shape
     if n > N:
         raise ValueError(f"farthest_point_sample: asked for {n} centres from a cloud of {N} points")
+    from fp3.model.fps_kernel import fps_triton, triton_fps_active
+
+    if triton_fps_active(xyz):  # the fast inference path: one kernel instead of ~4 launches per centre
+        return fps_triton(xyz, n, skip_near_origin=skip_near_origin)
     xyz = xyz.float()
     # distances (not squared: same argmax, one kernel fewer per step, which matters for the GPU launch count)
     dist = torch.full((B, N), 1e10, device=xyz.device, dtype=xyz.dtype)
