@@ -72,6 +72,18 @@ def fps_torch(
     skip_near_origin: bool = False,
 ) -> torch.Tensor:
     """(B, n) int64 FPS indices of ``xyz`` (B, N, 3) by a torch loop (a few ops per pick): the reference."""
+    return fps_torch_priorities(xyz, n, counts=counts, start=start, skip_near_origin=skip_near_origin)[0]
+
+
+def fps_torch_priorities(
+    xyz: torch.Tensor,
+    n: int,
+    *,
+    counts: torch.Tensor | None = None,
+    start: torch.Tensor | None = None,
+    skip_near_origin: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fps_torch` with the priorities of :func:`fps_triton_priorities`."""
     B, N, _ = xyz.shape
     counts, start = _defaults(xyz, counts, start)
     p = xyz.float()
@@ -80,13 +92,15 @@ def fps_torch(
     if skip_near_origin:
         dist = torch.where((p * p).sum(-1) <= 1e-3, -1.0, dist)
     cur = start.long().view(B, 1)
-    picks = []
+    best = torch.full((B, 1), 1e10, device=xyz.device)
+    picks, pris = [], []
     for _ in range(n):
         picks.append(cur)
+        pris.append(best)
         c = torch.gather(p, 1, cur.view(B, 1, 1).expand(B, 1, 3))
         torch.minimum(dist, ((p - c) ** 2).sum(-1), out=dist)
-        cur = dist.argmax(-1).view(B, 1)
-    return torch.cat(picks, dim=1)
+        best, cur = dist.max(-1, keepdim=True)
+    return torch.cat(picks, dim=1), torch.cat(pris, dim=1)
 
 
 @functools.cache
@@ -95,7 +109,9 @@ def _kernel():
     import triton.language as tl
 
     @triton.jit
-    def fps_kernel(xyz_ptr, counts_ptr, start_ptr, out_ptr, N, n_pick, SKIP: tl.constexpr, BLOCK: tl.constexpr):
+    def fps_kernel(
+        xyz_ptr, counts_ptr, start_ptr, out_ptr, pri_ptr, N, n_pick, SKIP: tl.constexpr, BLOCK: tl.constexpr
+    ):
         b = tl.program_id(0)
         offs = tl.arange(0, BLOCK)
         count = tl.load(counts_ptr + b)
@@ -108,9 +124,12 @@ def _kernel():
         if SKIP:
             dist = tl.where(x * x + y * y + z * z <= 1e-3, -1.0, dist)
         cur = tl.load(start_ptr + b)
+        best = 1e10
         out = out_ptr + b.to(tl.int64) * n_pick
+        pri = pri_ptr + b.to(tl.int64) * n_pick
         for i in range(n_pick):
             tl.store(out + i, cur.to(tl.int64))
+            tl.store(pri + i, best)
             cx = tl.load(base + cur * 3 + 0)
             cy = tl.load(base + cur * 3 + 1)
             cz = tl.load(base + cur * 3 + 2)
@@ -118,7 +137,8 @@ def _kernel():
             dy = y - cy
             dz = z - cz
             dist = tl.minimum(dist, dx * dx + dy * dy + dz * dz)
-            cur = tl.argmax(dist, axis=0, tie_break_left=True).to(tl.int32)
+            best, cur = tl.max(dist, axis=0, return_indices=True, return_indices_tie_break_left=True)
+            cur = cur.to(tl.int32)
 
     return fps_kernel
 
@@ -137,13 +157,32 @@ def fps_triton(
     B, N, _ = xyz.shape
     if N > MAX_RESIDENT:
         raise ValueError(f"fps_triton takes clouds of at most {MAX_RESIDENT} points, got {N}")
+    return fps_triton_priorities(xyz, n, counts=counts, start=start, skip_near_origin=skip_near_origin)[0]
+
+
+def fps_triton_priorities(
+    xyz: torch.Tensor,
+    n: int,
+    *,
+    counts: torch.Tensor | None = None,
+    start: torch.Tensor | None = None,
+    skip_near_origin: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fps_triton` and, per pick, its priority: the squared distance of the picked point to the earlier
+    picks (1e10 for the first), i.e. the cloud's squared covering radius just before that pick."""
+    import triton
+
+    B, N, _ = xyz.shape
+    if N > MAX_RESIDENT:
+        raise ValueError(f"fps_triton takes clouds of at most {MAX_RESIDENT} points, got {N}")
     counts, start = _defaults(xyz, counts, start)
     p = xyz.float().contiguous()
     out = torch.empty((B, n), device=xyz.device, dtype=torch.int64)
+    pri = torch.empty((B, n), device=xyz.device, dtype=torch.float32)
     block = max(16, triton.next_power_of_2(N))
     warps = 4 if block <= 1024 else (8 if block <= 4096 else 16)
-    _kernel()[(B,)](p, counts, start, out, N, n, SKIP=skip_near_origin, BLOCK=block, num_warps=warps)
-    return out
+    _kernel()[(B,)](p, counts, start, out, pri, N, n, SKIP=skip_near_origin, BLOCK=block, num_warps=warps)
+    return out, pri
 
 
 def farthest_point_indices(
