@@ -136,6 +136,13 @@ def bench_cpu(name: str, reps: int, show) -> float:
     }
     if name == "tiny":  # all encoders per step costs ~10x a chunk: only where that is cheap
         cases["naive"] = lambda: naive_per_step(model, obs, noise)
+        # the fast path (fp3.model.fast) on the CPU, against the eager chunk ("once") in the same rounds
+        from fp3.model.fast import ChunkRunner, InferenceConfig
+
+        pc, pr, la = obs["point_clouds"], obs["proprio"], obs["lang"]
+        for dt in ("fp32", "bf16"):
+            runner = ChunkRunner(model, config=InferenceConfig(dtype=dt), num_inference_steps=10)
+            cases[f"fast {dt}"] = lambda r=runner: r(pc, pr, la, noise=noise)
     med = interleaved(cases, reps if name == "tiny" else 1, warmup=name == "tiny")
     show(
         f"{name} fusion encoder per step (release)",
@@ -143,6 +150,14 @@ def bench_cpu(name: str, reps: int, show) -> float:
         med["release"],
         f"x{med['release'] / med['once']:.2f} vs once ({med['once']:.1f} ms)",
     )
+    for dt in ("fp32", "bf16"):
+        if f"fast {dt}" in med:
+            show(
+                f"{name} fast path {dt} (fp3.model.fast)",
+                "cpu",
+                med[f"fast {dt}"],
+                f"x{med['once'] / med[f'fast {dt}']:.2f} vs eager fp32 ({med['once']:.1f} ms)",
+            )
     if "naive" in med:
         show(
             f"{name} all encoders per step (naive)",
