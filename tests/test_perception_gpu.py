@@ -81,3 +81,16 @@ def test_no_valid_pixel_gives_the_zero_cloud():
     d[:] = np.nan
     cloud, n_valid, _ = DevicePerception(cfg, device="cpu", fps="torch").clouds([d], [rgb], [K], [T])
     assert int(n_valid[0]) == 0 and torch.count_nonzero(cloud) == 0
+
+
+def test_short_first_round_gives_the_full_rounds_result():
+    """A part that gives all its first-round picks runs again to n: the result equals running every part to n
+    (pick_factor large enough that no rerun happens)."""
+    g = torch.Generator().manual_seed(5)
+    pts = torch.cat([torch.rand(1, 1500, 3, generator=g), torch.rand(1, 1500, 3, generator=g) * 0.05], dim=1)
+    counts = torch.tensor([3000])
+    # 600 picks from 8 parts: the spread-out parts need far more than the first round's 64 each
+    short, _ = partitioned_fps(pts, counts, 600, seed=2, backend="torch", max_part=400, pick_factor=0.01)
+    full, _ = partitioned_fps(pts, counts, 600, seed=2, backend="torch", max_part=400, pick_factor=100.0)
+    assert torch.equal(short, full)
+    assert len(set(short[0].tolist())) == 600

@@ -51,7 +51,8 @@ class InferenceConfig:
     Attributes:
         dtype: "bf16" (weights and activations, fp32 where accuracy needs it, see the module doc) or "fp32"
             (the parameters' own dtype: float32 as trained, float64 in the exactness tests).
-        sdpa: attention backend: "auto" (torch picks), "flash", "efficient" (memory-efficient) or "math".
+        sdpa: attention backend: "auto" (torch picks), "flash" (flash, else memory-efficient where flash has
+            no kernel, e.g. fp32 on CUDA), "efficient" (memory-efficient) or "math".
         compile: ``torch.compile`` the decoder layer (one graph for all layers).
         cuda_graph: capture the whole chunk in one CUDA graph (CUDA only; needs deterministic encoders).
         fast_fps: the model's FPS by one Triton kernel on CUDA (:mod:`fp3.model.fps_kernel`), same picks as
@@ -84,12 +85,13 @@ def sdpa_context(backend: str):
         return nullcontext()
     from torch.nn.attention import SDPBackend, sdpa_kernel
 
+    # "flash" allows the memory-efficient kernel where flash has none (fp32: the fusion encoder, fp32 mode)
     names = {
-        "flash": SDPBackend.FLASH_ATTENTION,
-        "efficient": SDPBackend.EFFICIENT_ATTENTION,
-        "math": SDPBackend.MATH,
+        "flash": [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION],
+        "efficient": [SDPBackend.EFFICIENT_ATTENTION],
+        "math": [SDPBackend.MATH],
     }
-    return sdpa_kernel([names[backend]])
+    return sdpa_kernel(names[backend])
 
 
 def _decoder_layer(

@@ -82,12 +82,18 @@ def partitioned_fps(
     *,
     seed: int = 0,
     backend: str = "auto",
-    max_part: int = MAX_RESIDENT,
+    max_part: int = 4096,
+    pick_factor: float = 3.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """FPS of ``n`` points from each view (see the module doc): ``pts`` (V, L, 3) with each view's ``counts[v]``
     valid points first. Returns (V, n) int64 indices into each view's points, in priority (FPS-like) order,
     and (V,) the number of distinct picks (min(n, count)); rows past that repeat the earlier picks
-    cyclically (the fill rule of :mod:`fp3.perception.cloud`), and rows of an empty view are 0."""
+    cyclically (the fill rule of :mod:`fp3.perception.cloud`), and rows of an empty view are 0.
+
+    ``max_part`` (<= MAX_RESIDENT) bounds a part: smaller parts run more programs with fewer picks each
+    (faster), at the cost of more cuts (a little coverage); bench/gpu.py measures both."""
+    if not 1 <= max_part <= MAX_RESIDENT:
+        raise ValueError(f"max_part must be in 1..{MAX_RESIDENT}, got {max_part}")
     V, L, _ = pts.shape
     dev = pts.device
     counts_h = [int(c) for c in counts.tolist()]
@@ -116,16 +122,25 @@ def partitioned_fps(
     part_idx[group, slot] = local
     g = torch.Generator(device="cpu").manual_seed(int(seed))
     start = (torch.rand(S, generator=g).to(dev) * size.clamp(min=1)).long().clamp(max=width - 1)
-    K = min(n, width)
     use_triton = backend == "triton" or (backend == "auto" and dev.type == "cuda" and triton_available())
     fps = fps_triton_priorities if use_triton else fps_torch_priorities
-    picks, pri = fps(part_pts, K, counts=size, start=start)  # (S, K)
-    k = torch.arange(K, device=dev)
-    pri = torch.where(k[None] < size[:, None], pri, -1.0).view(V, P * K)
-    # how many picks each part gives: its count among the view's n largest priorities; then each part's prefix
-    top = pri.topk(min(n, P * K), dim=1)
-    chosen = torch.zeros((V, P * K), device=dev).scatter_(1, top.indices, (top.values >= 0).float())
-    take = chosen.view(V, P, K).sum(-1).long()  # (V, P)
+    # each part first runs only about pick_factor times its share of the picks; if a part then gives all of
+    # its picks it might have given more, and the parts run again to the full n (rare): otherwise the result
+    # is the one of running every part to n picks, since a part's later picks have lower priorities
+    K_full = min(n, width)
+    K = min(K_full, max(64, math.ceil(pick_factor * n / P)))
+    while True:
+        picks, pri = fps(part_pts, K, counts=size, start=start)  # (S, K)
+        k = torch.arange(K, device=dev)
+        pri = torch.where(k[None] < size[:, None], pri, -1.0).view(V, P * K)
+        # how many picks each part gives: its count among the view's n largest priorities
+        top = pri.topk(min(n, P * K), dim=1)
+        chosen = torch.zeros((V, P * K), device=dev).scatter_(1, top.indices, (top.values >= 0).float())
+        take = chosen.view(V, P, K).sum(-1).long()  # (V, P)
+        saturated = (take >= K) & (size.view(V, P) > K)
+        if K == K_full or not bool(saturated.any()):
+            break
+        K = K_full
     keep = k[None, None] < take[:, :, None]
     pri = torch.where(keep.view(V, P * K), pri, -2.0)
     ranked = torch.sort(pri, dim=1, descending=True, stable=True).indices[:, :n]  # (V, <=n)
