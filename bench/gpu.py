@@ -12,15 +12,15 @@ Rows, each with its baseline in the same run:
 * the closed loop's inference share of a 15 Hz tick (66.7 ms): perception + one chunk on the tick that
   predicts, and amortised over the Ta = 8 ticks a chunk serves.
 
-Checks that fail the run (exit 1): Triton FPS picks != the torch loop's on the GPU; graph chunk != eager
-bf16 chunk beyond 1e-3; targets are printed, not enforced. Weights are random (latency does not depend on
+Checks that fail the run (exit 1): Triton FPS picks != the torch loop's on the GPU (unless only a rounding
+tie flipped: same covering radius); graph chunk != eager bf16 chunk beyond 1e-2; targets are printed, not
+enforced. Weights are random (latency does not depend on
 them). ``--quick``: fewer chunks and tiny only, to try the script.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -31,7 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from inference import build, inputs  # noqa: E402
+from inference import build, inputs
 
 TICK_MS = 1000.0 / 15.0
 
@@ -98,18 +98,37 @@ def bench_perception(ticks: int, rows: list, checks: list) -> tuple[float, float
     # the kernel against the torch loop, compiled for this GPU
     g = torch.Generator(device="cuda").manual_seed(0)
     xyz = torch.rand(4, 4000, 3, device="cuda", generator=g) * 2 - 1
-    same = torch.equal(fps_triton(xyz, 512), fps_torch(xyz, 512))
-    checks.append(("Triton FPS picks == torch loop (4 x 4000 -> 512, GPU)", same))
+    a, b = fps_triton(xyz, 512), fps_torch(xyz, 512)
+    same = float((a == b).float().mean())
+
+    def radius(idx):  # largest distance of a point to its nearest pick, per cloud
+        picked = torch.gather(xyz, 1, idx[..., None].expand(-1, -1, 3))
+        return torch.cdist(xyz, picked).min(-1).values.max(-1).values
+
+    ratio = float((radius(a) / radius(b)).max())
+    # identical picks, or (a rounding tie flipped by the kernel's fused multiply-adds) the same coverage
+    checks.append(
+        (
+            (f"Triton FPS == torch loop on the GPU (4 x 4000 -> 512): {100 * same:.1f}% same picks, radius ratio "
+            f"{ratio:.6f}"),
+            same == 1.0 or abs(ratio - 1) < 1e-3,
+        )
+    )
     cfg = PerceptionConfig()
     frames = [[synthetic_view(10 * i + j, wrist=bool(j)) for j in range(2)] for i in range(ticks)]
     dev = DevicePerception(cfg, device="cuda")
 
     def cpu(i):
-        return [cloud_from_depth(depth=d, rgb=c, K=K, T_base_cam=T, config=cfg, seed=i) for d, c, K, T in frames[i]]
+        return [
+            cloud_from_depth(depth=d, rgb=c, K=K, T_base_cam=T, config=cfg, seed=i)
+            for d, c, K, T in frames[i]
+        ]
 
     def gpu(i):
         f = frames[i]
-        cloud, _, _ = dev.clouds([x[0] for x in f], [x[1] for x in f], [x[2] for x in f], [x[3] for x in f], seed=i)
+        cloud, _, _ = dev.clouds(
+            [x[0] for x in f], [x[1] for x in f], [x[2] for x in f], [x[3] for x in f], seed=i
+        )
         return cloud
 
     t_cpu, t_gpu, ratio = [], [], []
@@ -127,12 +146,23 @@ def bench_perception(ticks: int, rows: list, checks: list) -> tuple[float, float
         for j, (d, _, K, T) in enumerate(frames[i]):
             p = transform_points(T, backproject(d, K)[0])
             p = p[crop_mask(p, cfg.crop_min, cfg.crop_max)]
-            ratio.append(cKDTree(gc[j][:, :3]).query(p)[0].max() / cKDTree(c[j].points[:, :3]).query(p)[0].max())
+            ratio.append(
+                cKDTree(gc[j][:, :3]).query(p)[0].max() / cKDTree(c[j].points[:, :3]).query(p)[0].max()
+            )
     c50, c99 = pct(t_cpu)
     g50, g99 = pct(t_gpu)
     cov = f"coverage GPU/CPU median {np.median(ratio):.3f}, worst {np.max(ratio):.3f}"
     rows.append(("perception 2x320x180 -> 2x4000", "CPU (fpsample)", c50, c99, "", "baseline"))
-    rows.append(("perception 2x320x180 -> 2x4000", "GPU (Triton FPS)", g50, g99, "", f"x{c50 / g50:.1f}; {cov}; target <= 3 ms"))
+    rows.append(
+        (
+            "perception 2x320x180 -> 2x4000",
+            "GPU (Triton FPS)",
+            g50,
+            g99,
+            "",
+            f"x{c50 / g50:.1f}; {cov}; target <= 3 ms",
+        )
+    )
     return g50, c50
 
 
@@ -153,7 +183,10 @@ def bench_chunks(name: str, n: int, rows: list, checks: list) -> float:
     def measure(policy):
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
-        ts = timed(lambda: policy.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0), n)
+        ts = timed(
+            lambda: policy.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0),
+            n,
+        )
         return (*pct(ts), torch.cuda.max_memory_allocated() / 2**30)
 
     fp32 = FP3Policy(model, stats, device="cuda", bf16=False)
@@ -168,8 +201,20 @@ def bench_chunks(name: str, n: int, rows: list, checks: list) -> float:
     with torch.no_grad():
         ts = timed(lambda: model.sample(obs, noise=noise, reencode_each_step=True), n)
     r50, r99 = pct(ts)
-    rows.append((label, "released-style (re-encode per step)", r50, r99, torch.cuda.max_memory_allocated() / 2**30, "baseline"))
-    ref = [fp32.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=s) for s in range(5)]
+    rows.append(
+        (
+            label,
+            "released-style (re-encode per step)",
+            r50,
+            r99,
+            torch.cuda.max_memory_allocated() / 2**30,
+            "baseline",
+        )
+    )
+    ref = [
+        fp32.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=s)
+        for s in range(5)
+    ]
     results = {}
     for variant, cfg in (
         ("fast bf16 (flash SDPA, no graph)", InferenceConfig(dtype="bf16", sdpa="flash")),
@@ -177,10 +222,15 @@ def bench_chunks(name: str, n: int, rows: list, checks: list) -> float:
     ):
         t0 = time.perf_counter()
         pol = FP3Policy(model, stats, device="cuda", inference=cfg)
-        pol.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0)  # compile, capture
+        pol.predict_normalized(
+            point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0
+        )  # compile, capture
         setup = time.perf_counter() - t0
         p50, p99, mem = measure(pol)
-        outs = [pol.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=s) for s in range(5)]
+        outs = [
+            pol.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=s)
+            for s in range(5)
+        ]
         errs = [chunk_errors(a, b, stats=stats) for a, b in zip(ref, outs)]
         mm, deg = max(e[0] for e in errs), max(e[1] for e in errs)
         results[variant] = outs
@@ -188,10 +238,13 @@ def bench_chunks(name: str, n: int, rows: list, checks: list) -> float:
         rows.append((label, variant, p50, p99, mem, note))
         del pol
     diff = max(np.abs(a - b).max() for a, b in zip(*results.values()))
-    checks.append((f"{name}: graph chunk == eager bf16 chunk (max diff {diff:.1e} <= 1e-3)", diff <= 1e-3))
-    del model, fp32
-    torch.cuda.empty_cache()
+    # compiled kernels round bf16 differently; a stale graph input would differ by ~0.1-1
+    checks.append((f"{name}: graph chunk == eager bf16 chunk (max diff {diff:.1e} <= 1e-2)", diff <= 1e-2))
     return p50
+
+
+def _cell(v) -> str:
+    return f"{v:8.2f}" if isinstance(v, float) else f"{v:>8}"
 
 
 def main() -> int:
@@ -202,22 +255,28 @@ def main() -> int:
     ap.add_argument("--configs", default="tiny,base,large")
     args = ap.parse_args()
     if not torch.cuda.is_available():
-        print("bench/gpu.py needs a CUDA GPU (the CPU benches are bench/inference.py and bench/perception.py)")
+        print(
+            "bench/gpu.py needs a CUDA GPU (the CPU benches are bench/inference.py and bench/perception.py)"
+        )
         return 2
     if args.quick:
         args.chunks, args.ticks, args.configs = 10, 5, "tiny"
     import triton
 
     gpu = torch.cuda.get_device_name()
-    print(f"GPU {gpu}, torch {torch.__version__}, triton {triton.__version__}, CUDA {torch.version.cuda}", flush=True)
+    print(
+        f"GPU {gpu}, torch {torch.__version__}, triton {triton.__version__}, CUDA {torch.version.cuda}",
+        flush=True,
+    )
     rows: list = []
     checks: list = []
     t0 = time.perf_counter()
-    perc_gpu, perc_cpu = bench_perception(args.ticks, rows, checks)
+    perc_gpu, _ = bench_perception(args.ticks, rows, checks)
     print(f"  perception done ({time.perf_counter() - t0:.0f} s)", flush=True)
     chunk = {}
     for name in args.configs.split(","):
         chunk[name] = bench_chunks(name, args.chunks, rows, checks)
+        torch.cuda.empty_cache()  # the config's models are gone with bench_chunks' frame
         print(f"  {name} done ({time.perf_counter() - t0:.0f} s)", flush=True)
     last = list(chunk)[-1]
     on_tick = perc_gpu + chunk[last]
@@ -228,18 +287,19 @@ def main() -> int:
             on_tick,
             "",
             "",
-            f"{100 * on_tick / TICK_MS:.0f}% of the tick that predicts; "
-            f"{100 * (perc_gpu + chunk[last] / 8) / TICK_MS:.0f}% amortised over Ta=8 ticks",
+            (f"{100 * on_tick / TICK_MS:.0f}% of the tick that predicts; "
+            f"{100 * (perc_gpu + chunk[last] / 8) / TICK_MS:.0f}% amortised over Ta=8 ticks"),
         )
     )
     print(f"\nFP3 on {gpu} (p50/p99 over {args.chunks} chunks, {args.ticks} perception ticks, after warm-up)")
     print(f"| {'case':<34} | {'variant':<36} | {'p50 ms':>8} | {'p99 ms':>8} | {'peak GiB':>8} | notes |")
     print(f"|{'-' * 36}|{'-' * 38}|{'-' * 10}|{'-' * 10}|{'-' * 10}|-------|")
     for case, variant, p50, p99, mem, note in rows:
-        f = lambda v: f"{v:8.2f}" if isinstance(v, float) else f"{v:>8}"  # noqa: E731
-        print(f"| {case:<34} | {variant:<36} | {f(p50)} | {f(p99)} | {f(mem)} | {note} |")
+        print(f"| {case:<34} | {variant:<36} | {_cell(p50)} | {_cell(p99)} | {_cell(mem)} | {note} |")
     if "large" in chunk:
-        print(f"targets: large chunk p50 <= 12 ms: {chunk['large']:.2f} ms; perception <= 3 ms: {perc_gpu:.2f} ms")
+        print(
+            f"targets: large chunk p50 <= 12 ms: {chunk['large']:.2f} ms; perception <= 3 ms: {perc_gpu:.2f} ms"
+        )
     ok = all(c for _, c in checks)
     for what, c in checks:
         print(f"check {'PASS' if c else 'FAIL'}: {what}")

@@ -27,15 +27,25 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _obs(dtype, seed=0, n=600):
     g = torch.Generator().manual_seed(seed)
-    pc = torch.cat([torch.rand(1, 2, 2, n, 3, generator=g) * 1.6 - 0.8, torch.rand(1, 2, 2, n, 3, generator=g)], -1)
-    return pc.to(dtype), torch.rand(1, 2, 7, generator=g).to(dtype), torch.randn(1, 1024, generator=g).to(dtype)
+    pc = torch.cat(
+        [torch.rand(1, 2, 2, n, 3, generator=g) * 1.6 - 0.8, torch.rand(1, 2, 2, n, 3, generator=g)], -1
+    )
+    return (
+        pc.to(dtype),
+        torch.rand(1, 2, 7, generator=g).to(dtype),
+        torch.randn(1, 1024, generator=g).to(dtype),
+    )
 
 
 def _stats():
     rng = np.random.default_rng(0)
     R = Rotation.random(300, random_state=1).as_matrix()
     actions = np.concatenate(
-        [rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.6], (300, 3)), rotation_to_6d(R), rng.uniform(0, 1, (300, 1))],
+        [
+            rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.6], (300, 3)),
+            rotation_to_6d(R),
+            rng.uniform(0, 1, (300, 1)),
+        ],
         axis=1,
     )
     return NormStats.from_data(actions, rng.uniform(-1, 1, (300, 7)))
@@ -142,9 +152,11 @@ def test_compiled_decoder_layer_gives_the_eager_chunk():
     noise = torch.randn(1, 16, 10)
     eager = ChunkRunner(model, config=InferenceConfig(dtype="fp32"), num_inference_steps=10)
     try:
-        compiled = ChunkRunner(model, config=InferenceConfig(dtype="fp32", compile=True), num_inference_steps=10)
+        compiled = ChunkRunner(
+            model, config=InferenceConfig(dtype="fp32", compile=True), num_inference_steps=10
+        )
         out = compiled(pc, pr, la, noise=noise)
-    except Exception as e:  # no C++ compiler for inductor's CPU backend on this machine
+    except (RuntimeError, OSError, ImportError) as e:  # no C++ compiler for inductor's CPU backend here
         pytest.skip(f"torch.compile unavailable here: {type(e).__name__}")
     assert (out - eager(pc, pr, la, noise=noise)).abs().max() < 1e-4
 
@@ -174,5 +186,13 @@ def test_triton_fps_kernel_picks_what_the_torch_loop_picks():
         """
     )
     env = {**os.environ, "TRITON_INTERPRET": "1", "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        check=False,
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]

@@ -178,7 +178,9 @@ class PackedDecoder(nn.Module):
         """(S, B, L, 6, D) modulation vectors of every step and layer from the (B, 1, D) context and the (S,)
         timesteps: ``Linear(SiLU(context + MLP(sin(t))))`` of every layer in one matmul."""
         # the sinusoids in fp32 (float64 for a float64 stream), as the eager SinusoidalPosEmb computes them
-        sin = self.time_mlp[0](timesteps.to(torch.float64 if self.stream_dtype == torch.float64 else torch.long))
+        sin = self.time_mlp[0](
+            timesteps.to(torch.float64 if self.stream_dtype == torch.float64 else torch.long)
+        )
         temb = self.time_mlp[1:](sin.to(self.stream_dtype))  # (S, D)
         cond = context.to(self.stream_dtype)[None, :, 0] + temb[:, None]  # (S, B, D)
         mods = F.linear(F.silu(cond).to(self.w_mod.dtype), self.w_mod, self.b_mod)
@@ -204,7 +206,9 @@ class ChunkRunner:
         if config.cuda_graph and self.device.type != "cuda":
             raise ValueError("InferenceConfig.cuda_graph needs a CUDA device")
         if config.cuda_graph and model.cfg.augment_at_inference:
-            raise ValueError("InferenceConfig.cuda_graph needs deterministic encoders (augment_at_inference False)")
+            raise ValueError(
+                "InferenceConfig.cuda_graph needs deterministic encoders (augment_at_inference False)"
+            )
         self.bf16 = config.dtype == "bf16"
         stream = torch.promote_types(model.dtype, torch.float32)
         self.out_dtype = stream
@@ -240,11 +244,15 @@ class ChunkRunner:
                 x = self.sampler.step(i, self.decoder.eps(x, mods[i]), x)
             return x
 
-    def _buffers(self, pc: torch.Tensor, proprio: torch.Tensor, lang: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def _buffers(
+        self, pc: torch.Tensor, proprio: torch.Tensor, lang: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
         shapes = (pc.shape, proprio.shape, lang.shape)
         if self._static is None or tuple(t.shape for t in self._static[:3]) != shapes:
             noise = torch.empty(
-                (pc.shape[0], self.cfg.pred_horizon, self.cfg.action_dim), device=self.device, dtype=self.out_dtype
+                (pc.shape[0], self.cfg.pred_horizon, self.cfg.action_dim),
+                device=self.device,
+                dtype=self.out_dtype,
             )
             self._static = (torch.empty_like(pc), torch.empty_like(proprio), torch.empty_like(lang), noise)
             self._graph = None  # new shapes: capture again

@@ -58,7 +58,9 @@ def triton_available() -> bool:
 def _defaults(xyz: torch.Tensor, counts, start):
     B, N, _ = xyz.shape
     dev = xyz.device
-    counts = torch.full((B,), N, device=dev, dtype=torch.int32) if counts is None else counts.to(dev, torch.int32)
+    counts = (
+        torch.full((B,), N, device=dev, dtype=torch.int32) if counts is None else counts.to(dev, torch.int32)
+    )
     start = torch.zeros(B, device=dev, dtype=torch.int32) if start is None else start.to(dev, torch.int32)
     return counts, start
 
@@ -152,11 +154,6 @@ def fps_triton(
     skip_near_origin: bool = False,
 ) -> torch.Tensor:
     """(B, n) int64 FPS indices of ``xyz`` (B, N <= MAX_RESIDENT, 3) by one Triton launch (graph-capturable)."""
-    import triton
-
-    B, N, _ = xyz.shape
-    if N > MAX_RESIDENT:
-        raise ValueError(f"fps_triton takes clouds of at most {MAX_RESIDENT} points, got {N}")
     return fps_triton_priorities(xyz, n, counts=counts, start=start, skip_near_origin=skip_near_origin)[0]
 
 

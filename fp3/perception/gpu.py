@@ -94,7 +94,7 @@ def partitioned_fps(
     (faster), at the cost of more cuts (a little coverage); bench/gpu.py measures both."""
     if not 1 <= max_part <= MAX_RESIDENT:
         raise ValueError(f"max_part must be in 1..{MAX_RESIDENT}, got {max_part}")
-    V, L, _ = pts.shape
+    V = pts.shape[0]
     dev = pts.device
     counts_h = [int(c) for c in counts.tolist()]
     m_max = max(counts_h) if counts_h else 0
@@ -166,7 +166,11 @@ class DevicePerception:
     """
 
     def __init__(
-        self, config: PerceptionConfig | None = None, *, device: str | torch.device = "cuda", fps: str = "auto"
+        self,
+        config: PerceptionConfig | None = None,
+        *,
+        device: str | torch.device = "cuda",
+        fps: str = "auto",
     ) -> None:
         if fps not in ("auto", "triton", "torch"):
             raise ValueError(f"fps must be 'auto', 'triton' or 'torch', got {fps!r}")
@@ -192,8 +196,12 @@ class DevicePerception:
         if rgb.shape[:3] != d.shape or rgb.shape[-1] != 3:
             raise ValueError(f"rgb must be (H, W, 3) matching depth {d.shape[1:]}, got {rgb.shape[1:]}")
         Kscale = np.diag([1.0 / s, 1.0 / s, 1.0])
-        K = torch.as_tensor(np.stack([Kscale @ np.asarray(k, dtype=np.float64) for k in Ks]), device=self.device)
-        T = torch.as_tensor(np.stack([np.asarray(t, dtype=np.float64) for t in T_base_cams]), device=self.device)
+        K = torch.as_tensor(
+            np.stack([Kscale @ np.asarray(k, dtype=np.float64) for k in Ks]), device=self.device
+        )
+        T = torch.as_tensor(
+            np.stack([np.asarray(t, dtype=np.float64) for t in T_base_cams]), device=self.device
+        )
         dev_d = torch.as_tensor(d, device=self.device)
         pts, mask = points_in_box(dev_d, K, T, cfg)
         V = pts.shape[0]
