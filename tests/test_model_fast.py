@@ -196,3 +196,23 @@ def test_triton_fps_kernel_picks_what_the_torch_loop_picks():
         timeout=600,
     )
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_triton_fps_kernel_compiles_for_hopper_without_spilling(skip):
+    """The kernel compiled ahead for an H100 (sm_90, no GPU needed): at the largest block it holds the cloud in
+    registers (no local-memory spills in the PTX)."""
+    triton = pytest.importorskip("triton")
+    try:
+        from triton.backends.compiler import GPUTarget
+        from triton.compiler import ASTSource
+    except ImportError:
+        pytest.skip("this Triton has no ahead-of-time compile API")
+    from fp3.model.fps_kernel import MAX_RESIDENT, _kernel
+
+    sig = {"xyz_ptr": "*fp32", "counts_ptr": "*i32", "start_ptr": "*i32", "out_ptr": "*i64", "pri_ptr": "*fp32"}
+    sig |= {"N": "i32", "n_pick": "i32", "SKIP": "constexpr", "BLOCK": "constexpr"}
+    src = ASTSource(fn=_kernel(), signature=sig, constexprs={"SKIP": skip, "BLOCK": MAX_RESIDENT})
+    compiled = triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": 16})
+    assert "cubin" in compiled.asm
+    assert ".local" not in compiled.asm["ptx"]

@@ -126,7 +126,7 @@ def _kernel():
         if SKIP:
             dist = tl.where(x * x + y * y + z * z <= 1e-3, -1.0, dist)
         cur = tl.load(start_ptr + b)
-        best = 1e10
+        best = tl.max(dist, axis=0) * 0.0 + 1e10  # an fp32 scalar, the type the loop carries
         out = out_ptr + b.to(tl.int64) * n_pick
         pri = pri_ptr + b.to(tl.int64) * n_pick
         for i in range(n_pick):
