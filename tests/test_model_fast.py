@@ -89,11 +89,14 @@ def test_fast_path_fp32_matches_eager_fp32():
         "tiny",
         pytest.param(
             "large-2-layer",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="not met on random weights: 1.32 mm (target 1 mm) measured here; bench/gpu.py reports "
-                "the full large on the GPU",
-            ),
+            marks=[
+                pytest.mark.slow,
+                pytest.mark.xfail(
+                    strict=True,
+                    reason="not met on random weights: 1.32 mm (target 1 mm) measured here; bench/gpu.py reports "
+                    "the full large on the GPU",
+                ),
+            ],
         ),
     ],
 )
@@ -143,6 +146,7 @@ def test_inference_config_refuses_what_it_cannot_do():
         FP3Policy(model, _stats(), device="cpu", bf16=True, inference=InferenceConfig())
 
 
+@pytest.mark.slow
 def test_compiled_decoder_layer_gives_the_eager_chunk():
     """torch.compile of the one decoder-layer function (CPU inductor here; the GPU bench compiles for CUDA)."""
     pytest.importorskip("torch._inductor")
@@ -210,7 +214,13 @@ def test_triton_fps_kernel_compiles_for_hopper_without_spilling(skip):
         pytest.skip("this Triton has no ahead-of-time compile API")
     from fp3.model.fps_kernel import MAX_RESIDENT, _kernel
 
-    sig = {"xyz_ptr": "*fp32", "counts_ptr": "*i32", "start_ptr": "*i32", "out_ptr": "*i64", "pri_ptr": "*fp32"}
+    sig = {
+        "xyz_ptr": "*fp32",
+        "counts_ptr": "*i32",
+        "start_ptr": "*i32",
+        "out_ptr": "*i64",
+        "pri_ptr": "*fp32",
+    }
     sig |= {"N": "i32", "n_pick": "i32", "SKIP": "constexpr", "BLOCK": "constexpr"}
     src = ASTSource(fn=_kernel(), signature=sig, constexprs={"SKIP": skip, "BLOCK": MAX_RESIDENT})
     compiled = triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": 16})
