@@ -34,6 +34,10 @@ def farthest_point_sample(xyz: torch.Tensor, n: int, *, skip_near_origin: bool =
     B, N, _ = xyz.shape
     if n > N:
         raise ValueError(f"farthest_point_sample: asked for {n} centres from a cloud of {N} points")
+    from fp3.model.fps_kernel import fps_triton, triton_fps_active
+
+    if triton_fps_active(xyz):  # the fast inference path: one kernel instead of ~4 launches per centre
+        return fps_triton(xyz, n, skip_near_origin=skip_near_origin)
     xyz = xyz.float()
     # squared distances (same argmax as the kernel's) summed over a (B, 3, N) copy: on CPU this is 2.2x faster
     # than linalg.vector_norm over the last axis of size 3 (bench/train.py: FPS is ~12% of a tiny training step)
