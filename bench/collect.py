@@ -16,7 +16,7 @@ from _common import print_table  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter  # noqa: E402
+from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter  # noqa: E402
 from robot.types import RobotState  # noqa: E402
 from teleop.browser import BrowserTeleop  # noqa: E402
 from teleop.mapping import ControllerMapping  # noqa: E402

@@ -94,7 +94,7 @@ def _loader_rate(manifest: Path, workers: int, batches: int) -> float:
 
 
 def record_twin_episode(root: Path, steps: int) -> Path:
-    from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
+    from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot import Action
     from robot.sim import Twin, TwinConfig
 
@@ -123,7 +123,7 @@ def record_hd_sources(root: Path, steps: int, width: int = 1280, height: int = 7
     from stereo import BASELINES, edit_spec  # bench/stereo.py: the textured twin with right eyes
 
     from fp3.data.frames import write_depth_png, write_video
-    from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
+    from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot import Action
     from robot.sim import Twin, TwinConfig
 

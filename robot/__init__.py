@@ -6,6 +6,7 @@ drivers when those are used.
 
 from robot.agent import Agent
 from robot.camera import Camera
+from robot.chunk import ActionChunk, ChunkPolicy
 from robot.device import Device
 from robot.env import EnvConfig, RobotEnv, run_episode
 from robot.errors import (
@@ -25,12 +26,14 @@ from robot.types import Action, CameraFrame, CameraRole, Observation, RobotState
 
 __all__ = [
     "Action",
+    "ActionChunk",
     "Agent",
     "Camera",
     "CameraError",
     "CameraFrame",
     "CameraMount",
     "CameraRole",
+    "ChunkPolicy",
     "ConfigError",
     "Device",
     "DeviceAlreadyConnectedError",

@@ -27,3 +27,15 @@ class CameraError(RobotError):
 
 class MissingDependencyError(RobotError, ImportError):
     """An optional SDK is not installed; the message says how to install it."""
+
+
+class DataError(RuntimeError):
+    """Base class of the errors of recorded data files (raw episodes here; processed ones in ``fp3.data``)."""
+
+
+class EpisodeFormatError(DataError, ValueError):
+    """A raw or processed episode file is missing a key, has a wrong shape, or cannot be read."""
+
+
+class EpisodeStateError(DataError):
+    """An episode writer was used after close/discard, or asked to do something out of order."""

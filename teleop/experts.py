@@ -337,7 +337,7 @@ class ExpertChunkPolicy:
         self._start = None
 
     def predict_chunk(self, history: Sequence[Observation], instruction: str) -> Any:
-        from fp3.runner.chunk import ActionChunk
+        from robot.chunk import ActionChunk
 
         newest = history[-1]
         hz = self.expert.twin.config.control_hz

@@ -2,7 +2,7 @@
 
 One demo is DROID's ``collect_trajectory`` (reference/droid-stack.md 6): reset the robot to home, reset the
 teleoperator, then per 1/15 s tick observe, ask the agent for an absolute flange target, send it through
-``env.step`` (the safety layer) and append the step to the raw-episode writer (:mod:`fp3.data.raw`), until the
+``env.step`` (the safety layer) and append the step to the raw-episode writer (:mod:`robot.episode`), until the
 operator ends the demo as success (A) or failure (B), or the plan's time limit ends it as a failure. The
 operator may then keep it or discard it.
 
@@ -453,7 +453,7 @@ def count_episodes(root: Path, task: str) -> dict[str, tuple[int, int]]:
     """Per scene id: (successes, failures) of ``task`` on disk under ``root``, read from the episode attributes."""
     import h5py
 
-    from fp3.data.raw import TRAJECTORY_FILE, find_episodes
+    from robot.episode import TRAJECTORY_FILE, find_episodes
 
     out: dict[str, list[int]] = {}
     if not root.is_dir():
@@ -517,8 +517,8 @@ class CollectionSession:
 
     def recover(self) -> list[Path]:
         """Finish what an interrupted session left in ``.incomplete`` (as failures); returns the new paths."""
-        from fp3.data.errors import EpisodeFormatError
-        from fp3.data.raw import incomplete_episodes, recover_episode
+        from robot.episode import incomplete_episodes, recover_episode
+        from robot.errors import EpisodeFormatError
 
         out = []
         for path in incomplete_episodes(self.root):
@@ -605,7 +605,7 @@ class CollectionSession:
 
     def record_demo(self, env: RobotEnv, scene: Scene, *, placement: dict[str, Any], attempt: int) -> DemoResult:
         """Record one demo; the episode is written crash-safe and kept or discarded at the operator's word."""
-        from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
+        from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
 
         plan = self.plan
         metadata = EpisodeMetadata(

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fp3.data.raw import RawEpisode, find_episodes, incomplete_episodes
+from fp3.data.raw import RawEpisode
+from robot.episode import find_episodes, incomplete_episodes
 from robot.geometry import make_pose, pose_error, pose_from_cartesian_position
 from robot.safety import SafetyConfig
 from teleop.browser import BrowserTeleop

@@ -48,7 +48,8 @@ def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: P
     from PIL import Image
 
     from fp3.cli import main as cli
-    from fp3.data.raw import RawEpisode, find_episodes
+    from fp3.data.raw import RawEpisode
+    from robot.episode import find_episodes
     from viewer import server as viewer_server
     from viewer.browser import HeadlessBrowser, find_chromium
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from fp3.data.raw import RawEpisode, find_episodes, incomplete_episodes, recover_episode
+from fp3.data.raw import RawEpisode
+from robot.episode import find_episodes, incomplete_episodes, recover_episode
 from teleop.plan import load_plan
 from teleop.session import AutoUI, CollectionSession, ScriptedPick, SessionConfig, TwinBackend, count_episodes
 

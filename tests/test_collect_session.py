@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp3.data.raw import RawEpisode, find_episodes, incomplete_episodes
+from fp3.data.raw import RawEpisode
+from robot.episode import find_episodes, incomplete_episodes
 from robot.geometry import cartesian_position_from_pose
 from robot.types import CameraRole
 from teleop.plan import parse_plan

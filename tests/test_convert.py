@@ -14,7 +14,7 @@ from test_raw_episode import build_droid_episode, svo_pyzed, write_episode  # no
 
 from fp3.data.convert import ConvertSettings, parse_shard, run_convert
 from fp3.data.processed import ProcessedFile, cloud_key, read_manifest
-from fp3.data.raw import EpisodeMetadata, RawEpisodeWriter
+from robot.episode import EpisodeMetadata, RawEpisodeWriter
 from fp3.perception import PerceptionConfig
 
 SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))

@@ -36,7 +36,8 @@ from fp3.data.frames import (
     write_video,
 )
 from fp3.data.processed import ProcessedFile
-from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisode, RawEpisodeWriter, panda_fk_jacobian, pose_to_droid6
+from fp3.data.raw import RawEpisode
+from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter, panda_fk_jacobian, pose_to_droid6
 from fp3.perception import PerceptionConfig
 
 SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))

@@ -104,7 +104,7 @@ def test_scripted_collection_writes_the_plan(tmp_path):
     assert counts == {full.scenes[0].scene_id: (1, 0), full.scenes[1].scene_id: (1, 0)}
     import h5py
 
-    from fp3.data.raw import TRAJECTORY_FILE, find_episodes
+    from robot.episode import TRAJECTORY_FILE, find_episodes
 
     episodes = find_episodes(tmp_path)
     assert len(episodes) == 2

@@ -17,16 +17,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fp3.data.errors import EpisodeFormatError, EpisodeStateError
-from fp3.data.raw import (
+from fp3.data.raw import RawEpisode
+from robot.episode import (
     CameraSpec,
     EpisodeMetadata,
-    RawEpisode,
     RawEpisodeWriter,
     find_episodes,
     incomplete_episodes,
     recover_episode,
 )
+from robot.errors import EpisodeFormatError, EpisodeStateError
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 24, 32
@@ -191,7 +191,7 @@ WRITER_SCRIPT = textwrap.dedent(
     import sys, time
     sys.path.insert(0, {tests!r})
     from test_raw_episode import make_obs, make_action, CAMERAS
-    from fp3.data.raw import RawEpisodeWriter, EpisodeMetadata
+    from robot.episode import RawEpisodeWriter, EpisodeMetadata
     w = RawEpisodeWriter({root!r}, metadata=EpisodeMetadata(current_task="killed"), cameras=CAMERAS, compression="lzf")
     for t in range(100000):
         w.add_step(observation=make_obs(t, h=180, w=320), action=make_action(t))

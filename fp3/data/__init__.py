@@ -2,7 +2,8 @@
 
 Submodules (import what you need; the torch Dataset pulls in torch):
 
-- :mod:`fp3.data.raw`: ``RawEpisodeWriter`` (crash-safe), ``RawEpisode`` reader, ``recover_episode``.
+- :mod:`fp3.data.raw`: the ``RawEpisode`` reader (DROID's SVO/MP4 too); the format, the crash-safe
+  ``RawEpisodeWriter`` and ``recover_episode`` are :mod:`robot.episode` (re-exported).
 - :mod:`fp3.data.processed`: ``trajectory_pcd.h5`` writer/reader and the manifest.
 - :mod:`fp3.data.convert`: raw to processed (``fp3 convert``).
 - :mod:`fp3.data.dataset`: ``FP3Dataset`` windows for training.
@@ -15,13 +16,13 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "RawEpisodeWriter": "fp3.data.raw",
+    "RawEpisodeWriter": "robot.episode",
     "RawEpisode": "fp3.data.raw",
-    "EpisodeMetadata": "fp3.data.raw",
-    "CameraSpec": "fp3.data.raw",
-    "recover_episode": "fp3.data.raw",
-    "incomplete_episodes": "fp3.data.raw",
-    "find_episodes": "fp3.data.raw",
+    "EpisodeMetadata": "robot.episode",
+    "CameraSpec": "robot.episode",
+    "recover_episode": "robot.episode",
+    "incomplete_episodes": "robot.episode",
+    "find_episodes": "robot.episode",
     "ProcessedFile": "fp3.data.processed",
     "ProcessedEpisode": "fp3.data.processed",
     "write_processed": "fp3.data.processed",

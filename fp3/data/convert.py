@@ -40,7 +40,8 @@ from fp3.data.processed import (
     write_processed,
 )
 from fp3.data.frames import FRAME_CHOICES, FrameMismatchError, StereoConfig
-from fp3.data.raw import TRAJECTORY_FILE, RawEpisode, find_episodes, load_extrinsics_override
+from fp3.data.raw import RawEpisode, load_extrinsics_override
+from robot.episode import TRAJECTORY_FILE, find_episodes
 from fp3.data.sanity import check_values
 from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
 
@@ -278,7 +279,7 @@ def convert_episode(
             for r in roles
             if padded_by_role[r] > settings.out_of_box_fraction * len(kept)
         ]
-        from fp3.data.raw import pose_to_droid6
+        from robot.episode import pose_to_droid6
 
         extr = {r: np.stack([pose_to_droid6(T) for T in poses[r][keep_arr]]) for r in roles}
         instruction = ep.instruction

@@ -1,16 +1,23 @@
-"""Specific errors of the data layer; each message names the file (and key or step) at fault."""
+"""Specific errors of the data layer; each message names the file (and key or step) at fault.
 
+``DataError``, ``EpisodeFormatError`` and ``EpisodeStateError`` are the raw-episode format's
+(:mod:`robot.errors`, beside :mod:`robot.episode`), re-exported here: one class each, caught by either name.
+"""
 
-class DataError(RuntimeError):
-    """Base class of the data layer's errors."""
+from robot.errors import DataError, EpisodeFormatError, EpisodeStateError
 
-
-class EpisodeFormatError(DataError, ValueError):
-    """A raw or processed episode file is missing a key, has a wrong shape, or cannot be read."""
-
-
-class EpisodeStateError(DataError):
-    """An episode writer was used after close/discard, or asked to do something out of order."""
+__all__ = [
+    "DataError",
+    "EmptySplitError",
+    "EpisodeFormatError",
+    "EpisodeStateError",
+    "ImplausibleEpisodeError",
+    "ManifestError",
+    "MissingEpisodeError",
+    "NonFiniteSampleError",
+    "OptionError",
+    "StatsError",
+]
 
 
 class NonFiniteSampleError(DataError, ValueError):

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fp3.runner.chunk import ActionChunk
+from robot.chunk import ActionChunk
 from robot.types import Observation
 
 

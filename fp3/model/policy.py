@@ -8,7 +8,7 @@
   lowercase) then the gripper position in [0, 1] (:func:`proprio_from_state` builds it from a RobotState);
 * ``instruction`` (a string, embedded by the frozen CLIP with an on-disk cache) or ``lang_embedding`` (1024,).
 
-It returns an :class:`ActionChunk`: (16, 4, 4) float64 target poses ``T_base_flange`` and (16,) gripper
+It returns a :class:`ModelChunk`: (16, 4, 4) float64 target poses ``T_base_flange`` and (16,) gripper
 positions, un-normalised with the checkpoint's stats. The release executes indices To-1 .. To-1+Ta-1 (1..8).
 
 The point encoders and the fusion encoder run once per chunk; only the decoder runs per denoising step. On a
@@ -36,20 +36,21 @@ class PolicyInputError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class ActionChunk:
-    """A predicted chunk. ``T_base_flange`` (Tp, 4, 4) float64 flange targets in the base frame; ``gripper``
-    (Tp,) in [0, 1]; ``normalized`` (Tp, 10) the model's raw output in [-1, 1]; execute ``start`` ..
-    ``start + horizon - 1``."""
+class ModelChunk:
+    """The network's prediction: ``T_base_flange`` (Tp, 4, 4) float64 flange targets in the base frame,
+    ``gripper`` (Tp,) in [0, 1], and what a robot-level :class:`robot.chunk.ActionChunk` does not carry: the
+    raw output ``normalized`` (Tp, 10) in [-1, 1] and the indices to execute, ``execute_start`` ..
+    ``execute_start + execute_steps - 1`` (To-1 .. To-1+Ta-1)."""
 
     T_base_flange: np.ndarray
     gripper: np.ndarray
     normalized: np.ndarray
-    start: int
-    horizon: int
+    execute_start: int
+    execute_steps: int
 
     @property
     def executable(self) -> slice:
-        return slice(self.start, self.start + self.horizon)
+        return slice(self.execute_start, self.execute_start + self.execute_steps)
 
 
 def proprio_from_state(state: Any) -> np.ndarray:
@@ -235,7 +236,7 @@ class FP3Policy:
         instruction: str | None = None,
         lang_embedding: npt.ArrayLike | None = None,
         seed: int | None = None,
-    ) -> ActionChunk:
+    ) -> ModelChunk:
         """The 16-step chunk in robot units (see the module doc for the inputs)."""
         norm = self.predict_normalized(
             point_clouds=point_clouds,
@@ -245,10 +246,10 @@ class FP3Policy:
             seed=seed,
         )
         T, grip = actions_to_robot(self.stats.unnormalize_action(norm))
-        return ActionChunk(
+        return ModelChunk(
             T_base_flange=T,
             gripper=grip,
             normalized=norm,
-            start=self.cfg.obs_horizon - 1,
-            horizon=self.cfg.action_horizon,
+            execute_start=self.cfg.obs_horizon - 1,
+            execute_steps=self.cfg.action_horizon,
         )

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from collections import deque
 
-from fp3.runner.chunk import ActionChunk, ChunkPolicy
 from fp3.runner.loop import RunnerConfig
+from robot.chunk import ActionChunk, ChunkPolicy
 from robot.types import Action, Observation
 
 

@@ -34,7 +34,8 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fp3.runner.chunk import ActionChunk, ChunkError, ChunkPolicy, PlannedChunk
+from fp3.runner.chunk import PlannedChunk
+from robot.chunk import ActionChunk, ChunkError, ChunkPolicy
 from robot.env import RobotEnv
 from robot.errors import ConfigError
 from robot.safety import SafetyReport

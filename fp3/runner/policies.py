@@ -2,7 +2,7 @@
 
 :class:`FP3ChunkPolicy` turns the observation history into what ``fp3.model.policy.FP3Policy.predict``
 takes (per-view clouds ``(To, N, 6)`` from ``fp3.perception``, DROID proprio ``(To, 7)``, the instruction or
-its embedding) and its output into an :class:`~fp3.runner.chunk.ActionChunk`. The network and the perception
+its embedding) and its output into an :class:`~robot.chunk.ActionChunk`. The network and the perception
 are imported only when this policy is built.
 """
 
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from fp3.runner.chunk import ActionChunk
+from robot.chunk import ActionChunk
 from robot.geometry import FloatArray, make_pose
 from robot.types import Observation
 
@@ -28,7 +28,7 @@ class PolicyUnavailableError(RuntimeError):
 
 
 class FP3ChunkPolicy:
-    """FP3 (``fp3.model.policy.FP3Policy``) as a :class:`~fp3.runner.chunk.ChunkPolicy`.
+    """FP3 (``fp3.model.policy.FP3Policy``) as a :class:`~robot.chunk.ChunkPolicy`.
 
     Args:
         policy: a loaded ``FP3Policy``.

@@ -1,6 +1,6 @@
-"""Recording a rollout as a raw episode (DROID's layout, ``fp3.data.raw``), with the predicted chunks.
+"""Recording a rollout as a raw episode (DROID's layout, ``robot.episode``), with the predicted chunks.
 
-The episode is written by the same crash-safe :class:`fp3.data.raw.RawEpisodeWriter` that collection uses, so
+The episode is written by the same crash-safe :class:`robot.episode.RawEpisodeWriter` that collection uses, so
 ``fp3.data.raw.RawEpisode`` (and ``fp3 convert``) read a rollout like any demonstration: ``trajectory.h5``
 with DROID's keys (``action/cartesian_position`` is what was sent, after the safety layer) and
 ``recordings/RGBD/<serial>.h5`` with the frames. The runner adds, per control step:
@@ -58,7 +58,7 @@ class RolloutRecorder:
         record_frames: bool = True,
         pred_horizon: int = 16,
     ) -> None:
-        from fp3.data.raw import CameraSpec, EpisodeMetadata, RawEpisodeWriter
+        from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
 
         self.record_frames = record_frames
         self.pred_horizon = pred_horizon

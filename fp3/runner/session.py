@@ -13,9 +13,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fp3.runner.chunk import ChunkPolicy, PlannedChunk
+from fp3.runner.chunk import PlannedChunk
 from fp3.runner.loop import EpisodeResult, Runner, RunnerConfig, TickRecord
 from fp3.runner.recording import RolloutRecorder
+from robot.chunk import ChunkPolicy
 from robot.env import RobotEnv
 from robot.types import Observation
 
