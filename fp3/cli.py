@@ -21,15 +21,15 @@ import tyro
 
 #: command name -> (module under fp3.commands, one-line description)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("demo", "run the MuJoCo twin of the DROID setup with a scripted motion (the first thing to try)"),
-    "collect": ("collect", "record teleoperated demonstrations across scenes"),
+    "demo": ("demo", "run the shipped trained checkpoint on the twin's clean_table, with the viewer"),
+    "collect": ("collect", "record demonstrations across a plan's scenes (Quest 2, browser or scripted)"),
     "calibrate": ("calibrate", "calibrate the cameras with a ChArUco board"),
     "convert": ("convert", "convert raw episodes (ours or DROID's) into FP3 point-cloud training files"),
-    "train": ("train", "pre-train FP3 (or train from scratch)"),
+    "train": ("train", "pre-train FP3 (or train it from scratch) on converted episodes, one GPU or many"),
     "finetune": ("finetune", "LoRA-fine-tune a pre-trained FP3 on a few demos"),
     "run": ("run", "run a policy in closed loop on the twin or the robot, with the live viewer"),
-    "eval": ("eval", "score a checkpoint with the paper's protocol in the twin"),
-    "check-hardware": ("check_hardware", "connect to the robot and cameras named in a site config and report"),
+    "eval": ("eval", "score a checkpoint (or the scripted expert, the hold floor) by the paper's protocol"),
+    "check-hardware": ("check_hardware", "check a site config's robot and cameras, report, save a cloud"),
     "info": ("info", "print a model config's parameter count, by component"),
     "convert-checkpoint": ("convert_checkpoint", "convert a released FP3 or Uni3D checkpoint into our format"),
     "export": ("export", "write a plain checkpoint from a training run (--merge-lora folds LoRA adapters in)"),

@@ -1,9 +1,10 @@
-"""Action chunks and the chunk-policy protocol: what a learned policy, a scripted expert and a test agent return.
+"""Action chunks and the chunk-policy protocol: what a learned policy, a scripted expert and a test agent
+return.
 
-It lives in ``robot`` because it crosses package borders: ``teleop``'s experts and ``fp3``'s policies both
-produce it, and ``fp3.runner`` executes it. A chunk here is in robot units (absolute flange targets and gripper
-positions); the network's own prediction, which also carries its normalised output and the indices to execute,
-is ``fp3.model.policy.ModelChunk``.
+It lives in ``robot`` because it crosses package borders: ``teleop``'s experts and ``fp3``'s policies
+both produce it, and ``fp3.runner`` executes it. A chunk here is in robot units (absolute flange targets
+and gripper positions); the network's own prediction, which also carries its normalised output and the
+indices to execute, is ``fp3.model.policy.ModelChunk``.
 
 Indexing (DESIGN, as released): a chunk predicted from the observations of ticks (t-1, t) has ``Tp = 16``
 actions; index ``To - 1 = 1`` is the target for tick t, index ``1 + k`` the target for tick ``t + k``. The

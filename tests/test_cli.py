@@ -83,3 +83,20 @@ def test_demo_refuses_a_missing_checkpoint(tmp_path):
     from fp3.commands import demo
 
     assert demo.main(demo.Config(headless=True, checkpoint=str(tmp_path / "nothing"))) == 2
+
+
+def test_top_level_help_says_what_demo_and_eval_run():
+    # demo runs the shipped trained checkpoint (it once ran a scripted motion, and the help said so)
+    demo = COMMANDS["demo"][1]
+    assert "shipped trained checkpoint" in demo and "scripted" not in demo
+    from fp3.commands import demo as demo_cmd
+    from fp3.commands import eval as eval_cmd
+
+    assert "shipped FP3 checkpoint" in demo_cmd.__doc__.splitlines()[0]
+    assert demo_cmd.Config().policy == "checkpoint" and demo_cmd.TASK in demo
+    # eval scores the expert and the hold floor too
+    assert all(p in COMMANDS["eval"][1] for p in ("checkpoint", "expert", "hold"))
+    import typing
+
+    hints = typing.get_type_hints(eval_cmd.Config)
+    assert set(typing.get_args(hints["policy"])) == {"checkpoint", "expert", "hold"}

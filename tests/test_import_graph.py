@@ -96,6 +96,7 @@ from .. import up
 '''
     names = [n for _, n in imported_modules(src, package="teleop.sub")]
     fp3 = [n for n in names if n.split(".")[0] == "fp3"]
-    want = ["fp3", "fp3.model.policy", "fp3.data", "fp3.runner.chunk", "fp3.cli", "fp3.commands.demo", "fp3.data.raw"]
+    want = ["fp3", "fp3.model.policy", "fp3.data", "fp3.runner.chunk", "fp3.cli", "fp3.commands.demo"]
+    want.append("fp3.data.raw")
     assert sorted(fp3) == sorted(want)
     assert "teleop.sub" in names and "teleop" in names and "robot.types" in names

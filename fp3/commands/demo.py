@@ -65,7 +65,7 @@ def main(config: Config) -> int:
         return 2
     factory, name = _policy(config)
     if factory is None:
-        return 2
+        return name
     # every early end (a success ends its episode) is logged by the runner; the demo prints its own lines
     logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
     logging.getLogger("robot.safety").setLevel(logging.WARNING)
@@ -120,28 +120,24 @@ def main(config: Config) -> int:
 
 
 def _policy(config: Config):
-    """(factory, name) of the policy, or (None, why) after printing why it cannot be built."""
+    """(factory, name) of the policy, or (None, exit status) after printing why it cannot be built."""
     if config.policy == "expert":
         from teleop.experts import expert_policy_factory
 
         return expert_policy_factory(TASK), "scripted expert (privileged)"
-    from pathlib import Path
-
-    from fp3.checkpoints import ShippedCheckpointMissing, shipped_checkpoint
-    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError
+    from fp3.commands._checkpoint import CheckpointOptionError, checkpoint_path, load_checkpoint_policy
 
     try:
-        path = Path(config.checkpoint) if config.checkpoint else shipped_checkpoint()
-    except ShippedCheckpointMissing as e:
-        print(f"fp3 demo: {e}", file=sys.stderr)
-        return None, "missing"
-    try:
-        # the shipped checkpoint was trained without language (its README says why); the instruction is shown only
-        policy = FP3ChunkPolicy.from_checkpoint(path, device=config.device, zero_language=True, seed=config.seed)
-    except (PolicyUnavailableError, OSError, ValueError, KeyError) as e:
-        print(f"fp3 demo: could not load checkpoint {path}: {e}", file=sys.stderr)
-        return None, "unavailable"
-    return (lambda twin, rng: policy), f"FP3 {path.name}"
+        path = checkpoint_path(config.checkpoint, command="demo", shipped_default=True)
+        # the shipped checkpoint was trained without language (its README says why): the instruction is
+        # shown only
+        loaded = load_checkpoint_policy(
+            path, command="demo", device=config.device, zero_language=True, seed=config.seed
+        )
+    except CheckpointOptionError as e:
+        print(e, file=sys.stderr)
+        return None, e.status
+    return (lambda twin, rng: loaded.policy), loaded.name
 
 
 def _start_viewer(config: Config):  # noqa: ANN202 - viewer.server.LiveViewer

@@ -116,13 +116,9 @@ def main(config: Config) -> int:
             file=sys.stderr,
         )
         return 2
-    if config.device is not None and config.policy == "checkpoint":
-        from fp3.model.device import check_device
-
-        check_device(config.device)
     factory, name = _policy_factory(config)
     if factory is None:
-        return 2 if name != "unavailable" else 3
+        return name
     # the runner logs every early end (each success ends its episode) as a warning; the table says it all
     logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
     evaluation = Evaluation(eval_config, factory, out=out, policy_name=name)
@@ -155,7 +151,7 @@ def main(config: Config) -> int:
 
 
 def _policy_factory(config: Config):
-    """(factory, name) for the chosen policy; (None, reason) after printing why it cannot be built."""
+    """(factory, name) for the chosen policy; (None, exit status) after printing why it cannot be built."""
     if config.policy == "hold":
         from fp3.evaluation.policies import HoldPolicy
 
@@ -165,35 +161,20 @@ def _policy_factory(config: Config):
         from teleop.experts import expert_policy_factory
 
         return expert_policy_factory(config.task), "scripted expert (privileged)"
-    from pathlib import Path
+    from fp3.commands._checkpoint import CheckpointOptionError, checkpoint_path, load_checkpoint_policy
 
-    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError
-
-    if not config.checkpoint:
-        print("fp3 eval: give --checkpoint PATH (or --policy expert / --policy hold)", file=sys.stderr)
-        return None, "usage"
-    if not Path(config.checkpoint).exists():
-        print(f"fp3 eval: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
-        return None, "usage"
-    zero = config.zero_language or not config.language_cache
-    if zero and not config.zero_language:
-        print(
-            "WARNING: no --language-cache given: the policy gets a zero language embedding", file=sys.stderr
-        )
-    print(f"[eval] loading the checkpoint {config.checkpoint} ...", file=sys.stderr, flush=True)
     try:
-        policy = FP3ChunkPolicy.from_checkpoint(
-            config.checkpoint,
+        path = checkpoint_path(config.checkpoint, command="eval", otherwise="--policy expert / --policy hold")
+        loaded = load_checkpoint_policy(
+            path,
+            command="eval",
             device=config.device,
-            language_cache=config.language_cache or None,
-            clip_weights=config.clip_weights or None,
-            zero_language=zero,
+            language_cache=config.language_cache,
+            clip_weights=config.clip_weights,
+            zero_language=config.zero_language,
             seed=config.seed,
         )
-    except PolicyUnavailableError as e:
-        print(f"fp3 eval: {e}", file=sys.stderr)
-        return None, "unavailable"
-    except (OSError, ValueError, KeyError) as e:
-        print(f"fp3 eval: could not load checkpoint {config.checkpoint}: {e}", file=sys.stderr)
-        return None, "usage"
-    return (lambda twin, rng: policy), f"FP3 {Path(config.checkpoint).name}"
+    except CheckpointOptionError as e:
+        print(e, file=sys.stderr)
+        return None, e.status
+    return (lambda twin, rng: loaded.policy), loaded.name

@@ -11,7 +11,6 @@ import contextlib
 import dataclasses
 import logging
 import sys
-from pathlib import Path
 from typing import Literal
 
 from fp3.commands._placement import TwinPlacement
@@ -77,13 +76,7 @@ class Config(TwinPlacement):
 
 
 def main(config: Config) -> int:
-    from fp3.runner import (
-        FP3ChunkPolicy,
-        PolicyUnavailableError,
-        RunnerConfig,
-        RunSession,
-        ScriptedCirclePolicy,
-    )
+    from fp3.runner import RunnerConfig, RunSession, ScriptedCirclePolicy
     from robot.errors import RobotError
 
     if config.robot == "franka" and not config.site_config:
@@ -97,11 +90,17 @@ def main(config: Config) -> int:
     if placement_error:
         print(placement_error, file=sys.stderr)
         return 2
-    if not config.scripted and not config.checkpoint:
-        print(
-            "fp3 run: give --checkpoint PATH (or --scripted to try the loop without a model)", file=sys.stderr
-        )
-        return 2
+    from fp3.commands._checkpoint import CheckpointOptionError, checkpoint_path, load_checkpoint_policy
+
+    path = None
+    if not config.scripted:
+        try:
+            path = checkpoint_path(
+                config.checkpoint, command="run", otherwise="--scripted to try the loop without a model"
+            )
+        except CheckpointOptionError as exc:
+            print(exc, file=sys.stderr)
+            return exc.status
     try:
         runner_config = RunnerConfig(
             mode=config.mode, max_steps=config.max_steps, inference_timeout_s=config.inference_timeout_s
@@ -110,9 +109,6 @@ def main(config: Config) -> int:
         print(f"fp3 run: {exc}", file=sys.stderr)
         return 2
 
-    if not config.scripted and not Path(config.checkpoint).exists():
-        print(f"fp3 run: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
-        return 2
     # the cheap inputs first (site config, calibration, device): a mistake must not wait for a model load
     if config.record_dir:
         from robot.paths import check_output_dir
@@ -123,38 +119,24 @@ def main(config: Config) -> int:
         franka_env = _franka_env(config)
         if franka_env is None:
             return 2
-    if not config.scripted:
-        from fp3.model.device import check_device
-
-        check_device(config.device)
-        print(f"fp3 run: loading the checkpoint {config.checkpoint} ...", file=sys.stderr, flush=True)
-    if config.scripted:
+    if path is None:
         policy = ScriptedCirclePolicy()
     else:
-        zero = config.zero_language
-        if not zero and not config.language_cache and config.robot == "sim":
-            zero = True
-            print(
-                "WARNING: no --language-cache given: the policy gets a zero language embedding and ignores "
-                "the "
-                "instruction (fine for a random or language-free checkpoint; not for a trained one).",
-                file=sys.stderr,
-            )
         try:
-            policy = FP3ChunkPolicy.from_checkpoint(
-                config.checkpoint,
+            policy = load_checkpoint_policy(
+                path,
+                command="run",
                 device=config.device,
-                language_cache=config.language_cache or None,
-                clip_weights=config.clip_weights or None,
-                zero_language=zero,
+                language_cache=config.language_cache,
+                clip_weights=config.clip_weights,
+                zero_language=config.zero_language,
+                # on the robot a trained policy must hear its instruction: no silent zero embedding
+                zero_language_fallback=config.robot == "sim",
                 seed=config.seed,
-            )
-        except PolicyUnavailableError as exc:
-            print(f"fp3 run: {exc}", file=sys.stderr)
-            return 3
-        except (OSError, ValueError, KeyError) as exc:
-            print(f"fp3 run: could not load checkpoint {config.checkpoint}: {exc}", file=sys.stderr)
-            return 2
+            ).policy
+        except CheckpointOptionError as exc:
+            print(exc, file=sys.stderr)
+            return exc.status
 
     viewer = None
     try:
