@@ -410,6 +410,8 @@ class SessionConfig:
     compression: HDF5 filter for the frames.
     record_svo: cameras that can record (real ZEDs: ``start_recording``) also write DROID's
         ``recordings/SVO/<serial>.svo`` into the episode.
+    progress: after each demo, a status line on stderr (demos kept of the plan's, ETA) when it is a
+        terminal, and a summary line when the session ends (``robot.progress``); False: neither.
     """
 
     root: Path
@@ -419,6 +421,7 @@ class SessionConfig:
     max_attempts_per_scene: int = 0
     compression: str | None = "lzf"
     record_svo: bool = True
+    progress: bool = True
 
 
 @dataclasses.dataclass
@@ -512,6 +515,7 @@ class CollectionSession:
         self.progress = {
             s.scene_id: SceneProgress(s.scene_id, s.object_id, plan.demos_per_scene) for s in plan.scenes
         }
+        self._bar: Any = None  # the robot.progress.Progress of a running session
 
     # Disk state ---------------------------------------------------------------------------------
 
@@ -549,8 +553,7 @@ class CollectionSession:
             mark = "done" if p.done else f"{p.wanted - p.successes} to go"
             lines.append(f"  {p.scene_id:<20} {p.object_id:<16} {p.successes:>3}/{p.wanted} ({mark}); "
                          f"{p.failures} failed, {p.discarded} discarded")
-        total = sum(min(p.successes, p.wanted) for p in self.progress.values())
-        lines.append(f"  total {total}/{self.plan.total_demos}")
+        lines.append(f"  total {self.kept_toward_plan()}/{self.plan.total_demos}")
         return "\n".join(lines)
 
     # Walking the plan ---------------------------------------------------------------------------
@@ -561,20 +564,49 @@ class CollectionSession:
             self.recover()
         self.refresh_progress()
         self.ui.show(self.progress_table())
-        n = len(self.plan.scenes)
-        for index, scene in enumerate(self.plan.scenes):
-            p = self.progress[scene.scene_id]
-            if p.done:
-                continue
-            answer = self.ui.confirm_scene(scene, index, n, p.successes, p.wanted)
-            if answer == "quit":
-                break
-            if answer == "skip":
-                continue
-            if self._run_scene(scene, index) == "quit":
-                break
+        from robot.progress import Progress
+
+        # collection prints its own prompts and tables: one status line per demo, never redrawn in place
+        self._bar = Progress(
+            label="collect",
+            total=self.plan.total_demos,
+            unit="demos kept",
+            enabled=self.config.progress,
+            initial=self.kept_toward_plan(),
+            redraw=False,
+        )
+        try:
+            n = len(self.plan.scenes)
+            for index, scene in enumerate(self.plan.scenes):
+                p = self.progress[scene.scene_id]
+                if p.done:
+                    continue
+                answer = self.ui.confirm_scene(scene, index, n, p.successes, p.wanted)
+                if answer == "quit":
+                    break
+                if answer == "skip":
+                    continue
+                if self._run_scene(scene, index) == "quit":
+                    break
+        finally:
+            self._bar.close(self.session_summary())
         self.ui.show(self.progress_table())
         return self.results
+
+    def kept_toward_plan(self) -> int:
+        """Successful demos on disk that count toward the plan (at most ``wanted`` per scene)."""
+        return sum(min(p.successes, p.wanted) for p in self.progress.values())
+
+    def session_summary(self) -> str:
+        """E.g. ``12/80 demos kept of the plan; this session: 5 successes, 2 failures, 1 discarded, ...``."""
+        kept = [r for r in self.results if not r.discarded]
+        wins = sum(r.success for r in kept)
+        frames = sum(r.steps for r in kept)
+        return (
+            f"{self.kept_toward_plan()}/{self.plan.total_demos} demos kept of the plan; this session: "
+            f"{wins} successes, {len(kept) - wins} failures, {len(self.results) - len(kept)} discarded, "
+            f"{frames} frames"
+        )
 
     def _run_scene(self, scene: Scene, index: int) -> str:
         p = self.progress[scene.scene_id]
@@ -601,7 +633,17 @@ class CollectionSession:
                 else:
                     p.failures += 1
                 self.ui.show(self.progress_table())
+                self._demo_done()
         return "next"
+
+    def _demo_done(self) -> None:
+        bar = self._bar
+        if bar is None:
+            return
+        kept = [r for r in self.results if not r.discarded]
+        wins = sum(r.success for r in kept)
+        note = f"{wins} ok, {len(kept) - wins} failed, {len(self.results) - len(kept)} discarded this session"
+        bar.set(self.kept_toward_plan(), note=note)
 
     def record_demo(self, env: RobotEnv, scene: Scene, *, placement: dict[str, Any], attempt: int) -> DemoResult:
         """Record one demo; the episode is written crash-safe and kept or discarded at the operator's word."""

@@ -222,3 +222,44 @@ def test_a_worker_that_dies_fails_only_its_episode(tmp_path, monkeypatch):
     assert s.converted == 3
     assert [p for p, _ in s.failed] == [str(crasher)] and "worker process died" in s.failed[0][1]
     assert len(read_manifest(tmp_path / "out" / "manifest.json")) == len(good)
+
+
+class _Terminal:
+    """stderr as a terminal: what the progress line draws is kept."""
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    def write(self, s: str) -> int:
+        self.text += s
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_counts_episodes_on_a_terminal_and_is_quiet_elsewhere(tmp_path, monkeypatch, capsys):
+    raw = tmp_path / "raw"
+    for k in range(3):
+        write_episode(raw, 4, idle=(1,), now=1_700_000_000 + 100 * k)
+    term = _Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    s = run_convert(raw, tmp_path / "a", settings=SMALL, workers=1)
+    assert (s.converted, s.frames) == (3, 9)
+    drawn = [x.strip() for x in term.text.split("\r") if x.strip()]
+    assert drawn[0].startswith("[convert] 1/3 episodes 33% | ") and ", ETA " in drawn[0]
+    assert drawn[0].endswith("| 3 frames")
+    assert drawn[-2].startswith("[convert] 3/3 episodes 100% | ") and drawn[-2].endswith("| 9 frames")
+    assert drawn[-1].startswith("[convert] 3/3 episodes converted, 9 frames, ") and term.text.endswith("\n")
+    # --no-progress: nothing at all; not a terminal (capsys's stderr): the summary line only
+    term.text = ""
+    run_convert(raw, tmp_path / "b", settings=SMALL, workers=1, progress=False)
+    assert term.text == ""
+    monkeypatch.undo()
+    capsys.readouterr()
+    run_convert(raw, tmp_path / "b", settings=SMALL, workers=1)
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("[convert] 0/0 episodes converted, 0 frames, 3 already converted, ")

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -153,3 +155,38 @@ def test_fp3_eval_command(tmp_path, capsys):
     assert main(Config(checkpoint=str(tmp_path / "missing"))) == 2
     assert main(Config(task="juggle", policy="hold")) == 2
     assert main(Config(policy="checkpoint")) == 2
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("where", ["terminal", "pipe", "no-progress"])
+def test_fp3_eval_progress(where, tmp_path, capsys, monkeypatch):
+    from fp3.commands.eval import Config, main
+
+    term = _Terminal() if where != "pipe" else io.StringIO()
+    monkeypatch.setattr(sys, "stderr", term)
+    config = Config(
+        policy="hold",
+        trials=2,
+        trials_per_scene=1,
+        max_seconds=0.5,
+        settings=("in_domain",),
+        out=str(tmp_path / "ev"),
+        progress=where != "no-progress",
+    )
+    assert main(config) == 0
+    drawn = [x.strip() for x in term.getvalue().split("\r") if x.strip()]
+    out = capsys.readouterr().out
+    assert "[eval]   1/2 in_domain" in out and "[eval]   2/2 in_domain" in out  # the results, on stdout
+    if where == "terminal":
+        status = [x for x in drawn if x.startswith("[eval] 1/2 trials 50% | ")]
+        assert status and ", ETA " in status[0] and status[0].endswith("| 0 succeeded")
+        assert drawn[-1].startswith("[eval] 0/2 trials succeeded, ")
+    elif where == "pipe":
+        (line,) = [x for x in term.getvalue().splitlines() if x.startswith("[eval]")]  # log lines aside
+        assert line.startswith("[eval] 0/2 trials succeeded, ") and "\r" not in term.getvalue()
+    else:
+        assert "[eval]" not in term.getvalue()

@@ -59,6 +59,8 @@ class Config:
     """the viewer's port (viser takes the next free one if it is taken; the printed URL is the real one)"""
     viewer_host: str = "127.0.0.1"
     """the viewer's interface; 0.0.0.0 exposes it (and its robot controls) to the network, with a warning"""
+    progress: bool = True
+    """after each demo, a status line on stderr (demos kept, ETA) on a terminal; a summary at the end"""
 
 
 def main(config: Config) -> int:
@@ -159,7 +161,7 @@ def main(config: Config) -> int:
             agent=agent,
             ui=ui,
             config=SessionConfig(root=Path(config.root), operator=operator, teleop=config.teleop,
-                                 max_attempts_per_scene=max_attempts),
+                                 max_attempts_per_scene=max_attempts, progress=config.progress),
             on_tick=on_tick,
             should_stop=stop_requested.is_set,
         )

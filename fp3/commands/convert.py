@@ -56,7 +56,7 @@ class Config:
     merge_manifests: bool = False
     """only join the manifest.shard-*.json files in --output into manifest.json, convert nothing"""
     progress: bool = True
-    """show a progress bar"""
+    """a status line on stderr (episodes done, ETA) when it is a terminal, and a summary line at the end"""
 
 
 def main(config: Config) -> int:

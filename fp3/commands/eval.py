@@ -64,6 +64,8 @@ class Config(TwinPlacement):
     """CLIP weights file used to fill the language cache on a miss"""
     zero_language: bool = False
     """feed a zero language embedding (the fallback when no --language-cache is given)"""
+    progress: bool = True
+    """a status line on stderr (trials done, successes, ETA) on a terminal, and a summary at the end"""
 
 
 def main(config: Config) -> int:
@@ -73,6 +75,7 @@ def main(config: Config) -> int:
     from fp3.evaluation import EvalConfig, Evaluation, markdown_table
     from robot.errors import ConfigError, RobotError
     from robot.paths import check_output_dir
+    from robot.progress import Progress
     from robot.sim.tasks import TASKS
 
     placement_error = config.placement_problem("fp3 eval")
@@ -129,21 +132,29 @@ def main(config: Config) -> int:
         flush=True,
     )
 
+    bar = Progress(label="eval", total=n, unit="trials", enabled=config.progress)
+    successes = 0
+
     def progress(r, i, total):
-        print(
+        nonlocal successes
+        successes += bool(r.success)
+        bar.write(
             f"[eval] {i:>3}/{total} {r.setting:<11} {r.scene_id:<24} trial {r.trial} "
-            f"{'SUCCESS' if r.success else 'failure'} ({r.ticks} ticks, {r.wall_seconds:.1f} s)",
-            flush=True,
+            f"{'SUCCESS' if r.success else 'failure'} ({r.ticks} ticks, {r.wall_seconds:.1f} s)"
         )
+        bar.set(i, note=f"{successes} succeeded")
 
     try:
         results = evaluation.run(progress=progress)
     except RobotError as e:
+        bar.close(f"stopped after {bar.done}/{n} trials, {successes} succeeded")
         print(f"fp3 eval: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
+        bar.close(f"interrupted after {bar.done}/{n} trials, {successes} succeeded")
         print(f"\n[eval] interrupted; the finished trials are in {out / 'trials.jsonl'}", file=sys.stderr)
         return 130
+    bar.close(f"{successes}/{len(results)} trials succeeded")
     print()
     print(markdown_table(results, policy=name))
     print(f"[eval] written: {out / 'results.md'}, {out / 'results.csv'}, {out / 'trials.csv'}")

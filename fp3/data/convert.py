@@ -468,11 +468,10 @@ def run_convert(
         (str(e), str(o), sj, embeddings.get(instr_by_episode.get(e, ""), None) if text_encoder else None)
         for e, o in todo
     ]
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    from robot.progress import Progress
 
-        bar = tqdm(total=len(tasks), desc=f"convert{'' if n == 1 else f' shard {i}/{n}'}", unit="ep")
+    label = "convert" if n == 1 else f"convert shard {i}/{n}"
+    bar = Progress(label=label, total=len(tasks), unit="episodes", enabled=progress)
 
     def record(res: tuple[str, str, dict[str, Any] | None, str]) -> None:
         episode, out, result, err = res
@@ -491,8 +490,8 @@ def run_convert(
                 summary.flagged.append((episode, flag))
                 log.warning("flagged %s: %s", episode, flag)
             done_ok.append(Path(out))
-        if bar is not None:
-            bar.update(1)
+        failed = f", {len(summary.failed)} failed" if summary.failed else ""
+        bar.update(1, note=f"{summary.frames} frames{failed}")
 
     nproc = (os.cpu_count() or 1) if workers <= 0 else workers
     if nproc == 1 or len(tasks) <= 1:
@@ -500,8 +499,12 @@ def run_convert(
             record(_worker(task))
     else:
         _run_pool(tasks, nproc, record)
-    if bar is not None:
-        bar.close()
+    said = f"{summary.converted}/{len(tasks)} episodes converted, {summary.frames} frames"
+    if summary.skipped:
+        said += f", {summary.skipped} already converted"
+    if summary.failed:
+        said += f", {len(summary.failed)} failed"
+    bar.close(said)
     # the manifest and the statistics are made from what was kept, after it was kept: every output (this run's
     # and the ones skipped as already converted, perhaps by an older version) is read back and checked again
     entries, train_actions = [], []

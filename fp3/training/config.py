@@ -145,7 +145,7 @@ class TrainConfig:
     wandb_project: str = ""
     """also log to this Weights & Biases project (needs wandb); empty: off"""
     progress: bool = True
-    """show a progress bar (rank 0 only)"""
+    """rank 0: a status line on stderr (steps, ETA, loss) on a terminal, and a summary line at the end"""
     max_grad_norm_warn: float = 0.0
     """if > 0, warn when the pre-clip gradient norm exceeds this"""
 

@@ -25,6 +25,7 @@ from fp3.training.config import TrainConfig, accumulation_steps
 from fp3.training.distributed import DistContext, check_config_agreement, shard_fsdp
 from fp3.training.errors import ActionRangeError, CheckpointStateError, NonFiniteLossError, TrainingError
 from fp3.training.loss import LossModule, item_noise
+from robot.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -393,17 +394,13 @@ def _run(
     params = [p for p in wrapped.parameters() if p.requires_grad]
     logger = _Logger(cfg, out, ctx.is_main, start_step)
     end_step = cfg.steps if stop_after is None else min(cfg.steps, start_step + stop_after)
-    bar = None
-    if ctx.is_main and cfg.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=cfg.steps,
-            initial=start_step,
-            desc="fp3 finetune" if cfg.lora else "fp3 train",
-            unit="step",
-            dynamic_ncols=True,
-        )
+    bar = Progress(
+        label="finetune" if cfg.lora else "train",
+        total=cfg.steps,
+        unit="steps",
+        enabled=ctx.is_main and cfg.progress,
+        initial=start_step,
+    )
     losses: list[float] = []
     vals: list[dict[str, float]] = []
     last_ckpt: Path | None = None
@@ -411,6 +408,7 @@ def _run(
     t_window, n_window = time.perf_counter(), 0
     it = iter(loader)
     step = start_step
+    finished = False
     try:
         for step in range(start_step, end_step):
             tlora.set_train_mode(model, cfg.lora)
@@ -466,12 +464,8 @@ def _run(
             losses.append(step_loss)
             done = step + 1
             n_window += cfg.global_batch
-            if bar is not None:
-                rate = n_window / max(1e-9, time.perf_counter() - t_window)
-                bar.set_postfix(
-                    loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", samples_s=f"{rate:.1f}", refresh=False
-                )
-                bar.update(1)
+            rate = n_window / max(1e-9, time.perf_counter() - t_window)
+            bar.update(1, note=f"loss {step_loss:.4f}, lr {lr:.2e}, {rate:.1f} samples/s")
             if done % cfg.log_every == 0 or done == end_step:
                 rate = n_window / max(1e-9, time.perf_counter() - t_window)
                 logger.scalars(
@@ -516,9 +510,11 @@ def _run(
                     device=device,
                     perception=train_ds.perception,
                 )
+        finished = True
     finally:
-        if bar is not None:
-            bar.close()
+        last = f", last loss {losses[-1]:.4f}" if losses else ""
+        how = "steps" if finished else "steps, then stopped"
+        bar.close(f"{bar.done - start_step} {how} (at {bar.done}/{cfg.steps}){last}")
         logger.close()
     elapsed = time.perf_counter() - t_start
     n_steps = len(losses)
