@@ -240,3 +240,72 @@ def test_console_ui_keys():
     assert ui.review(scene, True, 40, "operator") == "discard"
     assert ui.review(scene, False, 40, "operator") == "keep"  # anything else keeps
     assert ui.before_demo(scene, 4, 10) == "quit"  # end of input: nobody is there
+
+
+class _Terminal:
+    def __init__(self) -> None:
+        self.text = ""
+
+    def write(self, s: str) -> int:
+        self.text += s
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return True
+
+
+class _NoRobotBackend:
+    """Scenes without a twin: the progress lines depend only on the demos' outcomes."""
+
+    robot_serial = "sim"
+
+    def open_scene(self, scene, index):
+        import contextlib
+
+        return contextlib.nullcontext(None)
+
+    def prepare_demo(self, env, scene, attempt):
+        return {}
+
+
+@pytest.mark.parametrize("where", ["terminal", "pipe", "no-progress"])
+def test_collection_progress_line_per_demo_and_summary(where, tmp_path, monkeypatch):
+    import io
+    import sys
+
+    from teleop.session import DemoResult
+
+    # per attempt over the session: (success, discarded, steps); scene a then scene b, 2 successes each
+    outcomes = iter([(True, False, 100), (False, True, 80), (False, False, 90), (True, False, 110),
+                     (True, False, 120), (True, False, 130)])
+
+    class Session(CollectionSession):
+        def record_demo(self, env, scene, *, placement, attempt):
+            ok, dropped, steps = next(outcomes)
+            return DemoResult(scene.scene_id, ok, steps, "", None if dropped else tmp_path, dropped)
+
+    stream = _Terminal() if where != "pipe" else io.StringIO()
+    monkeypatch.setattr(sys, "stderr", stream)
+    plan = parse_plan(PLAN, source="test plan")
+    ui = AutoUI()
+    Session(plan, backend=_NoRobotBackend(), agent=None, ui=ui,
+            config=SessionConfig(root=tmp_path, progress=where != "no-progress")).run()
+    text = stream.text if where != "pipe" else stream.getvalue()
+    lines = [x for x in text.splitlines() if x.startswith("[collect]")]
+    summary = ("[collect] 4/4 demos kept of the plan; this session: 4 successes, 1 failures, 1 discarded, "
+               "550 frames, ")
+    if where == "terminal":
+        kept = [int(x.split()[1].split("/")[0]) for x in lines[:-1]]
+        assert kept == [1, 1, 1, 2, 3, 4]  # one line per demo: the plan's count of kept successes
+        assert all(x.split()[1].endswith("/4") for x in lines[:-1])
+        assert ", ETA " in lines[0] and "| 1 ok, 0 failed, 0 discarded this session" in lines[0]
+        assert lines[2].endswith("| 1 ok, 1 failed, 1 discarded this session")
+        assert lines[-1].startswith(summary)
+    elif where == "pipe":
+        assert len(lines) == 1 and lines[0].startswith(summary)
+    else:
+        assert lines == []
+    assert "total 4/4" in ui.lines[-1]

@@ -290,3 +290,41 @@ def test_nan_loss_stops_saves_and_names_the_batch(manifest, tmp_path, monkeypatc
     from fp3.training.state import latest_checkpoint
 
     assert latest_checkpoint(tmp_path / "run").name == "step_00000001"  # the last good one is intact
+
+
+class _Terminal:
+    def __init__(self) -> None:
+        self.text = ""
+
+    def write(self, s: str) -> int:
+        self.text += s
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_shows_steps_eta_and_loss_then_a_summary(manifest, tmp_path, monkeypatch):
+    import sys
+
+    from fp3.training.loop import run_training
+
+    term = _Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    cfg = small_config(manifest, tmp_path / "a", steps=3, progress=True)
+    result = run_training(cfg)
+    drawn = [x.strip() for x in term.text.split("\r") if x.strip().startswith("[train]")]
+    assert drawn[0].startswith("[train] 1/3 steps 33% | ") and ", ETA " in drawn[0]
+    assert f"| loss {result.losses[0]:.4f}, lr " in drawn[0] and drawn[0].endswith(" samples/s")
+    assert drawn[-1].startswith(f"[train] 3 steps (at 3/3), last loss {result.losses[-1]:.4f}, ")
+    # resumed: counts on from where it was; --no-progress: nothing
+    term.text = ""
+    run_training(dataclasses.replace(cfg, steps=4, resume=True))
+    drawn = [x.strip() for x in term.text.split("\r") if x.strip().startswith("[train]")]
+    assert drawn[0].startswith("[train] 4/4 steps 100% | ") and drawn[-1].startswith("[train] 1 step (at 4/4)")
+    term.text = ""
+    run_training(dataclasses.replace(cfg, out=str(tmp_path / "b"), progress=False))
+    assert "[train]" not in term.text

@@ -513,8 +513,9 @@ def _run(
         finished = True
     finally:
         last = f", last loss {losses[-1]:.4f}" if losses else ""
-        how = "steps" if finished else "steps, then stopped"
-        bar.close(f"{bar.done - start_step} {how} (at {bar.done}/{cfg.steps}){last}")
+        ran = bar.done - start_step
+        how = ("step" if ran == 1 else "steps") + ("" if finished else ", then stopped")
+        bar.close(f"{ran} {how} (at {bar.done}/{cfg.steps}){last}")
         logger.close()
     elapsed = time.perf_counter() - t_start
     n_steps = len(losses)
