@@ -263,3 +263,16 @@ def test_progress_counts_episodes_on_a_terminal_and_is_quiet_elsewhere(tmp_path,
     run_convert(raw, tmp_path / "b", settings=SMALL, workers=1)
     (line,) = capsys.readouterr().err.splitlines()
     assert line.startswith("[convert] 0/0 episodes converted, 0 frames, 3 already converted, ")
+
+
+def test_settings_record_the_outlier_removal_only_when_it_is_on():
+    """Off (the default), the recorded settings are those of files converted before the option existed, so
+    old and new files pass the dataset's same-settings check together; on, they round-trip."""
+    from fp3.data.convert import _settings_from_json
+    from fp3.perception import StatisticalOutlierConfig
+
+    assert "outlier_removal" not in json.loads(SMALL.to_json())["perception"]
+    assert _settings_from_json(SMALL.to_json()) == SMALL
+    on = ConvertSettings(perception=PerceptionConfig(n_points=64, outlier_removal=StatisticalOutlierConfig()))
+    assert json.loads(on.to_json())["perception"]["outlier_removal"] == {"nb_neighbors": 20, "std_ratio": 2.0}
+    assert _settings_from_json(on.to_json()) == on
