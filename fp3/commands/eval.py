@@ -66,6 +66,8 @@ class Config(TwinPlacement):
     """CLIP weights file used to fill the language cache on a miss"""
     zero_language: bool = False
     """feed a zero language embedding (the fallback when no --language-cache is given)"""
+    progress: bool = True
+    """a status line on stderr (trials done, successes, ETA) on a terminal, and a summary at the end"""
 
 
 def main(config: Config) -> int:
@@ -75,6 +77,7 @@ def main(config: Config) -> int:
     from fp3.evaluation import EvalConfig, Evaluation, markdown_table
     from robot.errors import ConfigError, RobotError
     from robot.paths import check_output_dir
+    from robot.progress import Progress
     from robot.sim.tasks import TASKS
 
     placement_error = config.placement_problem("fp3 eval")
@@ -118,13 +121,9 @@ def main(config: Config) -> int:
             file=sys.stderr,
         )
         return 2
-    if config.device is not None and config.policy == "checkpoint":
-        from fp3.model.device import check_device
-
-        check_device(config.device)
     factory, name = _policy_factory(config)
     if factory is None:
-        return 2 if name != "unavailable" else 3
+        return name
     _write_policy_record(out, config, name)
     # the runner logs every early end (each success ends its episode) as a warning; the table says it all
     logging.getLogger("fp3.runner.loop").setLevel(logging.ERROR)
@@ -136,21 +135,29 @@ def main(config: Config) -> int:
         flush=True,
     )
 
+    bar = Progress(label="eval", total=n, unit="trials", enabled=config.progress)
+    successes = 0
+
     def progress(r, i, total):
-        print(
+        nonlocal successes
+        successes += bool(r.success)
+        bar.write(
             f"[eval] {i:>3}/{total} {r.setting:<11} {r.scene_id:<24} trial {r.trial} "
-            f"{'SUCCESS' if r.success else 'failure'} ({r.ticks} ticks, {r.wall_seconds:.1f} s)",
-            flush=True,
+            f"{'SUCCESS' if r.success else 'failure'} ({r.ticks} ticks, {r.wall_seconds:.1f} s)"
         )
+        bar.set(i, note=f"{successes} succeeded")
 
     try:
         results = evaluation.run(progress=progress)
     except RobotError as e:
+        bar.close(f"stopped after {bar.done}/{n} trials, {successes} succeeded")
         print(f"fp3 eval: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
+        bar.close(f"interrupted after {bar.done}/{n} trials, {successes} succeeded")
         print(f"\n[eval] interrupted; the finished trials are in {out / 'trials.jsonl'}", file=sys.stderr)
         return 130
+    bar.close(f"{successes}/{len(results)} trials succeeded")
     print()
     print(markdown_table(results, policy=name))
     print(f"[eval] written: {out / 'results.md'}, {out / 'results.csv'}, {out / 'trials.csv'}")
@@ -158,7 +165,7 @@ def main(config: Config) -> int:
 
 
 def _policy_factory(config: Config):
-    """(factory, name) for the chosen policy; (None, reason) after printing why it cannot be built."""
+    """(factory, name) for the chosen policy; (None, exit status) after printing why it cannot be built."""
     if config.policy == "hold":
         from fp3.evaluation.policies import HoldPolicy
 
@@ -168,38 +175,23 @@ def _policy_factory(config: Config):
         from teleop.experts import expert_policy_factory
 
         return expert_policy_factory(config.task), "scripted expert (privileged)"
-    from pathlib import Path
+    from fp3.commands._checkpoint import CheckpointOptionError, checkpoint_path, load_checkpoint_policy
 
-    from fp3.runner import FP3ChunkPolicy, PolicyUnavailableError
-
-    if not config.checkpoint:
-        print("fp3 eval: give --checkpoint PATH (or --policy expert / --policy hold)", file=sys.stderr)
-        return None, "usage"
-    if not Path(config.checkpoint).exists():
-        print(f"fp3 eval: checkpoint {config.checkpoint}: no such file or folder", file=sys.stderr)
-        return None, "usage"
-    zero = config.zero_language or not config.language_cache
-    if zero and not config.zero_language:
-        print(
-            "WARNING: no --language-cache given: the policy gets a zero language embedding", file=sys.stderr
-        )
-    print(f"[eval] loading the checkpoint {config.checkpoint} ...", file=sys.stderr, flush=True)
     try:
-        policy = FP3ChunkPolicy.from_checkpoint(
-            config.checkpoint,
+        path = checkpoint_path(config.checkpoint, command="eval", otherwise="--policy expert / --policy hold")
+        loaded = load_checkpoint_policy(
+            path,
+            command="eval",
             device=config.device,
-            language_cache=config.language_cache or None,
-            clip_weights=config.clip_weights or None,
-            zero_language=zero,
+            language_cache=config.language_cache,
+            clip_weights=config.clip_weights,
+            zero_language=config.zero_language,
             seed=config.seed,
         )
-    except PolicyUnavailableError as e:
-        print(f"fp3 eval: {e}", file=sys.stderr)
-        return None, "unavailable"
-    except (OSError, ValueError, KeyError) as e:
-        print(f"fp3 eval: could not load checkpoint {config.checkpoint}: {e}", file=sys.stderr)
-        return None, "usage"
-    return (lambda twin, rng: policy), f"FP3 {Path(config.checkpoint).name}"
+    except CheckpointOptionError as e:
+        print(e, file=sys.stderr)
+        return None, e.status
+    return (lambda twin, rng: loaded.policy), loaded.name
 
 
 def _write_policy_record(out, config: Config, name: str) -> None:  # noqa: ANN001
