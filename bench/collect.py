@@ -12,9 +12,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table  # noqa: E402
-
 import numpy as np  # noqa: E402
+from _common import print_table  # noqa: E402
 
 from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter  # noqa: E402
 from robot.types import RobotState  # noqa: E402
@@ -58,8 +57,15 @@ def main() -> None:
         agent.set_target(goal)
 
         cameras = [CameraSpec(c.serial, c.role.value) for c in env.cameras]
-        writers = {c: RawEpisodeWriter(Path(root) / str(c), metadata=EpisodeMetadata(current_task="bench"),
-                                       cameras=cameras, compression=c) for c in ("lzf", None)}
+        writers = {
+            c: RawEpisodeWriter(
+                Path(root) / str(c),
+                metadata=EpisodeMetadata(current_task="bench"),
+                cameras=cameras,
+                compression=c,
+            )
+            for c in ("lzf", None)
+        }
         # interleaved per tick, so the load of a shared machine hits every column alike
         loop, write = [], {c: [] for c in writers}
         for k in range(TICKS + 3):
@@ -79,14 +85,24 @@ def main() -> None:
             w.discard()
     base = _median_ms(loop)
     period = 1000 / 15
-    rows.append(("tick: observe + act + step (baseline)", f"{base:.1f} ms", "1.00x", f"{100 * base / period:.0f} %"))
+    rows.append(
+        ("tick: observe + act + step (baseline)", f"{base:.1f} ms", "1.00x", f"{100 * base / period:.0f} %")
+    )
     for c, times in write.items():
         ms = _median_ms(times)
-        rows.append((f"  + add_step (frames {c or 'raw'})", f"{ms:.1f} ms", f"{(base + ms) / base:.2f}x",
-                     f"{100 * (base + ms) / period:.0f} %"))
+        rows.append(
+            (
+                f"  + add_step (frames {c or 'raw'})",
+                f"{ms:.1f} ms",
+                f"{(base + ms) / base:.2f}x",
+                f"{100 * (base + ms) / period:.0f} %",
+            )
+        )
     extra = _median_ms(write["lzf"])
     print_table(rows, ("what", "median", "tick vs baseline", "of the 66.7 ms tick"))
-    print(f"recording a demo adds {extra:.1f} ms per tick ({100 * extra / period:.0f} % of the 15 Hz budget) in the twin at 320x180")
+    print(
+        f"recording a demo adds {extra:.1f} ms per tick ({100 * extra / period:.0f} % of the 15 Hz budget) in the twin at 320x180"
+    )
 
 
 if __name__ == "__main__":

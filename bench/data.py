@@ -94,8 +94,8 @@ def _loader_rate(manifest: Path, workers: int, batches: int) -> float:
 
 
 def record_twin_episode(root: Path, steps: int) -> Path:
-    from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot import Action
+    from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot.sim import Twin, TwinConfig
 
     twin = Twin(TwinConfig(width=320, height=180))
@@ -123,11 +123,13 @@ def record_hd_sources(root: Path, steps: int, width: int = 1280, height: int = 7
     from stereo import BASELINES, edit_spec  # bench/stereo.py: the textured twin with right eyes
 
     from fp3.data.frames import write_depth_png, write_video
-    from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot import Action
+    from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
     from robot.sim import Twin, TwinConfig
 
-    twin = Twin(TwinConfig(width=width, height=height), edit_spec=lambda s: edit_spec(s, width=width, height=height))
+    twin = Twin(
+        TwinConfig(width=width, height=height), edit_spec=lambda s: edit_spec(s, width=width, height=height)
+    )
     cams = [CameraSpec(c.serial, c.role.value, baseline=BASELINES[c.role.value]) for c in twin.cameras]
     lefts: dict[str, list] = {c.serial: [] for c in twin.cameras}
     rights: dict[str, list] = {c.serial: [] for c in twin.cameras}
@@ -200,7 +202,11 @@ def main() -> None:
             s2 = run_convert(tmp / "raw", tmp / "out2", settings=ConvertSettings(), workers=2, progress=False)
             rows += [
                 ("DataLoader, 0 workers, batch 8", f"{r0:.1f} samples/s", "1.00x"),
-                ("DataLoader, 0 workers, torch.set_num_threads(1)", f"{r0t:.1f} samples/s", f"{r0t / r0:.2f}x"),
+                (
+                    "DataLoader, 0 workers, torch.set_num_threads(1)",
+                    f"{r0t:.1f} samples/s",
+                    f"{r0t / r0:.2f}x",
+                ),
                 ("DataLoader, 2 workers, batch 8", f"{r2:.1f} samples/s", f"{r2 / r0:.2f}x"),
                 (
                     f"convert, 1 worker, 1 episode x {s1.frames} frames",
@@ -220,7 +226,9 @@ def main() -> None:
         roots = record_hd_sources(tmp / "hd", args.hd_steps)
         rates = {}
         for name, root in roots.items():
-            s = run_convert(root, tmp / f"hd_out_{name}", settings=ConvertSettings(frames=name), workers=1, progress=False)
+            s = run_convert(
+                root, tmp / f"hd_out_{name}", settings=ConvertSettings(frames=name), workers=1, progress=False
+            )
             if s.failed or s.sources != {name: 2}:
                 raise RuntimeError(f"{name}: {s.lines()}")
             rates[name] = s.frames / s.seconds
@@ -238,7 +246,9 @@ def main() -> None:
             " on a busy 2-core machine one thread is much faster"
         )
         hd = ", ".join(f"{k} {v:.2f}" for k, v in rates.items())
-        print(f"headline: {headline + '; ' if headline else ''}1280x720 two-camera convert per core (frames/s): {hd}")
+        print(
+            f"headline: {headline + '; ' if headline else ''}1280x720 two-camera convert per core (frames/s): {hd}"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

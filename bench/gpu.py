@@ -109,8 +109,10 @@ def bench_perception(ticks: int, rows: list, checks: list) -> tuple[float, float
     # identical picks, or (a rounding tie flipped by the kernel's fused multiply-adds) the same coverage
     checks.append(
         (
-            (f"Triton FPS == torch loop on the GPU (4 x 4000 -> 512): {100 * same:.1f}% same picks, radius ratio "
-            f"{ratio:.6f}"),
+            (
+                f"Triton FPS == torch loop on the GPU (4 x 4000 -> 512): {100 * same:.1f}% same picks, radius ratio "
+                f"{ratio:.6f}"
+            ),
             same == 1.0 or abs(ratio - 1) < 1e-3,
         )
     )
@@ -287,8 +289,10 @@ def main() -> int:
             on_tick,
             "",
             "",
-            (f"{100 * on_tick / TICK_MS:.0f}% of the tick that predicts; "
-            f"{100 * (perc_gpu + chunk[last] / 8) / TICK_MS:.0f}% amortised over Ta=8 ticks"),
+            (
+                f"{100 * on_tick / TICK_MS:.0f}% of the tick that predicts; "
+                f"{100 * (perc_gpu + chunk[last] / 8) / TICK_MS:.0f}% amortised over Ta=8 ticks"
+            ),
         )
     )
     print(f"\nFP3 on {gpu} (p50/p99 over {args.chunks} chunks, {args.ticks} perception ticks, after warm-up)")

@@ -25,9 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout before any installed copy
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT / "tests"))  # the fakes
-from _common import print_table  # noqa: E402
-
 import numpy as np  # noqa: E402
+from _common import print_table  # noqa: E402
 
 warnings.filterwarnings("ignore", category=FutureWarning)  # torch.jit.script's deprecation notice
 
@@ -112,12 +111,35 @@ def main() -> None:
     base = results["sync"]["p99"]
     rows = []
     for mode, r in results.items():
-        rows.append((mode, f"{r['p50']:.2f}", f"{r['p99']:.2f}", f"{r['p99'] / base:.2f}", f"{r['script_p50']:.2f}",
-                     f"{r['ik_iters']:.0f}", f"{r['sent']}", f"{r['replaced']}"))
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, {args.ticks} ticks at 15 Hz "
-          "(tick 66.7 ms, quarter 16.7 ms)")
-    print_table(rows, ("mode", "tick p50 ms", "tick p99 ms", "p99 / sync", "script+save p50 ms", "IK iters p50",
-                       "updates sent", "replaced"))
+        rows.append(
+            (
+                mode,
+                f"{r['p50']:.2f}",
+                f"{r['p99']:.2f}",
+                f"{r['p99'] / base:.2f}",
+                f"{r['script_p50']:.2f}",
+                f"{r['ik_iters']:.0f}",
+                f"{r['sent']}",
+                f"{r['replaced']}",
+            )
+        )
+    print(
+        f"torch {torch.__version__}, {os.cpu_count()} CPUs, {args.ticks} ticks at 15 Hz "
+        "(tick 66.7 ms, quarter 16.7 ms)"
+    )
+    print_table(
+        rows,
+        (
+            "mode",
+            "tick p50 ms",
+            "tick p99 ms",
+            "p99 / sync",
+            "script+save p50 ms",
+            "IK iters p50",
+            "updates sent",
+            "replaced",
+        ),
+    )
 
 
 if __name__ == "__main__":

@@ -20,9 +20,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table  # noqa: E402
-
 import numpy as np  # noqa: E402
+from _common import print_table  # noqa: E402
 
 
 def tiny_checkpoint(folder: Path) -> Path:

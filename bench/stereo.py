@@ -74,8 +74,10 @@ def edit_spec(spec, *, width: int, height: int) -> None:  # noqa: ANN001 - mujoc
         R = Rotation.from_quat([x, y, z, w]).as_matrix()
         parent = cam.parent
         right = parent.add_camera(
-            name=f"{cam_name}_right", pos=(np.asarray(cam.pos) + R[:, 0] * BASELINES[role]).tolist(),
-            quat=list(cam.quat), fovy=cam.fovy,
+            name=f"{cam_name}_right",
+            pos=(np.asarray(cam.pos) + R[:, 0] * BASELINES[role]).tolist(),
+            quat=list(cam.quat),
+            fovy=cam.fovy,
         )
         del right
     spec.visual.global_.offwidth = max(spec.visual.global_.offwidth, width)
@@ -122,11 +124,10 @@ def main() -> None:
     ap.add_argument("--mode", default=None)
     args = ap.parse_args()
 
+    from fp3.data.frames import StereoConfig, VideoReader, stereo_depth, write_video
     from robot import Action, CameraRole
     from robot.sim import Twin, TwinConfig
     from robot.sim.scene import THIRD_PERSON_CAMERA, WRIST_CAMERA
-
-    from fp3.data.frames import StereoConfig, VideoReader, stereo_depth, write_video
 
     kw = {}
     if args.block_size:
@@ -182,7 +183,12 @@ def main() -> None:
             (
                 f"{role} ({BASELINES[role] * 1000:.0f} mm)",
                 kind,
-                pct(dz, 50), pct(dz, 90), pct(dz1, 50), pct(dz1, 90), pct(cl, 50), pct(cl, 90),
+                pct(dz, 50),
+                pct(dz, 90),
+                pct(dz1, 50),
+                pct(dz1, 90),
+                pct(cl, 50),
+                pct(cl, 90),
                 f"{cov:.2f}",
                 f"{np.median(times[role]) * 1000:.0f}",
             )
@@ -191,8 +197,18 @@ def main() -> None:
     print(f"stereo depth at {w}x{h}, {args.poses} arm poses, OpenCV SGBM {config}")
     print_table(
         rows,
-        ("camera (baseline)", "images", "dZ med", "dZ p90", "dZ@1m med", "dZ@1m p90", "cloud med", "cloud p90",
-         "coverage", "ms/pair"),
+        (
+            "camera (baseline)",
+            "images",
+            "dZ med",
+            "dZ p90",
+            "dZ@1m med",
+            "dZ@1m p90",
+            "cloud med",
+            "cloud p90",
+            "coverage",
+            "ms/pair",
+        ),
     )
     print("(errors in mm over pixels whose true point is in the 1 m box; @1m: true depth 0.8-1.2 m)")
     c50, c90, d50, d90 = headline[("third_person", "through mp4v")]

@@ -188,7 +188,10 @@ def bench_fps(*, repeats: int) -> tuple[float, float]:
     if not torch.equal(farthest_point_sample(xyz, 64), norm_fps(xyz, 64)):
         raise AssertionError("farthest_point_sample picks other points than the vector_norm loop")
     t_ours, t_norm = time_steps(
-        [lambda: farthest_point_sample(xyz, 64), lambda: norm_fps(xyz, 64)], lambda: None, repeats=repeats, warmup=1
+        [lambda: farthest_point_sample(xyz, 64), lambda: norm_fps(xyz, 64)],
+        lambda: None,
+        repeats=repeats,
+        warmup=1,
     )
     return 1000 * t_ours, 1000 * t_norm
 
@@ -261,8 +264,11 @@ def main() -> None:
     print_table(
         [
             ("(rows, channels) matmuls, global half once per group (ours)", f"{ms['ours']:.0f}", "1.00"),
-            ("(rows, channels) matmuls, max concatenated per point (before)", f"{ms['concat']:.0f}",
-             f"{ms['concat'] / ms['ours']:.2f}"),
+            (
+                "(rows, channels) matmuls, max concatenated per point (before)",
+                f"{ms['concat']:.0f}",
+                f"{ms['concat'] / ms['ours']:.2f}",
+            ),
             ("kernel-1 Conv1d (Point-BERT)", f"{ms['conv1d']:.0f}", f"{ms['conv1d'] / ms['ours']:.2f}"),
         ],
         ("tiny mini-PointNet, forward + backward, 256 clouds", "ms", "x ours"),
@@ -271,8 +277,10 @@ def main() -> None:
     t_fps, t_norm = bench_fps(repeats=reps)
     print()
     print_table(
-        [("squared distances on (B, 3, N) (ours)", f"{t_fps:.0f}", "1.00"),
-         ("linalg.vector_norm on (B, N, 3) (before)", f"{t_norm:.0f}", f"{t_norm / t_fps:.2f}")],
+        [
+            ("squared distances on (B, 3, N) (ours)", f"{t_fps:.0f}", "1.00"),
+            ("linalg.vector_norm on (B, N, 3) (before)", f"{t_norm:.0f}", f"{t_norm / t_fps:.2f}"),
+        ],
         ("FPS, 64 of 1024 points, 256 clouds", "ms", "x ours"),
     )
     print("same picks")
@@ -303,7 +311,8 @@ def checkout_code(ref: str, dest: Path) -> Path | None:
     try:
         archive = subprocess.run(
             ["git", "-C", str(repo), "archive", ref, "fp3", "robot", "teleop", "calibration", "viewer"],
-            check=True, capture_output=True,
+            check=True,
+            capture_output=True,
         )
     except (OSError, subprocess.CalledProcessError):
         return None
@@ -398,7 +407,9 @@ def bench_recipe(*, steps: int, repeats: int) -> None:
                 rate = float(np.median(rates))
                 rows.append((load, name, "/".join(map(str, sorted(ns))), f"{rate:.1f}", f"{rate / base:.2f}"))
     print()
-    print_table(rows, ("machine", "clean_table recipe, whole fp3 train step", "threads", "samples/s", "ratio"))
+    print_table(
+        rows, ("machine", "clean_table recipe, whole fp3 train step", "threads", "samples/s", "ratio")
+    )
     print("ratio: against the first row of the same machine state")
 
 

@@ -487,7 +487,9 @@ def start_facing_camera(
             for _ in range(3):  # clipped off the axis: face the camera from where the board now is
                 R = facing(inside + R @ c_f)
             b = inside + R @ c_f
-            candidates.append((outside * 10.0 + abs(float(np.linalg.norm(b - eye)) - config.distance), inside, R, b))
+            candidates.append(
+                (outside * 10.0 + abs(float(np.linalg.norm(b - eye)) - config.distance), inside, R, b)
+            )
         candidates.sort(key=lambda c: c[0])
         chosen = candidates[0]
         if reachable is not None:  # the first the arm can reach, in order of preference

@@ -29,11 +29,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "finetune": ("finetune", "LoRA-fine-tune a pre-trained FP3 on a few demos"),
     "run": ("run", "run a policy in closed loop on the twin or the robot, with the live viewer"),
     "eval": ("eval", "score a checkpoint (or the scripted expert, the hold floor) by the paper's protocol"),
-    "view": ("view", "browse recorded episodes, converted files or eval rollouts in the viewer (timeline, 15 Hz)"),
+    "view": (
+        "view",
+        "browse recorded episodes, converted files or eval rollouts in the viewer (timeline, 15 Hz)",
+    ),
     "check-hardware": ("check_hardware", "check a site config's robot and cameras, report, save a cloud"),
     "info": ("info", "print a model config's parameter count, by component"),
-    "convert-checkpoint": ("convert_checkpoint", "convert a released FP3 or Uni3D checkpoint into our format"),
-    "export": ("export", "write a plain checkpoint from a training run (--merge-lora folds LoRA adapters in)"),
+    "convert-checkpoint": (
+        "convert_checkpoint",
+        "convert a released FP3 or Uni3D checkpoint into our format",
+    ),
+    "export": (
+        "export",
+        "write a plain checkpoint from a training run (--merge-lora folds LoRA adapters in)",
+    ),
 }
 
 

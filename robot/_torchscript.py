@@ -8,7 +8,6 @@ the same kind of archive and reads the file format version it was written with.
 
 import io
 import zipfile
-from typing import Dict
 
 import torch
 
@@ -19,13 +18,13 @@ SERVER_MAX_FILE_FORMAT = 9
 
 
 class _ParamDict(torch.nn.Module):
-    param_dict: Dict[str, torch.Tensor]
+    param_dict: dict[str, torch.Tensor]
 
-    def __init__(self, param_dict: Dict[str, torch.Tensor]) -> None:
+    def __init__(self, param_dict: dict[str, torch.Tensor]) -> None:
         super().__init__()
         self.param_dict = param_dict
 
-    def forward(self) -> Dict[str, torch.Tensor]:
+    def forward(self) -> dict[str, torch.Tensor]:
         return self.param_dict
 
 

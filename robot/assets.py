@@ -25,7 +25,9 @@ def gym_hil_assets_dir() -> Path:
         )
     path = Path(list(spec.submodule_search_locations)[0]) / "assets"
     if not (path / "panda.xml").is_file():
-        raise MissingDependencyError(f"gym-hil is installed but {path / 'panda.xml'} is missing; reinstall gym-hil")
+        raise MissingDependencyError(
+            f"gym-hil is installed but {path / 'panda.xml'} is missing; reinstall gym-hil"
+        )
     return path
 
 

@@ -39,7 +39,9 @@ class Device(abc.ABC):
 
     def require_connected(self) -> None:
         if not self._connected:
-            raise DeviceNotConnectedError(f"{self.name} is not connected; call connect() or use it as `with ...:`")
+            raise DeviceNotConnectedError(
+                f"{self.name} is not connected; call connect() or use it as `with ...:`"
+            )
 
     def __enter__(self):  # noqa: ANN204 - returns the subclass
         self.connect()

@@ -51,7 +51,7 @@ import queue
 import shutil
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -84,9 +84,11 @@ def camera_type_of(role: str) -> int:
     """DROID's ``camera_type`` code of a role (0 wrist, 1 exterior)."""
     if role in ROLE_TO_CAMERA_TYPE:
         return ROLE_TO_CAMERA_TYPE[role]
-    if role.startswith(EXTRA_EXTERIOR_PREFIX) and role[len(EXTRA_EXTERIOR_PREFIX):].isdigit():
+    if role.startswith(EXTRA_EXTERIOR_PREFIX) and role[len(EXTRA_EXTERIOR_PREFIX) :].isdigit():
         return CAMERA_TYPE_EXTERIOR
     raise ValueError(f"unknown camera role {role!r} (wrist, third_person, {EXTRA_EXTERIOR_PREFIX}<n>)")
+
+
 WRITER_VERSION = "fp3-raw-1"
 
 
@@ -170,7 +172,12 @@ def panda_fk_jacobian(q: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     for (a, d, alpha), qi in zip(_PANDA_DH, q):
         ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(qi), np.sin(qi)
         T = T @ np.array(
-            [[ct, -st, 0.0, a], [st * ca, ct * ca, -sa, -d * sa], [st * sa, ct * sa, ca, d * ca], [0, 0, 0, 1.0]]
+            [
+                [ct, -st, 0.0, a],
+                [st * ca, ct * ca, -sa, -d * sa],
+                [st * sa, ct * sa, ca, d * ca],
+                [0, 0, 0, 1.0],
+            ]
         )
         origins.append(T[:3, 3].copy())
         axes.append(T[:3, 2].copy())
@@ -209,9 +216,9 @@ def droid_action_rows(rows: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     # damping as robot.kinematics.IKConfig's default (0.05): robust near singularities
     dq = J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(6), np.r_[lin_step, rot_step])
     dq = dq * min(1.0, DROID_MAX_JOINT_DELTA / max(float(np.abs(dq).max()), 1e-12))
-    grip_vel = (float(rows["action/gripper_position"]) - float(rows["observation/robot_state/gripper_position"])) / (
-        DROID_MAX_GRIPPER_DELTA
-    )
+    grip_vel = (
+        float(rows["action/gripper_position"]) - float(rows["observation/robot_state/gripper_position"])
+    ) / (DROID_MAX_GRIPPER_DELTA)
     out = {
         "action/cartesian_velocity": cart_vel,
         "action/joint_velocity": dq / DROID_MAX_JOINT_DELTA,

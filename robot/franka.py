@@ -159,11 +159,25 @@ class FrankaConfig:
         lower, upper = panda.JOINT_LIMITS
         home = np.asarray(self.home_joint_positions)
         if np.any(home < lower) or np.any(home > upper):
-            raise ConfigError(f"robot.home_joint_positions {self.home_joint_positions} are outside the Panda's limits")
-        for name in ("max_joint_delta_per_tick", "home_joint_speed", "home_min_time_s", "home_tolerance",
-                     "gripper_speed", "gripper_force", "gripper_tolerance", "rpc_timeout_s", "connect_timeout_s",
-                     "robot_state_stale_s", "reflex_recovery_timeout_s", "gripper_stale_s", "gripper_stall_s",
-                     "gripper_stall_tolerance"):
+            raise ConfigError(
+                f"robot.home_joint_positions {self.home_joint_positions} are outside the Panda's limits"
+            )
+        for name in (
+            "max_joint_delta_per_tick",
+            "home_joint_speed",
+            "home_min_time_s",
+            "home_tolerance",
+            "gripper_speed",
+            "gripper_force",
+            "gripper_tolerance",
+            "rpc_timeout_s",
+            "connect_timeout_s",
+            "robot_state_stale_s",
+            "reflex_recovery_timeout_s",
+            "gripper_stale_s",
+            "gripper_stall_s",
+            "gripper_stall_tolerance",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"robot.{name} must be a positive number, got {value!r}")
@@ -175,7 +189,9 @@ class FrankaConfig:
 
         restarts = self.reflex_restarts_per_episode
         if not isinstance(restarts, int) or isinstance(restarts, bool) or restarts < 0:
-            raise ConfigError(f"robot.reflex_restarts_per_episode must be a whole number >= 0, got {restarts!r}")
+            raise ConfigError(
+                f"robot.reflex_restarts_per_episode must be a whole number >= 0, got {restarts!r}"
+            )
 
     @property
     def robot_address(self) -> str:
@@ -190,7 +206,7 @@ def _check_host(field: str, host: object) -> None:
     if not isinstance(host, str) or not host.strip():
         raise ConfigError(
             f"{field} is not set: give the address of the NUC that runs the Polymetis servers in the site config "
-            f"(`[robot] host = \"...\"`, see examples/site.example.toml); there is no default"
+            f'(`[robot] host = "..."`, see examples/site.example.toml); there is no default'
         )
     if host.strip() in PLACEHOLDER_HOSTS:
         section, key = field.split(".")
@@ -348,7 +364,8 @@ class FrankaRobot(Robot):
         executor = self.sender_executor if sender else self._executor
         if executor is None:
             executor = concurrent.futures.ThreadPoolExecutor(
-                max_workers=1, thread_name_prefix="polymetis-send" if sender else "polymetis")
+                max_workers=1, thread_name_prefix="polymetis-send" if sender else "polymetis"
+            )
             if sender:
                 self.sender_executor = executor
             else:
@@ -364,8 +381,9 @@ class FrankaRobot(Robot):
                 self._executor = None
             raise TimeoutError(f"no answer within {timeout_s:.1f} s") from None
 
-    def _robot_call(self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None,
-                    **kwargs: Any) -> T:
+    def _robot_call(
+        self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None, **kwargs: Any
+    ) -> T:
         self._require_healthy()
         try:
             return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
@@ -383,10 +401,11 @@ class FrankaRobot(Robot):
                 f"reconnect.",
                 exc,
             )
-            raise AssertionError("unreachable")  # _raise_fault always raises
+            raise AssertionError("unreachable") from exc  # _raise_fault always raises
 
-    def _gripper_call(self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None,
-                      **kwargs: Any) -> T:
+    def _gripper_call(
+        self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None, **kwargs: Any
+    ) -> T:
         self._require_healthy()
         try:
             return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
@@ -398,7 +417,7 @@ class FrankaRobot(Robot):
                 f"cable; then reconnect.",
                 exc,
             )
-            raise AssertionError("unreachable")
+            raise AssertionError("unreachable") from exc
 
     # Lifecycle -----------------------------------------------------------------------------------
 
@@ -410,9 +429,12 @@ class FrankaRobot(Robot):
         self._fault = None
         cfg = self.config
         try:
-            self._robot = self._bounded(polymetis.RobotInterface, (),
-                                        dict(ip_address=cfg.host, port=cfg.port, enforce_version=cfg.enforce_version),
-                                        cfg.connect_timeout_s)
+            self._robot = self._bounded(
+                polymetis.RobotInterface,
+                (),
+                dict(ip_address=cfg.host, port=cfg.port, enforce_version=cfg.enforce_version),
+                cfg.connect_timeout_s,
+            )
         except Exception as exc:  # noqa: BLE001 - connection refused, timeout, version mismatch
             raise RobotFaultError(
                 f"cannot connect to the Polymetis robot server at {cfg.robot_address} ({_describe(exc)}). Check that "
@@ -421,9 +443,12 @@ class FrankaRobot(Robot):
                 f"unlocked with FCI enabled in Desk, and that this machine's polymetis version equals the NUC's."
             ) from exc
         try:
-            self._gripper = self._bounded(polymetis.GripperInterface, (),
-                                          dict(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port),
-                                          cfg.connect_timeout_s)
+            self._gripper = self._bounded(
+                polymetis.GripperInterface,
+                (),
+                dict(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port),
+                cfg.connect_timeout_s,
+            )
             metadata = getattr(self._gripper, "metadata", None)
             max_width = float(getattr(metadata, "max_width", 0.0) or 0.0)
             first_state = self._bounded(self._gripper.get_state, (), {}, cfg.connect_timeout_s)
@@ -461,15 +486,22 @@ class FrankaRobot(Robot):
             self._start_controller()
             if cfg.send_in_thread:
                 self._start_sender()
-        log.info("connected to the Franka at %s and the gripper at %s (max width %.4f m)", cfg.robot_address,
-                 cfg.gripper_address, max_width)
+        log.info(
+            "connected to the Franka at %s and the gripper at %s (max width %.4f m)",
+            cfg.robot_address,
+            cfg.gripper_address,
+            max_width,
+        )
 
     def _start_controller(self) -> None:
         torch = self._torch
         cfg = self.config
         if self._robot_call("asking whether a controller runs", self._robot.is_running_policy):
-            self._robot_call("ending the controller already running", self._robot.terminate_current_policy,
-                             return_log=False)
+            self._robot_call(
+                "ending the controller already running",
+                self._robot.terminate_current_policy,
+                return_log=False,
+            )
         self._robot_call(
             "starting the joint impedance controller",
             self._robot.start_joint_impedance,
@@ -537,10 +569,14 @@ class FrankaRobot(Robot):
         result = self._kin.inverse(T_base_flange, state.joint_positions)
         self.last_ik = result
         if not result.converged:
-            log.warning("IK did not converge (%.1f mm, %.2f deg off); sending the closest joints found",
-                        result.position_error * 1e3, math.degrees(result.rotation_error))
-        q = state.joint_positions + scale_joint_step(result.q - state.joint_positions,
-                                                     self.config.max_joint_delta_per_tick)
+            log.warning(
+                "IK did not converge (%.1f mm, %.2f deg off); sending the closest joints found",
+                result.position_error * 1e3,
+                math.degrees(result.rotation_error),
+            )
+        q = state.joint_positions + scale_joint_step(
+            result.q - state.joint_positions, self.config.max_joint_delta_per_tick
+        )
         q, _ = self.safety.clamp_joint_targets(q)
         return q
 
@@ -572,8 +608,12 @@ class FrankaRobot(Robot):
             self._controller_stopped()
         torch = self._torch
         try:
-            self._robot_call("sending joint targets", self._robot.update_desired_joint_positions,
-                             torch.tensor(q, dtype=torch.float32), _timeout_s=self._update_timeout_s())
+            self._robot_call(
+                "sending joint targets",
+                self._robot.update_desired_joint_positions,
+                torch.tensor(q, dtype=torch.float32),
+                _timeout_s=self._update_timeout_s(),
+            )
         except _NoController as exc:
             self._handle_no_controller(f"the server rejected the update ({exc})")
             return
@@ -613,7 +653,9 @@ class FrankaRobot(Robot):
             self._mail.notify_all()
         sender.join(timeout=self.config.rpc_timeout_s + 1.0)
         if sender.is_alive():
-            log.warning("the Franka sender thread did not stop (an RPC to %s hangs)", self.config.robot_address)
+            log.warning(
+                "the Franka sender thread did not stop (an RPC to %s hangs)", self.config.robot_address
+            )
         self._sender = None
 
     def _post(self, q: FloatArray, gripper_position: float) -> None:
@@ -679,8 +721,12 @@ class FrankaRobot(Robot):
                 f"{_torchscript.SERVER_MAX_FILE_FORMAT} the NUC's libtorch 1.13 reads: the server would refuse "
                 f"every update. See docs/hardware.md, 'torch on both sides'."
             )
-        log.info("torch %s writes TorchScript file format %d (the NUC's libtorch 1.13 reads up to %d)",
-                 torch.__version__, version, _torchscript.SERVER_MAX_FILE_FORMAT)
+        log.info(
+            "torch %s writes TorchScript file format %d (the NUC's libtorch 1.13 reads up to %d)",
+            torch.__version__,
+            version,
+            _torchscript.SERVER_MAX_FILE_FORMAT,
+        )
 
     # Liveness and reflexes -----------------------------------------------------------------------
 
@@ -693,8 +739,10 @@ class FrankaRobot(Robot):
         frozen_s = (now - last[1]) / 1e9
         if frozen_s < self.config.robot_state_stale_s:
             return
-        reason = (f"the robot state from {self.config.robot_address} has not changed for {frozen_s:.2f} s (the "
-                  f"Franka client on the NUC sends one every 1 ms)")
+        reason = (
+            f"the robot state from {self.config.robot_address} has not changed for {frozen_s:.2f} s (the "
+            f"Franka client on the NUC sends one every 1 ms)"
+        )
         if not self.read_only and self._restarts_left():
             self._reflex_suspected = reason
             return
@@ -727,16 +775,20 @@ class FrankaRobot(Robot):
         self._robot_stamp = None
         self._restarts_this_episode += 1
         self._start_controller()
-        line = (f"restarted the impedance controller on {cfg.robot_address} after a reflex ({reason}); restart "
-                f"{self._restarts_this_episode} of {cfg.reflex_restarts_per_episode} this episode")
+        line = (
+            f"restarted the impedance controller on {cfg.robot_address} after a reflex ({reason}); restart "
+            f"{self._restarts_this_episode} of {cfg.reflex_restarts_per_episode} this episode"
+        )
         self.controller_restarts.append(line)
         log.warning("%s", line)
 
     def _check_gripper_alive(self, gripper: Any, now: int) -> None:
         """The gripper server answers from its cache even when the Robotiq client behind it is gone."""
         cfg = self.config
-        where = (f"the Robotiq client behind the gripper server at {cfg.gripper_address} (launch_gripper.py "
-                 f"gripper=robotiq_2f on the NUC)")
+        where = (
+            f"the Robotiq client behind the gripper server at {cfg.gripper_address} (launch_gripper.py "
+            f"gripper=robotiq_2f on the NUC)"
+        )
         error_code = int(getattr(gripper, "error_code", 0) or 0)
         if error_code:
             self._raise_fault(
@@ -777,14 +829,22 @@ class FrankaRobot(Robot):
             f"clear it, then reconnect (which restarts the controller) and home."
         )
 
-    def _command_gripper(self, position: float, *, blocking: bool = False, timeout_s: float | None = None) -> None:
+    def _command_gripper(
+        self, position: float, *, blocking: bool = False, timeout_s: float | None = None
+    ) -> None:
         last = self._last_gripper_target
         if last is not None and abs(position - last) < self.config.gripper_tolerance:
             return
         width = gripper_width_from_position(position, self.max_width)
-        self._gripper_call("commanding the gripper", self._gripper.goto, width=width,
-                           speed=self.config.gripper_speed, force=self.config.gripper_force, blocking=blocking,
-                           _timeout_s=timeout_s)
+        self._gripper_call(
+            "commanding the gripper",
+            self._gripper.goto,
+            width=width,
+            speed=self.config.gripper_speed,
+            force=self.config.gripper_force,
+            blocking=blocking,
+            _timeout_s=timeout_s,
+        )
         self._last_gripper_target = float(position)
         self._gripper_goal = (width, self._clock())
 
@@ -796,19 +856,28 @@ class FrankaRobot(Robot):
         cfg = self.config
         self._command_gripper(0.0, blocking=True, timeout_s=cfg.rpc_timeout_s + 5.0)
         q_now = np.asarray(
-            self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions, dtype=np.float64
+            self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions,
+            dtype=np.float64,
         )
         home = np.asarray(cfg.home_joint_positions, dtype=np.float64)
         time_to_go = max(cfg.home_min_time_s, float(np.max(np.abs(home - q_now))) / cfg.home_joint_speed)
         if self._robot_call("asking whether a controller runs", self._robot.is_running_policy):
-            self._robot_call("ending the impedance controller before homing", self._robot.terminate_current_policy,
-                             return_log=False)
+            self._robot_call(
+                "ending the impedance controller before homing",
+                self._robot.terminate_current_policy,
+                return_log=False,
+            )
         log.info("homing: %.1f s to %s", time_to_go, np.round(home, 3).tolist())
-        self._robot_call("moving home", self._robot.move_to_joint_positions,
-                         torch.tensor(home, dtype=torch.float32), time_to_go=time_to_go,
-                         _timeout_s=time_to_go + cfg.rpc_timeout_s + 2.0)
+        self._robot_call(
+            "moving home",
+            self._robot.move_to_joint_positions,
+            torch.tensor(home, dtype=torch.float32),
+            time_to_go=time_to_go,
+            _timeout_s=time_to_go + cfg.rpc_timeout_s + 2.0,
+        )
         q_end = np.asarray(
-            self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions, dtype=np.float64
+            self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions,
+            dtype=np.float64,
         )
         off = float(np.max(np.abs(q_end - home)))
         if off > cfg.home_tolerance:
@@ -833,8 +902,12 @@ class FrankaRobot(Robot):
         q = np.asarray(proto.joint_positions, dtype=np.float64)
         if self._robot_call("checking the controller", self._robot.is_running_policy):
             torch = self._torch
-            self._robot_call("holding the pose", self._robot.update_desired_joint_positions,
-                             torch.tensor(q, dtype=torch.float32), _timeout_s=self._update_timeout_s())
+            self._robot_call(
+                "holding the pose",
+                self._robot.update_desired_joint_positions,
+                torch.tensor(q, dtype=torch.float32),
+                _timeout_s=self._update_timeout_s(),
+            )
 
     def _require_writable(self, what: str) -> None:
         self._require_healthy()

@@ -143,11 +143,15 @@ class PandaKinematics:
             if frame.joint.joint_type != "revolute":
                 continue
             L = np.eye(4) if frame.link.offset is None else frame.link.offset.get_matrix()[0].numpy()
-            O = np.eye(4) if frame.joint.offset is None else frame.joint.offset.get_matrix()[0].numpy()
+            J = np.eye(4) if frame.joint.offset is None else frame.joint.offset.get_matrix()[0].numpy()
             axis = frame.joint.axis.numpy().astype(np.float64)
-            self._frames.append((np.asarray(L, np.float64) @ np.asarray(O, np.float64), axis / np.linalg.norm(axis)))
+            self._frames.append(
+                (np.asarray(L, np.float64) @ np.asarray(J, np.float64), axis / np.linalg.norm(axis))
+            )
         if len(self._frames) != 7:
-            raise ConfigError(f"{panda_xml_path()}: expected 7 revolute arm joints, found {len(self._frames)}")
+            raise ConfigError(
+                f"{panda_xml_path()}: expected 7 revolute arm joints, found {len(self._frames)}"
+            )
         self._T_link7_flange = np.eye(4)
         self._T_link7_flange[2, 3] = panda.FLANGE_OFFSET
 
@@ -181,7 +185,9 @@ class PandaKinematics:
         """The same through pytorch-kinematics (the reference the numpy chain is tested against)."""
         torch = self._torch
         with self._lock:
-            T_base_link7 = self._chain.forward_kinematics(torch.from_numpy(_as_joints(q))).get_matrix()[0].numpy()
+            T_base_link7 = (
+                self._chain.forward_kinematics(torch.from_numpy(_as_joints(q))).get_matrix()[0].numpy()
+            )
         return T_base_link7 @ self._T_link7_flange
 
     def jacobian(self, q: npt.ArrayLike) -> FloatArray:
@@ -214,8 +220,9 @@ class PandaKinematics:
             # Even a target already reached gets one step, so the null-space pull keeps working while the
             # arm holds a pose.
             if iterations > 1 and p_err < cfg.position_tolerance and r_err < cfg.rotation_tolerance:
-                return IKResult(q=q, position_error=p_err, rotation_error=r_err, iterations=iterations - 1,
-                                converged=True)
+                return IKResult(
+                    q=q, position_error=p_err, rotation_error=r_err, iterations=iterations - 1, converged=True
+                )
             Jw = J * w[:, None]
             e = np.concatenate([e_p, e_r]) * w
             # J^+ = J^T (J J^T + lambda^2 I)^-1: a 6x6 solve instead of a 7x7 inverse.
@@ -234,7 +241,9 @@ class PandaKinematics:
         converged = p_err < cfg.position_tolerance and r_err < cfg.rotation_tolerance
         if not converged and best is not None and best[0] < p_err + cfg.rotation_weight * r_err:
             _, q, p_err, r_err = best
-        return IKResult(q=q, position_error=p_err, rotation_error=r_err, iterations=iterations, converged=converged)
+        return IKResult(
+            q=q, position_error=p_err, rotation_error=r_err, iterations=iterations, converged=converged
+        )
 
 
 def _axis_rotation(axis: FloatArray, theta: float) -> FloatArray:

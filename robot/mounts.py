@@ -29,7 +29,9 @@ class CameraMount:
     def __post_init__(self) -> None:
         T = np.asarray(self.T_parent_cam)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rotation(T[:3, :3], atol=1e-5):
-            raise ConfigError(f"extrinsics of the {self.role.value} camera ({self.source}) are not a valid pose")
+            raise ConfigError(
+                f"extrinsics of the {self.role.value} camera ({self.source}) are not a valid pose"
+            )
 
     def T_base_cam(self, T_base_flange: FloatArray) -> FloatArray:
         """The camera pose in the base frame, given the flange pose at the same instant."""

@@ -41,7 +41,9 @@ class Robot(Device):
         """Open the gripper and move to the home posture (blocking)."""
         self.require_connected()
         if self.safety.stopped:
-            raise RobotFaultError(f"{self.name}: cannot home while the stop is latched ({self.safety.stop_reason})")
+            raise RobotFaultError(
+                f"{self.name}: cannot home while the stop is latched ({self.safety.stop_reason})"
+            )
         self._home()
 
     def stop(self, reason: str = "stop requested") -> None:

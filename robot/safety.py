@@ -186,7 +186,9 @@ class SafetyLayer:
         now = time.monotonic()
         last, count = self._clip_log.get(what, (-np.inf, 0))
         if now - last >= 1.0:
-            suffix = f" ({count + 1} times in the last {now - last:.0f} s)" if count and np.isfinite(last) else ""
+            suffix = (
+                f" ({count + 1} times in the last {now - last:.0f} s)" if count and np.isfinite(last) else ""
+            )
             log.info("command clipped by %s%s", what, suffix)
             self._clip_log[what] = (now, 0)
         else:

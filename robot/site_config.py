@@ -41,9 +41,16 @@ from robot.types import CameraRole
 from robot.zed import ZedCamera, ZedConfig
 
 _SECTIONS = ("robot", "gripper", "zed", "cameras", "calibration", "safety")
-_GRIPPER_KEYS = {"host": "gripper_host", "port": "gripper_port", "speed": "gripper_speed", "force": "gripper_force",
-                 "tolerance": "gripper_tolerance", "stale_s": "gripper_stale_s", "stall_s": "gripper_stall_s",
-                 "stall_tolerance": "gripper_stall_tolerance"}
+_GRIPPER_KEYS = {
+    "host": "gripper_host",
+    "port": "gripper_port",
+    "speed": "gripper_speed",
+    "force": "gripper_force",
+    "tolerance": "gripper_tolerance",
+    "stale_s": "gripper_stale_s",
+    "stall_s": "gripper_stall_s",
+    "stall_tolerance": "gripper_stall_tolerance",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +111,9 @@ def load_site_config(path: str | Path) -> SiteConfig:
     if path.is_dir():
         raise ConfigError(f"site config {path} is a folder; give the site's TOML file")
     if not path.is_file():
-        raise ConfigError(f"site config {path} does not exist: copy examples/site.example.toml and fill it in")
+        raise ConfigError(
+            f"site config {path} does not exist: copy examples/site.example.toml and fill it in"
+        )
     tomllib = _tomllib()
     try:
         data = tomllib.loads(path.read_text())
@@ -124,7 +133,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: str | Path) -> SiteCon
     if "host" not in robot_table:
         raise ConfigError(
             f"{where}: [robot] host is missing. Set it to the address of the NUC that runs the Polymetis robot "
-            f"server, e.g.\n\n  [robot]\n  host = \"<the NUC's address>\"\n\nThere is no default robot address."
+            f'server, e.g.\n\n  [robot]\n  host = "<the NUC\'s address>"\n\nThere is no default robot address.'
         )
     robot_fields = {f.name for f in dataclasses.fields(FrankaConfig)} - {*_GRIPPER_KEYS.values(), "ik"}
     _no_unknown(where, "robot", robot_table, (*sorted(robot_fields), "ik"))
@@ -156,7 +165,9 @@ def parse_site_config(data: Mapping[str, Any], *, source: str | Path) -> SiteCon
         if isinstance(serial, int):
             serial = str(serial)
         if not isinstance(serial, str) or not serial.strip().isdigit():
-            raise ConfigError(f"{where}: {name}.serial must be the camera's serial number (digits), got {serial!r}")
+            raise ConfigError(
+                f"{where}: {name}.serial must be the camera's serial number (digits), got {serial!r}"
+            )
         try:
             role = CameraRole(entry["role"])
         except ValueError:
@@ -187,7 +198,9 @@ def parse_site_config(data: Mapping[str, Any], *, source: str | Path) -> SiteCon
     _no_unknown(where, "safety", safety_table, [f.name for f in dataclasses.fields(SafetyConfig)])
     safety = _build(where, "safety", SafetyConfig, safety_table)
 
-    return SiteConfig(path=src, robot=robot, cameras=tuple(cameras), calibration_file=calibration_file, safety=safety)
+    return SiteConfig(
+        path=src, robot=robot, cameras=tuple(cameras), calibration_file=calibration_file, safety=safety
+    )
 
 
 def _tomllib() -> Any:
@@ -197,7 +210,9 @@ def _tomllib() -> Any:
         try:
             import tomli as tomllib
         except ImportError as exc:
-            raise MissingDependencyError("reading the site config on Python 3.10 needs `pip install tomli`") from exc
+            raise MissingDependencyError(
+                "reading the site config on Python 3.10 needs `pip install tomli`"
+            ) from exc
     return tomllib
 
 
@@ -232,7 +247,9 @@ def _build(where: str, section: str, cls: type, values: Mapping[str, Any]) -> An
         if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
             kwargs[key] = float(value)
         elif default is not dataclasses.MISSING and default is not None and not isinstance(default, tuple):
-            if type(kwargs[key]) is not type(default) and not (isinstance(default, float) and isinstance(value, float)):
+            if type(kwargs[key]) is not type(default) and not (
+                isinstance(default, float) and isinstance(value, float)
+            ):
                 raise ConfigError(
                     f"{where}: [{section}] {key} must be of type {type(default).__name__} (like {default!r}), got {value!r}"
                 )

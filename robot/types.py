@@ -77,7 +77,9 @@ class CameraFrame:
 
     def __post_init__(self) -> None:
         if self.rgb.ndim != 3 or self.rgb.shape[2] != 3 or self.rgb.dtype != np.uint8:
-            raise ValueError(f"camera {self.serial}: rgb must be (H, W, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}")
+            raise ValueError(
+                f"camera {self.serial}: rgb must be (H, W, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}"
+            )
         if self.depth.shape != self.rgb.shape[:2] or self.depth.dtype != np.float32:
             raise ValueError(
                 f"camera {self.serial}: depth must be {self.rgb.shape[:2]} float32, "

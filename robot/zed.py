@@ -113,28 +113,43 @@ class ZedConfig:
         if self.depth_mode not in DEPTH_MODES:
             raise ConfigError(f"cameras.depth_mode must be one of {DEPTH_MODES}, got {self.depth_mode!r}")
         if self.svo_compression not in SVO_COMPRESSIONS:
-            raise ConfigError(f"cameras.svo_compression must be one of {SVO_COMPRESSIONS}, got {self.svo_compression!r}")
+            raise ConfigError(
+                f"cameras.svo_compression must be one of {SVO_COMPRESSIONS}, got {self.svo_compression!r}"
+            )
         if not isinstance(self.fps, int) or self.fps not in (15, 30, 60, 100):
             raise ConfigError(f"cameras.fps must be 15, 30, 60 or 100, got {self.fps!r}")
         if not (math.isfinite(self.depth_minimum_distance) and self.depth_minimum_distance > 0):
-            raise ConfigError(f"cameras.depth_minimum_distance must be a positive distance (m), got "
-                              f"{self.depth_minimum_distance}")
-        if self.depth_maximum_distance is not None and not self.depth_maximum_distance > self.depth_minimum_distance:
+            raise ConfigError(
+                f"cameras.depth_minimum_distance must be a positive distance (m), got "
+                f"{self.depth_minimum_distance}"
+            )
+        if (
+            self.depth_maximum_distance is not None
+            and not self.depth_maximum_distance > self.depth_minimum_distance
+        ):
             raise ConfigError("cameras.depth_maximum_distance must exceed depth_minimum_distance")
         if self.retrieve_size is not None:
-            if len(self.retrieve_size) != 2 or not all(isinstance(v, int) and v > 0 for v in self.retrieve_size):
-                raise ConfigError(f"cameras.retrieve_size must be [width, height] in pixels, got {self.retrieve_size}")
+            if len(self.retrieve_size) != 2 or not all(
+                isinstance(v, int) and v > 0 for v in self.retrieve_size
+            ):
+                raise ConfigError(
+                    f"cameras.retrieve_size must be [width, height] in pixels, got {self.retrieve_size}"
+                )
         for name in ("control_hz", "read_timeout_s", "open_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"cameras.{name} must be positive, got {value}")
         if not isinstance(self.max_consecutive_failures, int) or self.max_consecutive_failures < 1:
-            raise ConfigError(f"cameras.max_consecutive_failures must be >= 1, got {self.max_consecutive_failures}")
+            raise ConfigError(
+                f"cameras.max_consecutive_failures must be >= 1, got {self.max_consecutive_failures}"
+            )
         stab = self.depth_stabilization
         if not isinstance(stab, int) or isinstance(stab, bool) or not 0 <= stab <= 100:
             raise ConfigError(f"cameras.depth_stabilization must be 0 (off) to 100, got {stab!r}")
         if not (math.isfinite(self.capture_latency_frames) and 0 <= self.capture_latency_frames <= 10):
-            raise ConfigError(f"cameras.capture_latency_frames must be in [0, 10], got {self.capture_latency_frames}")
+            raise ConfigError(
+                f"cameras.capture_latency_frames must be in [0, 10], got {self.capture_latency_frames}"
+            )
 
     @property
     def capture_latency_ns(self) -> int:
@@ -236,7 +251,9 @@ def _enum(sl: Any, enum_name: str, member: str) -> Any:
     try:
         return getattr(enum, member)
     except AttributeError:
-        raise ConfigError(f"this ZED SDK ({sl.Camera.get_sdk_version()}) has no {enum_name}.{member}") from None
+        raise ConfigError(
+            f"this ZED SDK ({sl.Camera.get_sdk_version()}) has no {enum_name}.{member}"
+        ) from None
 
 
 class ZedCamera(Camera):
@@ -250,8 +267,15 @@ class ZedCamera(Camera):
         wall_clock: wall-clock ns (``time.time_ns``), the SDK's time base; the same fake clock in tests.
     """
 
-    def __init__(self, serial: str, role: CameraRole, config: ZedConfig | None = None, *,
-                 clock: Callable[[], int] | None = None, wall_clock: Callable[[], int] | None = None) -> None:
+    def __init__(
+        self,
+        serial: str,
+        role: CameraRole,
+        config: ZedConfig | None = None,
+        *,
+        clock: Callable[[], int] | None = None,
+        wall_clock: Callable[[], int] | None = None,
+    ) -> None:
         serial = str(serial).strip()
         if not serial.isdigit():
             raise ConfigError(f"ZED serial numbers are digits, got {serial!r}")
@@ -269,7 +293,9 @@ class ZedCamera(Camera):
         self._sequence = 0
         self._last_read_sequence = -1
         self._failure: CameraError | None = None
-        self._requests: queue.Queue[tuple[Callable[[], None], threading.Event, list[BaseException]]] = queue.Queue()
+        self._requests: queue.Queue[tuple[Callable[[], None], threading.Event, list[BaseException]]] = (
+            queue.Queue()
+        )
         self.frames_captured = 0
         self.grab_failures = 0
         self.n_stale = 0
@@ -319,7 +345,7 @@ class ZedCamera(Camera):
         self._sl, self._cam = sl, cam
         info = cam.get_camera_information()
         conf = getattr(info, "camera_configuration", info)  # SDK 3.8 has the fields on info itself
-        resolution = getattr(conf, "resolution", None) or getattr(info, "camera_resolution")
+        resolution = getattr(conf, "resolution", None) or info.camera_resolution
         self.sensor_size = (int(resolution.width), int(resolution.height))
         self.sensor_fps = float(getattr(conf, "fps", None) or getattr(info, "camera_fps", 0.0))
         left = conf.calibration_parameters.left_cam
@@ -334,8 +360,9 @@ class ZedCamera(Camera):
         self._thread = threading.Thread(target=self._capture_loop, name=f"zed-{self.serial}", daemon=True)
         self._thread.start()
         with self._cond:
-            self._cond.wait_for(lambda: self._latest is not None or self._failure is not None,
-                                timeout=cfg.open_timeout_s)
+            self._cond.wait_for(
+                lambda: self._latest is not None or self._failure is not None, timeout=cfg.open_timeout_s
+            )
             first, failure = self._latest, self._failure
         if first is None:
             self._shutdown()
@@ -343,8 +370,15 @@ class ZedCamera(Camera):
                 f"camera {self.serial} ({self.role.value}) opened but delivered no frame within "
                 f"{cfg.open_timeout_s:.1f} s; check its USB link (try a lower resolution or fps)."
             )
-        log.info("camera %s (%s, %s): %dx%d @ %.0f fps, retrieved at %dx%d", self.serial, self.role.value, self.model,
-                 *self.sensor_size, self.sensor_fps, *self.size)
+        log.info(
+            "camera %s (%s, %s): %dx%d @ %.0f fps, retrieved at %dx%d",
+            self.serial,
+            self.role.value,
+            self.model,
+            *self.sensor_size,
+            self.sensor_fps,
+            *self.size,
+        )
 
     def _disconnect(self) -> None:
         self._shutdown()
@@ -383,8 +417,10 @@ class ZedCamera(Camera):
                 warning = code_name(err) if is_warning(err) else ""
                 if err != sl.ERROR_CODE.SUCCESS and not warning:
                     raise CameraError(f"grab returned {code_name(err)}")
-                for what, code in (("retrieve_image", cam.retrieve_image(image, sl.VIEW.LEFT, sl.MEM.CPU, res)),
-                                   ("retrieve_measure", cam.retrieve_measure(depth, sl.MEASURE.DEPTH, sl.MEM.CPU, res))):
+                for what, code in (
+                    ("retrieve_image", cam.retrieve_image(image, sl.VIEW.LEFT, sl.MEM.CPU, res)),
+                    ("retrieve_measure", cam.retrieve_measure(depth, sl.MEASURE.DEPTH, sl.MEM.CPU, res)),
+                ):
                     if code != sl.ERROR_CODE.SUCCESS and not is_warning(code):
                         raise CameraError(f"{what} returned {code_name(code)}")
                 image_ns = int(cam.get_timestamp(sl.TIME_REFERENCE.IMAGE).get_nanoseconds())
@@ -392,8 +428,12 @@ class ZedCamera(Camera):
                 if warning:
                     self.grab_warnings += 1
                     if self.grab_warnings == 1 or self.grab_warnings % 100 == 0:
-                        log.warning("camera %s: grab warns %s (%d warnings so far); the frame is used",
-                                    self.serial, warning, self.grab_warnings)
+                        log.warning(
+                            "camera %s: grab warns %s (%d warnings so far); the frame is used",
+                            self.serial,
+                            warning,
+                            self.grab_warnings,
+                        )
                     frame = dataclasses.replace(frame, warning=warning)
             except Exception as exc:  # noqa: BLE001 - a failing grab is counted and reported, never fatal here
                 if self._stop.is_set():
@@ -401,12 +441,14 @@ class ZedCamera(Camera):
                 failures += 1
                 self.grab_failures += 1
                 if failures >= cfg.max_consecutive_failures and self._failure is None:
-                    self._fail(CameraError(
-                        f"camera {self.serial} ({self.role.value}): {failures} grabs failed in a row (last: {exc}). "
-                        f"Check its USB cable (directly into the workstation, no hub; a ZED mini's USB-C plug works "
-                        f"one way round) and that the USB controller can carry every camera (lower the resolution "
-                        f"or fps). The other cameras keep running."
-                    ))
+                    self._fail(
+                        CameraError(
+                            f"camera {self.serial} ({self.role.value}): {failures} grabs failed in a row (last: {exc}). "
+                            f"Check its USB cable (directly into the workstation, no hub; a ZED mini's USB-C plug works "
+                            f"one way round) and that the USB controller can carry every camera (lower the resolution "
+                            f"or fps). The other cameras keep running."
+                        )
+                    )
                 # A failing grab often returns at once; do not spin on it.
                 self._stop.wait(min(0.05, 1.0 / cfg.fps))
                 continue
@@ -468,8 +510,10 @@ class ZedCamera(Camera):
         cfg = self.config
         with self._cond:
             self._cond.wait_for(
-                lambda: self._failure is not None
-                or (self._latest is not None and self._latest.sequence != self._last_read_sequence),
+                lambda: (
+                    self._failure is not None
+                    or (self._latest is not None and self._latest.sequence != self._last_read_sequence)
+                ),
                 timeout=cfg.read_timeout_s,
             )
             failure, frame = self._failure, self._latest
@@ -482,8 +526,12 @@ class ZedCamera(Camera):
         stale = age > cfg.stale_after_ns
         if stale:
             self.n_stale += 1
-            log.warning("camera %s: newest frame is %.0f ms old (stale after %.0f ms)", self.serial, age / 1e6,
-                        cfg.stale_after_ns / 1e6)
+            log.warning(
+                "camera %s: newest frame is %.0f ms old (stale after %.0f ms)",
+                self.serial,
+                age / 1e6,
+                cfg.stale_after_ns / 1e6,
+            )
         return dataclasses.replace(frame, stale=stale, age_ns=int(age))
 
     @property
@@ -505,7 +553,9 @@ class ZedCamera(Camera):
         sl = self._sl
 
         def start() -> None:
-            params = sl.RecordingParameters(str(path), _enum(sl, "SVO_COMPRESSION_MODE", self.config.svo_compression))
+            params = sl.RecordingParameters(
+                str(path), _enum(sl, "SVO_COMPRESSION_MODE", self.config.svo_compression)
+            )
             err = self._cam.enable_recording(params)
             if err != sl.ERROR_CODE.SUCCESS:
                 raise CameraError(f"camera {self.serial}: enable_recording({path}) failed with {err}")

@@ -34,9 +34,23 @@ def main() -> int:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     demo = subprocess.Popen(
-        [sys.executable, "-m", "fp3.cli", "demo", "--episodes", str(args.episodes), "--port", str(port),
-         "--wait-for-browser", "60", "--linger", "0"],
-        stdout=subprocess.PIPE, text=True, env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")),
+        [
+            sys.executable,
+            "-m",
+            "fp3.cli",
+            "demo",
+            "--episodes",
+            str(args.episodes),
+            "--port",
+            str(port),
+            "--wait-for-browser",
+            "60",
+            "--linger",
+            "0",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")),
     )
     assert demo.stdout is not None
     url = None

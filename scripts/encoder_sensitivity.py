@@ -32,8 +32,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--manifest", required=True)
     ap.add_argument("--frames", type=int, default=12)
-    ap.add_argument("--seeds", type=int, default=3, help="initialisations per choice (the figure is their median)")
-    ap.add_argument("--checkpoint", action="append", default=[], help="trained checkpoint(s) to measure as well")
+    ap.add_argument(
+        "--seeds", type=int, default=3, help="initialisations per choice (the figure is their median)"
+    )
+    ap.add_argument(
+        "--checkpoint", action="append", default=[], help="trained checkpoint(s) to measure as well"
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     base = get_config("tiny")
@@ -41,7 +45,9 @@ def main() -> None:
     idx = np.linspace(0, len(ds) - 1, args.frames).round().astype(int)
     items = [ds[int(i)] for i in idx]
     clouds = {v: torch.stack([it[f"pointcloud/{v}"][-1] for it in items]) for v in base.views}
-    print(f"{len(items)} frames of {args.manifest} (held-out episodes), {clouds[base.views[0]].shape[1]} points per view")
+    print(
+        f"{len(items)} frames of {args.manifest} (held-out episodes), {clouds[base.views[0]].shape[1]} points per view"
+    )
     print(f"{'init':48s} " + " ".join(f"{v:>14s}" for v in base.views))
     for name, pe in INITS.items():
         cfg = base.replace(point_encoder=pe)
@@ -56,7 +62,10 @@ def main() -> None:
                     spread[v].append(float(f.std(0).mean() / f.abs().mean()))
         print(f"{name:48s} " + " ".join(f"{100 * np.median(spread[v]):13.2f}%" for v in base.views))
     for ckpt in args.checkpoint:
-        print(f"{ckpt}: " + ", ".join(f"{k} {v:.4g}" for k, v in checkpoint_sensitivity(ckpt, args.manifest).items()))
+        print(
+            f"{ckpt}: "
+            + ", ".join(f"{k} {v:.4g}" for k, v in checkpoint_sensitivity(ckpt, args.manifest).items())
+        )
 
 
 def checkpoint_sensitivity(ckpt: str, manifest: str) -> dict[str, float]:
@@ -76,7 +85,15 @@ def checkpoint_sensitivity(ckpt: str, manifest: str) -> dict[str, float]:
     val = FP3Dataset(manifest, split="val", stats=stats, config=cfg)
     tc = TrainConfig(manifest=manifest, val_batches=4, seed=1)
     return validation_loss(
-        LossModule(model), model, val, tc, mc, 32, torch.device("cpu"), contextlib.nullcontext, make_collate(mc.views)
+        LossModule(model),
+        model,
+        val,
+        tc,
+        mc,
+        32,
+        torch.device("cpu"),
+        contextlib.nullcontext,
+        make_collate(mc.views),
     )
 
 

@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# The whole test suite on a fresh machine: set up, install what the browser tests need, run pytest.
+# The whole test suite on a fresh machine: set up, lint (ruff), install what the browser tests need, run pytest.
 # Extra arguments go to pytest (e.g. `-m "not slow"` for the quick subset).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/scripts/setup.sh"
+echo "[test] ruff check and ruff format --check"
+"$root/.venv/bin/ruff" check "$root"
+"$root/.venv/bin/ruff" format --check "$root"
 if ! command -v chromium >/dev/null 2>&1; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
     echo "[test] installing Debian's chromium for the viewer tests"

@@ -69,7 +69,9 @@ class BrowserTeleop:
         """The slider: gripper goal in [0, 1], 0 open."""
         p = float(position)
         if not np.isfinite(p):
-            raise ConfigError(f"browser teleop: gripper position must be a number in [0, 1], got {position!r}")
+            raise ConfigError(
+                f"browser teleop: gripper position must be a number in [0, 1], got {position!r}"
+            )
         with self._lock:
             self._gripper_goal = min(max(p, 0.0), 1.0)
 
@@ -164,8 +166,11 @@ class BrowserTeleop:
         holding) as ``action/target_cartesian_position``, and the slider's goal."""
         with self._lock:
             goal = None if self._step_goal is None else self._step_goal.copy()
-            return {"target_T_base_flange": goal, "target_gripper_position": self._step_gripper_goal,
-                    "controller_on": True}
+            return {
+                "target_T_base_flange": goal,
+                "target_gripper_position": self._step_gripper_goal,
+                "controller_on": True,
+            }
 
     def episode_end(self) -> bool | None:
         """True after Success, False after Failure or Discard, None while the episode goes on."""

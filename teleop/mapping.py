@@ -99,8 +99,17 @@ class MappingConfig:
     def __post_init__(self) -> None:
         reorder_matrix(self.rmat_reorder)
         for name in (
-            "spatial_coeff", "pos_action_gain", "rot_action_gain", "gripper_action_gain", "gripper_trigger_scale",
-            "max_lin_vel", "max_rot_vel", "max_gripper_vel", "max_lin_delta", "max_rot_delta", "max_gripper_delta",
+            "spatial_coeff",
+            "pos_action_gain",
+            "rot_action_gain",
+            "gripper_action_gain",
+            "gripper_trigger_scale",
+            "max_lin_vel",
+            "max_rot_vel",
+            "max_gripper_vel",
+            "max_lin_delta",
+            "max_rot_delta",
+            "max_gripper_delta",
             "headset_timeout_s",
         ):
             value = getattr(self, name)
@@ -164,7 +173,11 @@ def droid_step(
 
 def droid_gripper_step(current: float, goal: float, config: MappingConfig) -> float:
     """The gripper position one tick from ``current`` toward ``goal`` (both in [0, 1]) under DROID's gains."""
-    v = float(np.clip((goal - current) * config.gripper_action_gain, -config.max_gripper_vel, config.max_gripper_vel))
+    v = float(
+        np.clip(
+            (goal - current) * config.gripper_action_gain, -config.max_gripper_vel, config.max_gripper_vel
+        )
+    )
     v = float(np.clip(v, -1.0, 1.0))
     return float(np.clip(current + v * config.max_gripper_delta, 0.0, 1.0))
 
@@ -226,7 +239,9 @@ class ControllerMapping:
 
     # Readings -----------------------------------------------------------------------------------
 
-    def update(self, transforms: Mapping[str, Any], buttons: Mapping[str, Any], now: float, *, new: bool = True) -> None:
+    def update(
+        self, transforms: Mapping[str, Any], buttons: Mapping[str, Any], now: float, *, new: bool = True
+    ) -> None:
         """Take one read of ``OculusReader.get_transformations_and_buttons()``.
 
         Args:
@@ -272,7 +287,10 @@ class ControllerMapping:
 
     def controller_on(self, now: float) -> bool:
         """Whether a new message arrived within ``headset_timeout_s`` of ``now``."""
-        return self._last_message_time is not None and now - self._last_message_time <= self.config.headset_timeout_s
+        return (
+            self._last_message_time is not None
+            and now - self._last_message_time <= self.config.headset_timeout_s
+        )
 
     def episode_end(self) -> bool | None:
         """True once A (X) was pressed, False once B (Y) was pressed, None while the episode goes on."""
@@ -299,7 +317,9 @@ class ControllerMapping:
         if not on:
             self.reset_origin = True
             return self._freeze(
-                state, False, f"headset lost: no new pose for over {cfg.headset_timeout_s:.2f} s; motion stopped"
+                state,
+                False,
+                f"headset lost: no new pose for over {cfg.headset_timeout_s:.2f} s; motion stopped",
             )
         if not self.movement_enabled:
             return self._freeze(state, True, "hold the grip to move")
@@ -341,5 +361,7 @@ class ControllerMapping:
         # the last commanded target (or, before any, the measured pose): a released clutch holds still
         if self._frozen is None:
             self._frozen = Action.hold(state)
-        held = Action(T_base_flange=self._frozen.T_base_flange.copy(), gripper_position=self._frozen.gripper_position)
+        held = Action(
+            T_base_flange=self._frozen.T_base_flange.copy(), gripper_position=self._frozen.gripper_position
+        )
         return TeleopCommand(action=held, movement_enabled=False, controller_on=on, message=message)

@@ -45,7 +45,9 @@ def import_oculus_reader() -> type:
         try:
             from oculus_reader.reader import OculusReader as cls  # noqa: PLC0415, N813 - the upstream layout
         except ImportError as e:
-            raise MissingDependencyError(f"oculus_reader is installed but has no OculusReader ({e}); {INSTALL_HINT}") from e
+            raise MissingDependencyError(
+                f"oculus_reader is installed but has no OculusReader ({e}); {INSTALL_HINT}"
+            ) from e
     return cls
 
 
@@ -166,7 +168,9 @@ class OculusAgent:
             log.warning(
                 "oculus_reader did not stop within %.1f s: its logcat thread is still blocked reading from adb "
                 "(the headset sends nothing). It is not a daemon thread, so this process may not exit until adb "
-                "delivers a line; `adb kill-server` ends it.", self.config.stop_timeout_s)
+                "delivers a line; `adb kill-server` ends it.",
+                self.config.stop_timeout_s,
+            )
             return False
         if failed:
             log.error("error while stopping oculus_reader: %s", failed[0])

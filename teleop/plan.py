@@ -97,26 +97,84 @@ class TwinVariation:
 #: Eight distinct twin scenes (table colour and texture, light, object shape and colour, placement ranges).
 DEFAULT_TWIN_VARIATIONS: tuple[TwinVariation, ...] = (
     TwinVariation(),
-    TwinVariation(table_rgba=(0.85, 0.85, 0.82, 1), table_texture="checker", table_texture_rgba=(0.55, 0.55, 0.55, 1),
-                  light=0.9, object_shape="box", object_size=0.025, object_rgba=(0.15, 0.45, 0.9, 1),
-                  object_xy_min=(0.48, -0.05), object_xy_max=(0.62, 0.18), container=True),
-    TwinVariation(table_rgba=(0.25, 0.35, 0.30, 1), light=0.5, object_shape="cylinder", object_size=0.025,
-                  object_rgba=(0.95, 0.8, 0.1, 1), object_xy_min=(0.45, -0.18), object_xy_max=(0.58, 0.05)),
-    TwinVariation(table_rgba=(0.7, 0.55, 0.4, 1), table_texture="grid", table_texture_rgba=(0.3, 0.2, 0.12, 1),
-                  light=1.1, object_shape="sphere", object_size=0.028, object_rgba=(0.2, 0.75, 0.3, 1),
-                  container=True, container_rgba=(0.75, 0.2, 0.2, 1), container_xy_min=(0.40, 0.22),
-                  container_xy_max=(0.62, 0.35), object_xy_min=(0.46, -0.18), object_xy_max=(0.62, 0.08)),
-    TwinVariation(table_rgba=(0.15, 0.15, 0.18, 1), light=0.8, object_shape="box", object_size=0.022,
-                  object_rgba=(0.95, 0.95, 0.95, 1), object_xy_min=(0.50, -0.12), object_xy_max=(0.64, 0.12)),
-    TwinVariation(table_rgba=(0.9, 0.75, 0.55, 1), table_texture="checker", table_texture_rgba=(0.8, 0.5, 0.3, 1),
-                  light=0.6, object_shape="cylinder", object_size=0.022, object_rgba=(0.6, 0.2, 0.7, 1),
-                  container=True, container_rgba=(0.2, 0.6, 0.6, 1)),
-    TwinVariation(table_rgba=(0.5, 0.5, 0.55, 1), table_texture="grid", table_texture_rgba=(0.8, 0.8, 0.85, 1),
-                  light=1.3, object_shape="sphere", object_size=0.032, object_rgba=(0.95, 0.5, 0.1, 1),
-                  object_xy_min=(0.44, -0.02), object_xy_max=(0.60, 0.2)),
-    TwinVariation(table_rgba=(0.35, 0.22, 0.15, 1), light=0.75, object_shape="box", object_size=0.028,
-                  object_rgba=(0.9, 0.3, 0.55, 1), container=True, container_rgba=(0.85, 0.85, 0.3, 1),
-                  container_xy_min=(0.42, 0.22), container_xy_max=(0.62, 0.36)),
+    TwinVariation(
+        table_rgba=(0.85, 0.85, 0.82, 1),
+        table_texture="checker",
+        table_texture_rgba=(0.55, 0.55, 0.55, 1),
+        light=0.9,
+        object_shape="box",
+        object_size=0.025,
+        object_rgba=(0.15, 0.45, 0.9, 1),
+        object_xy_min=(0.48, -0.05),
+        object_xy_max=(0.62, 0.18),
+        container=True,
+    ),
+    TwinVariation(
+        table_rgba=(0.25, 0.35, 0.30, 1),
+        light=0.5,
+        object_shape="cylinder",
+        object_size=0.025,
+        object_rgba=(0.95, 0.8, 0.1, 1),
+        object_xy_min=(0.45, -0.18),
+        object_xy_max=(0.58, 0.05),
+    ),
+    TwinVariation(
+        table_rgba=(0.7, 0.55, 0.4, 1),
+        table_texture="grid",
+        table_texture_rgba=(0.3, 0.2, 0.12, 1),
+        light=1.1,
+        object_shape="sphere",
+        object_size=0.028,
+        object_rgba=(0.2, 0.75, 0.3, 1),
+        container=True,
+        container_rgba=(0.75, 0.2, 0.2, 1),
+        container_xy_min=(0.40, 0.22),
+        container_xy_max=(0.62, 0.35),
+        object_xy_min=(0.46, -0.18),
+        object_xy_max=(0.62, 0.08),
+    ),
+    TwinVariation(
+        table_rgba=(0.15, 0.15, 0.18, 1),
+        light=0.8,
+        object_shape="box",
+        object_size=0.022,
+        object_rgba=(0.95, 0.95, 0.95, 1),
+        object_xy_min=(0.50, -0.12),
+        object_xy_max=(0.64, 0.12),
+    ),
+    TwinVariation(
+        table_rgba=(0.9, 0.75, 0.55, 1),
+        table_texture="checker",
+        table_texture_rgba=(0.8, 0.5, 0.3, 1),
+        light=0.6,
+        object_shape="cylinder",
+        object_size=0.022,
+        object_rgba=(0.6, 0.2, 0.7, 1),
+        container=True,
+        container_rgba=(0.2, 0.6, 0.6, 1),
+    ),
+    TwinVariation(
+        table_rgba=(0.5, 0.5, 0.55, 1),
+        table_texture="grid",
+        table_texture_rgba=(0.8, 0.8, 0.85, 1),
+        light=1.3,
+        object_shape="sphere",
+        object_size=0.032,
+        object_rgba=(0.95, 0.5, 0.1, 1),
+        object_xy_min=(0.44, -0.02),
+        object_xy_max=(0.60, 0.2),
+    ),
+    TwinVariation(
+        table_rgba=(0.35, 0.22, 0.15, 1),
+        light=0.75,
+        object_shape="box",
+        object_size=0.028,
+        object_rgba=(0.9, 0.3, 0.55, 1),
+        container=True,
+        container_rgba=(0.85, 0.85, 0.3, 1),
+        container_xy_min=(0.42, 0.22),
+        container_xy_max=(0.62, 0.36),
+    ),
 )
 
 
@@ -226,7 +284,9 @@ def parse_plan(data: Mapping[str, Any], *, source: str = "collection plan") -> C
         n = _int(source, "n_scenes", data.get("n_scenes", 8))
         if n < 1:
             raise PlanError(f"{source}: n_scenes must be >= 1, got {n}")
-        raw_scenes = [{"scene_id": f"scene_{i + 1:02d}", "object_id": f"object_{i + 1:02d}"} for i in range(n)]
+        raw_scenes = [
+            {"scene_id": f"scene_{i + 1:02d}", "object_id": f"object_{i + 1:02d}"} for i in range(n)
+        ]
     elif "n_scenes" in data:
         raise PlanError(f"{source}: give either `n_scenes` or `[[scenes]]`, not both")
     if not isinstance(raw_scenes, list):
@@ -253,7 +313,9 @@ def _scene(source: str, i: int, s: Any) -> Scene:
     for key in ("scene_id", "object_id"):
         v = s.get(key)
         if not isinstance(v, str) or not _ID.match(v):
-            raise PlanError(f"{where}.{key} must be a non-empty id of letters, digits, '_', '-' or '.', got {v!r}")
+            raise PlanError(
+                f"{where}.{key} must be a non-empty id of letters, digits, '_', '-' or '.', got {v!r}"
+            )
     setup = s.get("setup", "")
     if not isinstance(setup, str):
         raise PlanError(f"{where}.setup must be a string")
@@ -277,7 +339,11 @@ def _variation(where: str, t: Any, base: TwinVariation) -> TwinVariation:
                 raise PlanError(f"{where}.{key} must be true or false")
             values[key] = value
         elif isinstance(default, tuple):
-            if not isinstance(value, list) or len(value) != len(default) or not all(_is_num(x) for x in value):
+            if (
+                not isinstance(value, list)
+                or len(value) != len(default)
+                or not all(_is_num(x) for x in value)
+            ):
                 raise PlanError(f"{where}.{key} must be a list of {len(default)} numbers")
             values[key] = tuple(float(x) for x in value)
             if key.endswith("rgba") and not all(0.0 <= x <= 1.0 for x in values[key]):
@@ -294,7 +360,9 @@ def _variation(where: str, t: Any, base: TwinVariation) -> TwinVariation:
     if v.object_shape not in SHAPES:
         raise PlanError(f"{where}.object_shape must be one of {SHAPES}, got {v.object_shape!r}")
     if not 0.01 <= v.object_size <= 0.04:
-        raise PlanError(f"{where}.object_size must be in [0.01, 0.04] m (the 2F-85 opens 85 mm), got {v.object_size}")
+        raise PlanError(
+            f"{where}.object_size must be in [0.01, 0.04] m (the 2F-85 opens 85 mm), got {v.object_size}"
+        )
     if not 0.0 < v.light <= 1.5:
         raise PlanError(f"{where}.light must be in (0, 1.5], got {v.light}")
     for lo, hi in (("object_xy_min", "object_xy_max"), ("container_xy_min", "container_xy_max")):

@@ -73,7 +73,10 @@ class WaypointAgent:
                 self.phase = w.label
                 s = min(1.0, (tick + 1) / move) if move else 1.0
                 s = 0.5 - 0.5 * np.cos(np.pi * s)  # ease in and out
-                return Action(T_base_flange=_interpolate(previous, w.T_base_flange, s), gripper_position=w.gripper_position)
+                return Action(
+                    T_base_flange=_interpolate(previous, w.T_base_flange, s),
+                    gripper_position=w.gripper_position,
+                )
             tick -= move + hold
             previous = w.T_base_flange
         last = self.waypoints[-1]

@@ -97,16 +97,22 @@ class ConsoleUI:
         return line.strip().lower()
 
     def confirm_scene(self, scene: Scene, index: int, n_scenes: int, done: int, wanted: int) -> str:
-        self.show(f"\n=== scene {index + 1}/{n_scenes}: {scene.scene_id}, object {scene.object_id} "
-                  f"({done}/{wanted} demos done)")
+        self.show(
+            f"\n=== scene {index + 1}/{n_scenes}: {scene.scene_id}, object {scene.object_id} "
+            f"({done}/{wanted} demos done)"
+        )
         if scene.setup:
             self.show(f"    set up: {scene.setup}")
-        answer = self._ask("    set up the scene and the object, then [Enter] start, [s] skip scene, [q] quit: ")
+        answer = self._ask(
+            "    set up the scene and the object, then [Enter] start, [s] skip scene, [q] quit: "
+        )
         return {"": "go", "s": "skip", "q": "quit"}.get(answer, "go")
 
     def before_demo(self, scene: Scene, number: int, wanted: int) -> str:
-        answer = self._ask(f"--- demo {number}/{wanted} in {scene.scene_id}: [Enter] reset the robot and record, "
-                           "[s] next scene, [q] quit: ")
+        answer = self._ask(
+            f"--- demo {number}/{wanted} in {scene.scene_id}: [Enter] reset the robot and record, "
+            "[s] next scene, [q] quit: "
+        )
         return {"": "go", "s": "skip", "q": "quit"}.get(answer, "go")
 
     def review(self, scene: Scene, success: bool, steps: int, reason: str) -> str:
@@ -135,7 +141,9 @@ class AutoUI:
             print(text, file=self.stdout, flush=True)
 
     def confirm_scene(self, scene: Scene, index: int, n_scenes: int, done: int, wanted: int) -> str:
-        self.show(f"=== scene {index + 1}/{n_scenes}: {scene.scene_id}, object {scene.object_id} ({done}/{wanted} done)")
+        self.show(
+            f"=== scene {index + 1}/{n_scenes}: {scene.scene_id}, object {scene.object_id} ({done}/{wanted} done)"
+        )
         return "go"
 
     def before_demo(self, scene: Scene, number: int, wanted: int) -> str:
@@ -203,12 +211,21 @@ def twin_edit_spec(variation: TwinVariation) -> Callable[[Any], None]:
     def edit(spec: mujoco.MjSpec) -> None:
         if variation.table_texture != "plain":
             c2 = list(variation.table_texture_rgba[:3])
-            kw: dict[str, Any] = dict(name="fp3_table_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=256, height=256)
+            kw: dict[str, Any] = dict(
+                name="fp3_table_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=256, height=256
+            )
             if variation.table_texture == "checker":
-                kw.update(builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=list(variation.table_rgba[:3]), rgb2=c2)
+                kw.update(
+                    builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=list(variation.table_rgba[:3]), rgb2=c2
+                )
             else:  # grid: flat colour with edge marks
-                kw.update(builtin=mujoco.mjtBuiltin.mjBUILTIN_FLAT, rgb1=list(variation.table_rgba[:3]),
-                          rgb2=list(variation.table_rgba[:3]), mark=mujoco.mjtMark.mjMARK_EDGE, markrgb=c2)
+                kw.update(
+                    builtin=mujoco.mjtBuiltin.mjBUILTIN_FLAT,
+                    rgb1=list(variation.table_rgba[:3]),
+                    rgb2=list(variation.table_rgba[:3]),
+                    mark=mujoco.mjtMark.mjMARK_EDGE,
+                    markrgb=c2,
+                )
             spec.add_texture(**kw)
             mat = spec.add_material(name="fp3_table_mat", texrepeat=[6, 6])
             mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "fp3_table_tex"
@@ -242,8 +259,15 @@ def twin_edit_spec(variation: TwinVariation) -> Callable[[Any], None]:
                 ("wall_ny", [hx, w, hz], [0, -hy + w, hz]),
             ]
             for name, size, pos in parts:
-                body.add_geom(name=f"container_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos,
-                              rgba=rgba, mass=0.05, friction=[1.0, 0.005, 0.0001])
+                body.add_geom(
+                    name=f"container_{name}",
+                    type=mujoco.mjtGeom.mjGEOM_BOX,
+                    size=size,
+                    pos=pos,
+                    rgba=rgba,
+                    mass=0.05,
+                    friction=[1.0, 0.005, 0.0001],
+                )
 
     return edit
 
@@ -271,8 +295,9 @@ class TwinBackend:
         from robot.sim import Twin, TwinConfig
 
         self._scene_index = index
-        config = TwinConfig(width=self.width, height=self.height, realtime=self.realtime,
-                            scene=twin_scene_config(scene.twin))
+        config = TwinConfig(
+            width=self.width, height=self.height, realtime=self.realtime, scene=twin_scene_config(scene.twin)
+        )
         with Twin(config, edit_spec=twin_edit_spec(scene.twin)) as twin:
             self.twin = twin
             try:
@@ -378,7 +403,9 @@ class ScriptedPick:
         action = self._agent.act(observation)
         if self._agent.done and self._end is None:
             start = self.backend.object_start
-            lift = float(self.backend.twin.data.body("ball").xpos[2] - (start[2] if start is not None else 0.0))
+            lift = float(
+                self.backend.twin.data.body("ball").xpos[2] - (start[2] if start is not None else 0.0)
+            )
             self._end = lift > self.lift_threshold
         return action
 
@@ -551,8 +578,10 @@ class CollectionSession:
         lines = [f"progress of {self.plan.task!r} ({self.plan.instruction}):"]
         for p in self.progress.values():
             mark = "done" if p.done else f"{p.wanted - p.successes} to go"
-            lines.append(f"  {p.scene_id:<20} {p.object_id:<16} {p.successes:>3}/{p.wanted} ({mark}); "
-                         f"{p.failures} failed, {p.discarded} discarded")
+            lines.append(
+                f"  {p.scene_id:<20} {p.object_id:<16} {p.successes:>3}/{p.wanted} ({mark}); "
+                f"{p.failures} failed, {p.discarded} discarded"
+            )
         lines.append(f"  total {self.kept_toward_plan()}/{self.plan.total_demos}")
         return "\n".join(lines)
 
@@ -615,8 +644,10 @@ class CollectionSession:
             while not p.done:
                 limit = self.config.max_attempts_per_scene
                 if limit and attempts >= limit:
-                    self.ui.show(f"scene {scene.scene_id}: stopping after {attempts} attempts "
-                                 f"({p.successes}/{p.wanted} successes)")
+                    self.ui.show(
+                        f"scene {scene.scene_id}: stopping after {attempts} attempts "
+                        f"({p.successes}/{p.wanted} successes)"
+                    )
                     return "next"
                 answer = self.ui.before_demo(scene, p.successes + 1, p.wanted)
                 if answer in ("quit", "skip"):
@@ -645,7 +676,9 @@ class CollectionSession:
         note = f"{wins} ok, {len(kept) - wins} failed, {len(self.results) - len(kept)} discarded this session"
         bar.set(self.kept_toward_plan(), note=note)
 
-    def record_demo(self, env: RobotEnv, scene: Scene, *, placement: dict[str, Any], attempt: int) -> DemoResult:
+    def record_demo(
+        self, env: RobotEnv, scene: Scene, *, placement: dict[str, Any], attempt: int
+    ) -> DemoResult:
         """Record one demo; the episode is written crash-safe and kept or discarded at the operator's word."""
         from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter
 
@@ -671,9 +704,13 @@ class CollectionSession:
         cameras = [CameraSpec(serial=c.serial, role=c.role.value) for c in env.cameras]
         max_steps = max(1, int(round(plan.max_seconds * env.config.control_hz)))
         self.agent.reset()
-        writer = RawEpisodeWriter(self.root, metadata=metadata, cameras=cameras, compression=self.config.compression)
+        writer = RawEpisodeWriter(
+            self.root, metadata=metadata, cameras=cameras, compression=self.config.compression
+        )
         self.recording = True
-        svo = [c for c in env.cameras if self.config.record_svo and callable(getattr(c, "start_recording", None))]
+        svo = [
+            c for c in env.cameras if self.config.record_svo and callable(getattr(c, "start_recording", None))
+        ]
         try:
             try:
                 for camera in svo:
@@ -688,10 +725,12 @@ class CollectionSession:
 
     def _record(self, env: RobotEnv, scene: Scene, writer: Any, max_steps: int, svo: list[Any]) -> DemoResult:
         plan = self.plan
-        with writer:  # an exception (Ctrl-C, crash) leaves the demo in .incomplete, recoverable, never finished
+        with (
+            writer
+        ):  # an exception (Ctrl-C, crash) leaves the demo in .incomplete, recoverable, never finished
             end: bool | None = None
             steps = 0
-            for steps in range(1, max_steps + 1):
+            for steps in range(1, max_steps + 1):  # noqa: B007 - the count is read after the loop
                 start_ns = time.time_ns()
                 obs = env.observe(plan.instruction)
                 action = self.agent.act(obs)
@@ -713,7 +752,10 @@ class CollectionSession:
             if end is None:
                 success, reason = False, f"time limit of {plan.max_seconds:.0f} s"
             else:
-                success, reason = bool(end), "operator" if not isinstance(self.agent, ScriptedPick) else "script"
+                success, reason = (
+                    bool(end),
+                    "operator" if not isinstance(self.agent, ScriptedPick) else "script",
+                )
             # the SVOs are complete before the folder can move; the review prompt is outside "recording", so
             # Ctrl-C there interrupts at once (the demo stays unfinished)
             _stop_recordings(svo)
@@ -744,7 +786,9 @@ class CollectionSession:
             "action/target_cartesian_position": cartesian_position_from_pose(
                 action.T_base_flange if target is None else target
             ),
-            "action/target_gripper_position": np.float64(action.gripper_position if target_g is None else target_g),
+            "action/target_gripper_position": np.float64(
+                action.gripper_position if target_g is None else target_g
+            ),
             # what the safety layer let through, and whether it changed anything
             "action/sent_cartesian_position": cartesian_position_from_pose(sent.T_base_flange),
             "action/sent_gripper_position": np.float64(sent.gripper_position),

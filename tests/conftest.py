@@ -50,7 +50,9 @@ def _guard_sockets() -> None:
                 return
         except ValueError:
             pass
-        raise ConnectionRefusedError(f"tests may only connect to 127.0.0.1; blocked a connection to {address!r}")
+        raise ConnectionRefusedError(
+            f"tests may only connect to 127.0.0.1; blocked a connection to {address!r}"
+        )
 
     def connect(self, address):  # type: ignore[no-untyped-def]
         check(self, address)

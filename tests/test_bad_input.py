@@ -555,7 +555,7 @@ def test_convert_refuses_implausible_episodes_by_name(tmp_path, capsys):
         "random": ("action/cartesian_position", _random_bytes, "action/cartesian_position"),
     }
     bad = {}
-    for i, (name, (key, fn, words)) in enumerate(cases.items()):
+    for i, (_name, (key, fn, words)) in enumerate(cases.items()):
         ep = write_episode(raw, 4, now=1_700_000_100 + i)
         _set(ep, key, fn)
         bad[str(ep)] = words

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from fakes.fixtures import FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL, write_fake_site
-from fakes.fixtures import fake_polymetis, fake_zed, loopback_only  # noqa: F401 - fixtures
+from fakes.fixtures import (  # noqa: F401 - fixtures
+    FAKE_THIRD_SERIAL,
+    FAKE_WRIST_SERIAL,
+    fake_polymetis,
+    fake_zed,
+    loopback_only,
+    write_fake_site,
+)
 
 from fp3.cli import main as fp3_main
 
 THIRD, WRIST = FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL
-
-
 
 
 def test_real_run_without_the_board_in_view_is_refused_and_saves_nothing(
@@ -55,7 +57,16 @@ def test_real_run_needs_a_site_config(capsys):
 def test_real_run_asks_before_moving(fake_polymetis, fake_zed, tmp_path, capsys, monkeypatch):  # noqa: F811
     monkeypatch.setattr("builtins.input", lambda prompt="": "n")
     rc = fp3_main(
-        ["calibrate", "run", "--robot", "real", "--config", str(write_fake_site(tmp_path)), "--camera", "wrist"]
+        [
+            "calibrate",
+            "run",
+            "--robot",
+            "real",
+            "--config",
+            str(write_fake_site(tmp_path)),
+            "--camera",
+            "wrist",
+        ]
     )
     out = capsys.readouterr().out
     assert rc == 1 and "will move by itself" in out and "nothing was done" in out

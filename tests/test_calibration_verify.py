@@ -169,7 +169,12 @@ def both_see_the_board():
         mounts = twin.true_mounts()
         with twin.env() as env:
             wrist_K = twin.cameras[1].K
-            move_to(env, start_above_board(mounts[CameraRole.WRIST].T_parent_cam, board_centre=[x, y, 0.0], K=wrist_K, board=board))
+            move_to(
+                env,
+                start_above_board(
+                    mounts[CameraRole.WRIST].T_parent_cam, board_centre=[x, y, 0.0], K=wrist_K, board=board
+                ),
+            )
             obs = env.observe()
     return obs, board
 
@@ -222,15 +227,25 @@ def test_verdicts_say_why_a_camera_is_not_verified():
 
     g = GripperAgreement(100, 1.0, 2.0)
     good = ExtrinsicCheck("robot model", 5000, 0.2, 0.01)
-    report = VerifyReport({CameraRole.THIRD_PERSON: g, CameraRole.WRIST: g}, None, {CameraRole.THIRD_PERSON: good})
+    report = VerifyReport(
+        {CameraRole.THIRD_PERSON: g, CameraRole.WRIST: g}, None, {CameraRole.THIRD_PERSON: good}
+    )
     v = report.verdicts()
     assert v[CameraRole.THIRD_PERSON].passed and not v[CameraRole.WRIST].passed
     assert "not verified along the table plane" in v[CameraRole.WRIST].line()
     few = ExtrinsicCheck("robot model", 12, 0.2, 0.01)
     v = VerifyReport({CameraRole.THIRD_PERSON: g}, None, {CameraRole.THIRD_PERSON: few}).verdicts()
-    assert not v[CameraRole.THIRD_PERSON].passed and "12 of its cloud points lie on the robot" in v[CameraRole.THIRD_PERSON].line()
+    assert (
+        not v[CameraRole.THIRD_PERSON].passed
+        and "12 of its cloud points lie on the robot" in v[CameraRole.THIRD_PERSON].line()
+    )
     bad = ExtrinsicCheck("robot model", 5000, 3.0, 0.01)
     board = ExtrinsicCheck("board", 20, 0.1, 0.01)
-    v = VerifyReport({CameraRole.THIRD_PERSON: g, CameraRole.WRIST: g}, None, {CameraRole.THIRD_PERSON: bad}, board).verdicts()
-    assert not v[CameraRole.THIRD_PERSON].passed and "limits 2.5 mm / 0.25 deg" in v[CameraRole.THIRD_PERSON].line()
+    v = VerifyReport(
+        {CameraRole.THIRD_PERSON: g, CameraRole.WRIST: g}, None, {CameraRole.THIRD_PERSON: bad}, board
+    ).verdicts()
+    assert (
+        not v[CameraRole.THIRD_PERSON].passed
+        and "limits 2.5 mm / 0.25 deg" in v[CameraRole.THIRD_PERSON].line()
+    )
     assert not v[CameraRole.WRIST].passed and "which did not pass" in v[CameraRole.WRIST].line()

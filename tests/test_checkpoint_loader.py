@@ -90,7 +90,8 @@ def test_demo_eval_and_run_all_load_through_it(tmp_path, monkeypatch, capsys):
         raise CheckpointOptionError(f"fp3 {kw['command']}: sentinel", status=UNAVAILABLE)
 
     monkeypatch.setattr(_checkpoint, "load_checkpoint_policy", refuse)
-    from fp3.commands import demo, eval as eval_cmd, run
+    from fp3.commands import demo, run
+    from fp3.commands import eval as eval_cmd
 
     ck = tmp_path / "ck"
     ck.mkdir()

@@ -51,11 +51,16 @@ def test_demo_runs_the_shipped_checkpoint_headless_and_counts_successes():
     env = dict(os.environ, MUJOCO_GL="egl")
     proc = subprocess.run(
         [sys.executable, "-m", "fp3.cli", "demo", "--headless", "--episodes", "1"],
-        capture_output=True, text=True, timeout=300, env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "policy FP3 clean_table_tiny, async chunks" in proc.stdout
-    assert re.search(r"episode 1/1 clean_table_train_01 / \w+: (SUCCESS|failure), \d+ ticks", proc.stdout), proc.stdout
+    assert re.search(r"episode 1/1 clean_table_train_01 / \w+: (SUCCESS|failure), \d+ ticks", proc.stdout), (
+        proc.stdout
+    )
     assert re.search(r"success: [01]/1 episodes", proc.stdout), proc.stdout
     assert "Traceback" not in proc.stderr
 
@@ -70,9 +75,26 @@ def test_demo_with_the_viewer_serves_on_loopback_and_finishes():
     env = dict(os.environ, MUJOCO_GL="egl")
     # the scripted expert keeps this about the viewer path, not about the network's success rate
     proc = subprocess.run(
-        [sys.executable, "-m", "fp3.cli", "demo", "--policy", "expert", "--episodes", "1", "--wait-for-browser", "0",
-         "--linger", "0", "--port", str(port)],
-        capture_output=True, text=True, timeout=300, env=env,
+        [
+            sys.executable,
+            "-m",
+            "fp3.cli",
+            "demo",
+            "--policy",
+            "expert",
+            "--episodes",
+            "1",
+            "--wait-for-browser",
+            "0",
+            "--linger",
+            "0",
+            "--port",
+            str(port),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "viewer: http://127.0.0.1:" in proc.stdout

@@ -95,8 +95,15 @@ class Operator:
         self.tick += 1
         k, w = self.tick, self.viewer.teleop_widgets
         truth = self.backend.twin.world.T_base_flange().copy()
-        self.log[-1].append({"flange": obs.robot.T_base_flange.copy(), "action": action,
-                             "sent": report.action, "clipped": report.clipped, "truth": truth})
+        self.log[-1].append(
+            {
+                "flange": obs.robot.T_base_flange.copy(),
+                "action": action,
+                "sent": report.action,
+                "clipped": report.clipped,
+                "truth": truth,
+            }
+        )
         if k == 1:
             # the viewer thread puts the gizmo back on the flange after each reset
             assert wait(lambda: self.viewer.teleop_syncs == self.demo + 1), "the gizmo was not re-placed"
@@ -149,16 +156,24 @@ def test_gizmo_slider_toggle_and_buttons_drive_a_twin_session(tmp_path) -> None:
     try:
         with pytest.raises(RuntimeError, match="before start"):
             viewer.attach_teleop(teleop)
-        session = CollectionSession(plan, backend=backend, agent=teleop, ui=ui,
-                                    config=SessionConfig(root=tmp_path, operator="Op", teleop="browser"),
-                                    on_tick=op)
+        session = CollectionSession(
+            plan,
+            backend=backend,
+            agent=teleop,
+            ui=ui,
+            config=SessionConfig(root=tmp_path, operator="Op", teleop="browser"),
+            on_tick=op,
+        )
         results = session.run()
     finally:
         viewer.close()
 
     # Failure (kept), Discard (gone), Success (kept; the plan is complete); the buttons were the review
-    assert [(r.success, r.discarded, r.steps) for r in results] == [(False, False, 75), (False, True, 6),
-                                                                    (True, False, 12)]
+    assert [(r.success, r.discarded, r.steps) for r in results] == [
+        (False, False, 75),
+        (False, True, 6),
+        (True, False, 12),
+    ]
     assert ui.attempts == 0
     assert incomplete_episodes(tmp_path) == []
     episodes = find_episodes(tmp_path, include_failure=True)
@@ -188,7 +203,9 @@ def test_gizmo_slider_toggle_and_buttons_drive_a_twin_session(tmp_path) -> None:
         p = log[t]["flange"][:3, 3]
         assert moving[t]
         np.testing.assert_allclose(cmd[t, :3], p + 0.375 * (G1[:3, 3] - p), atol=1e-9)
-        np.testing.assert_allclose(pose_from_cartesian_position(cmd[t]), log[t]["action"].T_base_flange, atol=1e-9)
+        np.testing.assert_allclose(
+            pose_from_cartesian_position(cmd[t]), log[t]["action"].T_base_flange, atol=1e-9
+        )
         assert not clipped[t]
         np.testing.assert_allclose(pose_from_cartesian_position(target[t]), G1, atol=1e-9)  # the gizmo's pose
     dp, dr = pose_error(log[44]["truth"], G1)  # the twin's true flange reached the gizmo
@@ -203,8 +220,9 @@ def test_gizmo_slider_toggle_and_buttons_drive_a_twin_session(tmp_path) -> None:
     assert clipped[late].any()
     truth_z = np.array([d["truth"][2, 3] for d in log])
     assert truth_z.min() > FLOOR - 0.01
-    np.testing.assert_allclose(np.array([d["truth"][:2, 3] for d in log[60:]]), np.tile(G2[:2, 3], (15, 1)),
-                               atol=0.01)  # x, y still follow the gizmo
+    np.testing.assert_allclose(
+        np.array([d["truth"][:2, 3] for d in log[60:]]), np.tile(G2[:2, 3], (15, 1)), atol=0.01
+    )  # x, y still follow the gizmo
 
     # the discarded demo: the slider closed the gripper at DROID's rate (0.25 per tick, gain 3), by hand
     g = [d["action"].gripper_position for d in op.log[1]]
@@ -251,8 +269,14 @@ def test_widgets_call_the_teleoperator_and_refuse_late_attachment() -> None:
         drag(viewer, T)
         np.testing.assert_allclose(teleop.gizmo_pose(), T, atol=1e-9)
         home = make_pose(np.diag([1.0, -1.0, -1.0]), [0.36, 0.0, 0.49])
-        teleop.act(Observation(robot=RobotState(np.zeros(7), np.zeros(7), home, 0.0, 0), frames={},
-                               T_base_cam={}, timestamp_ns=0))
+        teleop.act(
+            Observation(
+                robot=RobotState(np.zeros(7), np.zeros(7), home, 0.0, 0),
+                frames={},
+                T_base_cam={},
+                timestamp_ns=0,
+            )
+        )
         rev = teleop.revision
         w.reanchor.value = True
         assert teleop.revision == rev + 1
@@ -283,15 +307,20 @@ def test_collect_wires_the_pages_emergency_stop_to_the_robots_safety_latch(capsy
     safety = SafetyLayer()
     backend = types.SimpleNamespace(env=types.SimpleNamespace(robot=types.SimpleNamespace(safety=safety)))
     teleop = BrowserTeleop()
-    viewer = _start_viewer(Config(plan="unused.toml", teleop="browser", viewer_port=free_port()), teleop, backend,
-                           "move the gripper")
+    viewer = _start_viewer(
+        Config(plan="unused.toml", teleop="browser", viewer_port=free_port()),
+        teleop,
+        backend,
+        "move the gripper",
+    )
     try:
         assert viewer.teleop_widgets is not None and viewer._instruction.value == "move the gripper"
         viewer._estop_btn.value = True  # a click
         assert safety.stopped and teleop.episode_end() is False
         state = RobotState(np.zeros(7), np.zeros(7), make_pose(np.eye(3), [0.4, 0.0, 0.4]), 0.0, 0)
-        report = safety.filter(Action(T_base_flange=make_pose(np.eye(3), [0.45, 0.0, 0.4]), gripper_position=0.0),
-                               state)
+        report = safety.filter(
+            Action(T_base_flange=make_pose(np.eye(3), [0.45, 0.0, 0.4]), gripper_position=0.0), state
+        )
         assert report.refused is not None  # every later command is refused
     finally:
         viewer.close()

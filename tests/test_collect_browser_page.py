@@ -32,8 +32,6 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-
-
 def _until(predicate, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -44,7 +42,9 @@ def _until(predicate, timeout: float, what: str) -> None:
 
 @pytest.mark.browser
 @pytest.mark.slow
-def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: Path, monkeypatch, capsys) -> None:
+def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
     from PIL import Image
 
     from fp3.cli import main as cli
@@ -83,8 +83,9 @@ def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: P
                     "(() => { const t = [...document.querySelectorAll('button')].map(b => b.textContent.trim());"
                     " return t.includes('Discard') ? t : null; })()"
                 )
-                found["labels"] = [x for x in ("Move", "Gripper") if x in str(browser.evaluate(
-                    "document.body.innerText"))]
+                found["labels"] = [
+                    x for x in ("Move", "Gripper") if x in str(browser.evaluate("document.body.innerText"))
+                ]
                 # clouds off for the pictures (the display clouds change every tick); the gizmo on, then off
                 for box in viewer._camera_boxes.values():
                     box.value = False
@@ -96,18 +97,29 @@ def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: P
                 off = np.asarray(Image.open(io.BytesIO(browser.screenshot())).convert("RGB")).astype(int)
                 widgets.gizmo.visible = True
                 if os.environ.get("FP3_VIEWER_SHOTS"):  # keep the screenshots for a look
-                    Image.fromarray(on.astype(np.uint8)).save(Path(os.environ["FP3_VIEWER_SHOTS"], "gizmo_on.png"))
-                    Image.fromarray(off.astype(np.uint8)).save(Path(os.environ["FP3_VIEWER_SHOTS"], "gizmo_off.png"))
+                    Image.fromarray(on.astype(np.uint8)).save(
+                        Path(os.environ["FP3_VIEWER_SHOTS"], "gizmo_on.png")
+                    )
+                    Image.fromarray(off.astype(np.uint8)).save(
+                        Path(os.environ["FP3_VIEWER_SHOTS"], "gizmo_off.png")
+                    )
                 found["shots"] = (on, off)
                 found["gizmo_xyz"] = np.asarray(widgets.gizmo.position, dtype=float).copy()
                 found["flange"] = teleop.gizmo_pose()
-                found["camera"] = (np.asarray(client.camera.position, float), np.asarray(client.camera.look_at, float),
-                                   float(client.camera.fov))
+                found["camera"] = (
+                    np.asarray(client.camera.position, float),
+                    np.asarray(client.camera.look_at, float),
+                    float(client.camera.fov),
+                )
                 found["box"] = project_to_page(
-                    found["gizmo_xyz"] + 0.35 * np.array(
+                    found["gizmo_xyz"]
+                    + 0.35
+                    * np.array(
                         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float
                     ),
-                    client, on.shape[1], on.shape[0],
+                    client,
+                    on.shape[1],
+                    on.shape[0],
                 )
                 found["clouds_applied"] = viewer.clouds_applied
                 browser.click_button("Success")
@@ -121,9 +133,30 @@ def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: P
     driver = threading.Thread(target=operator)
     driver.start()
     try:
-        rc = cli(["collect", "--robot", "sim", "--teleop", "browser", "--plan", str(plan), "--root", str(root),
-                  "--yes", "--width", "96", "--height", "54", "--viewer-port", str(free_port()),
-                  "--max-attempts-per-scene", "1", "--operator", "Page Operator"])
+        rc = cli(
+            [
+                "collect",
+                "--robot",
+                "sim",
+                "--teleop",
+                "browser",
+                "--plan",
+                str(plan),
+                "--root",
+                str(root),
+                "--yes",
+                "--width",
+                "96",
+                "--height",
+                "54",
+                "--viewer-port",
+                str(free_port()),
+                "--max-attempts-per-scene",
+                "1",
+                "--operator",
+                "Page Operator",
+            ]
+        )
     finally:
         driver.join(timeout=120)
     if errors:
@@ -138,7 +171,9 @@ def test_page_shows_the_gizmo_and_its_success_button_labels_the_demo(tmp_path: P
     (path,) = find_episodes(root, include_failure=True)
     assert "success" in path.parts
     with RawEpisode(path) as ep:
-        assert ep.success is True and ep.attrs["fp3_teleop"] == "browser" and ep.attrs["user"] == "Page Operator"
+        assert (
+            ep.success is True and ep.attrs["fp3_teleop"] == "browser" and ep.attrs["user"] == "Page Operator"
+        )
         assert ep.length > 10
     # the gizmo sat on the flange, and the page drew it there
     np.testing.assert_allclose(found["gizmo_xyz"], found["flange"][:3, 3], atol=1e-6)

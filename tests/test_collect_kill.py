@@ -43,9 +43,28 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
     plan_file.write_text(PLAN)
     root = tmp_path / "data"
     log = open(tmp_path / "collect.log", "w")
-    cmd = [sys.executable, "-m", "fp3.cli", "collect", "--robot", "sim", "--teleop", "scripted",
-           "--plan", str(plan_file), "--root", str(root), "--width", "128", "--height", "72",
-           "--scripted-speed", "2", "--operator", "Test Operator"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fp3.cli",
+        "collect",
+        "--robot",
+        "sim",
+        "--teleop",
+        "scripted",
+        "--plan",
+        str(plan_file),
+        "--root",
+        str(root),
+        "--width",
+        "128",
+        "--height",
+        "72",
+        "--scripted-speed",
+        "2",
+        "--operator",
+        "Test Operator",
+    ]
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, MUJOCO_GL="egl"))
     try:
         deadline = time.monotonic() + 240
@@ -93,8 +112,13 @@ def test_kill_mid_demo_keeps_saved_episodes_and_resume_finishes(tmp_path, sig):
     plan = load_plan(plan_file)
     backend = TwinBackend(width=128, height=72)
     ui = AutoUI()
-    results = CollectionSession(plan, backend=backend, agent=ScriptedPick(backend, speed=2.0), ui=ui,
-                                config=SessionConfig(root=root, operator="Test Operator")).run()
+    results = CollectionSession(
+        plan,
+        backend=backend,
+        agent=ScriptedPick(backend, speed=2.0),
+        ui=ui,
+        config=SessionConfig(root=root, operator="Test Operator"),
+    ).run()
     assert [r.success for r in results] == [True]
     assert incomplete_episodes(root) == []
     successes, failures = count_episodes(root, "pick_ball")["only"]

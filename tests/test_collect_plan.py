@@ -41,26 +41,59 @@ def test_defaults_give_8_scenes_with_distinct_twin_variations():
 
 
 def test_scene_twin_table_overrides_field_by_field():
-    plan = parse_plan({"task": "t", "instruction": "i", "scenes": [
-        {"scene_id": "a", "object_id": "o", "twin": {"light": 1.2}},
-    ]})
+    plan = parse_plan(
+        {
+            "task": "t",
+            "instruction": "i",
+            "scenes": [
+                {"scene_id": "a", "object_id": "o", "twin": {"light": 1.2}},
+            ],
+        }
+    )
     assert plan.scenes[0].twin == dataclasses.replace(DEFAULT_TWIN_VARIATIONS[0], light=1.2)
 
 
-@pytest.mark.parametrize("data,words", [
-    ({"instruction": "i"}, "`task`"),
-    ({"task": "t", "instruction": "i", "demos": 3}, "unknown field(s) ['demos']"),
-    ({"task": "t", "instruction": "i", "demos_per_scene": 0}, "demos_per_scene"),
-    ({"task": "t", "instruction": "i", "scenes": [{"scene_id": "a"}]}, "scenes[0].object_id"),
-    ({"task": "t", "instruction": "i", "scenes": [{"scene_id": "a", "object_id": "b"}, {"scene_id": "a", "object_id": "c"}]},
-     "appears more than once"),
-    ({"task": "t", "instruction": "i", "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"object_shape": "torus"}}]},
-     "scenes[0].twin.object_shape"),
-    ({"task": "t", "instruction": "i", "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"table_rgba": [1, 0]}}]},
-     "scenes[0].twin.table_rgba"),
-    ({"task": "t", "instruction": "i", "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"object_size": 0.2}}]},
-     "object_size"),
-])
+@pytest.mark.parametrize(
+    "data,words",
+    [
+        ({"instruction": "i"}, "`task`"),
+        ({"task": "t", "instruction": "i", "demos": 3}, "unknown field(s) ['demos']"),
+        ({"task": "t", "instruction": "i", "demos_per_scene": 0}, "demos_per_scene"),
+        ({"task": "t", "instruction": "i", "scenes": [{"scene_id": "a"}]}, "scenes[0].object_id"),
+        (
+            {
+                "task": "t",
+                "instruction": "i",
+                "scenes": [{"scene_id": "a", "object_id": "b"}, {"scene_id": "a", "object_id": "c"}],
+            },
+            "appears more than once",
+        ),
+        (
+            {
+                "task": "t",
+                "instruction": "i",
+                "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"object_shape": "torus"}}],
+            },
+            "scenes[0].twin.object_shape",
+        ),
+        (
+            {
+                "task": "t",
+                "instruction": "i",
+                "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"table_rgba": [1, 0]}}],
+            },
+            "scenes[0].twin.table_rgba",
+        ),
+        (
+            {
+                "task": "t",
+                "instruction": "i",
+                "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"object_size": 0.2}}],
+            },
+            "object_size",
+        ),
+    ],
+)
 def test_bad_plans_name_the_field(data, words):
     with pytest.raises(PlanError) as info:
         parse_plan(data, source="my_plan.toml")
@@ -112,8 +145,16 @@ def _compile(v: TwinVariation) -> mujoco.MjModel:
 
 @pytest.mark.slow
 def test_twin_variation_changes_the_model():
-    v = TwinVariation(table_rgba=(0.2, 0.3, 0.4, 1), table_texture="checker", table_texture_rgba=(0.9, 0.9, 0.9, 1),
-                      light=1.2, object_shape="box", object_size=0.022, object_rgba=(0.1, 0.8, 0.2, 1), container=True)
+    v = TwinVariation(
+        table_rgba=(0.2, 0.3, 0.4, 1),
+        table_texture="checker",
+        table_texture_rgba=(0.9, 0.9, 0.9, 1),
+        light=1.2,
+        object_shape="box",
+        object_size=0.022,
+        object_rgba=(0.1, 0.8, 0.2, 1),
+        container=True,
+    )
     m = _compile(v)
     ball = m.geom("ball")
     assert ball.type[0] == mujoco.mjtGeom.mjGEOM_BOX and np.allclose(ball.size, 0.022)

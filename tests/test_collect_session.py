@@ -83,8 +83,12 @@ def test_scripted_2x2_session_writes_4_labelled_episodes_and_resumes(tmp_path):
     backend.on_demo = rec.new
     ui = AutoUI(discard={2})  # the second attempt is discarded by the operator
     session = CollectionSession(
-        plan, backend=backend, agent=ScriptedPick(backend, speed=2.0), ui=ui,
-        config=SessionConfig(root=tmp_path, operator="Test Operator", teleop="scripted"), on_tick=rec,
+        plan,
+        backend=backend,
+        agent=ScriptedPick(backend, speed=2.0),
+        ui=ui,
+        config=SessionConfig(root=tmp_path, operator="Test Operator", teleop="scripted"),
+        on_tick=rec,
     )
     results = session.run()
 
@@ -118,8 +122,9 @@ def test_scripted_2x2_session_writes_4_labelled_episodes_and_resumes(tmp_path):
             want_actions = np.stack([cartesian_position_from_pose(x.T_base_flange) for x in demo["actions"]])
             assert np.allclose(ep.action_cartesian_position, want_actions, atol=1e-9)
             assert np.allclose(ep.action_gripper_position, [x.gripper_position for x in demo["actions"]])
-            assert np.allclose(ep.cartesian_position,
-                               np.stack([s.cartesian_position for s in demo["obs"]]), atol=1e-9)
+            assert np.allclose(
+                ep.cartesian_position, np.stack([s.cartesian_position for s in demo["obs"]]), atol=1e-9
+            )
             ts = ep.array("observation/timestamp/robot_state/robot_timestamp_nanos")
             assert ts.shape == (ep.length,)
             # extrinsics and intrinsics: the twin's true ones
@@ -155,8 +160,13 @@ def test_scripted_2x2_session_writes_4_labelled_episodes_and_resumes(tmp_path):
     assert count_episodes(tmp_path, "other_task") == {}
     backend2 = CountingBackend(width=128, height=72)
     ui2 = AutoUI()
-    again = CollectionSession(plan, backend=backend2, agent=ScriptedPick(backend2), ui=ui2,
-                              config=SessionConfig(root=tmp_path, operator="Test Operator")).run()
+    again = CollectionSession(
+        plan,
+        backend=backend2,
+        agent=ScriptedPick(backend2),
+        ui=ui2,
+        config=SessionConfig(root=tmp_path, operator="Test Operator"),
+    ).run()
     assert again == [] and backend2.opened == []
     assert "total 4/4" in ui2.lines[-1]
 
@@ -174,8 +184,16 @@ def test_quest_session_in_the_twin_records_a_failure_on_b(tmp_path, monkeypatch)
     monkeypatch.setitem(sys.modules, "oculus_reader", fake_oculus)
     from teleop.oculus import OculusAgent
 
-    plan = parse_plan({"task": "wave", "instruction": "wave the arm", "demos_per_scene": 1, "max_seconds": 30,
-                       "scenes": [{"scene_id": "only", "object_id": "none"}]})
+    plan = parse_plan(
+        {
+            "task": "wave",
+            "instruction": "wave the arm",
+            "demos_per_scene": 1,
+            "max_seconds": 30,
+            "scenes": [{"scene_id": "only", "object_id": "none"}],
+        }
+    )
+
     class Backend(TwinBackend):
         def prepare_demo(self, env, scene, attempt):
             out = super().prepare_demo(env, scene, attempt)
@@ -203,8 +221,12 @@ def test_quest_session_in_the_twin_records_a_failure_on_b(tmp_path, monkeypatch)
     monkeypatch.setattr(SimCamera, "stop_recording", stop_recording, raising=False)
     with OculusAgent() as agent:
         results = CollectionSession(
-            plan, backend=backend, agent=agent, ui=AutoUI(),
-            config=SessionConfig(root=tmp_path, operator="Op", teleop="oculus", max_attempts_per_scene=1)).run()
+            plan,
+            backend=backend,
+            agent=agent,
+            ui=AutoUI(),
+            config=SessionConfig(root=tmp_path, operator="Op", teleop="oculus", max_attempts_per_scene=1),
+        ).run()
     assert len(results) == 1 and results[0].success is False and results[0].reason == "operator"
     (path,) = find_episodes(tmp_path, include_failure=True)
     assert "failure" in path.parts
@@ -279,8 +301,16 @@ def test_collection_progress_line_per_demo_and_summary(where, tmp_path, monkeypa
     from teleop.session import DemoResult
 
     # per attempt over the session: (success, discarded, steps); scene a then scene b, 2 successes each
-    outcomes = iter([(True, False, 100), (False, True, 80), (False, False, 90), (True, False, 110),
-                     (True, False, 120), (True, False, 130)])
+    outcomes = iter(
+        [
+            (True, False, 100),
+            (False, True, 80),
+            (False, False, 90),
+            (True, False, 110),
+            (True, False, 120),
+            (True, False, 130),
+        ]
+    )
 
     class Session(CollectionSession):
         def record_demo(self, env, scene, *, placement, attempt):
@@ -291,12 +321,19 @@ def test_collection_progress_line_per_demo_and_summary(where, tmp_path, monkeypa
     monkeypatch.setattr(sys, "stderr", stream)
     plan = parse_plan(PLAN, source="test plan")
     ui = AutoUI()
-    Session(plan, backend=_NoRobotBackend(), agent=None, ui=ui,
-            config=SessionConfig(root=tmp_path, progress=where != "no-progress")).run()
+    Session(
+        plan,
+        backend=_NoRobotBackend(),
+        agent=None,
+        ui=ui,
+        config=SessionConfig(root=tmp_path, progress=where != "no-progress"),
+    ).run()
     text = stream.text if where != "pipe" else stream.getvalue()
     lines = [x for x in text.splitlines() if x.startswith("[collect]")]
-    summary = ("[collect] 4/4 demos kept of the plan; this session: 4 successes, 1 failures, 1 discarded, "
-               "550 frames, ")
+    summary = (
+        "[collect] 4/4 demos kept of the plan; this session: 4 successes, 1 failures, 1 discarded, "
+        "550 frames, "
+    )
     if where == "terminal":
         kept = [int(x.split()[1].split("/")[0]) for x in lines[:-1]]
         assert kept == [1, 1, 1, 2, 3, 4]  # one line per demo: the plan's count of kept successes

@@ -12,10 +12,15 @@ def test_scripted_collect_of_clean_table_records_expert_successes(tmp_path):
     from fp3.cli import main
 
     plan = tmp_path / "plan.toml"
-    plan.write_text('task = "clean_table"\ninstruction = "put the paper ball into the bin"\n'
-                    "n_scenes = 1\ndemos_per_scene = 1\n")
+    plan.write_text(
+        'task = "clean_table"\ninstruction = "put the paper ball into the bin"\n'
+        "n_scenes = 1\ndemos_per_scene = 1\n"
+    )
     root = tmp_path / "raw"
-    assert main(["collect", "--robot", "sim", "--teleop", "scripted", "--plan", str(plan), "--root", str(root)]) == 0
+    assert (
+        main(["collect", "--robot", "sim", "--teleop", "scripted", "--plan", str(plan), "--root", str(root)])
+        == 0
+    )
     episodes = [p.parent for p in (root / "success").rglob("trajectory.h5")]
     assert len(episodes) == 1
     assert not list(root.glob("failure/**/trajectory.h5"))

@@ -14,8 +14,8 @@ from test_raw_episode import build_droid_episode, svo_pyzed, write_episode  # no
 
 from fp3.data.convert import ConvertSettings, parse_shard, run_convert
 from fp3.data.processed import ProcessedFile, cloud_key, read_manifest
-from robot.episode import EpisodeMetadata, RawEpisodeWriter
 from fp3.perception import PerceptionConfig
+from robot.episode import EpisodeMetadata, RawEpisodeWriter
 
 SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))
 

@@ -37,8 +37,8 @@ from fp3.data.frames import (
 )
 from fp3.data.processed import ProcessedFile
 from fp3.data.raw import RawEpisode
-from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter, panda_fk_jacobian, pose_to_droid6
 from fp3.perception import PerceptionConfig
+from robot.episode import CameraSpec, EpisodeMetadata, RawEpisodeWriter, panda_fk_jacobian, pose_to_droid6
 
 SMALL = ConvertSettings(perception=PerceptionConfig(n_points=64))
 K_NATIVE = np.array([[NATIVE_K["fx"], 0, NATIVE_K["cx"]], [0, NATIVE_K["fy"], NATIVE_K["cy"]], [0, 0, 1.0]])
@@ -93,7 +93,9 @@ def test_k_is_scaled_to_the_frame_or_refused():
     with pytest.raises(EpisodeFormatError, match="cannot be a resize"):
         scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 240))
     with pytest.raises(EpisodeFormatError, match="principal point"):
-        scale_intrinsics(K_NATIVE, from_size=(320, 180), to_size=(320, 180))  # a 1280x720 K said to be for 320x180
+        scale_intrinsics(
+            K_NATIVE, from_size=(320, 180), to_size=(320, 180)
+        )  # a 1280x720 K said to be for 320x180
 
 
 def write_rgbd(ep: Path, serial: str, depth: np.ndarray, *, units: str | None, n: int) -> None:
@@ -119,7 +121,9 @@ def test_droid_k_with_small_frames_gives_the_true_wall(tmp_path):
 
     pts, _ = backproject(fr.depth, fr.K)
     half = 0.5 * 1280 / NATIVE_K["fx"]
-    assert pts[:, 0].min() == pytest.approx(-half, abs=0.01) and pts[:, 0].max() == pytest.approx(half, abs=0.01)
+    assert pts[:, 0].min() == pytest.approx(-half, abs=0.01) and pts[:, 0].max() == pytest.approx(
+        half, abs=0.01
+    )
 
 
 def test_depth_units_come_from_the_source(tmp_path):
@@ -148,7 +152,7 @@ def test_alignment_by_timestamp_drops_and_counts():
     assert align_to_steps([5, 5, 9], [5, 5, 9], n_steps=3, n_frames=3)[0].tolist() == [0, 1, 2]
 
 
-def test_svo_frames_whose_timestamp_does_not_match_are_dropped(tmp_path, svo_pyzed):
+def test_svo_frames_whose_timestamp_does_not_match_are_dropped(tmp_path, svo_pyzed):  # noqa: F811 - fixture
     ep = build_droid_episode(tmp_path / "raw" / EP, n=5, idle=())
     meta = json.loads((ep / "recordings/SVO" / f"{EXT1}.svo").read_text())
     meta["stamps"] = [0, 66, 140, 198, 264]  # steps 2..4 were recorded at 132, 198, 264 ms: step 2 misses
@@ -202,7 +206,10 @@ def test_an_mp4_only_droid_episode_converts_with_stereo_depth(tmp_path):
     assert (s.converted, s.frames, s.failed) == (1, 3, []), s.lines()
     assert s.sources == {"stereo-mp4": 2} and any("stereo-mp4 2" in line for line in s.lines())
     with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f:
-        assert json.loads(f._f.attrs["fp3_frame_sources"]) == {"wrist": "stereo-mp4", "third_person": "stereo-mp4"}
+        assert json.loads(f._f.attrs["fp3_frame_sources"]) == {
+            "wrist": "stereo-mp4",
+            "third_person": "stereo-mp4",
+        }
         tp = f.clouds("third_person", 0, 3)
         # the exterior camera looks straight down from z = 0.9 at the plane 0.6625 m away
         assert np.median(tp[:, :, 2]) == pytest.approx(0.9 - 132.5 * 0.12 / 24, abs=0.01)
@@ -231,7 +238,9 @@ def test_mp4_with_depth_pngs(tmp_path):
         assert fr.source == "mp4-depth" and fr.rgb.shape == (180, 320, 3)
         np.testing.assert_allclose(fr.depth[1:], 0.72, atol=5e-4)
         assert np.isnan(fr.depth[0, 0])
-        np.testing.assert_allclose(fr.K, scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 180)))
+        np.testing.assert_allclose(
+            fr.K, scale_intrinsics(K_NATIVE, from_size=(1280, 720), to_size=(320, 180))
+        )
     import cv2
 
     cv2.imwrite(str(ep / "recordings/Depth" / EXT1 / "1.png"), np.full((180, 320), 7, np.uint8))
@@ -268,8 +277,15 @@ def test_metadata_names_the_cameras_and_third_person_picks_ext2(tmp_path):
     ep = droid_without_svo(tmp_path / EP, n=3, task="")
     for serial in (HAND, EXT1, EXT2):
         write_rgbd(ep, serial, np.full((180, 320), 0.8, np.float32), units="m", n=3)
-    md = {"uuid": "LAB+abc+2023-02-16-16h-27m-00s", "lab": "LAB", "wrist_cam_serial": HAND,
-          "ext1_cam_serial": EXT2, "ext2_cam_serial": EXT1, "current_task": "open the drawer", "success": True}
+    md = {
+        "uuid": "LAB+abc+2023-02-16-16h-27m-00s",
+        "lab": "LAB",
+        "wrist_cam_serial": HAND,
+        "ext1_cam_serial": EXT2,
+        "ext2_cam_serial": EXT1,
+        "current_task": "open the drawer",
+        "success": True,
+    }
     (ep / f"metadata_{md['uuid']}.json").write_text(json.dumps(md))
     with RawEpisode(ep) as r:
         assert r.cameras == {"wrist": HAND, "third_person": EXT2}  # ext1 as the metadata says, not by serial
@@ -291,17 +307,22 @@ def test_extrinsics_override_replaces_the_files_per_episode_and_serial(tmp_path)
     moved = T_TP.copy()
     moved[:3, 3] += [0.0, 0.2, 0.0]
     override = tmp_path / "extrinsics.json"
-    override.write_text(json.dumps({ep.name: {EXT1: pose_to_droid6(moved).tolist()}, "other": {EXT1: [0] * 6}}))
+    override.write_text(
+        json.dumps({ep.name: {EXT1: pose_to_droid6(moved).tolist()}, "other": {EXT1: [0] * 6}})
+    )
     s0 = run_convert(raw, tmp_path / "a", settings=SMALL, workers=1, progress=False)
     s1 = run_convert(
-        raw, tmp_path / "b",
+        raw,
+        tmp_path / "b",
         settings=ConvertSettings(perception=PerceptionConfig(n_points=64), extrinsics_override=str(override)),
-        workers=1, progress=False,
+        workers=1,
+        progress=False,
     )
     assert s0.converted == s1.converted == 1
-    with ProcessedFile(tmp_path / "a" / EP / "trajectory_pcd.h5") as a, ProcessedFile(
-        tmp_path / "b" / EP / "trajectory_pcd.h5"
-    ) as b:
+    with (
+        ProcessedFile(tmp_path / "a" / EP / "trajectory_pcd.h5") as a,
+        ProcessedFile(tmp_path / "b" / EP / "trajectory_pcd.h5") as b,
+    ):
         from fp3.data.processed import VIEW_NAMES
 
         key = f"observation/camera/extrinsics/{VIEW_NAMES['third_person']}"
@@ -363,7 +384,10 @@ def droid_parse_trajectory(trajectory_dir: Path) -> tuple[bool, dict | None]:
             exts = ["ext1", "ext2"]
             types, extr = h5["observation"]["camera_type"], h5["observation"]["camera_extrinsics"]
             c2e = {
-                "wrist" if types[s][0] == 0 else exts.pop(0): {"serial": s, "extrinsics": extr[f"{s}_left"][0]}
+                "wrist" if types[s][0] == 0 else exts.pop(0): {
+                    "serial": s,
+                    "extrinsics": extr[f"{s}_left"][0],
+                }
                 for s in sorted(types.keys())
             }
             record = {
@@ -405,11 +429,16 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
     can ask for is there; the _right eyes sit one baseline to the right."""
     from robot import CameraRole
 
-    cams = [CameraSpec("tp01", "third_person", baseline=0.12), CameraSpec("wr01", "wrist", baseline=0.063),
-            CameraSpec("ex02", "exterior_2", baseline=0.12)]
+    cams = [
+        CameraSpec("tp01", "third_person", baseline=0.12),
+        CameraSpec("wr01", "wrist", baseline=0.063),
+        CameraSpec("ex02", "exterior_2", baseline=0.12),
+    ]
     w = RawEpisodeWriter(
         tmp_path,
-        metadata=EpisodeMetadata(current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"),
+        metadata=EpisodeMetadata(
+            current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"
+        ),
         cameras=cams,
     )
     for t in range(4):
@@ -421,8 +450,14 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
     ep = w.close(success=True)
     ok, record = droid_parse_trajectory(ep)
     assert ok, "DROID's parse_trajectory rejected the episode"
-    assert (record["wrist_cam_serial"], record["ext1_cam_serial"], record["ext2_cam_serial"]) == ("wr01", "ex02", "tp01")
-    assert record["trajectory_length"] == 4 and record["current_task"] == "stack the cups" and record["success"]
+    assert (record["wrist_cam_serial"], record["ext1_cam_serial"], record["ext2_cam_serial"]) == (
+        "wr01",
+        "ex02",
+        "tp01",
+    )
+    assert (
+        record["trajectory_length"] == 4 and record["current_task"] == "stack the cups" and record["success"]
+    )
     steps = droid_reader_timesteps(ep / "trajectory.h5")
     assert len(steps) == 4
     for step in steps:
@@ -460,8 +495,11 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
 def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
     """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails there with KeyError,
     whoever wrote the file; everything else it reads is present."""
-    w = RawEpisodeWriter(tmp_path, metadata=EpisodeMetadata(current_task="x"),
-                         cameras=[CameraSpec("tp01", "third_person"), CameraSpec("wr01", "wrist")])
+    w = RawEpisodeWriter(
+        tmp_path,
+        metadata=EpisodeMetadata(current_task="x"),
+        cameras=[CameraSpec("tp01", "third_person"), CameraSpec("wr01", "wrist")],
+    )
     for t in range(2):
         w.add_step(observation=make_obs(t), action=make_action(t))
     ep = w.close(success=True)
@@ -486,11 +524,17 @@ def test_convert_command_frames_third_person_and_override_options(tmp_path, caps
     assert "must be a JSON object" in capsys.readouterr().err
     assert main(Config(**base, frames="rgbd", third_person="ext2")) == 0
     assert "frame sources (camera views): rgbd 2" in capsys.readouterr().out
-    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f, h5py.File(ep / "trajectory.h5") as h:
+    with (
+        ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f,
+        h5py.File(ep / "trajectory.h5") as h,
+    ):
         key = f"observation/camera/extrinsics/{VIEW_NAMES['third_person']}"
         got, want = f._f[key][()], h[f"observation/camera_extrinsics/{EXT2}_left"][()]
-        np.testing.assert_allclose(got[:, :3], want[:, :3])  # ext2's position; its Euler angles come back wrapped
         np.testing.assert_allclose(
-            Rotation.from_euler("xyz", got[:, 3:]).as_matrix(), Rotation.from_euler("xyz", want[:, 3:]).as_matrix(),
+            got[:, :3], want[:, :3]
+        )  # ext2's position; its Euler angles come back wrapped
+        np.testing.assert_allclose(
+            Rotation.from_euler("xyz", got[:, 3:]).as_matrix(),
+            Rotation.from_euler("xyz", want[:, 3:]).as_matrix(),
             atol=1e-12,
         )

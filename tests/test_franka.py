@@ -14,13 +14,13 @@ import pytest
 import torch
 from fakes.fixtures import fake_polymetis, fake_zed, loopback_only, no_sdks  # noqa: F401 - fixtures
 from scipy.spatial.transform import Rotation
+from test_kinematics import dh_flange
 
 from robot import Action, MissingDependencyError, RobotFaultError, panda
 from robot.errors import ConfigError
 from robot.franka import FrankaConfig, FrankaRobot, gripper_position_from_width, gripper_width_from_position
 from robot.kinematics import default_kinematics
 from robot.safety import SafetyConfig
-from test_kinematics import dh_flange
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -107,8 +107,9 @@ def test_cartesian_target_becomes_joint_targets_that_reach_it(servers) -> None: 
 def test_safety_filters_before_anything_is_sent(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
     safety = SafetyConfig()
-    with FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), safety=safety,
-                     kinematics=default_kinematics()) as robot:
+    with FrankaRobot(
+        FrankaConfig(host="127.0.0.1", send_in_thread=False), safety=safety, kinematics=default_kinematics()
+    ) as robot:
         state = robot.state()
         p0 = state.T_base_flange[:3, 3].copy()
         far = state.T_base_flange.copy()
@@ -123,12 +124,16 @@ def test_safety_filters_before_anything_is_sent(servers) -> None:  # noqa: ANN00
     assert len(sent) == 2
     p1 = dh_flange(sent[0])[:3, 3]
     assert np.linalg.norm(p1 - p0) <= safety.max_translation_per_tick + 1e-3
-    assert np.all(p1 >= np.array(safety.workspace_min) - 1e-3) and np.all(p1 <= np.array(safety.workspace_max) + 1e-3)
+    assert np.all(p1 >= np.array(safety.workspace_min) - 1e-3) and np.all(
+        p1 <= np.array(safety.workspace_max) + 1e-3
+    )
     # The refused NaN target became "hold": the joints sent are the ones measured then.
     np.testing.assert_allclose(sent[1], sent[0], atol=1e-3)
     lo, hi = panda.JOINT_LIMITS
     for q in sent:
-        assert np.all(q >= lo + safety.joint_limit_margin - 1e-6) and np.all(q <= hi - safety.joint_limit_margin + 1e-6)
+        assert np.all(q >= lo + safety.joint_limit_margin - 1e-6) and np.all(
+            q <= hi - safety.joint_limit_margin + 1e-6
+        )
 
 
 def test_joint_targets_are_bounded_per_tick(servers) -> None:  # noqa: ANN001
@@ -187,13 +192,16 @@ def test_home_opens_gripper_moves_to_droid_reset_pose_and_restarts_the_controlle
     np.testing.assert_allclose(goal, panda.HOME_JOINT_POSITIONS, atol=1e-6)
     # The largest joint move is joint 2's pi/5 rad, at 2.175/8 rad/s.
     assert time_to_go == pytest.approx(np.pi / 5 / (2.175 / 8), rel=1e-5)
-    assert gripper_server.commands[0][1]["blocking"] is True and gripper_server.commands[0][1]["width"] == 0.085
+    assert (
+        gripper_server.commands[0][1]["blocking"] is True and gripper_server.commands[0][1]["width"] == 0.085
+    )
 
 
 def test_read_only_starts_no_controller_and_refuses_commands(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
-    robot = FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), read_only=True,
-                        kinematics=default_kinematics())
+    robot = FrankaRobot(
+        FrankaConfig(host="127.0.0.1", send_in_thread=False), read_only=True, kinematics=default_kinematics()
+    )
     with robot:
         state = robot.state()
         with pytest.raises(RobotFaultError, match="read-only"):
@@ -253,8 +261,11 @@ def _run_until_fault(robot: FrankaRobot, ticks: int = 20) -> RobotFaultError:
 def _assert_dead_and_silent(robot: FrankaRobot, *servers) -> None:  # noqa: ANN002
     """After a fault nothing reaches any server: not commands, not even state reads."""
     before = [(len(s.calls), len(s.commands)) for s in servers]
-    for call in (robot.state, lambda: robot.command(Action(T_base_flange=np.eye(4), gripper_position=0.0)),
-                 robot.home):
+    for call in (
+        robot.state,
+        lambda: robot.command(Action(T_base_flange=np.eye(4), gripper_position=0.0)),
+        robot.home,
+    ):
         with pytest.raises(RobotFaultError, match="sends nothing|stop is latched"):
             call()
     robot.stop("operator")
@@ -391,8 +402,12 @@ def clocked(fake_polymetis):  # noqa: ANN001, ANN201, F811
 
     def make(**overrides) -> FrankaRobot:  # noqa: ANN003
         overrides.setdefault("send_in_thread", False)
-        return FrankaRobot(FrankaConfig(host="127.0.0.1", **overrides), kinematics=default_kinematics(),
-                           clock=clock, sleep=clock.sleep)
+        return FrankaRobot(
+            FrankaConfig(host="127.0.0.1", **overrides),
+            kinematics=default_kinematics(),
+            clock=clock,
+            sleep=clock.sleep,
+        )
 
     return clock, robot_server, gripper_server, make
 
@@ -404,7 +419,9 @@ def _tick(robot: FrankaRobot, clock, gripper: float = 0.0) -> None:  # noqa: ANN
     robot.command(Action(T_base_flange=target, gripper_position=gripper))
 
 
-def _ticks_until_fault(robot: FrankaRobot, clock, n: int, gripper: float = 0.0) -> tuple[int, RobotFaultError]:  # noqa: ANN001
+def _ticks_until_fault(
+    robot: FrankaRobot, clock, n: int, gripper: float = 0.0
+) -> tuple[int, RobotFaultError]:  # noqa: ANN001
     for i in range(1, n + 1):
         try:
             _tick(robot, clock, gripper)
@@ -514,7 +531,10 @@ def test_reflex_restarts_as_droid_up_to_the_configured_count_per_episode(clocked
             assert len(robot.controller_restarts) == k
             sent = len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"])
             _tick(robot, clock)
-            assert len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"]) == sent + 1
+            assert (
+                len([c for c in robot_server.commands if c[0] == "update_desired_joint_positions"])
+                == sent + 1
+            )
     assert sum("restarted the impedance controller" in r.getMessage() for r in caplog.records) == 2
     assert "restart 2 of 2 this episode" in robot.controller_restarts[-1]
     starts = [c for c in robot_server.commands if c[0] == "start_joint_impedance"]
@@ -579,7 +599,9 @@ def test_the_sender_thread_sends_what_the_control_thread_computed(servers) -> No
 
 def test_a_sender_that_falls_behind_sends_the_newest_target(servers) -> None:  # noqa: ANN001
     robot_server, _ = servers
-    with FrankaRobot(FrankaConfig(host="127.0.0.1", rpc_timeout_s=5.0), kinematics=default_kinematics()) as robot:
+    with FrankaRobot(
+        FrankaConfig(host="127.0.0.1", rpc_timeout_s=5.0), kinematics=default_kinematics()
+    ) as robot:
         robot.command(Action.hold(robot.state()))
         assert robot.wait_sent()
         robot_server.hang()  # the sender's next call waits (state reads would too: post targets directly)
@@ -634,8 +656,10 @@ def test_missing_polymetis_gives_an_install_hint(no_sdks) -> None:  # noqa: ANN0
 
 
 def test_import_robot_needs_no_sdk() -> None:
-    code = ("import sys; sys.modules['polymetis'] = None; sys.modules['pyzed'] = None; "
-            "import robot, robot.franka, robot.zed, robot.site_config; print('ok')")
+    code = (
+        "import sys; sys.modules['polymetis'] = None; sys.modules['pyzed'] = None; "
+        "import robot, robot.franka, robot.zed, robot.site_config; print('ok')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
@@ -650,9 +674,17 @@ def test_there_is_no_default_robot_host() -> None:
 
 def test_no_robot_address_literal_in_the_driver_code() -> None:
     ip = re.compile(r"(?<![\d.])(\d{1,3}\.\d{1,3}\.\d{1,3}\.\d{1,3})(?![\d.])")
-    files = [*(REPO / "robot").glob("*.py"), REPO / "fp3" / "commands" / "check_hardware.py",
-             REPO / "examples" / "site.example.toml"]
-    found = {f"{p.name}: {m}" for p in files for m in ip.findall(p.read_text()) if m not in ("127.0.0.1", "0.0.0.0")}
+    files = [
+        *(REPO / "robot").glob("*.py"),
+        REPO / "fp3" / "commands" / "check_hardware.py",
+        REPO / "examples" / "site.example.toml",
+    ]
+    found = {
+        f"{p.name}: {m}"
+        for p in files
+        for m in ip.findall(p.read_text())
+        if m not in ("127.0.0.1", "0.0.0.0")
+    }
     assert not found
 
 
@@ -664,8 +696,9 @@ def test_killing_the_robot_mid_episode_in_a_robot_env_with_real_drivers(servers,
 
     robot_server, gripper_server = servers
     fake_zed.add_device(50000001)
-    camera = ZedCamera("50000001", CameraRole.THIRD_PERSON, ZedConfig(resolution="VGA", fps=100,
-                                                                      retrieve_size=(84, 47)))
+    camera = ZedCamera(
+        "50000001", CameraRole.THIRD_PERSON, ZedConfig(resolution="VGA", fps=100, retrieve_size=(84, 47))
+    )
     mount = CameraMount(role=CameraRole.THIRD_PERSON, T_parent_cam=np.eye(4), source="test")
 
     class Sway:
@@ -680,8 +713,12 @@ def test_killing_the_robot_mid_episode_in_a_robot_env_with_real_drivers(servers,
         if step == 5:
             robot_server.kill()
 
-    env = RobotEnv(robot=_robot(), cameras=[camera], mounts={CameraRole.THIRD_PERSON: mount},
-                   config=EnvConfig(control_hz=100.0))
+    env = RobotEnv(
+        robot=_robot(),
+        cameras=[camera],
+        mounts={CameraRole.THIRD_PERSON: mount},
+        config=EnvConfig(control_hz=100.0),
+    )
     with env:
         with pytest.raises(RobotFaultError, match="127.0.0.1:50051"):
             run_episode(env, Sway(), max_steps=50, on_step=kill_at_step_5)

@@ -8,13 +8,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fakes.fixtures import FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL, write_fake_site
-from fakes.fixtures import fake_polymetis, fake_zed, loopback_only  # noqa: F401 - fixtures
+from fakes.fixtures import (  # noqa: F401 - fixtures
+    FAKE_THIRD_SERIAL,
+    FAKE_WRIST_SERIAL,
+    fake_polymetis,
+    fake_zed,
+    loopback_only,
+    write_fake_site,
+)
+from test_kinematics import dh_flange
 
 from fp3.cli import main as fp3_main
 from robot import panda
 from robot.geometry import make_pose
-from test_kinematics import dh_flange
 
 THIRD, WRIST = FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL
 # The third-person camera 1.4 m above the base looking straight down; the wrist camera on the flange, looking
@@ -22,8 +28,6 @@ THIRD, WRIST = FAKE_THIRD_SERIAL, FAKE_WRIST_SERIAL
 T_BASE_THIRD = make_pose(np.diag([1.0, -1.0, -1.0]), [0.4, 0.0, 1.4])
 T_FLANGE_WRIST = make_pose(np.eye(3), [0.0, 0.0, 0.0])
 WALL = 1.25
-
-
 
 
 def _calibration(tmp_path: Path, age_s: float = 600.0) -> None:
@@ -40,8 +44,11 @@ def _read_ply(path: Path) -> np.ndarray:
     end = data.index(b"end_header\n") + len(b"end_header\n")
     header = data[:end].decode()
     n = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
-    rows = np.frombuffer(data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
-                                            ("b", "u1")], count=n)
+    rows = np.frombuffer(
+        data[end:],
+        dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")],
+        count=n,
+    )
     return rows
 
 
@@ -59,12 +66,25 @@ def _run(site: Path, tmp_path: Path, *extra: str, min_fps_fraction: str = "0.05"
     # The fakes pace themselves on the wall clock, so the rate they reach depends on how loaded this machine is
     # (30-40 of 100 fps with two CPU-bound processes beside the tests): the passing runs ask for little; the
     # rate check itself is tested by asking for more than any machine gives (2x).
-    return fp3_main(["check-hardware", "--config", str(site), "--duration-s", "0.3", "--output",
-                     str(tmp_path / "out" / "fused.ply"), "--min-fps-fraction", min_fps_fraction, *extra])
+    return fp3_main(
+        [
+            "check-hardware",
+            "--config",
+            str(site),
+            "--duration-s",
+            "0.3",
+            "--output",
+            str(tmp_path / "out" / "fused.ply"),
+            "--min-fps-fraction",
+            min_fps_fraction,
+            *extra,
+        ]
+    )
 
 
 def test_check_hardware_reports_everything_and_writes_a_cloud_where_the_walls_are(
-        rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+    rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # noqa: ANN001
     robot_server, _, sl = rig
     _calibration(tmp_path)
     t0 = time.time()
@@ -92,7 +112,9 @@ def test_check_hardware_reports_everything_and_writes_a_cloud_where_the_walls_ar
     assert np.all(near_third | near_wrist) and near_third.sum() > 100 and near_wrist.sum() > 100
     b, g, r, _ = sl.BGRA
     assert rows["r"][0] == r and rows["g"][0] == g and rows["b"][0] == b
-    assert np.all(np.abs(rows["x"]) <= 1.0 + 1e-6) and np.all(np.abs(rows["y"]) <= 1.0 + 1e-6)  # FP3's crop box
+    assert np.all(np.abs(rows["x"]) <= 1.0 + 1e-6) and np.all(
+        np.abs(rows["y"]) <= 1.0 + 1e-6
+    )  # FP3's crop box
 
 
 def test_missing_host_is_a_config_error(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
@@ -107,15 +129,21 @@ def test_no_config_given(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--config" in capsys.readouterr().err
 
 
-def test_absent_robot_server_fails_first_and_names_it(fake_polymetis, fake_zed, tmp_path: Path,  # noqa: ANN001, F811
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_absent_robot_server_fails_first_and_names_it(
+    fake_polymetis,  # noqa: F811 - fixture
+    fake_zed,  # noqa: F811 - fixture
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     _calibration(tmp_path)
     assert _run(write_fake_site(tmp_path), tmp_path) == 1
     err = capsys.readouterr().err
     assert "FAILED" in err and "127.0.0.1:50051" in err and "launch_robot.py" in err
 
 
-def test_absent_camera_fails_and_names_its_serial(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+def test_absent_camera_fails_and_names_its_serial(
+    rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # noqa: ANN001
     _, _, sl = rig
     sl._DEVICES.pop(WRIST)
     _calibration(tmp_path)
@@ -125,7 +153,9 @@ def test_absent_camera_fails_and_names_its_serial(rig, tmp_path: Path, capsys: p
     assert not sl._DEVICES[THIRD].in_use  # the camera opened before it was closed again
 
 
-def test_missing_calibration_fails_with_the_file_named(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+def test_missing_calibration_fails_with_the_file_named(
+    rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # noqa: ANN001
     assert _run(write_fake_site(tmp_path), tmp_path) == 1
     err = capsys.readouterr().err
     assert "calib.json" in err and "fp3 calibrate" in err
@@ -133,7 +163,9 @@ def test_missing_calibration_fails_with_the_file_named(rig, tmp_path: Path, caps
     assert "no [calibration] file" in capsys.readouterr().err
 
 
-def test_slow_camera_fails_the_frame_rate_check(rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+def test_slow_camera_fails_the_frame_rate_check(
+    rig, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # noqa: ANN001
     _calibration(tmp_path)
     # Asking for more than it can deliver: the fakes run at 100 fps, require 2x that.
     assert _run(write_fake_site(tmp_path), tmp_path, min_fps_fraction="2.0") == 1

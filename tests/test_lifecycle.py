@@ -89,6 +89,8 @@ def test_bad_configs_are_rejected(make):
 
 def test_env_requires_extrinsics_for_every_camera(twin):
     with pytest.raises(ConfigError, match="no extrinsics"):
-        RobotEnv(robot=twin.robot, cameras=twin.cameras, mounts={CameraRole.WRIST: twin.mounts[CameraRole.WRIST]})
+        RobotEnv(
+            robot=twin.robot, cameras=twin.cameras, mounts={CameraRole.WRIST: twin.mounts[CameraRole.WRIST]}
+        )
     with pytest.raises(ConfigError, match="once"):
         RobotEnv(robot=twin.robot, cameras=[twin.cameras[0], twin.cameras[0]], mounts=twin.mounts)

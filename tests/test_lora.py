@@ -11,7 +11,6 @@ from torch import nn
 
 from fp3.training.config import LoRAConfig, OptimConfig, TrainConfig
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 

@@ -48,9 +48,9 @@ def _items(cfg, dtype: torch.dtype, seed: int = 0) -> dict[str, torch.Tensor]:
         "point_clouds": torch.cat([xyz, rgb], -1).to(dtype),
         "proprio": torch.randn(B, To, cfg.proprio_dim, generator=g, dtype=torch.float64).to(dtype),
         "lang": torch.randn(B, cfg.lang_dim, generator=g, dtype=torch.float64).to(dtype),
-        "actions": (torch.rand(B, cfg.pred_horizon, cfg.action_dim, generator=g, dtype=torch.float64) * 2 - 1).to(
-            dtype
-        ),
+        "actions": (
+            torch.rand(B, cfg.pred_horizon, cfg.action_dim, generator=g, dtype=torch.float64) * 2 - 1
+        ).to(dtype),
     }
 
 

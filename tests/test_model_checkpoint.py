@@ -20,7 +20,6 @@ from fp3.model.checkpoint import (
 from fp3.model.normalization import NormStats
 from fp3.model.release_layout import KeyMapError, from_release, merge_lora, to_release
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 

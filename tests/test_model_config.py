@@ -12,7 +12,6 @@ import torch
 from fp3.model import FP3Model, ModelConfig, count_parameters, get_config
 from fp3.model.config import ConfigError
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 

@@ -8,7 +8,6 @@ import torch
 from fp3.model import FP3Model, get_config
 from fp3.model.diffusion import DDIMSampler, make_scheduler
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 

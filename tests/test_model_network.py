@@ -10,7 +10,6 @@ from scipy.spatial import cKDTree
 from fp3.model import FP3Model, get_config
 from fp3.model.uni3d import farthest_point_sample, group_points
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -141,7 +140,10 @@ def test_adaln_modulation_is_shift_plus_ln_times_scale():
     x, c = torch.randn(2, 16, cfg.width), torch.randn(2, 1, cfg.width)
     m = blk.adaLN_zero.modulation[1](torch.nn.functional.silu(c))
     s1, sc1, g1, s2, sc2, g2 = m.chunk(6, -1)
-    ln = lambda v, w: torch.nn.functional.layer_norm(v, (cfg.width,), w, None, 1e-5)
+
+    def ln(v, w):
+        return torch.nn.functional.layer_norm(v, (cfg.width,), w, None, 1e-5)
+
     h = x + g1 * blk.attn(s1 + ln(x, blk.ln_1.weight) * sc1)
     want = h + g2 * blk.mlp(s2 + ln(h, blk.ln_2.weight) * sc2)
     torch.testing.assert_close(blk(x, c), want)

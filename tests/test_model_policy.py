@@ -15,7 +15,6 @@ from fp3.model.normalization import NormStats
 from fp3.model.policy import FP3Policy, PolicyInputError, proprio_from_state
 from robot.geometry import rotation_to_6d
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 

@@ -62,7 +62,11 @@ def _batch(cfg, places: torch.Tensor, g: torch.Generator) -> dict[str, torch.Ten
         -1,
     )
     rgb = torch.cat(
-        [torch.full((B, To, V, N_TABLE, 3), 0.5), torch.tensor([0.9, 0.1, 0.1]).expand(B, To, V, N_OBJECT, 3)], 3
+        [
+            torch.full((B, To, V, N_TABLE, 3), 0.5),
+            torch.tensor([0.9, 0.1, 0.1]).expand(B, To, V, N_OBJECT, 3),
+        ],
+        3,
     )
     actions = torch.zeros(B, cfg.pred_horizon, cfg.action_dim)
     actions[..., :2] = PLACES[places].unsqueeze(1)
@@ -99,7 +103,9 @@ def _place_error(model: FP3Model, cfg) -> tuple[float, float]:
             with torch.no_grad():
                 chunk = model.sample(item, noise=noise)
             errors.append(float((chunk[0, :, :2] - PLACES[place]).norm(dim=-1).mean()))
-    blind = float(PLACES.norm(dim=-1).mean())  # predicting the mean place (0, 0), the best guess without looking
+    blind = float(
+        PLACES.norm(dim=-1).mean()
+    )  # predicting the mean place (0, 0), the best guess without looking
     return float(np.mean(errors)), blind
 
 
@@ -107,4 +113,6 @@ def test_a_policy_trained_on_batches_finds_the_object_in_its_cloud():
     cfg = _config()
     model = _train(cfg)
     err, blind = _place_error(model, cfg)
-    assert err < 0.4 * blind, f"predicted place off by {err:.3f} (normalised units); a blind guess: {blind:.3f}"
+    assert err < 0.4 * blind, (
+        f"predicted place off by {err:.3f} (normalised units); a blind guess: {blind:.3f}"
+    )

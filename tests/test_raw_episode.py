@@ -427,7 +427,9 @@ def fake_svo_pyzed() -> types.ModuleType:
 
         def get_timestamp(self, reference):
             # frame i was grabbed at 66 i ms (build_droid_episode's frame_received), or at meta["stamps"][i]
-            return Timestamp(self.meta.get("stamps", [66 * i for i in range(self.meta["frames"])])[self.grabbed])
+            return Timestamp(
+                self.meta.get("stamps", [66 * i for i in range(self.meta["frames"])])[self.grabbed]
+            )
 
         def get_camera_information(self):
             left = types.SimpleNamespace(**NATIVE_K)

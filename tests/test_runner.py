@@ -398,9 +398,18 @@ def test_a_checkpoint_gets_its_training_datas_clouds(tmp_path):
     from fp3.perception import PerceptionConfig
     from fp3.runner.policies import PolicyUnavailableError, checkpoint_perception
 
-    (tmp_path / "extra.json").write_text(json.dumps({"perception": {
-        "n_points": 2000, "crop_min": [-1.0, -1.0, 0.01], "crop_max": [1.0, 1.0, 1.0], "seed": 0,
-    }}))
+    (tmp_path / "extra.json").write_text(
+        json.dumps(
+            {
+                "perception": {
+                    "n_points": 2000,
+                    "crop_min": [-1.0, -1.0, 0.01],
+                    "crop_max": [1.0, 1.0, 1.0],
+                    "seed": 0,
+                }
+            }
+        )
+    )
     got = checkpoint_perception(tmp_path)
     assert got == PerceptionConfig(n_points=2000, crop_min=(-1.0, -1.0, 0.01), crop_max=(1.0, 1.0, 1.0))
     (tmp_path / "extra.json").write_text(json.dumps({"step": 5, "perception": None}))

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from robot import Action, ConfigError, RobotState, SafetyConfig, SafetyLayer
-from robot import panda
+from robot import Action, ConfigError, RobotState, SafetyConfig, SafetyLayer, panda
 from robot.geometry import make_pose, rotation_angle
 from robot.kinematics import IKConfig
 from robot.panda import HOME_JOINT_POSITIONS, JOINT_LIMITS
@@ -42,7 +41,9 @@ def test_translation_is_bounded_per_tick_along_the_same_direction():
     assert report.clipped == ("translation",)
     step = report.action.T_base_flange[:3, 3] - state.T_base_flange[:3, 3]
     assert np.linalg.norm(step) == pytest.approx(0.075)
-    direction = (target[:3, 3] - state.T_base_flange[:3, 3]) / np.linalg.norm(target[:3, 3] - state.T_base_flange[:3, 3])
+    direction = (target[:3, 3] - state.T_base_flange[:3, 3]) / np.linalg.norm(
+        target[:3, 3] - state.T_base_flange[:3, 3]
+    )
     np.testing.assert_allclose(step / np.linalg.norm(step), direction, atol=1e-12)
 
 
@@ -143,7 +144,9 @@ def test_default_joint_targets_stay_out_of_polymetis_pushback_zone():
     lower, upper = JOINT_LIMITS
     q_hi, _ = layer.clamp_joint_targets(upper + 1.0)
     q_lo, _ = layer.clamp_joint_targets(lower - 1.0)
-    assert np.all(q_hi < upper - panda.POLYMETIS_PUSHBACK_MARGIN) and np.all(q_lo > lower + panda.POLYMETIS_PUSHBACK_MARGIN)
+    assert np.all(q_hi < upper - panda.POLYMETIS_PUSHBACK_MARGIN) and np.all(
+        q_lo > lower + panda.POLYMETIS_PUSHBACK_MARGIN
+    )
     np.testing.assert_allclose(q_hi, upper - panda.JOINT_LIMIT_MARGIN)
     # The IK keeps the same limits by default.
     assert IKConfig().joint_limit_margin == SafetyConfig().joint_limit_margin == panda.JOINT_LIMIT_MARGIN

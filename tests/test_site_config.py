@@ -37,8 +37,10 @@ def test_minimal_config_gets_the_documented_defaults(tmp_path: Path) -> None:
     site = load_site_config(_write(tmp_path, MINIMAL))
     assert site.robot.host == "127.0.0.1" and site.robot.port == 50051
     assert site.robot.gripper_address == "127.0.0.1:50052"
-    assert [(c.serial, c.role) for c in site.cameras] == [("20000001", CameraRole.THIRD_PERSON),
-                                                         ("20000002", CameraRole.WRIST)]
+    assert [(c.serial, c.role) for c in site.cameras] == [
+        ("20000001", CameraRole.THIRD_PERSON),
+        ("20000002", CameraRole.WRIST),
+    ]
     assert site.cameras[0].zed.resolution == "HD720" and site.cameras[0].zed.depth_minimum_distance == 0.1
     assert site.calibration_file is None
     assert site.camera("wrist").serial == "20000002"
@@ -61,7 +63,7 @@ def test_the_example_file_parses_once_the_host_is_filled_in(tmp_path: Path) -> N
 
 
 def test_missing_robot_host_says_where_to_set_it(tmp_path: Path) -> None:
-    path = _write(tmp_path, MINIMAL.replace('host = "127.0.0.1"', 'port = 50051'))
+    path = _write(tmp_path, MINIMAL.replace('host = "127.0.0.1"', "port = 50051"))
     with pytest.raises(ConfigError) as info:
         load_site_config(path)
     message = str(info.value)
@@ -83,7 +85,7 @@ def test_missing_file_and_bad_toml(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("edit", "expected"),
     [
-        (("[robot]", "[robot]\nhots = \"x\""), r"unknown key\(s\) \['hots'\] in \[robot\]"),
+        (("[robot]", '[robot]\nhots = "x"'), r"unknown key\(s\) \['hots'\] in \[robot\]"),
         (("[robot]", "[rbot]\nx = 1\n[robot]"), r"unknown key\(s\) \['rbot'\] in the top level"),
         (('role = "wrist"', 'role = "elbow"'), r"cameras\[1\]\.role must be one of"),
         (('role = "wrist"', 'role = "third_person"'), r"each camera role may appear once"),
@@ -105,7 +107,9 @@ def test_bad_values_name_the_file_and_the_field(tmp_path: Path, edit: tuple[str,
 
 
 def test_gripper_section_and_safety_overrides(tmp_path: Path) -> None:
-    text = MINIMAL + """
+    text = (
+        MINIMAL
+        + """
 [gripper]
 host = "localhost"
 port = 50062
@@ -119,6 +123,7 @@ max_translation_per_tick = 0.05
 [calibration]
 file = "/abs/calib.json"
 """
+    )
     site = load_site_config(_write(tmp_path, text))
     assert site.robot.gripper_address == "localhost:50062" and site.robot.gripper_speed == 0.08
     assert site.safety.workspace_min == (0.2, -0.5, 0.1) and site.safety.max_translation_per_tick == 0.05
@@ -132,7 +137,9 @@ def test_bad_safety_override_is_refused(tmp_path: Path) -> None:
 
 
 def test_ik_subtable(tmp_path: Path) -> None:
-    text = MINIMAL.replace('host = "127.0.0.1"', 'host = "127.0.0.1"\n[robot.ik]\ndamping = 0.1\nmax_iterations = 20')
+    text = MINIMAL.replace(
+        'host = "127.0.0.1"', 'host = "127.0.0.1"\n[robot.ik]\ndamping = 0.1\nmax_iterations = 20'
+    )
     site = load_site_config(_write(tmp_path, text))
     assert site.robot.ik.damping == 0.1 and site.robot.ik.max_iterations == 20
 
@@ -147,5 +154,8 @@ def test_site_builds_its_drivers_without_touching_hardware(tmp_path: Path) -> No
     assert robot.config is site.robot and robot.safety.config.max_translation_per_tick == 0.05
     cams = site.make_cameras()
     assert all(isinstance(c, ZedCamera) and not c.is_connected for c in cams)
-    assert [(c.serial, c.role) for c in cams] == [("20000001", CameraRole.THIRD_PERSON), ("20000002", CameraRole.WRIST)]
+    assert [(c.serial, c.role) for c in cams] == [
+        ("20000001", CameraRole.THIRD_PERSON),
+        ("20000002", CameraRole.WRIST),
+    ]
     assert site.serials == {CameraRole.THIRD_PERSON: "20000001", CameraRole.WRIST: "20000002"}

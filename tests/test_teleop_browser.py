@@ -15,7 +15,9 @@ from teleop.browser import BrowserTeleop
 
 
 def obs_at(T, g=0.0):
-    return Observation(robot=RobotState(np.zeros(7), np.zeros(7), T.copy(), g, 0), frames={}, T_base_cam={}, timestamp_ns=0)
+    return Observation(
+        robot=RobotState(np.zeros(7), np.zeros(7), T.copy(), g, 0), frames={}, T_base_cam={}, timestamp_ns=0
+    )
 
 
 HOME = make_pose(R.from_euler("xyz", [np.pi, 0, 0]).as_matrix(), [0.5, 0.0, 0.4])

@@ -11,9 +11,9 @@ import sys
 
 import numpy as np
 import pytest
+from fakes import oculus_reader as fake_oculus
 from scipy.spatial.transform import Rotation as R
 
-from fakes import oculus_reader as fake_oculus
 from robot.errors import MissingDependencyError
 from robot.geometry import cartesian_position_from_pose, make_pose, pose_from_cartesian_position
 from robot.types import Action, Observation, RobotState
@@ -96,7 +96,9 @@ class DroidVRPolicy:
             n = np.linalg.norm(v)
             return v / n if n > 1 else v
 
-        action = np.concatenate([lim(pos_action), lim(euler_action), [lim(np.array(gripper_action))]]).clip(-1, 1)
+        action = np.concatenate([lim(pos_action), lim(euler_action), [lim(np.array(gripper_action))]]).clip(
+            -1, 1
+        )
         return action
 
 
@@ -121,15 +123,25 @@ def droid_robot_step(cartesian_position, gripper_position, velocity):
 def controller_pose(t: float) -> np.ndarray:
     """A plausible right-controller path in the headset frame (y up, -z forward), metres."""
     p = np.array([0.25 + 0.10 * np.sin(0.8 * t), -0.30 + 0.05 * t, -0.45 - 0.12 * np.sin(0.5 * t)])
-    Rm = R.from_euler("xyz", [0.3 + 0.25 * np.sin(0.6 * t), -0.2 + 0.3 * t, 0.1 * np.cos(0.9 * t)]).as_matrix()
+    Rm = R.from_euler(
+        "xyz", [0.3 + 0.25 * np.sin(0.6 * t), -0.2 + 0.3 * t, 0.1 * np.cos(0.9 * t)]
+    ).as_matrix()
     return make_pose(Rm, p)
 
 
 def recording(n: int, *, grip, trigger, a=(), b=(), joystick=()):
     msgs = []
     for k in range(n):
-        buttons = {"RG": k in grip, "A": k in a, "B": k in b, "RJ": k in joystick, "RTr": trigger(k) > 0.5,
-                   "rightTrig": (trigger(k),), "rightGrip": (1.0 if k in grip else 0.0,), "rightJS": (0.0, 0.0)}
+        buttons = {
+            "RG": k in grip,
+            "A": k in a,
+            "B": k in b,
+            "RJ": k in joystick,
+            "RTr": trigger(k) > 0.5,
+            "rightTrig": (trigger(k),),
+            "rightGrip": (1.0 if k in grip else 0.0,),
+            "rightJS": (0.0, 0.0),
+        }
         left = make_pose(np.eye(3), [-0.2, -0.3, -0.4])
         msgs.append(fake_oculus.format_message({"r": controller_pose(k / 15.0), "l": left}, buttons))
     return msgs
@@ -304,7 +316,7 @@ def test_headset_timeout_stops_motion_and_says_so(installed):
     assert agent.movement_enabled and agent.controller_on
     reader.go_silent()  # grip still held in the last message
     actions = []
-    for k in range(15):  # 1 s of ticks with no new message
+    for _ in range(15):  # 1 s of ticks with no new message
         clock.t += 1 / 15
         agent.poll()
         before = robot.state().T_base_flange.copy()
@@ -365,7 +377,9 @@ def test_reader_thread_and_lazy_import(installed, monkeypatch):
 
 def test_process_data_round_trip():
     T = controller_pose(0.3)
-    msg = fake_oculus.format_message({"r": T}, {"RG": True, "A": False, "rightTrig": (0.25,), "rightJS": (0.1, -0.2)})
+    msg = fake_oculus.format_message(
+        {"r": T}, {"RG": True, "A": False, "rightTrig": (0.25,), "rightJS": (0.1, -0.2)}
+    )
     transforms, buttons = fake_oculus.OculusReader.process_data(msg)
     assert np.allclose(transforms["r"], T, atol=1e-8)
     assert buttons["RG"] is True and buttons["A"] is False and buttons["rightTrig"] == (0.25,)
@@ -375,7 +389,8 @@ def test_process_data_round_trip():
 def test_button_parser_skips_lone_tokens_and_left_buttons_need_a_left_pose():
     """oculus_reader buttons_parser.parse_buttons: an item of one token is skipped (not a () value)."""
     _, buttons = fake_oculus.OculusReader.process_data(
-        "r:" + " ".join(["0"] * 16) + "&R,RG,junk,rightTrig 0.5")
+        "r:" + " ".join(["0"] * 16) + "&R,RG,junk,rightTrig 0.5"
+    )
     assert "junk" not in buttons and buttons["RG"] is True and buttons["rightTrig"] == (0.5,)
     right_only = fake_oculus.format_message({"r": controller_pose(0.0)}, {"RG": True})
     _, b = fake_oculus.OculusReader.process_data(right_only)

@@ -14,7 +14,6 @@ from fp3.training.config import OptimConfig, TrainConfig, accumulation_steps
 from fp3.training.optim import lr_factor, param_groups
 from fp3.training.sampler import GlobalBatchSampler
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -61,7 +60,9 @@ def test_paper_defaults():
 
 
 def test_lr_warmup_then_cosine_by_hand():
-    f = lambda s: lr_factor(s, total_steps=110, warmup_steps=10)
+    def f(s):
+        return lr_factor(s, total_steps=110, warmup_steps=10)
+
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
     assert f(10) == pytest.approx(1.0)
     assert f(60) == pytest.approx(0.5)  # half way through the cosine: (1 + cos(pi/2)) / 2
@@ -324,7 +325,9 @@ def test_progress_shows_steps_eta_and_loss_then_a_summary(manifest, tmp_path, mo
     term.text = ""
     run_training(dataclasses.replace(cfg, steps=4, resume=True))
     drawn = [x.strip() for x in term.text.split("\r") if x.strip().startswith("[train]")]
-    assert drawn[0].startswith("[train] 4/4 steps 100% | ") and drawn[-1].startswith("[train] 1 step (at 4/4)")
+    assert drawn[0].startswith("[train] 4/4 steps 100% | ") and drawn[-1].startswith(
+        "[train] 1 step (at 4/4)"
+    )
     term.text = ""
     run_training(dataclasses.replace(cfg, out=str(tmp_path / "b"), progress=False))
     assert "[train]" not in term.text

@@ -64,7 +64,9 @@ def test_twin_ik_solutions_put_mujocos_flange_on_the_target(twin):
     rng = np.random.default_rng(0)
     for _ in range(5):
         twin.reset()
-        q_random = np.clip(rng.uniform(-0.5, 0.5, 7) + twin.world.q_arm, twin.robot.ik.q_min, twin.robot.ik.q_max)
+        q_random = np.clip(
+            rng.uniform(-0.5, 0.5, 7) + twin.world.q_arm, twin.robot.ik.q_min, twin.robot.ik.q_max
+        )
         twin.reset(q_random)
         T_target = twin.world.T_base_flange()  # MuJoCo's flange pose at q_random
         twin.reset()
@@ -241,7 +243,9 @@ def test_simplified_visual_meshes_keep_dynamics_and_shape():
 
     for g in range(full.ngeom):
         if full.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and full.geom_group[g] == 2:
-            np.testing.assert_allclose(world_bounds(light, d_light, g), world_bounds(full, d_full, g), atol=0.004)
+            np.testing.assert_allclose(
+                world_bounds(light, d_light, g), world_bounds(full, d_full, g), atol=0.004
+            )
 
 
 @pytest.mark.slow

@@ -122,8 +122,6 @@ def test_publish_never_blocks_on_a_slow_viewer(twin, monkeypatch: pytest.MonkeyP
         viewer.close()
 
 
-
-
 @pytest.mark.browser
 @pytest.mark.slow
 def test_browser_shows_the_cloud_and_the_chunk_and_the_buttons_reach_the_server() -> None:

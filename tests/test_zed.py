@@ -44,8 +44,9 @@ def stepped(fake_zed):  # noqa: ANN001, ANN201, F811
     clock = FakeClock()
 
     @contextlib.contextmanager
-    def open_camera(serial: int, config: ZedConfig = FAST, role: CameraRole = CameraRole.WRIST,
-                    **device_kwargs) -> Iterator[tuple]:  # noqa: ANN003
+    def open_camera(
+        serial: int, config: ZedConfig = FAST, role: CameraRole = CameraRole.WRIST, **device_kwargs
+    ) -> Iterator[tuple]:  # noqa: ANN003
         device = fake_zed.add_device(serial, clock=clock, **device_kwargs)
         cam = ZedCamera(str(serial), role, config, clock=clock, wall_clock=clock)
         device.deliver(1)
@@ -64,7 +65,7 @@ def step(device, cam: ZedCamera, n: int = 1) -> None:  # noqa: ANN001
     for _ in range(n):
         done = cam.frames_captured + cam.grab_failures + 1
         device.deliver(1)
-        _wait_for(lambda: cam.frames_captured + cam.grab_failures >= done)
+        _wait_for(lambda done=done: cam.frames_captured + cam.grab_failures >= done)
 
 
 def while_stepping(device, cam: ZedCamera, fn: Callable[[], object]) -> tuple[object, int]:  # noqa: ANN001
@@ -131,8 +132,13 @@ def test_bgra_to_rgb() -> None:
 
 def test_open_by_serial_with_metric_units_and_the_configured_modes(fake_zed) -> None:  # noqa: ANN001, F811
     device = fake_zed.add_device(30000001)
-    config = ZedConfig(resolution="VGA", fps=100, depth_mode="QUALITY", depth_minimum_distance=0.2,
-                       depth_maximum_distance=3.0)
+    config = ZedConfig(
+        resolution="VGA",
+        fps=100,
+        depth_mode="QUALITY",
+        depth_minimum_distance=0.2,
+        depth_maximum_distance=3.0,
+    )
     with ZedCamera("30000001", CameraRole.THIRD_PERSON, config) as cam:
         frame = cam.read()
     init = device.opened_with
@@ -143,7 +149,11 @@ def test_open_by_serial_with_metric_units_and_the_configured_modes(fake_zed) -> 
     assert init.depth_minimum_distance == 0.2 and init.depth_maximum_distance == 3.0
     assert init.camera_image_flip is fake_zed.FLIP_MODE.OFF
     assert init.depth_stabilization == 0  # explicit (DROID's), not the SDK's version-dependent default
-    assert isinstance(frame, CameraFrame) and frame.serial == "30000001" and frame.role is CameraRole.THIRD_PERSON
+    assert (
+        isinstance(frame, CameraFrame)
+        and frame.serial == "30000001"
+        and frame.role is CameraRole.THIRD_PERSON
+    )
     assert not device.in_use  # closed on exit
 
 
@@ -162,7 +172,9 @@ def test_frame_content_units_intrinsics_and_timestamp(stepped) -> None:  # noqa:
     np.testing.assert_allclose(frame.depth[valid], 1.25)
     p = stepped_hd720()
     sx, sy = 672 / 1280, 376 / 720
-    np.testing.assert_allclose(frame.K, [[p["fx"] * sx, 0, p["cx"] * sx], [0, p["fy"] * sy, p["cy"] * sy], [0, 0, 1]])
+    np.testing.assert_allclose(
+        frame.K, [[p["fx"] * sx, 0, p["cx"] * sx], [0, p["fy"] * sy, p["cy"] * sy], [0, 0, 1]]
+    )
     # The IMAGE timestamp is the extraction; the capture is estimated 2.5 frames (25 ms at 100 fps) before it,
     # as DROID does. (The fake's true exposure was 10 ms before the extraction: an estimate, not a measurement.)
     assert frame.received_ns == t_grab
@@ -206,8 +218,9 @@ def test_reads_return_new_frames_and_never_repeat_while_frames_flow(stepped) -> 
 
 def test_read_does_not_block_and_marks_old_frames_stale(stepped) -> None:  # noqa: ANN001
     clock, open_camera = stepped
-    config = ZedConfig(resolution="VGA", fps=100, control_hz=50.0, read_timeout_s=0.01,
-                       open_timeout_s=10.0)  # stale after 40 ms
+    config = ZedConfig(
+        resolution="VGA", fps=100, control_hz=50.0, read_timeout_s=0.01, open_timeout_s=10.0
+    )  # stale after 40 ms
     with open_camera(30000005, config, role=CameraRole.THIRD_PERSON) as (device, cam):
         first = cam.read()
         assert not first.stale and first.age_ns == 25_000_000  # 2.5 frames at 100 fps
@@ -237,8 +250,9 @@ def test_a_few_dropped_or_raising_grabs_are_tolerated(stepped) -> None:  # noqa:
         assert frame.sequence == first + 1 and cam.failure is None
 
 
-@pytest.mark.parametrize("code", ["CORRUPTED_FRAME", "CAMERA_REBOOTING", "CONFIGURATION_FALLBACK",
-                                  "SENSORS_DATA_REQUIRED"])
+@pytest.mark.parametrize(
+    "code", ["CORRUPTED_FRAME", "CAMERA_REBOOTING", "CONFIGURATION_FALLBACK", "SENSORS_DATA_REQUIRED"]
+)
 def test_negative_codes_are_warnings_whose_frames_are_used(stepped, code: str) -> None:  # noqa: ANN001
     from fakes.pyzed import sl
 
@@ -260,8 +274,10 @@ def test_unplugged_camera_is_reported_by_serial_and_the_other_keeps_running(step
     from fakes.pyzed import sl
 
     _, open_camera = stepped
-    with open_camera(30000007, model=sl.MODEL.ZED_M) as (wrist, a), \
-            open_camera(30000008, role=CameraRole.THIRD_PERSON) as (third, b):
+    with (
+        open_camera(30000007, model=sl.MODEL.ZED_M) as (wrist, a),
+        open_camera(30000008, role=CameraRole.THIRD_PERSON) as (third, b),
+    ):
         a.read(), b.read()
         wrist.unplug()
         step(wrist, a, 5)
@@ -269,7 +285,11 @@ def test_unplugged_camera_is_reported_by_serial_and_the_other_keeps_running(step
         with pytest.raises(CameraError) as info:
             a.read()
         message = str(info.value)
-        assert "30000007" in message and "5 grabs failed in a row" in message and "CAMERA_NOT_DETECTED" in message
+        assert (
+            "30000007" in message
+            and "5 grabs failed in a row" in message
+            and "CAMERA_NOT_DETECTED" in message
+        )
         seqs = []
         for _ in range(3):
             step(third, b)
@@ -294,7 +314,11 @@ def test_open_failure_names_the_serial_and_the_cameras_seen(fake_zed) -> None:  
     cam = ZedCamera("39999999", CameraRole.WRIST, FAST)
     with pytest.raises(CameraError) as info:
         cam.connect()
-    assert "39999999" in str(info.value) and "30000010" in str(info.value) and "CAMERA_NOT_DETECTED" in str(info.value)
+    assert (
+        "39999999" in str(info.value)
+        and "30000010" in str(info.value)
+        and "CAMERA_NOT_DETECTED" in str(info.value)
+    )
     assert not cam.is_connected
 
 
@@ -327,8 +351,13 @@ def test_depth_stabilisation_is_explicit_and_the_sdk_default_is_not_used(fake_ze
 
 def test_the_fake_follows_the_sdks_defaults_and_strings(fake_zed) -> None:  # noqa: ANN001, F811
     init = fake_zed.InitParameters()
-    assert init.camera_resolution is fake_zed.RESOLUTION.AUTO and init.coordinate_units is fake_zed.UNIT.MILLIMETER
-    assert fake_zed.ERROR_CODE.CORRUPTED_FRAME.value == -2 and fake_zed.ERROR_CODE.CAMERA_REBOOTING.value == -1
+    assert (
+        init.camera_resolution is fake_zed.RESOLUTION.AUTO
+        and init.coordinate_units is fake_zed.UNIT.MILLIMETER
+    )
+    assert (
+        fake_zed.ERROR_CODE.CORRUPTED_FRAME.value == -2 and fake_zed.ERROR_CODE.CAMERA_REBOOTING.value == -1
+    )
     assert str(fake_zed.ERROR_CODE.CAMERA_NOT_DETECTED) == "CAMERA NOT DETECTED"
     assert str(fake_zed.MODEL.ZED2) == "ZED 2" and str(fake_zed.MODEL.ZED_M) == "ZED Mini"
     fake_zed.SDK_VERSION = "5.4.0"
@@ -340,7 +369,8 @@ def test_svo_recording_per_episode(stepped, tmp_path: Path) -> None:  # noqa: AN
     _, open_camera = stepped
     with open_camera(30000011, role=CameraRole.THIRD_PERSON) as (device, cam):
         path, n_start = while_stepping(
-            device, cam, lambda: cam.start_recording(svo_path(tmp_path / "episode_0", "30000011")))
+            device, cam, lambda: cam.start_recording(svo_path(tmp_path / "episode_0", "30000011"))
+        )
         step(device, cam, 5)
         stopped, _ = while_stepping(device, cam, cam.stop_recording)
         lines = path.read_text().splitlines()
@@ -356,7 +386,9 @@ def test_sdk_5_records_svo2(stepped, tmp_path: Path) -> None:  # noqa: ANN001
     sl.SDK_VERSION = "5.4.0"
     _, open_camera = stepped
     with open_camera(30000017, role=CameraRole.THIRD_PERSON) as (device, cam):
-        path, _ = while_stepping(device, cam, lambda: cam.start_recording(svo_path(tmp_path / "ep", "30000017")))
+        path, _ = while_stepping(
+            device, cam, lambda: cam.start_recording(svo_path(tmp_path / "ep", "30000017"))
+        )
         step(device, cam, 2)
         while_stepping(device, cam, cam.stop_recording)
     assert path == tmp_path / "ep" / "recordings" / "SVO" / "30000017.svo2" and path.is_file()

@@ -398,7 +398,11 @@ class LiveViewer:
                 self._start_btn = gui.add_button("Start", color="green", hint="start (or resume) the episode")
                 self._pause_btn = gui.add_button("Pause", hint="hold the pose; Start resumes")
                 self._stop_btn = gui.add_button("Stop", hint="end the episode and hold the pose")
-                run_buttons = [("start", self._start_btn), ("pause", self._pause_btn), ("stop", self._stop_btn)]
+                run_buttons = [
+                    ("start", self._start_btn),
+                    ("pause", self._pause_btn),
+                    ("stop", self._stop_btn),
+                ]
             self._estop_btn = gui.add_button(
                 "EMERGENCY STOP",
                 color="red",

@@ -23,7 +23,9 @@ class ShippedCheckpointMissing(FileNotFoundError):
 def shipped_checkpoint(name: str = DEMO_CHECKPOINT) -> Path:
     """The folder of the shipped checkpoint ``name``, checked to hold its weights and config."""
     folder = ROOT / name
-    missing = [f for f in ("model.safetensors", "config.json", "normalization.json") if not (folder / f).is_file()]
+    missing = [
+        f for f in ("model.safetensors", "config.json", "normalization.json") if not (folder / f).is_file()
+    ]
     if missing:
         known = sorted(p.name for p in ROOT.iterdir() if p.is_dir() and not p.name.startswith("_"))
         raise ShippedCheckpointMissing(

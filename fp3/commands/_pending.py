@@ -11,8 +11,7 @@ NOT_IMPLEMENTED = 3
 def not_implemented(command: str, *, issue: int, missing: str) -> int:
     """Say plainly that ``fp3 <command>`` does not work yet, and what is missing; returns the exit status."""
     print(
-        f"fp3 {command}: not implemented yet. {missing} "
-        f"It lands with issue #{issue}; nothing was done.",
+        f"fp3 {command}: not implemented yet. {missing} It lands with issue #{issue}; nothing was done.",
         file=sys.stderr,
     )
     return NOT_IMPLEMENTED

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import sys
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 import tyro
 
@@ -151,11 +151,9 @@ class Verify(TwinPlacement):
 @dataclasses.dataclass(frozen=True)
 class Config:
     command: Annotated[
-        Union[
-            Annotated[Board, tyro.conf.subcommand("board")],
-            Annotated[Run, tyro.conf.subcommand("run")],
-            Annotated[Verify, tyro.conf.subcommand("verify")],
-        ],
+        Annotated[Board, tyro.conf.subcommand("board")]
+        | Annotated[Run, tyro.conf.subcommand("run")]
+        | Annotated[Verify, tyro.conf.subcommand("verify")],
         tyro.conf.arg(name=""),
     ]
 

@@ -58,8 +58,11 @@ def main(config: Config) -> int:
     from robot.site_config import load_site_config
 
     if not config.config:
-        print("fp3 check-hardware: give the site config with --config site.toml "
-              "(copy examples/site.example.toml and fill it in)", file=sys.stderr)
+        print(
+            "fp3 check-hardware: give the site config with --config site.toml "
+            "(copy examples/site.example.toml and fill it in)",
+            file=sys.stderr,
+        )
         return CONFIG_ERROR
     try:
         site = load_site_config(config.config)
@@ -96,8 +99,10 @@ def _check(site: Any, config: Config, devices: list[Any]) -> None:
     _say(f"  joint velocities (rad/s){_fmt(state.joint_velocities)}")
     _say(f"  flange xyz (m)          {_fmt(c[:3])}  euler xyz (rad) {_fmt(c[3:])}")
     width = robot.max_width * (1.0 - state.gripper_position)
-    _say(f"  gripper width           {width * 1000:.1f} mm of {robot.max_width * 1000:.1f} mm "
-         f"(position {state.gripper_position:.3f}, 0 open)")
+    _say(
+        f"  gripper width           {width * 1000:.1f} mm of {robot.max_width * 1000:.1f} mm "
+        f"(position {state.gripper_position:.3f}, 0 open)"
+    )
 
     # Cameras ---------------------------------------------------------------------------------------
     if not site.cameras:
@@ -117,11 +122,17 @@ def _check(site: Any, config: Config, devices: list[Any]) -> None:
         valid = float(np.mean(np.isfinite(frame.depth)))
         K = cam.K
         _say(f"\ncamera {cam.serial} ({cam.role.value}, {cam.model})")
-        _say(f"  sensor {cam.sensor_size[0]}x{cam.sensor_size[1]} @ {cam.sensor_fps:.0f} fps, "
-             f"depth {cam.config.depth_mode}, retrieved at {frame.width}x{frame.height}")
-        _say(f"  intrinsics (left, rectified): fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f}")
-        _say(f"  achieved {fps:.1f} fps over {elapsed:.1f} s ({cam.grab_failures} failed grabs), "
-             f"valid depth {valid * 100:.0f}% of pixels, newest frame {frame.age_ns / 1e6:.0f} ms old")
+        _say(
+            f"  sensor {cam.sensor_size[0]}x{cam.sensor_size[1]} @ {cam.sensor_fps:.0f} fps, "
+            f"depth {cam.config.depth_mode}, retrieved at {frame.width}x{frame.height}"
+        )
+        _say(
+            f"  intrinsics (left, rectified): fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f}"
+        )
+        _say(
+            f"  achieved {fps:.1f} fps over {elapsed:.1f} s ({cam.grab_failures} failed grabs), "
+            f"valid depth {valid * 100:.0f}% of pixels, newest frame {frame.age_ns / 1e6:.0f} ms old"
+        )
         if fps < config.min_fps_fraction * cam.config.fps:
             raise CheckFailed(
                 f"camera {cam.serial} delivers {fps:.1f} fps, less than {config.min_fps_fraction:.0%} of the "
@@ -143,8 +154,10 @@ def _check(site: Any, config: Config, devices: list[Any]) -> None:
         frame = cam.read()
         T_base_cam = mounts[cam.serial].T_base_cam(state.T_base_flange)
         view = cloud_from_frame(frame, T_base_cam, PerceptionConfig(n_points=config.points_per_view))
-        _say(f"  cloud of {cam.serial} ({cam.role.value}): {view.n_valid} points inside the workspace crop "
-             f"({view.n_in_box} before sampling)")
+        _say(
+            f"  cloud of {cam.serial} ({cam.role.value}): {view.n_valid} points inside the workspace crop "
+            f"({view.n_in_box} before sampling)"
+        )
         if view.n_valid == 0:
             raise CheckFailed(
                 f"no point of camera {cam.serial} lands inside the crop box around the robot: its extrinsics in "
@@ -162,7 +175,9 @@ def _calibration(site: Any, config: Config, cameras: list[Any]) -> dict[str, Any
 
     _say("\ncalibration:")
     if site.calibration_file is None:
-        raise CheckFailed(f"{site.path} has no [calibration] file: calibrate the cameras (fp3 calibrate) and set it")
+        raise CheckFailed(
+            f"{site.path} has no [calibration] file: calibrate the cameras (fp3 calibrate) and set it"
+        )
     try:
         store = CalibrationStore.load(site.calibration_file)
     except CalibrationError as exc:
@@ -173,11 +188,17 @@ def _calibration(site: Any, config: Config, cameras: list[Any]) -> dict[str, Any
         try:
             entry = store.entry(cam.role, cam.serial)
         except CalibrationError as exc:
-            raise CheckFailed(f"{exc} (the site config names camera {cam.serial} as {cam.role.value})") from None
+            raise CheckFailed(
+                f"{exc} (the site config names camera {cam.serial} as {cam.role.value})"
+            ) from None
         age_h = entry.age_s(now) / 3600
         when = time.strftime("%Y-%m-%d %H:%M", time.localtime(entry.timestamp))
-        note = " - OLD: recalibrate if the camera may have moved" if age_h > config.max_calibration_age_h else ""
-        _say(f"  {cam.serial} ({cam.role.value}, parent {entry.parent}): made {when}, {_age(age_h)} ago{note}")
+        note = (
+            " - OLD: recalibrate if the camera may have moved" if age_h > config.max_calibration_age_h else ""
+        )
+        _say(
+            f"  {cam.serial} ({cam.role.value}, parent {entry.parent}): made {when}, {_age(age_h)} ago{note}"
+        )
         mounts[cam.serial] = entry.mount(source=f"calibration:{site.calibration_file}#{cam.serial}")
     return mounts
 
@@ -197,8 +218,10 @@ def write_ply(path: str | Path, cloud: np.ndarray) -> Path:
     if cloud.ndim != 2 or cloud.shape[1] != 6:
         raise ValueError(f"cloud must be (N, 6), got {cloud.shape}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    rows = np.empty(cloud.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                           ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rows = np.empty(
+        cloud.shape[0],
+        dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")],
+    )
     for i, name in enumerate(("x", "y", "z")):
         rows[name] = cloud[:, i]
     for i, name in enumerate(("red", "green", "blue")):

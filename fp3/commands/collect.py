@@ -86,17 +86,23 @@ def main(config: Config) -> int:
     from robot.paths import check_output_dir
 
     if not (math.isfinite(config.scripted_speed) and config.scripted_speed > 0):
-        print(f"fp3 collect: --scripted-speed must be > 0 (2 = twice as fast), got {config.scripted_speed}",
-              file=sys.stderr)
+        print(
+            f"fp3 collect: --scripted-speed must be > 0 (2 = twice as fast), got {config.scripted_speed}",
+            file=sys.stderr,
+        )
         return 2
     if config.max_attempts_per_scene is not None and config.max_attempts_per_scene < 1:
-        print(f"fp3 collect: --max-attempts-per-scene must be >= 1, got {config.max_attempts_per_scene}",
-              file=sys.stderr)
+        print(
+            f"fp3 collect: --max-attempts-per-scene must be >= 1, got {config.max_attempts_per_scene}",
+            file=sys.stderr,
+        )
         return 2
     check_output_dir(config.root, option="--root")
     if config.teleop == "scripted" and config.robot != "sim":
-        print("fp3 collect: --teleop scripted picks the twin's object from ground truth; use it with --robot sim",
-              file=sys.stderr)
+        print(
+            "fp3 collect: --teleop scripted picks the twin's object from ground truth; use it with --robot sim",
+            file=sys.stderr,
+        )
         return 2
     operator = config.operator or getpass.getuser()
     # every clip is recorded per step (action/safety_clipped); one log line per tick would bury the prompts
@@ -126,13 +132,19 @@ def main(config: Config) -> int:
                 from teleop.experts import task_backend_and_expert
 
                 task_pair = task_backend_and_expert(
-                    plan, width=config.width, height=config.height, seed=config.seed, realtime=realtime,
+                    plan,
+                    width=config.width,
+                    height=config.height,
+                    seed=config.seed,
+                    realtime=realtime,
                     speed=config.scripted_speed,
                 )
             if task_pair is not None:
                 backend = task_pair[0]
             else:
-                backend = TwinBackend(width=config.width, height=config.height, seed=config.seed, realtime=realtime)
+                backend = TwinBackend(
+                    width=config.width, height=config.height, seed=config.seed, realtime=realtime
+                )
         else:
             backend = _franka_backend(config)
             if backend is None:
@@ -160,28 +172,46 @@ def main(config: Config) -> int:
             backend=backend,
             agent=agent,
             ui=ui,
-            config=SessionConfig(root=Path(config.root), operator=operator, teleop=config.teleop,
-                                 max_attempts_per_scene=max_attempts, progress=config.progress),
+            config=SessionConfig(
+                root=Path(config.root),
+                operator=operator,
+                teleop=config.teleop,
+                max_attempts_per_scene=max_attempts,
+                progress=config.progress,
+            ),
             on_tick=on_tick,
             should_stop=stop_requested.is_set,
         )
         session_ref.append(session)
-        print(f"[collect] {plan.task}: {plan.instruction!r}; {len(plan.scenes)} scenes x {plan.demos_per_scene} demos "
-              f"into {config.root} ({config.robot}, {config.teleop}, operator {operator})", flush=True)
+        print(
+            f"[collect] {plan.task}: {plan.instruction!r}; {len(plan.scenes)} scenes x {plan.demos_per_scene} demos "
+            f"into {config.root} ({config.robot}, {config.teleop}, operator {operator})",
+            flush=True,
+        )
         try:
             results = session.run()
         except KeyboardInterrupt:
-            signal.signal(signal.SIGINT, signal.SIG_DFL)  # a further Ctrl-C while reporting just ends the process
+            signal.signal(
+                signal.SIGINT, signal.SIG_DFL
+            )  # a further Ctrl-C while reporting just ends the process
             session.refresh_progress()
-            print("\n[collect] interrupted: every saved episode is intact; the demo in progress (if any) stays in "
-                  f"{Path(config.root) / '.incomplete'} and is recovered as a failure on the next run.", flush=True)
+            print(
+                "\n[collect] interrupted: every saved episode is intact; the demo in progress (if any) stays in "
+                f"{Path(config.root) / '.incomplete'} and is recovered as a failure on the next run.",
+                flush=True,
+            )
             print(session.progress_table(), flush=True)
             return 130
         kept = [r for r in results if not r.discarded]
-        print(f"[collect] this session: {len(kept)} saved ({sum(r.success for r in kept)} successes), "
-              f"{len(results) - len(kept)} discarded", flush=True)
+        print(
+            f"[collect] this session: {len(kept)} saved ({sum(r.success for r in kept)} successes), "
+            f"{len(results) - len(kept)} discarded",
+            flush=True,
+        )
         complete = all(p.done for p in session.progress.values())
-        print(f"[collect] plan {'complete' if complete else 'not complete yet: run the same command to resume'}")
+        print(
+            f"[collect] plan {'complete' if complete else 'not complete yet: run the same command to resume'}"
+        )
         return 0
     except RobotError as e:
         print(f"fp3 collect: {e}", file=sys.stderr)
@@ -239,7 +269,9 @@ def _start_viewer(config: Config, agent: Any, backend: Any, instruction: str) ->
             env.robot.safety.latch_stop("emergency stop pressed in the viewer")
         if isinstance(agent, BrowserTeleop):
             agent.end_episode(False)
-        print("[collect] EMERGENCY STOP pressed in the viewer: commands are refused until restart", flush=True)
+        print(
+            "[collect] EMERGENCY STOP pressed in the viewer: commands are refused until restart", flush=True
+        )
 
     viewer = LiveViewer(
         ViewerConfig(host=config.viewer_host, port=config.viewer_port, instruction=instruction),
@@ -249,8 +281,11 @@ def _start_viewer(config: Config, agent: Any, backend: Any, instruction: str) ->
         viewer.attach_teleop(agent)
     viewer.start()
     if isinstance(agent, BrowserTeleop):
-        print("[collect] browser teleop: open the viewer, drag the gizmo to move the gripper, the slider to "
-              "close it; end each demo with Success, Failure or Discard", flush=True)
+        print(
+            "[collect] browser teleop: open the viewer, drag the gizmo to move the gripper, the slider to "
+            "close it; end each demo with Success, Failure or Discard",
+            flush=True,
+        )
     return viewer
 
 
@@ -272,14 +307,22 @@ def _viewer_tick(viewer):
             stamps.clear()
         state["tick"] += 1
         stamps.append(time.monotonic_ns())  # the achieved wall-clock rate
-        hz = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9) if len(stamps) > 1 and stamps[-1] > stamps[0] else 0.0
+        hz = (
+            (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
+            if len(stamps) > 1 and stamps[-1] > stamps[0]
+            else 0.0
+        )
         message = getattr(agent, "status_message", "")
         if report.refused:
             message = f"safety: command refused ({report.refused}); holding"
         elif report.clipped and not message:
             message = f"safety: target clipped ({', '.join(report.clipped)})"
-        viewer.publish(ViewerFrame(observation=obs, status=ViewerStatus(
-            state="recording", control_hz=hz, tick=state["tick"], message=message)))
+        viewer.publish(
+            ViewerFrame(
+                observation=obs,
+                status=ViewerStatus(state="recording", control_hz=hz, tick=state["tick"], message=message),
+            )
+        )
 
     return on_tick
 
@@ -291,19 +334,28 @@ def _franka_backend(config: Config):
     from teleop.session import EnvBackend
 
     if not config.site:
-        print("fp3 collect --robot franka needs --site site.toml (the robot host and the cameras)", file=sys.stderr)
+        print(
+            "fp3 collect --robot franka needs --site site.toml (the robot host and the cameras)",
+            file=sys.stderr,
+        )
         return None
     from robot.site_config import load_site_config
 
     site = load_site_config(config.site)
     if site.calibration_file is None:
-        print(f"fp3 collect: {config.site} names no calibration file; run `fp3 calibrate` first", file=sys.stderr)
+        print(
+            f"fp3 collect: {config.site} names no calibration file; run `fp3 calibrate` first",
+            file=sys.stderr,
+        )
         return None
     try:
         from calibration.store import CalibrationStore
     except ImportError as e:
-        print(f"fp3 collect --robot franka: not available yet: the calibration store ({e}) that gives the "
-              "cameras' extrinsics is missing; nothing was done.", file=sys.stderr)
+        print(
+            f"fp3 collect --robot franka: not available yet: the calibration store ({e}) that gives the "
+            "cameras' extrinsics is missing; nothing was done.",
+            file=sys.stderr,
+        )
         return None
     mounts = CalibrationStore.load(site.calibration_file).mounts(serials=site.serials)
     env = RobotEnv(robot=site.make_robot(), cameras=site.make_cameras(), mounts=mounts)

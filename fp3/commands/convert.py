@@ -118,7 +118,10 @@ def main(config: Config) -> int:
             file=sys.stderr,
         )
     if config.frames not in FRAME_CHOICES:
-        print(f"fp3 convert: --frames must be one of {', '.join(FRAME_CHOICES)}, got {config.frames!r}", file=sys.stderr)
+        print(
+            f"fp3 convert: --frames must be one of {', '.join(FRAME_CHOICES)}, got {config.frames!r}",
+            file=sys.stderr,
+        )
         return 2
     if config.extrinsics_override:
         from fp3.data.errors import EpisodeFormatError

@@ -88,8 +88,10 @@ def main(config: Config) -> int:
             viewer.publish(viewer_frame(runner, record, obs, current))
 
     evaluation = Evaluation(eval_config, factory, policy_name=name, on_tick=on_tick)
-    print(f"[demo] {TASK}: {config.episodes} episode(s) in the training scenes, policy {name}, "
-          f"{config.mode} chunks, {'real time (15 Hz)' if config.realtime else 'as fast as possible'}")
+    print(
+        f"[demo] {TASK}: {config.episodes} episode(s) in the training scenes, policy {name}, "
+        f"{config.mode} chunks, {'real time (15 Hz)' if config.realtime else 'as fast as possible'}"
+    )
     t0 = time.perf_counter()
 
     def progress(r, i, total) -> None:
@@ -100,8 +102,11 @@ def main(config: Config) -> int:
             why = f" (the task's {evaluation.task.max_seconds:.0f} s limit)"
         else:
             why = f" ({r.end_state}: {r.message})" if r.message else f" ({r.end_state})"
-        print(f"[demo] episode {i}/{total} {r.scene_id} / {r.object_id}: "
-              f"{'SUCCESS' if r.success else 'failure'}, {r.ticks} ticks, {secs}{why}", flush=True)
+        print(
+            f"[demo] episode {i}/{total} {r.scene_id} / {r.object_id}: "
+            f"{'SUCCESS' if r.success else 'failure'}, {r.ticks} ticks, {secs}{why}",
+            flush=True,
+        )
 
     try:
         results = evaluation.run(progress=progress)
@@ -112,8 +117,10 @@ def main(config: Config) -> int:
         results = evaluation.results
         print("\n[demo] interrupted", file=sys.stderr)
     successes = sum(r.success for r in results)
-    print(f"[demo] success: {successes}/{len(results)} episodes ({TASK}, policy {name}, "
-          f"{time.perf_counter() - t0:.0f} s)")
+    print(
+        f"[demo] success: {successes}/{len(results)} episodes ({TASK}, policy {name}, "
+        f"{time.perf_counter() - t0:.0f} s)"
+    )
     if viewer is not None:
         _linger(viewer, config.linger)
     return 0
@@ -144,10 +151,15 @@ def _start_viewer(config: Config):  # noqa: ANN202 - viewer.server.LiveViewer
     from robot.sim.tasks import get_task
     from viewer.server import LiveViewer, ViewerConfig
 
-    viewer = LiveViewer(ViewerConfig(host=config.host, port=config.port, instruction=get_task(TASK).instruction))
+    viewer = LiveViewer(
+        ViewerConfig(host=config.host, port=config.port, instruction=get_task(TASK).instruction)
+    )
     viewer.start()
-    print(f"[demo] open {viewer.url} in a browser to watch the clouds, the robot and the predicted chunk; "
-          f"waiting up to {config.wait_for_browser:.0f} s for it to connect", flush=True)
+    print(
+        f"[demo] open {viewer.url} in a browser to watch the clouds, the robot and the predicted chunk; "
+        f"waiting up to {config.wait_for_browser:.0f} s for it to connect",
+        flush=True,
+    )
     deadline = time.monotonic() + config.wait_for_browser
     while time.monotonic() < deadline and not viewer.server.get_clients():
         time.sleep(0.2)

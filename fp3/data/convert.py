@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fp3.data.errors import OptionError
+from fp3.data.frames import FRAME_CHOICES, FrameMismatchError, StereoConfig
 from fp3.data.normalize import STATS_FILE, NormStats
 from fp3.data.processed import (
     ATTR_SETTINGS,
@@ -39,11 +40,10 @@ from fp3.data.processed import (
     write_manifest,
     write_processed,
 )
-from fp3.data.frames import FRAME_CHOICES, FrameMismatchError, StereoConfig
 from fp3.data.raw import RawEpisode, load_extrinsics_override
-from robot.episode import TRAJECTORY_FILE, find_episodes
 from fp3.data.sanity import check_values
 from fp3.perception.cloud import PerceptionConfig, cloud_from_depth
+from robot.episode import TRAJECTORY_FILE, find_episodes
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +97,9 @@ class ConvertSettings:
             import hashlib
 
             try:
-                d["extrinsics_override_sha1"] = hashlib.sha1(Path(self.extrinsics_override).read_bytes()).hexdigest()
+                d["extrinsics_override_sha1"] = hashlib.sha1(
+                    Path(self.extrinsics_override).read_bytes()
+                ).hexdigest()
             except OSError as e:
                 raise FileNotFoundError(f"--extrinsics-override {self.extrinsics_override}: {e}") from e
         return json.dumps(d, sort_keys=True)
@@ -132,7 +134,10 @@ class ConvertSummary:
             ),
         ]
         if self.sources:
-            out.append("frame sources (camera views): " + ", ".join(f"{k} {v}" for k, v in sorted(self.sources.items())))
+            out.append(
+                "frame sources (camera views): "
+                + ", ".join(f"{k} {v}" for k, v in sorted(self.sources.items()))
+            )
         out += [f"FAILED {p}: {r}" for p, r in self.failed]
         out += [f"FLAGGED {p}: {r}" for p, r in self.flagged]
         if self.manifest:
@@ -176,7 +181,9 @@ def _already_done(out: Path, settings_json: str) -> bool:
         return False
 
 
-def _override_for(episode: Path, ep: RawEpisode, table: dict[str, dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+def _override_for(
+    episode: Path, ep: RawEpisode, table: dict[str, dict[str, np.ndarray]]
+) -> dict[str, np.ndarray]:
     for key in ep.episode_keys:
         if key in table:
             return table[key]

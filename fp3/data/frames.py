@@ -31,6 +31,7 @@ import json
 import math
 import os
 from pathlib import Path
+
 import numpy as np
 import numpy.typing as npt
 
@@ -93,7 +94,9 @@ def depth_to_metres(depth: np.ndarray, units: str, *, what: str) -> np.ndarray:
     """``depth`` in ``units`` ("m" or "mm") as float32 metres, NaN where invalid (non-finite, <= 0, and the
     integer maximum of integer depth, the sensor's "no reading")."""
     if units not in DEPTH_UNITS:
-        raise EpisodeFormatError(f"{what}: unknown depth units {units!r} (expected one of {sorted(DEPTH_UNITS)})")
+        raise EpisodeFormatError(
+            f"{what}: unknown depth units {units!r} (expected one of {sorted(DEPTH_UNITS)})"
+        )
     d = np.asarray(depth)
     invalid = None
     if np.issubdtype(d.dtype, np.integer):
@@ -139,7 +142,11 @@ def align_to_steps(
         if not keys.size:
             break
         p = int(np.searchsorted(keys, v))
-        cands = [q for q in (p - 1, p) if 0 <= q < keys.size and abs(keys[q] - v) <= tolerance and by_stamp[keys[q]]]
+        cands = [
+            q
+            for q in (p - 1, p)
+            if 0 <= q < keys.size and abs(keys[q] - v) <= tolerance and by_stamp[keys[q]]
+        ]
         if cands:
             q = min(cands, key=lambda q: abs(keys[q] - v))
             out[t] = by_stamp[keys[q]].pop(0)
@@ -190,7 +197,12 @@ class StereoConfig:
 
 
 def stereo_depth(
-    left: np.ndarray, right: np.ndarray, *, K: npt.ArrayLike, baseline: float, config: StereoConfig = StereoConfig()
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    K: npt.ArrayLike,
+    baseline: float,
+    config: StereoConfig = StereoConfig(),
 ) -> np.ndarray:
     """Depth (H, W) float32 metres of the left image (NaN invalid) from a rectified pair and the left K.
 
@@ -216,7 +228,11 @@ def stereo_depth(
     n_disp = int(min(config.max_disparities, 16 * math.ceil(f * baseline / config.min_depth / 16)))
     n_disp = max(16, min(n_disp, 16 * ((gl.shape[1] - 1) // 16)))
     bs = config.block_size
-    mode = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh": cv2.STEREO_SGBM_MODE_HH}
+    mode = {
+        "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+        "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        "hh": cv2.STEREO_SGBM_MODE_HH,
+    }
     sgbm = cv2.StereoSGBM_create(
         minDisparity=0,
         numDisparities=n_disp,
@@ -386,9 +402,13 @@ class RgbdSource(FrameSource):
         rgb = np.asarray(self.f["rgb"][index])
         depth = depth_to_metres(np.asarray(self.f["depth"][index]), self.units, what=str(self.path))
         if depth.shape != rgb.shape[:2]:
-            raise EpisodeFormatError(f"{self.path}: depth {depth.shape} and rgb {rgb.shape[:2]} differ in size")
+            raise EpisodeFormatError(
+                f"{self.path}: depth {depth.shape} and rgb {rgb.shape[:2]} differ in size"
+            )
         size = (rgb.shape[1], rgb.shape[0])
-        return FrameData(rgb, depth, scale_intrinsics(K, from_size=K_size or size, to_size=size, what=str(self.path)))
+        return FrameData(
+            rgb, depth, scale_intrinsics(K, from_size=K_size or size, to_size=size, what=str(self.path))
+        )
 
     def close(self) -> None:
         if self.f.id.valid:
@@ -433,7 +453,10 @@ class Mp4DepthSource(FrameSource):
         K_rgb = scale_intrinsics(K, from_size=K_size or rgb_size, to_size=rgb_size, what=str(self.video_path))
         if (rgb.shape[1], rgb.shape[0]) != dsize:
             K_rgb = scale_intrinsics(
-                K_rgb, from_size=(rgb.shape[1], rgb.shape[0]), to_size=dsize, what=f"{p} against {self.video_path}"
+                K_rgb,
+                from_size=(rgb.shape[1], rgb.shape[0]),
+                to_size=dsize,
+                what=f"{p} against {self.video_path}",
             )
             rgb = cv2.resize(rgb, dsize, interpolation=cv2.INTER_AREA)
         return FrameData(rgb, depth, K_rgb)
@@ -452,7 +475,9 @@ class StereoMp4Source(FrameSource):
         self.video_path = episode / MP4_DIR / f"{serial}-stereo.mp4"
         self.video = VideoReader(self.video_path)
         if self.video.width % 2:
-            raise EpisodeFormatError(f"{self.video_path}: odd width {self.video.width} for a side-by-side pair")
+            raise EpisodeFormatError(
+                f"{self.video_path}: odd width {self.video.width} for a side-by-side pair"
+            )
         self.n_frames = self.video.n_frames
         self.baseline = baseline
         self.config = config
@@ -465,7 +490,9 @@ class StereoMp4Source(FrameSource):
         sbs = self.video.read(index)
         w = sbs.shape[1] // 2
         left, right = sbs[:, :w], sbs[:, w:]
-        K_img = scale_intrinsics(K, from_size=K_size or (w, sbs.shape[0]), to_size=(w, sbs.shape[0]), what=str(self.video_path))
+        K_img = scale_intrinsics(
+            K, from_size=K_size or (w, sbs.shape[0]), to_size=(w, sbs.shape[0]), what=str(self.video_path)
+        )
         depth = stereo_depth(left, right, K=K_img, baseline=self.baseline, config=self.config)
         return FrameData(np.ascontiguousarray(left), depth, K_img)
 
@@ -585,7 +612,9 @@ def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray) -> None:
         raise OSError(f"cannot write {path}")
 
 
-def write_video(path: str | os.PathLike, frames_rgb: list[np.ndarray] | np.ndarray, *, fps: float = 15.0) -> None:
+def write_video(
+    path: str | os.PathLike, frames_rgb: list[np.ndarray] | np.ndarray, *, fps: float = 15.0
+) -> None:
     """Write RGB frames as an MP4 (``mp4v``, what DROID's svo2mp4 uses): tests and tools."""
     import cv2
 
@@ -598,4 +627,3 @@ def write_video(path: str | os.PathLike, frames_rgb: list[np.ndarray] | np.ndarr
     for fr in frames:
         vw.write(cv2.cvtColor(np.ascontiguousarray(fr), cv2.COLOR_RGB2BGR))
     vw.release()
-

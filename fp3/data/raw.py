@@ -17,30 +17,30 @@ import numpy as np
 
 from robot.episode import (
     CAMERA_TYPE_EXTERIOR,
-    camera_type_of,
     CAMERA_TYPE_WRIST,
-    CameraSpec,
-    droid6_to_pose,
-    droid_action_rows,
     DROID_MAX_GRIPPER_DELTA,
     DROID_MAX_JOINT_DELTA,
     DROID_MAX_LIN_DELTA,
     DROID_MAX_ROT_DELTA,
-    EpisodeMetadata,
     EXTRA_EXTERIOR_PREFIX,
-    find_episodes,
     INCOMPLETE_DIR,
-    incomplete_episodes,
-    panda_fk_jacobian,
-    pose_to_droid6,
-    RawEpisodeWriter,
-    recover_episode,
     RGBD_DIR,
     ROLE_TO_CAMERA_TYPE,
     STEPS_KEY,
     SVO_DIR,
     TRAJECTORY_FILE,
     WRITER_VERSION,
+    CameraSpec,
+    EpisodeMetadata,
+    RawEpisodeWriter,
+    camera_type_of,
+    droid6_to_pose,
+    droid_action_rows,
+    find_episodes,
+    incomplete_episodes,
+    panda_fk_jacobian,
+    pose_to_droid6,
+    recover_episode,
 )
 from robot.errors import EpisodeFormatError
 
@@ -78,6 +78,7 @@ __all__ = [
     "read_metadata",
     "recover_episode",
 ]
+
 
 @dataclasses.dataclass(frozen=True)
 class RawFrame:
@@ -123,7 +124,9 @@ def load_extrinsics_override(path: str | os.PathLike) -> dict[str, dict[str, np.
     except (OSError, ValueError) as e:
         raise EpisodeFormatError(f"{p}: cannot read the extrinsics override ({e})") from e
     if not isinstance(data, dict):
-        raise EpisodeFormatError(f"{p}: the extrinsics override must be a JSON object {{episode: {{serial: pose}}}}")
+        raise EpisodeFormatError(
+            f"{p}: the extrinsics override must be a JSON object {{episode: {{serial: pose}}}}"
+        )
     out: dict[str, dict[str, np.ndarray]] = {}
     for episode, per_serial in data.items():
         if not isinstance(per_serial, dict):
@@ -225,7 +228,9 @@ class RawEpisode:
         return "cartesian_position" if "action/cartesian_position" in self._f else "joint_position"
 
     def _read_length(self) -> int:
-        base = "action/cartesian_position" if "action/cartesian_position" in self._f else "action/joint_position"
+        base = (
+            "action/cartesian_position" if "action/cartesian_position" in self._f else "action/joint_position"
+        )
         if base not in self._f:
             raise EpisodeFormatError(
                 f"{self.file_path}: missing key 'action/cartesian_position' (and no 'action/joint_position' to "
@@ -256,7 +261,7 @@ class RawEpisode:
             wrist = [by_role["wrist"]] if "wrist" in by_role else []
             extra = sorted(
                 (r for r in by_role if r.startswith(EXTRA_EXTERIOR_PREFIX)),
-                key=lambda r: int(r[len(EXTRA_EXTERIOR_PREFIX):]),
+                key=lambda r: int(r[len(EXTRA_EXTERIOR_PREFIX) :]),
             )
             exterior = [by_role[r] for r in (["third_person"] if "third_person" in by_role else []) + extra]
         elif "observation/camera_type" in self._f:
@@ -417,7 +422,9 @@ class RawEpisode:
         if right is None:
             return None
         serial = self._serial(role)
-        left = droid6_to_pose(self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6))
+        left = droid6_to_pose(
+            self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6)
+        )
         what = f"{self.file_path} {serial}"
         return float(np.median([stereo_baseline(left[t], right[t], what=what) for t in range(self.length)]))
 
@@ -475,11 +482,17 @@ class RawEpisode:
                 frame_stamps = src.frame_stamps
             if name == "svo":
                 # the SDK's stamps are only known frame by frame: frame t is read for step t and checked there
-                self._alignment[serial] = align_to_steps(None, None, n_steps=self.length, n_frames=src.n_frames)
+                self._alignment[serial] = align_to_steps(
+                    None, None, n_steps=self.length, n_frames=src.n_frames
+                )
                 self._alignment[serial] = (self._alignment[serial][0], "timestamps (checked per frame)")
             else:
                 self._alignment[serial] = align_to_steps(
-                    stamps, frame_stamps, n_steps=self.length, n_frames=src.n_frames, tolerance=src.stamp_tolerance
+                    stamps,
+                    frame_stamps,
+                    n_steps=self.length,
+                    n_frames=src.n_frames,
+                    tolerance=src.stamp_tolerance,
                 )
         return src
 

@@ -91,7 +91,9 @@ class EvalConfig:
                 "would be in one scene; lower --trials-per-scene"
             )
         if self.max_seconds is not None and not self.max_seconds > 0:
-            raise ConfigError(f"eval: max_seconds must be > 0 (or unset for the task's), got {self.max_seconds}")
+            raise ConfigError(
+                f"eval: max_seconds must be > 0 (or unset for the task's), got {self.max_seconds}"
+            )
         if self.width < 1 or self.height < 1:
             raise ConfigError(f"eval: width and height must be >= 1, got {self.width} x {self.height}")
 

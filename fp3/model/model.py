@@ -259,7 +259,9 @@ class FP3Model(nn.Module):
             B = context.shape[0]
         if noise is None:
             dev = next(self.parameters()).device
-            noise = torch.randn((B, cfg.pred_horizon, cfg.action_dim), device=dev, dtype=self.dtype, generator=generator)
+            noise = torch.randn(
+                (B, cfg.pred_horizon, cfg.action_dim), device=dev, dtype=self.dtype, generator=generator
+            )
         if reencode_each_step:
             return self.sampler(num_inference_steps).run(lambda x, t: self.denoiser(x, t, tokens), noise)
         return self.sample_from_context(context, noise, num_inference_steps=num_inference_steps)

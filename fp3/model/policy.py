@@ -113,8 +113,12 @@ class FP3Policy:
         self._runner: ChunkRunner | None = None
         if inference is not None:
             if bf16 is not None or compile or cuda_graph:
-                raise ValueError("give either inference=InferenceConfig(...) or bf16/compile/cuda_graph, not both")
-            self._runner = ChunkRunner(self.model, config=inference, num_inference_steps=self.num_inference_steps)
+                raise ValueError(
+                    "give either inference=InferenceConfig(...) or bf16/compile/cuda_graph, not both"
+                )
+            self._runner = ChunkRunner(
+                self.model, config=inference, num_inference_steps=self.num_inference_steps
+            )
 
     @classmethod
     def from_checkpoint(

@@ -16,8 +16,8 @@ from __future__ import annotations
 import contextlib
 
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 from torch.overrides import TorchFunctionMode
 
 from fp3.model.config import ConfigError, PointEncoderConfig
@@ -67,7 +67,9 @@ def group_points(pc: torch.Tensor, num_group: int, group_size: int, *, skip_near
     """FPS centres (B, G, 3) and kNN groups (B, G, M, 6) of ``pc`` (B, N, 6): xyz relative to the centre, rgb as is."""
     with torch.autocast(pc.device.type, enabled=False):  # bf16 distances would pick the wrong neighbours
         # float32 at least (bf16 in), float64 kept (the exactness tests)
-        return _group_points(pc.to(torch.promote_types(pc.dtype, torch.float32)), num_group, group_size, skip_near_origin)
+        return _group_points(
+            pc.to(torch.promote_types(pc.dtype, torch.float32)), num_group, group_size, skip_near_origin
+        )
 
 
 def _group_points(pc: torch.Tensor, num_group: int, group_size: int, skip_near_origin: bool):

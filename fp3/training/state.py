@@ -131,7 +131,9 @@ def check_out(out: str | os.PathLike, *, resume: bool, overwrite: bool) -> None:
     for parent in p.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise CheckpointStateError(f"--out {p}: {parent} is a file, so no folder can be made under it")
+                raise CheckpointStateError(
+                    f"--out {p}: {parent} is a file, so no folder can be made under it"
+                )
             if not os.access(parent, os.W_OK | os.X_OK):
                 raise CheckpointStateError(f"--out {p}: {parent} is not writable")
             break

@@ -50,5 +50,7 @@ def set_cpu_threads(requested: int = 0) -> int:
     n = pick_cpu_threads(requested)
     torch.set_num_threads(n)
     how = "as asked" if requested or os.environ.get("OMP_NUM_THREADS") else "from the load average"
-    log.info("training on %d CPU thread(s) (%s; %d usable cores; --threads N to choose)", n, how, usable_cores())
+    log.info(
+        "training on %d CPU thread(s) (%s; %d usable cores; --threads N to choose)", n, how, usable_cores()
+    )
     return n

@@ -31,9 +31,13 @@ class SimCameraConfig:
 
     def __post_init__(self) -> None:
         if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
-            raise ConfigError(f"camera resolution must be within 16..4096 pixels, got {self.width}x{self.height}")
+            raise ConfigError(
+                f"camera resolution must be within 16..4096 pixels, got {self.width}x{self.height}"
+            )
         if not 0 < self.min_depth < self.max_depth:
-            raise ConfigError(f"camera depth range must satisfy 0 < min < max, got {self.min_depth}..{self.max_depth}")
+            raise ConfigError(
+                f"camera depth range must satisfy 0 < min < max, got {self.min_depth}..{self.max_depth}"
+            )
 
 
 class SimCamera(Camera):
@@ -46,7 +50,10 @@ class SimCamera(Camera):
         self.config = config
         self._rng = np.random.default_rng(config.seed)
         world.model.camera(camera)  # fail early on an unknown name
-        if config.width > world.model.vis.global_.offwidth or config.height > world.model.vis.global_.offheight:
+        if (
+            config.width > world.model.vis.global_.offwidth
+            or config.height > world.model.vis.global_.offheight
+        ):
             raise ConfigError(
                 f"{self.name}: {config.width}x{config.height} exceeds the twin's offscreen buffer "
                 f"{world.model.vis.global_.offwidth}x{world.model.vis.global_.offheight}; raise "

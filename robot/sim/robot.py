@@ -7,9 +7,9 @@ import logging
 import numpy as np
 
 from robot import panda
+from robot.kinematics import IKConfig, PandaKinematics
 from robot.robot import Robot
 from robot.safety import SafetyConfig
-from robot.kinematics import IKConfig, PandaKinematics
 from robot.sim.world import SimWorld
 from robot.types import Action, RobotState
 

@@ -85,11 +85,13 @@ class SceneConfig:
                 )
 
 
-def look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
     """MuJoCo camera orientation (w, x, y, z) at ``eye`` looking at ``target``.
 
     A MuJoCo camera looks along its -z axis with +y up, so its axes are x = right, y = up, z = backward.
+    ``up`` is the world direction that appears up in the image (default +z).
     """
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float)
     forward = np.asarray(target, float) - np.asarray(eye, float)
     forward /= np.linalg.norm(forward)
     right = np.cross(forward, up)
@@ -161,10 +163,18 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
         spec.delete(spec.camera(name))
 
     world = spec.worldbody
-    world.add_light(name="key", pos=[0.4, -0.6, 2.0], dir=[0, 0.3, -1], diffuse=[0.7, 0.7, 0.7], castshadow=False)
-    world.add_light(name="fill", pos=[1.2, 0.8, 1.5], dir=[-0.6, -0.4, -1], diffuse=[0.35, 0.35, 0.35], castshadow=False)
+    world.add_light(
+        name="key", pos=[0.4, -0.6, 2.0], dir=[0, 0.3, -1], diffuse=[0.7, 0.7, 0.7], castshadow=False
+    )
+    world.add_light(
+        name="fill", pos=[1.2, 0.8, 1.5], dir=[-0.6, -0.4, -1], diffuse=[0.35, 0.35, 0.35], castshadow=False
+    )
     world.add_geom(
-        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.01], pos=[0, 0, -0.75], rgba=[0.3, 0.32, 0.35, 1]
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[3, 3, 0.01],
+        pos=[0, 0, -0.75],
+        rgba=[0.3, 0.32, 0.35, 1],
     )
     tx, ty = config.table_size
     world.add_geom(
@@ -175,7 +185,9 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
         rgba=list(config.table_rgba),
         friction=[1.0, 0.005, 0.0001],
     )
-    ball = world.add_body(name="ball", pos=[config.ball_position[0], config.ball_position[1], config.ball_radius])
+    ball = world.add_body(
+        name="ball", pos=[config.ball_position[0], config.ball_position[1], config.ball_radius]
+    )
     ball.add_freejoint(name="ball")
     ball.add_geom(
         name="ball",

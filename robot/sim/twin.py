@@ -11,18 +11,21 @@ import numpy as np
 
 from robot.env import EnvConfig, RobotEnv
 from robot.geometry import FloatArray, invert_pose
+from robot.kinematics import IKConfig
 from robot.mounts import CameraMount
 from robot.safety import SafetyConfig
 from robot.sim.camera import SimCamera, SimCameraConfig
 from robot.sim.depth_noise import DepthNoiseConfig
-from robot.kinematics import IKConfig
 from robot.sim.robot import SimRobot
 from robot.sim.scene import THIRD_PERSON_CAMERA, WRIST_CAMERA, SceneConfig, build_spec
 from robot.sim.world import SimWorld
 from robot.types import CameraRole
 
 #: The MuJoCo camera that stands in for each role.
-CAMERA_NAMES: dict[CameraRole, str] = {CameraRole.THIRD_PERSON: THIRD_PERSON_CAMERA, CameraRole.WRIST: WRIST_CAMERA}
+CAMERA_NAMES: dict[CameraRole, str] = {
+    CameraRole.THIRD_PERSON: THIRD_PERSON_CAMERA,
+    CameraRole.WRIST: WRIST_CAMERA,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +121,10 @@ class Twin:
         }
 
     def env(
-        self, *, mounts: dict[CameraRole, CameraMount] | None = None, roles: tuple[CameraRole, ...] | None = None
+        self,
+        *,
+        mounts: dict[CameraRole, CameraMount] | None = None,
+        roles: tuple[CameraRole, ...] | None = None,
     ) -> RobotEnv:
         """A ``RobotEnv`` over this twin (true extrinsics unless ``mounts`` is given, e.g. from a calibration)."""
         cameras = [c for c in self.cameras if roles is None or c.role in roles]

@@ -134,7 +134,11 @@ class SimWorld:
         """
         renderer = self._renderer(width, height)
         renderer.update_scene(self.data, camera=camera)
-        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
+        for flag in (
+            mujoco.mjtRndFlag.mjRND_SHADOW,
+            mujoco.mjtRndFlag.mjRND_REFLECTION,
+            mujoco.mjtRndFlag.mjRND_SKYBOX,
+        ):
             renderer.scene.flags[flag] = 0
         gl, ctx, rect = renderer._gl_context, renderer._mjr_context, renderer._rect  # noqa: SLF001 (pinned mujoco)
         if gl is not None:

@@ -29,7 +29,9 @@ def _check_address(address: Any) -> None:
         return
     host = address[0] if isinstance(address, tuple) and address else address
     if host not in LOOPBACK:
-        raise NonLoopbackSocketError(f"test tried to use the address {address!r}; tests talk only to 127.0.0.1")
+        raise NonLoopbackSocketError(
+            f"test tried to use the address {address!r}; tests talk only to 127.0.0.1"
+        )
 
 
 @pytest.fixture

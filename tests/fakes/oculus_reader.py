@@ -66,7 +66,10 @@ def format_message(transforms: dict[str, np.ndarray], buttons: dict) -> str:
 
     The APK sends a hand's buttons only with that hand's pose: without ``'l'`` there is no left-hand part.
     """
-    t = "|".join(f"{k}:" + " ".join(f"{v:.9g}" for v in np.asarray(T, float).reshape(16)) for k, T in transforms.items())
+    t = "|".join(
+        f"{k}:" + " ".join(f"{v:.9g}" for v in np.asarray(T, float).reshape(16))
+        for k, T in transforms.items()
+    )
     right = ["R"] + [k for k in ("A", "B", "RThU", "RJ", "RG", "RTr") if buttons.get(k)]
     for k in ("rightJS", "rightTrig", "rightGrip"):
         if k in buttons:

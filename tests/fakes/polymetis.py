@@ -76,7 +76,9 @@ class _InactiveRpcError(RpcError):
     """``grpc._channel._InactiveRpcError``, what a failed call on a channel raises: ``code()`` and ``details()``."""
 
     def __init__(self, code: StatusCode, details: str) -> None:
-        super().__init__(f"<_InactiveRpcError of RPC that terminated with: status = {code.name}, details = \"{details}\">")
+        super().__init__(
+            f'<_InactiveRpcError of RPC that terminated with: status = {code.name}, details = "{details}">'
+        )
         self._code = code
         self._details = details
 
@@ -231,8 +233,15 @@ class FakeRobotServer(_FaultSwitches):
         client_gave_up: the robot client exhausted its recovery attempts and sends nothing more.
     """
 
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 50051, q0: Any = None,
-                 version: str = __version__, clock: Callable[[], int] | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 50051,
+        q0: Any = None,
+        version: str = __version__,
+        clock: Callable[[], int] | None = None,
+    ) -> None:
         self.host, self.port = host, port
         self._init_faults(clock)
         self.metadata = RobotClientMetadata(polymetis_version=version)
@@ -328,8 +337,14 @@ class FakeGripperServer(_FaultSwitches):
     the client runs.
     """
 
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 50052, max_width: float = 0.085,
-                 clock: Callable[[], int] | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 50052,
+        max_width: float = 0.085,
+        clock: Callable[[], int] | None = None,
+    ) -> None:
         self.host, self.port = host, port
         self._init_faults(clock)
         self.metadata = GripperMetadata(max_width=max_width)
@@ -359,8 +374,11 @@ class FakeGripperServer(_FaultSwitches):
         self.reads_fail = failing
 
     def _grasped(self) -> bool:
-        return self.object_width is not None and self.width <= self.object_width + 1e-9 and (
-            self._applied_cmd is not None and self._applied_cmd["width"] < self.object_width)
+        return (
+            self.object_width is not None
+            and self.width <= self.object_width + 1e-9
+            and (self._applied_cmd is not None and self._applied_cmd["width"] < self.object_width)
+        )
 
     def _advance(self) -> None:
         """One cycle of the Robotiq client: apply a new command, read the gripper, push the state."""
@@ -375,9 +393,12 @@ class FakeGripperServer(_FaultSwitches):
         now = self.clock()
         if not self.reads_fail:
             self._read_width = self.width
-        self._cache = GripperState(timestamp=Timestamp(seconds=now // 1_000_000_000, nanos=now % 1_000_000_000),
-                                   width=self._read_width, is_grasped=self._grasped(),
-                                   error_code=1 if self.reads_fail else 0)
+        self._cache = GripperState(
+            timestamp=Timestamp(seconds=now // 1_000_000_000, nanos=now % 1_000_000_000),
+            width=self._read_width,
+            is_grasped=self._grasped(),
+            error_code=1 if self.reads_fail else 0,
+        )
 
 
 # The client API ----------------------------------------------------------------------------------
@@ -386,12 +407,15 @@ class FakeGripperServer(_FaultSwitches):
 class BaseRobotInterface:
     """As fairo's: connects and fetches the metadata in the constructor."""
 
-    def __init__(self, ip_address: str = "localhost", port: int = 50051, enforce_version: bool = True) -> None:
+    def __init__(
+        self, ip_address: str = "localhost", port: int = 50051, enforce_version: bool = True
+    ) -> None:
         self._server: FakeRobotServer = _lookup(ip_address, port, FakeRobotServer)
         self._server._rpc("GetRobotClientMetadata")
         if self._server.client_gave_up:
-            raise _InactiveRpcError(StatusCode.CANCELLED,
-                                    "Robot context not valid when calling GetRobotClientMetadata!")
+            raise _InactiveRpcError(
+                StatusCode.CANCELLED, "Robot context not valid when calling GetRobotClientMetadata!"
+            )
         self.metadata = self._server.metadata
         if enforce_version:
             assert __version__ == self.metadata.polymetis_version, (
@@ -406,10 +430,14 @@ class BaseRobotInterface:
         self._server._rpc("GetEpisodeInterval")
         return self._server.policy is not None
 
-    def terminate_current_policy(self, return_log: bool = True, timeout: float | None = None) -> list[RobotState]:
+    def terminate_current_policy(
+        self, return_log: bool = True, timeout: float | None = None
+    ) -> list[RobotState]:
         self._server._rpc("TerminateController")
         if self._server.policy is None:
-            raise _InactiveRpcError(StatusCode.CANCELLED, "Tried to terminate controller with no controller running.")
+            raise _InactiveRpcError(
+                StatusCode.CANCELLED, "Tried to terminate controller with no controller running."
+            )
         self._server.policy = None
         self._server.commands.append(("terminate_current_policy", None))
         return [] if return_log else None  # type: ignore[return-value]
@@ -421,15 +449,20 @@ class BaseRobotInterface:
             params = _load_params(blob)
             self._server.loaded_blobs += 1
             if self._server.policy is None:
-                raise _InactiveRpcError(StatusCode.CANCELLED,
-                                        "Tried to perform a controller update with no controller running.")
+                raise _InactiveRpcError(
+                    StatusCode.CANCELLED, "Tried to perform a controller update with no controller running."
+                )
         except _InactiveRpcError as exc:
             raise _server_error(exc) from None
         if "joint_pos_desired" in params:
             q = params["joint_pos_desired"].detach().cpu().numpy().astype(np.float64)
             if q.shape != (7,):
-                raise _server_error(_InactiveRpcError(StatusCode.CANCELLED, "Failed to update controller: "
-                                                      f"joint_pos_desired has shape {q.shape}"))
+                raise _server_error(
+                    _InactiveRpcError(
+                        StatusCode.CANCELLED,
+                        f"Failed to update controller: joint_pos_desired has shape {q.shape}",
+                    )
+                )
             if self._server._reflex_at is not None:
                 # The server accepts it (the controller is RUNNING) but no robot client runs it.
                 self._server.commands.append(("ignored_update", q.copy()))
@@ -442,7 +475,9 @@ class BaseRobotInterface:
 class RobotInterface(BaseRobotInterface):
     """As fairo's ``RobotInterface``; ``ip_address``/``port``/``enforce_version`` go to the base."""
 
-    def __init__(self, time_to_go_default: float = 1.0, use_grav_comp: bool = True, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self, time_to_go_default: float = 1.0, use_grav_comp: bool = True, *args: Any, **kwargs: Any
+    ) -> None:
         super().__init__(*args, **kwargs)
         self.time_to_go_default = time_to_go_default
         self.use_grav_comp = use_grav_comp
@@ -461,16 +496,26 @@ class RobotInterface(BaseRobotInterface):
             self._server._rpc("SetController")
             if self._server._reflex_at is not None:
                 # SetController spins until the robot client's next ControlUpdate runs the new controller.
-                raise _InactiveRpcError(StatusCode.CANCELLED, "the robot client sends no ControlUpdate (reflex)")
+                raise _InactiveRpcError(
+                    StatusCode.CANCELLED, "the robot client sends no ControlUpdate (reflex)"
+                )
         except _InactiveRpcError as exc:
             raise _server_error(exc) from None
         self._server.policy = name
 
-    def start_joint_impedance(self, Kq: torch.Tensor | None = None, Kqd: torch.Tensor | None = None,
-                              adaptive: bool = True, **kwargs: Any) -> list[RobotState] | None:
+    def start_joint_impedance(
+        self,
+        Kq: torch.Tensor | None = None,
+        Kqd: torch.Tensor | None = None,
+        adaptive: bool = True,
+        **kwargs: Any,
+    ) -> list[RobotState] | None:
         self.get_joint_positions()
-        gains = {"Kq": self.Kq_default if Kq is None else Kq, "Kqd": self.Kqd_default if Kqd is None else Kqd,
-                 "adaptive": adaptive}
+        gains = {
+            "Kq": self.Kq_default if Kq is None else Kq,
+            "Kqd": self.Kqd_default if Kqd is None else Kqd,
+            "adaptive": adaptive,
+        }
         self._send_torch_policy("hybrid_joint_impedance" if adaptive else "joint_impedance")
         self._server.policy_gains = gains
         self._server.commands.append(("start_joint_impedance", gains))
@@ -479,13 +524,21 @@ class RobotInterface(BaseRobotInterface):
     def update_desired_joint_positions(self, positions: torch.Tensor) -> int:
         return self.update_current_policy({"joint_pos_desired": positions})
 
-    def move_to_joint_positions(self, positions: torch.Tensor, time_to_go: float | None = None, delta: bool = False,
-                                Kq: torch.Tensor | None = None, Kqd: torch.Tensor | None = None,
-                                **kwargs: Any) -> list[RobotState]:
+    def move_to_joint_positions(
+        self,
+        positions: torch.Tensor,
+        time_to_go: float | None = None,
+        delta: bool = False,
+        Kq: torch.Tensor | None = None,
+        Kqd: torch.Tensor | None = None,
+        **kwargs: Any,
+    ) -> list[RobotState]:
         current = self.get_joint_positions()
         goal = torch.Tensor(positions) + (current if delta else 0)
         self._send_torch_policy("joint_trajectory")
-        self._server.commands.append(("move_to_joint_positions", (goal.numpy().astype(np.float64), time_to_go)))
+        self._server.commands.append(
+            ("move_to_joint_positions", (goal.numpy().astype(np.float64), time_to_go))
+        )
         # Blocking: the trajectory runs to the end, then the default controller holds the goal.
         self._server.q = goal.numpy().astype(np.float64)
         self._server.policy = None

@@ -38,7 +38,6 @@ from typing import Any
 
 import numpy as np
 
-
 #: What ``Camera.get_sdk_version()`` returns; tests set "5.4.0" for SDK 5 behaviour.
 SDK_VERSION = "4.0.8"
 
@@ -209,8 +208,14 @@ class MODEL(_Enum):
     ZED_XM = 5
 
     def __str__(self) -> str:  # sl.pyx: toString(<c_MODEL>...)
-        return {"ZED": "ZED", "ZED_M": "ZED Mini", "ZED2": "ZED 2", "ZED2i": "ZED 2i", "ZED_X": "ZED X",
-                "ZED_XM": "ZED X Mini"}[self.name]
+        return {
+            "ZED": "ZED",
+            "ZED_M": "ZED Mini",
+            "ZED2": "ZED 2",
+            "ZED2i": "ZED 2i",
+            "ZED_X": "ZED X",
+            "ZED_XM": "ZED X Mini",
+        }[self.name]
 
     def __repr__(self) -> str:
         return str(self)
@@ -371,8 +376,14 @@ class InitParameters:
 
 
 class RuntimeParameters:
-    def __init__(self, enable_depth: bool = True, enable_fill_mode: bool = False, confidence_threshold: int = 100,
-                 texture_confidence_threshold: int = 100, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        enable_depth: bool = True,
+        enable_fill_mode: bool = False,
+        confidence_threshold: int = 100,
+        texture_confidence_threshold: int = 100,
+        **kwargs: Any,
+    ) -> None:
         self.enable_depth = enable_depth
         self.enable_fill_mode = enable_fill_mode
         self.confidence_threshold = confidence_threshold
@@ -380,9 +391,14 @@ class RuntimeParameters:
 
 
 class RecordingParameters:
-    def __init__(self, video_filename: str = "myRecording.svo",
-                 compression_mode: SVO_COMPRESSION_MODE = SVO_COMPRESSION_MODE.H264, target_framerate: int = 0,
-                 bitrate: int = 0, transcode_streaming_input: bool = False) -> None:
+    def __init__(
+        self,
+        video_filename: str = "myRecording.svo",
+        compression_mode: SVO_COMPRESSION_MODE = SVO_COMPRESSION_MODE.H264,
+        target_framerate: int = 0,
+        bitrate: int = 0,
+        transcode_streaming_input: bool = False,
+    ) -> None:
         self.video_filename = video_filename
         self.compression_mode = compression_mode
         self.target_framerate = target_framerate
@@ -408,8 +424,13 @@ class Mat:
 
 # The fake devices ---------------------------------------------------------------------------------
 
-_UNIT_PER_METRE = {UNIT.MILLIMETER: 1000.0, UNIT.CENTIMETER: 100.0, UNIT.METER: 1.0, UNIT.INCH: 1 / 0.0254,
-                   UNIT.FOOT: 1 / 0.3048}
+_UNIT_PER_METRE = {
+    UNIT.MILLIMETER: 1000.0,
+    UNIT.CENTIMETER: 100.0,
+    UNIT.METER: 1.0,
+    UNIT.INCH: 1 / 0.0254,
+    UNIT.FOOT: 1 / 0.3048,
+}
 
 
 class FakeZedDevice:
@@ -425,8 +446,15 @@ class FakeZedDevice:
         ``opened_with``: the InitParameters of the last ``open``.
     """
 
-    def __init__(self, serial: int, *, model: MODEL = MODEL.ZED2, wall_depth_m: float = 1.25,
-                 latency_s: float = 0.01, clock: Any = None) -> None:
+    def __init__(
+        self,
+        serial: int,
+        *,
+        model: MODEL = MODEL.ZED2,
+        wall_depth_m: float = 1.25,
+        latency_s: float = 0.01,
+        clock: Any = None,
+    ) -> None:
         self.serial = int(serial)
         self.model = model
         self.wall_depth_m = wall_depth_m
@@ -506,8 +534,14 @@ def reset() -> None:
 def _left_params(size: tuple[int, int]) -> CameraParameters:
     sx, sy = size[0] / 1280.0, size[1] / 720.0
     p = HD720_LEFT
-    return CameraParameters(fx=p["fx"] * sx, fy=p["fy"] * sy, cx=p["cx"] * sx, cy=p["cy"] * sy,
-                            disto=[0.0] * 5, image_size=Resolution(*size))
+    return CameraParameters(
+        fx=p["fx"] * sx,
+        fy=p["fy"] * sy,
+        cx=p["cx"] * sx,
+        cy=p["cy"] * sy,
+        disto=[0.0] * 5,
+        image_size=Resolution(*size),
+    )
 
 
 class Camera:
@@ -523,9 +557,17 @@ class Camera:
 
     @staticmethod
     def get_device_list() -> list[DeviceProperties]:
-        return [DeviceProperties(serial_number=d.serial, camera_model=d.model,
-                                 camera_state=CAMERA_STATE.NOT_AVAILABLE if d.in_use else CAMERA_STATE.AVAILABLE,
-                                 id=i, path=f"/dev/video{2 * i}") for i, d in enumerate(_DEVICES.values()) if d.plugged]
+        return [
+            DeviceProperties(
+                serial_number=d.serial,
+                camera_model=d.model,
+                camera_state=CAMERA_STATE.NOT_AVAILABLE if d.in_use else CAMERA_STATE.AVAILABLE,
+                id=i,
+                path=f"/dev/video{2 * i}",
+            )
+            for i, d in enumerate(_DEVICES.values())
+            if d.plugged
+        ]
 
     @staticmethod
     def get_sdk_version() -> str:
@@ -533,7 +575,9 @@ class Camera:
 
     def open(self, py_init: InitParameters | None = None) -> ERROR_CODE:
         init = py_init or InitParameters()
-        device = _DEVICES.get(init._serial) if init._serial is not None else next(iter(_DEVICES.values()), None)
+        device = (
+            _DEVICES.get(init._serial) if init._serial is not None else next(iter(_DEVICES.values()), None)
+        )
         if device is None or not device.plugged or device.refuse_open:
             return ERROR_CODE.CAMERA_NOT_DETECTED
         if device.in_use:
@@ -612,8 +656,13 @@ class Camera:
             return self._size
         return resolution.width, resolution.height
 
-    def retrieve_image(self, py_mat: Mat, view: VIEW = VIEW.LEFT, type: MEM = MEM.CPU,  # noqa: A002
-                       resolution: Resolution | None = None) -> ERROR_CODE:
+    def retrieve_image(
+        self,
+        py_mat: Mat,
+        view: VIEW = VIEW.LEFT,
+        type: MEM = MEM.CPU,  # noqa: A002
+        resolution: Resolution | None = None,
+    ) -> ERROR_CODE:
         self._require()
         if view is not VIEW.LEFT:
             return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
@@ -623,14 +672,21 @@ class Camera:
         py_mat._data = image
         return ERROR_CODE.SUCCESS
 
-    def retrieve_measure(self, py_mat: Mat, measure: MEASURE = MEASURE.DEPTH, type: MEM = MEM.CPU,  # noqa: A002
-                         resolution: Resolution | None = None) -> ERROR_CODE:
+    def retrieve_measure(
+        self,
+        py_mat: Mat,
+        measure: MEASURE = MEASURE.DEPTH,
+        type: MEM = MEM.CPU,  # noqa: A002
+        resolution: Resolution | None = None,
+    ) -> ERROR_CODE:
         device = self._require()
         if measure is not MEASURE.DEPTH:
             return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
         assert self._init is not None
         w, h = self._out_size(resolution)
-        depth = np.full((h, w), device.wall_depth_m * _UNIT_PER_METRE[self._init.coordinate_units], dtype=np.float32)
+        depth = np.full(
+            (h, w), device.wall_depth_m * _UNIT_PER_METRE[self._init.coordinate_units], dtype=np.float32
+        )
         # The SDK's invalid values: NaN (occlusion), +inf (too far), -inf (too close).
         depth[0, 0] = np.nan
         depth[0, 1] = np.inf
@@ -642,7 +698,9 @@ class Camera:
         if time_reference is TIME_REFERENCE.IMAGE:
             return Timestamp(self._image_ns)
         device = self._device
-        return Timestamp(device.clock() if device is not None and device.clock is not None else time.time_ns())
+        return Timestamp(
+            device.clock() if device is not None and device.clock is not None else time.time_ns()
+        )
 
     def get_camera_information(self, resizer: Resolution | None = None) -> CameraInformation:
         device = self._require()
@@ -650,9 +708,15 @@ class Camera:
         left = _left_params(size)
         right = dataclasses.replace(left)
         calib = CalibrationParameters(left_cam=left, right_cam=right)
-        config = CameraConfiguration(resolution=Resolution(*size), fps=float(self._fps),
-                                     calibration_parameters=calib, calibration_parameters_raw=calib)
-        return CameraInformation(serial_number=device.serial, camera_model=device.model, camera_configuration=config)
+        config = CameraConfiguration(
+            resolution=Resolution(*size),
+            fps=float(self._fps),
+            calibration_parameters=calib,
+            calibration_parameters_raw=calib,
+        )
+        return CameraInformation(
+            serial_number=device.serial, camera_model=device.model, camera_configuration=config
+        )
 
     def get_init_parameters(self) -> InitParameters:
         assert self._init is not None
