@@ -104,6 +104,34 @@ def test_raw_demo_shows_what_fp3_convert_writes(demos, tmp_path) -> None:
         done.close()
 
 
+def test_save_clouds_writes_what_the_viewer_shows(demos, tmp_path) -> None:
+    """``fp3 view --save-clouds`` writes one PLY per step and view, equal to the step's clouds as shown."""
+    from fp3.commands.view import Config, main
+    from fp3.data.replay import RawEpisodeReplay
+    from robot.cloud_io import read_cloud
+
+    root, (success_path, _) = demos
+    out = tmp_path / "clouds"
+    config = Config(
+        path=str(root), n_points=128, crop_min=(-1.0, -1.0, 0.01), save_clouds=str(out), save_clouds_every=5
+    )
+    assert main(config) == 0
+    files = sorted(out.rglob("*.ply"))
+    # the 6-step demo at steps 0 and 5, the 3-step one at step 0; two views each
+    assert len(files) == 2 * (2 + 1), files
+    (longer,) = [d for d in {f.parent for f in files} if len(list(d.glob("*.ply"))) == 4]  # the 6-step demo
+    raw = RawEpisodeReplay(success_path, perception=SMALL, perception_origin="test")
+    try:
+        for t in (0, 5):
+            shown = raw.step(t).clouds
+            for view, cloud in shown.items():
+                xyz, rgb = read_cloud(longer / f"step{t:06d}_{view}.ply")
+                np.testing.assert_array_equal(xyz, cloud[:, :3])
+                np.testing.assert_allclose(rgb, cloud[:, 3:], atol=1 / 255)
+    finally:
+        raw.close()
+
+
 def test_droid_episode_shows_what_fp3_convert_writes(tmp_path, svo_pyzed) -> None:  # noqa: F811
     from fp3.data.convert import ConvertSettings, convert_episode
     from fp3.data.replay import ProcessedEpisodeReplay, browse

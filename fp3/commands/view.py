@@ -15,12 +15,14 @@ Examples::
     fp3 view data/raw                                    # the demos of a collection, one after another
     fp3 view outputs/eval/clean_table-checkpoint         # why did a trial fail?
     fp3 view data/processed/manifest.json                # what training will read
+    fp3 view data/raw --save-clouds clouds/              # every step's clouds as PLY files, no server
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+from typing import Literal
 
 import tyro
 
@@ -49,6 +51,15 @@ class Config:
     """cloud point size (mm)"""
     max_seconds: float | None = None
     """serve this long, then exit (scripts and tests); default: until Ctrl-C"""
+    save_clouds: str = ""
+    """instead of serving: write the clouds shown (per step and view, base frame, m, rgb) of every listed
+    episode under this folder as SAVE_CLOUDS/<episode>/stepTTTTTT_<view>.<format>, then exit"""
+    save_clouds_format: Literal["ply", "pcd"] = "ply"
+    """file format of --save-clouds (any point-cloud tool opens both)"""
+    save_clouds_every: int = 1
+    """with --save-clouds: every this many steps (1: each one)"""
+    no_progress: bool = False
+    """with --save-clouds: no status line"""
 
 
 def perception_for(config: Config):
@@ -117,6 +128,49 @@ def build_viewer(config: Config):
     return viewer
 
 
+def save_clouds(config: Config) -> int:
+    """Write the clouds of every step (each ``save_clouds_every``-th) of every listed episode; returns how
+    many files were written. The clouds are exactly what the viewer shows for those steps."""
+    import re
+    from pathlib import Path
+
+    from fp3.data.replay import browse
+    from robot.cloud_io import require_open3d, write_cloud
+    from robot.progress import Progress
+
+    require_open3d()  # before any work: a missing open3d is one line, not an error after the first episode
+    perception, origin = perception_for(config)
+    found = browse(
+        config.path,
+        perception=perception,
+        perception_origin=origin,
+        frames=config.frames,
+        third_person=config.third_person,
+    )
+    out = Path(config.save_clouds)
+    written = 0
+    progress = Progress(
+        label="view", total=len(found.entries), unit="episodes", enabled=not config.no_progress
+    )
+    for entry in found.entries:
+        folder = out / re.sub(r"[^A-Za-z0-9._-]+", "_", entry.name).strip("_")
+        folder.mkdir(parents=True, exist_ok=True)
+        episode = entry.open()
+        try:
+            for t in range(0, episode.length, config.save_clouds_every):
+                for view, cloud in episode.step(t).clouds.items():
+                    if len(cloud):
+                        write_cloud(folder / f"step{t:06d}_{view}.{config.save_clouds_format}", cloud)
+                        written += 1
+        finally:
+            close = getattr(episode, "close", None)
+            if close is not None:
+                close()
+        progress.update(1, note=f"{written} files")
+    progress.close(f"{len(found.entries)} episode(s), {written} cloud files under {out}")
+    return written
+
+
 def main(config: Config) -> int:
     import signal
     import threading
@@ -137,6 +191,17 @@ def main(config: Config) -> int:
     if config.max_seconds is not None and not config.max_seconds > 0:
         print(f"fp3 view: --max-seconds must be > 0, got {config.max_seconds}", file=sys.stderr)
         return 2
+    if config.save_clouds:
+        from robot.paths import check_output_dir
+
+        if config.save_clouds_every < 1:
+            print(
+                f"fp3 view: --save-clouds-every must be >= 1, got {config.save_clouds_every}", file=sys.stderr
+            )
+            return 2
+        check_output_dir(config.save_clouds, option="--save-clouds")
+        save_clouds(config)
+        return 0
     viewer = build_viewer(config)
     stop = threading.Event()
     previous = None
