@@ -49,6 +49,8 @@ class Config:
     """with the viewer: seconds to wait for a browser to connect before the first episode"""
     linger: float | None = None
     """with the viewer: seconds to keep it open after the last episode (default: until Ctrl-C)"""
+    progress: bool = True
+    """a status line (episodes done, successes, ETA) on a terminal; --no-progress: none"""
 
 
 TASK = "clean_table"
@@ -93,8 +95,14 @@ def main(config: Config) -> int:
         f"{config.mode} chunks, {'real time (15 Hz)' if config.realtime else 'as fast as possible'}"
     )
     t0 = time.perf_counter()
+    from robot.progress import Progress
+
+    bar = Progress(label="demo", total=config.episodes, unit="episodes", enabled=config.progress)
+    successes = 0
 
     def progress(r, i, total) -> None:
+        nonlocal successes
+        successes += bool(r.success)
         secs = f"{r.sim_seconds:.1f} s" + ("" if config.realtime else f" in {r.wall_seconds:.1f} s wall")
         if r.success:
             why = ""
@@ -102,11 +110,11 @@ def main(config: Config) -> int:
             why = f" (the task's {evaluation.task.max_seconds:.0f} s limit)"
         else:
             why = f" ({r.end_state}: {r.message})" if r.message else f" ({r.end_state})"
-        print(
+        bar.write(
             f"[demo] episode {i}/{total} {r.scene_id} / {r.object_id}: "
-            f"{'SUCCESS' if r.success else 'failure'}, {r.ticks} ticks, {secs}{why}",
-            flush=True,
+            f"{'SUCCESS' if r.success else 'failure'}, {r.ticks} ticks, {secs}{why}"
         )
+        bar.set(i, note=f"{successes} succeeded")
 
     try:
         results = evaluation.run(progress=progress)
@@ -116,6 +124,7 @@ def main(config: Config) -> int:
     except KeyboardInterrupt:
         results = evaluation.results
         print("\n[demo] interrupted", file=sys.stderr)
+    bar.close(f"{len(results)}/{config.episodes} episodes run")
     successes = sum(r.success for r in results)
     print(
         f"[demo] success: {successes}/{len(results)} episodes ({TASK}, policy {name}, "
