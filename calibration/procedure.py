@@ -575,6 +575,7 @@ def calibrate(
     prior: FloatArray | None = None,
     max_scale_error: float = MAX_SCALE_ERROR,
     replace_lost_views: bool = True,
+    on_view: Callable[[View], None] | None = None,
 ) -> tuple[Collected, HandEyeResult]:
     """The whole procedure for one camera: move to the start pose, collect the views, solve and validate.
 
@@ -582,7 +583,8 @@ def calibrate(
     wrist camera; a few cm and degrees off is fine): with it the views pivot on the board's centre as the
     first detection places it, instead of on a fixed point of the flange. Lost views are replaced by others
     around the same pivot (``replace_lost_views``). The board's printed size is checked against the depth at
-    its corners; beyond ``max_scale_error`` the result is refused.
+    its corners; beyond ``max_scale_error`` the result is refused. ``on_view`` is called after each view (a
+    progress line).
     """
     board = board or BoardConfig()
     poses = poses or PoseSetConfig()
@@ -624,6 +626,7 @@ def calibrate(
         detect=detect,
         move=move,
         spares=candidates if replace_lost_views else None,
+        on_view=on_view,
     )
     try:
         result = solve_hand_eye(collected.pairs(), setup=setup, K=collected.K, config=solve)

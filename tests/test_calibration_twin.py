@@ -91,9 +91,13 @@ def test_cli_calibrates_the_wrist_camera_and_verify_agrees(third_person, twin, c
     rc = fp3_main(
         ["calibrate", "run", "--robot", "sim", "--camera", "wrist", "--views", "12", "--file", str(path)]
     )
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert rc == 0, out
     assert "ACCEPTED" in out and "saved the wrist calibration" in out
+    # the status line's summary (stderr is not a terminal here, so only the summary is printed)
+    views = re.search(r"\[calibrate\] (\d+) usable views of (\d+) tried", captured.err)
+    assert views and 10 <= int(views.group(1)) <= 12 <= int(views.group(2)), captured.err
     store = CalibrationStore.load(path)
     twin.reset()
     dp, dr = pose_error(store.entry(CameraRole.WRIST).T_parent_cam, twin.true_T_flange_cam())

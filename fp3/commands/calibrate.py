@@ -61,6 +61,8 @@ class Run(TwinPlacement):
     """the board"""
     views: int = 24
     """poses to visit"""
+    progress: bool = True
+    """a status line while the views are collected (usable views, ETA); --no-progress: none"""
     max_rotation: float = 0.35
     """largest flange rotation from the start pose (rad)"""
     method: str = "auto"
@@ -146,6 +148,24 @@ class Verify(TwinPlacement):
     """serve the fused cloud over the robot model in viser and wait for Ctrl-C"""
     port: int = 8080
     """viser port (bound to 127.0.0.1)"""
+
+
+class _ViewProgress:
+    """The status line of a calibration run: usable views of the plan's count, the views tried, an ETA."""
+
+    def __init__(self, cmd) -> None:  # noqa: ANN001 - Run or the real robot's options
+        from robot.progress import Progress
+
+        self._bar = Progress(label="calibrate", total=cmd.views, unit="usable views", enabled=cmd.progress)
+        self._tried = self._usable = 0
+
+    def on_view(self, view) -> None:  # noqa: ANN001 - calibration.procedure.View
+        self._tried += 1
+        self._usable += bool(view.ok)
+        self._bar.set(min(self._usable, self._bar.total), note=f"{self._tried} tried")
+
+    def close(self) -> None:
+        self._bar.close(f"{self._usable} usable views of {self._tried} tried")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,6 +302,7 @@ def _run_sim(cmd: Run) -> int:
                         position=position,
                         reachable=_reachable(twin),
                     )
+                bar = _ViewProgress(cmd)
                 collected, result = calibrate(
                     env,
                     role,
@@ -292,7 +313,9 @@ def _run_sim(cmd: Run) -> int:
                     move=move,
                     prior=prior,
                     max_scale_error=cmd.max_scale_error,
+                    on_view=bar.on_view,
                 )
+                bar.close()
             except CalibrationError as exc:
                 print(f"fp3 calibrate: {exc}", file=sys.stderr)
                 return REFUSED
@@ -453,6 +476,7 @@ def _run_real(cmd: Run) -> int:
     try:
         with env:
             start = env.robot.state().T_base_flange.copy()
+            bar = _ViewProgress(cmd)
             collected, result = calibrate(
                 env,
                 role,
@@ -463,7 +487,9 @@ def _run_real(cmd: Run) -> int:
                 move=move,
                 prior=None if cmd.prior_pose is None else pose_from_cartesian_position(cmd.prior_pose),
                 max_scale_error=cmd.max_scale_error,
+                on_view=bar.on_view,
             )
+            bar.close()
             move_to(env, start, move)  # back where the operator left it
     except (CalibrationError, RobotError) as exc:
         print(f"fp3 calibrate: {exc}", file=sys.stderr)
