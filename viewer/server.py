@@ -41,6 +41,9 @@ from viewer.queue import LatestQueue
 
 log = logging.getLogger(__name__)
 
+#: how long close() waits for the viewer thread (it can be in the one-off robot preparation)
+VIEWER_THREAD_JOIN_S = 60.0
+
 #: One tint per camera role (0-255), used when the colour mode is "tint".
 CAMERA_TINTS: dict[str, tuple[int, int, int]] = {
     CameraRole.THIRD_PERSON.value: (60, 140, 255),
@@ -275,7 +278,12 @@ class LiveViewer:
         self._running.clear()
         self.queue.close()
         if self._thread is not None:
-            self._thread.join(timeout=5.0)
+            # Wait for the thread even while it is still preparing the robot (the finger table steps MuJoCo's
+            # physics for ~9 simulated seconds): a daemon thread left inside MuJoCo when the interpreter exits
+            # segfaults the process (seen as exit status -11 from `fp3 view` stopped right after it started).
+            self._thread.join(timeout=VIEWER_THREAD_JOIN_S)
+            if self._thread.is_alive():
+                log.warning("viewer: its thread did not stop within %.0f s", VIEWER_THREAD_JOIN_S)
         if self.server is not None:
             self.server.stop()
             self.server = None
