@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import socket
 import threading
 import time
@@ -51,9 +52,14 @@ def test_fp3_run_scripted_prints_the_url_and_records_exact_sync_indices(
         home=False,
     )
     assert main(config) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert f"viewer: http://127.0.0.1:{port}" in out
     assert "episode: done, 24 ticks, 3 chunks" in out
+    # the status line's summary (stderr is no terminal here, so only the summary is printed)
+    assert re.search(
+        r"^\[run\] episode 1: done, 24 ticks at [\d.]+ Hz, 3 chunks, 0 held ticks, ", captured.err, re.M
+    )
     (folder,) = (tmp_path / "failure").glob("*/*")
     data = read_rollout(folder)
     np.testing.assert_array_equal(data["policy/chunk_index"], list(range(1, 9)) * 3)
@@ -123,10 +129,12 @@ def test_fp3_run_with_a_tiny_random_checkpoint(tmp_path: Path, capsys: pytest.Ca
         device="cpu",
         inference_timeout_s=30.0,
         save_clouds=str(tmp_path / "clouds"),
+        progress=False,
     )
     assert main(config) == 0, capsys.readouterr().err
     captured = capsys.readouterr()
     assert "zero language embedding" in captured.err
+    assert "[run] episode" not in captured.err  # --no-progress
     assert f"saved 4 clouds under {tmp_path / 'clouds'}" in captured.out
     (folder,) = (tmp_path / "rec" / "failure").glob("*/*")
     data = read_rollout(folder)

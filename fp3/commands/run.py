@@ -80,6 +80,9 @@ class Config(TwinPlacement):
     """sim: camera height (px)"""
     site_config: str = ""
     """franka: the site config (TOML) naming the robot host and the cameras"""
+    progress: bool = True
+    """a status line per episode (ticks, the loop's rate, chunks, held ticks) and its summary; --no-progress:
+    neither"""
 
 
 def main(config: Config) -> int:
@@ -181,6 +184,7 @@ def main(config: Config) -> int:
                 save_clouds=config.save_clouds or None,
                 save_clouds_format=config.save_clouds_format,
                 save_clouds_every=config.save_clouds_every,
+                progress=config.progress,
             )
             try:
                 session.serve(config.instruction, autostart=config.autostart, linger=config.linger)

@@ -18,6 +18,7 @@ from fp3.runner.loop import EpisodeResult, Runner, RunnerConfig, TickRecord
 from fp3.runner.recording import RolloutRecorder
 from robot.chunk import ChunkPolicy
 from robot.env import RobotEnv
+from robot.progress import Progress
 from robot.types import Observation
 
 log = logging.getLogger(__name__)
@@ -40,6 +41,8 @@ class RunSession:
             None saves none. A policy that is fed no clouds (the scripted one) leaves nothing to save.
         save_clouds_format: ``ply`` or ``pcd``.
         save_clouds_every: save the clouds of every this-many-th chunk (1: every chunk).
+        progress: a status line per episode on stderr (ticks of ``max_steps``, the loop's rate, chunks, held
+            ticks; redrawn on a terminal) and its summary when the episode ends; False prints neither.
     """
 
     def __init__(
@@ -56,6 +59,7 @@ class RunSession:
         save_clouds: str | Path | None = None,
         save_clouds_format: str = "ply",
         save_clouds_every: int = 1,
+        progress: bool = False,
     ) -> None:
         if save_clouds_format not in ("ply", "pcd"):
             raise ValueError(f"save_clouds_format must be ply or pcd, got {save_clouds_format!r}")
@@ -82,6 +86,9 @@ class RunSession:
         self.saved_clouds: list[Path] = []
         self._cloud_folder: Path | None = None
         self._last_saved_chunk = 0
+        self.progress = progress
+        self._bar: Progress | None = None
+        self._holds = 0
 
     # Controls ------------------------------------------------------------------------------------
 
@@ -128,12 +135,22 @@ class RunSession:
             self._cloud_folder = self.save_clouds / f"episode_{len(self.results):03d}"
             self._cloud_folder.mkdir(parents=True, exist_ok=True)
             self._last_saved_chunk = 0
+        self._bar = Progress(
+            label="run", total=self.runner.config.max_steps, unit="ticks", enabled=self.progress
+        )
+        self._holds = 0
         try:
             result = self.runner.run_episode(instruction)
         finally:
             if self._recorder is not None:
                 self.recordings.append(self._recorder.close())
                 self._recorder = None
+            bar, self._bar = self._bar, None
+        rate = result.ticks / bar.elapsed_s if bar.elapsed_s > 0 else 0.0
+        bar.close(
+            f"episode {len(self.results) + 1}: {result.state}, {result.ticks} ticks at {rate:.1f} Hz, "
+            f"{result.chunks} chunks, {result.holds} held ticks"
+        )
         self.results.append(result)
         log.info(
             "episode: %s after %d ticks, %d chunks, %d held ticks",
@@ -182,6 +199,13 @@ class RunSession:
             )
         if current is not None:
             self._save_chunk_clouds(current)
+        if self._bar is not None:
+            self._holds += bool(record.hold)
+            elapsed = self._bar.elapsed_s
+            rate = (record.tick + 1) / elapsed if elapsed > 0 else 0.0
+            self._bar.set(
+                record.tick + 1, note=f"{rate:.1f} Hz, chunk {record.newest_chunk_id}, {self._holds} held"
+            )
         if self.viewer is not None:
             self.viewer.publish(viewer_frame(self.runner, record, obs, current))
 
