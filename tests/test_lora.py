@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -82,15 +83,25 @@ def test_merged_equals_unmerged_including_the_tiny_trunks_attention():
 
 @pytest.mark.slow
 def test_finetune_trains_only_adapters_and_exports(tmp_path):
+    import h5py
+
     from fp3.cli import main
+    from fp3.data.processed import ATTR_SETTINGS
     from fp3.model import FP3Model, get_config
     from fp3.model.checkpoint import load_checkpoint, save_checkpoint
+    from fp3.perception import PerceptionConfig
+    from fp3.runner.policies import checkpoint_perception
     from fp3.training.errors import CheckpointStateError
     from fp3.training.loop import run_training
     from fp3.training.lora import ADAPTER_META, ADAPTER_WEIGHTS, load_lora_checkpoint, state_dict_hash
     from fp3.training.synthetic import write_synthetic_dataset
 
     manifest = write_synthetic_dataset(tmp_path / "data", n_train=3, n_val=1, length=12, n_points=64)
+    # the data's perception settings, as fp3 convert records them, must reach the adapter and its export
+    perception = dataclasses.asdict(PerceptionConfig(n_points=64, crop_min=(-1.0, -1.0, 0.01)))
+    for path in (tmp_path / "data").glob("*/trajectory_pcd.h5"):
+        with h5py.File(path, "a") as f:
+            f.attrs[ATTR_SETTINGS] = json.dumps({"perception": perception})
     torch.manual_seed(3)
     base_model = FP3Model(get_config("tiny"))
     base_dir = save_checkpoint(tmp_path / "base", base_model)
@@ -129,6 +140,7 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
         if k.endswith(bn_buffers):
             continue  # BatchNorm statistics update in train mode, as released; they are saved with the adapters
         assert torch.equal(sd[key], v), k
+    assert checkpoint_perception(ck) == PerceptionConfig(n_points=64, crop_min=(-1.0, -1.0, 0.01))
     lora_b = [v for k, v in sd.items() if ".lora_B." in k]
     assert lora_b and all(v.abs().max() > 0 for v in lora_b)  # B starts at 0 (Gaussian init), so it trained
 
@@ -159,7 +171,9 @@ def test_finetune_trains_only_adapters_and_exports(tmp_path):
         == 0
     )
     merged, _, extra = load_checkpoint(tmp_path / "merged")
-    assert extra["base_sha256"] == meta["base_sha256"]
+    assert extra["base_sha256"] == meta["base_sha256"] and extra["perception"] == json.loads(
+        json.dumps(perception)
+    )
     noise = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         a = model.sample(_obs(), noise=noise)

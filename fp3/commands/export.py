@@ -37,7 +37,7 @@ def export(config: Config) -> str:
     import torch
     from safetensors.torch import load_file
 
-    from fp3.model.checkpoint import load_checkpoint, save_checkpoint
+    from fp3.model.checkpoint import load_checkpoint, load_extra, save_checkpoint
     from fp3.training import lora as tlora
     from fp3.training import state as tstate
     from fp3.training.errors import CheckpointStateError
@@ -77,6 +77,7 @@ def export(config: Config) -> str:
             _copy_ema(model, load_file(str(ema_file)))
         tlora.merge_lora(model)
         extra.update(base_sha256=meta.base_sha256, lora=meta.lora, step=meta.step)
+        extra.update(perception=load_extra(src).get("perception"))
     else:
         model, stats, saved_extra = load_checkpoint(src)
         if config.use_ema:

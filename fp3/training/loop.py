@@ -596,17 +596,13 @@ def save_training_checkpoint(
     final = root / tstate.step_dir_name(step)
     if ctx.is_main:
         tmp = tstate.tmp_dir(root, step)
+        extra = {"step": step, "train_config": cfg.to_dict(), "perception": perception}
         if cfg.lora is None:
             assert full_sd is not None
-            save_checkpoint(
-                tmp,
-                model,  # type: ignore[arg-type]
-                stats,
-                extra={"step": step, "train_config": cfg.to_dict(), "perception": perception},
-                state_dict=full_sd,
-            )
+            save_checkpoint(tmp, model, stats, extra=extra, state_dict=full_sd)  # type: ignore[arg-type]
         else:
-            tlora.save_adapter(tmp, model, dataclasses.replace(lora_meta, step=step), stats=stats)
+            meta = dataclasses.replace(lora_meta, step=step)
+            tlora.save_adapter(tmp, model, meta, stats=stats, extra=extra)
         if ema is not None:
             save_file(ema.state_dict()["shadow"], str(tmp / tstate.EMA_FILE))
         torch.save(

@@ -11,7 +11,8 @@ so each projection is a plain ``nn.Linear`` that peft wraps and that the forward
 
 A LoRA checkpoint folder holds ``adapter.safetensors`` (the adapters, the fully trained modules and the
 BatchNorm running stats, which keep updating in train mode as released), ``adapter.json`` (the LoRA settings
-and the base's content hash), ``config.json`` and ``normalization.json``. The base is found by the path hint or
+and the base's content hash), ``config.json``, ``normalization.json`` and ``extra.json`` (the step and the
+data's perception settings, as a full checkpoint's). The base is found by the path hint or
 the path a caller gives, and must have the recorded hash (:func:`state_dict_hash`), so a moved or re-exported
 base loads and a different one is refused.
 """
@@ -158,11 +159,21 @@ class AdapterMeta:
         return json.dumps(dataclasses.asdict(self), indent=2)
 
 
-def save_adapter(folder: Path, model: nn.Module, meta: AdapterMeta, *, stats: Any = None) -> None:
-    """Write a LoRA checkpoint's files into ``folder`` (the caller renames it into place)."""
+def save_adapter(
+    folder: Path,
+    model: nn.Module,
+    meta: AdapterMeta,
+    *,
+    stats: Any = None,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write a LoRA checkpoint's files into ``folder`` (the caller renames it into place).
+
+    ``extra``: written as ``extra.json``, as a full checkpoint's (the training step, the data's perception
+    settings that ``fp3 run`` / ``fp3 eval`` rebuild the clouds with)."""
     from safetensors.torch import save_file
 
-    from fp3.model.checkpoint import save_stats
+    from fp3.model.checkpoint import EXTRA, save_stats
 
     folder.mkdir(parents=True, exist_ok=True)
     save_file(
@@ -173,6 +184,8 @@ def save_adapter(folder: Path, model: nn.Module, meta: AdapterMeta, *, stats: An
     (folder / ADAPTER_META).write_text(meta.to_json())
     (folder / "config.json").write_text(model.cfg.to_json())  # type: ignore[union-attr]
     save_stats(folder, stats)
+    if extra is not None:
+        (folder / EXTRA).write_text(json.dumps(dict(extra), indent=2, default=str))
 
 
 def is_adapter_checkpoint(path: str | Path) -> bool:
