@@ -7,7 +7,8 @@ Rows, each with its baseline in the same run:
   (largest distance from an in-box point to its nearest sample, GPU / CPU; <= 1 is as good or better);
 * chunk latency for tiny, base, large: eager fp32 (FP3Policy's reference path), the released-style chunk that
   re-runs the fusion encoder at every DDIM step (fp32, the baseline), the fast path in bf16 without graphs,
-  and bf16 + torch.compile + one CUDA graph; p50/p99 over ``--chunks`` chunks after warm-up, peak GPU memory,
+  bf16 + torch.compile + one CUDA graph (observation encoders fp32, the default), and the same with the
+  encoders in bf16 too (``InferenceConfig.encoder_dtype``: what fp32 encoders cost); p50/p99 over ``--chunks`` chunks after warm-up, peak GPU memory,
   and the bf16 chunks' largest difference from fp32 on the same noise (mm, degrees);
 * the closed loop's inference share of a 15 Hz tick (66.7 ms): perception + one chunk on the tick that
   predicts, and amortised over the Ta = 8 ticks a chunk serves.
@@ -21,6 +22,7 @@ them). ``--quick``: fewer chunks and tiny only, to try the script.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -221,6 +223,10 @@ def bench_chunks(name: str, n: int, rows: list, checks: list) -> float:
     for variant, cfg in (
         ("fast bf16 (flash SDPA, no graph)", InferenceConfig(dtype="bf16", sdpa="flash")),
         ("fast bf16 + compile + CUDA graph", InferenceConfig.fastest("cuda")),
+        (
+            "same, encoders in bf16 too",
+            dataclasses.replace(InferenceConfig.fastest("cuda"), encoder_dtype="bf16"),
+        ),
     ):
         t0 = time.perf_counter()
         pol = FP3Policy(model, stats, device="cuda", inference=cfg)
@@ -239,7 +245,8 @@ def bench_chunks(name: str, n: int, rows: list, checks: list) -> float:
         note = f"x{e50 / p50:.1f} vs fp32, x{r50 / p50:.1f} vs released; vs fp32 {mm:.2f} mm {deg:.2f} deg; setup {setup:.0f} s"
         rows.append((label, variant, p50, p99, mem, note))
         del pol
-    diff = max(np.abs(a - b).max() for a, b in zip(*results.values()))
+    eager, graph = results["fast bf16 (flash SDPA, no graph)"], results["fast bf16 + compile + CUDA graph"]
+    diff = max(np.abs(a - b).max() for a, b in zip(eager, graph))
     # compiled kernels round bf16 differently; a stale graph input would differ by ~0.1-1
     checks.append((f"{name}: graph chunk == eager bf16 chunk (max diff {diff:.1e} <= 1e-2)", diff <= 1e-2))
     return p50

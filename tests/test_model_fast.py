@@ -83,30 +83,7 @@ def test_fast_path_fp32_matches_eager_fp32():
     assert (out - ref).abs().max() < 1e-4
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        pytest.param(
-            "tiny",
-            marks=pytest.mark.xfail(
-                strict=False,
-                reason="borderline on random weights: within target on this branch, 0.51 mm / 0.63 deg with "
-                "main's mini-PointNet change merged (target 1 mm / 0.5 deg)",
-            ),
-        ),
-        pytest.param(
-            "large-2-layer",
-            marks=[
-                pytest.mark.slow,
-                pytest.mark.xfail(
-                    strict=False,
-                    reason="not met on random weights: 1.32 mm (target 1 mm) measured here; bench/gpu.py "
-                    "reports the full large on the GPU",
-                ),
-            ],
-        ),
-    ],
-)
+@pytest.mark.parametrize("name", ["tiny", pytest.param("large-2-layer", marks=pytest.mark.slow)])
 def test_bf16_chunk_is_within_1mm_and_half_a_degree_of_fp32(name):
     """bf16 through FP3Policy (noise drawn into the runner's static buffer from the same seed) against the
     eager fp32 policy. ``large-2-layer``: large's widths (1024, Uni3D-L blocks) at 2 layers each, so it runs
@@ -137,6 +114,15 @@ def test_bf16_chunk_is_within_1mm_and_half_a_degree_of_fp32(name):
         worst = (max(worst[0], mm), max(worst[1], deg))
     print(f"{name}: bf16 vs fp32 worst {worst[0]:.3f} mm, {worst[1]:.3f} deg")
     assert worst[0] < 1.0 and worst[1] < 0.5
+    # the encoders in bf16 too (InferenceConfig.encoder_dtype): runs, and is further from fp32 than the
+    # default that keeps them fp32 (on the shipped checkpoint 1.33 mm against 0.31 mm)
+    bf16_encoders = FP3Policy(
+        model, stats, device="cpu", inference=InferenceConfig(dtype="bf16", encoder_dtype="bf16")
+    )
+    a = fp32.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0)
+    b = bf16_encoders.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0)
+    c = fast.predict_normalized(point_clouds=pcs, proprio=proprio, lang_embedding=lang, seed=0)
+    assert np.abs(a - b).max() > np.abs(a - c).max()
     # the model itself stays fp32 (the fast path made its own bf16 copies)
     assert model.dtype == torch.float32
 

@@ -3,8 +3,9 @@
 Same maths as the eager path (:meth:`fp3.model.FP3Model.sample` with the encoders once per chunk), arranged
 for speed at batch 1:
 
-* bf16 weights and activations (``InferenceConfig.dtype = "bf16"``): a bf16 copy of the point encoders run
-  under bf16 autocast, and a packed decoder whose 6 big matmuls per layer are bf16. Kept in fp32 where
+* bf16 weights and activations (``InferenceConfig.dtype = "bf16"``): a packed decoder whose 6 big matmuls per
+  layer are bf16, and (``encoder_dtype = "bf16"``; by default they stay fp32, since their rounding was most of
+  the bf16 error) a bf16 copy of the observation encoders run under bf16 autocast. Kept in fp32 where
   accuracy needs it (each measured on ``tiny``: they cut the largest bf16-vs-fp32 action difference from 0.016
   to 0.0015 in normalised units): the point clouds and their grouping (FPS + kNN on bf16 xyz would pick other
   neighbours), the fusion encoder (7 tokens), the adaLN modulations (once per chunk), the timestep MLP, the
@@ -57,6 +58,14 @@ class InferenceConfig:
         cuda_graph: capture the whole chunk in one CUDA graph (CUDA only; needs deterministic encoders).
         fast_fps: the model's FPS by one Triton kernel on CUDA (:mod:`fp3.model.fps_kernel`), same picks as
             the per-point torch loop; ignored on the CPU.
+        encoder_dtype: with ``dtype`` "bf16", the observation encoders' (point encoders, state / camera /
+            language embeddings) precision: "fp32" keeps them in the model's dtype (they run once per chunk,
+            the decoder ten times), "bf16" runs them under bf16 autocast too. ``bench/bf16_error.py`` on the
+            shipped ``clean_table_tiny`` with twin clouds, bf16 vs fp32 chunk on the same noise (worst of 3
+            seeds): all bf16 1.41 mm / 0.31 deg; encoders fp32 (the default) 0.40 mm / 0.10 deg; encoders
+            alone in bf16 1.28 mm / 0.24 deg. In a one-seed probe, keeping only the point positions' or the
+            proprio's embedding in fp32 did not help (1.15-1.42 mm): the rounding is spread over the point
+            encoders' transformer blocks.
     """
 
     dtype: Literal["bf16", "fp32"] = "bf16"
@@ -64,10 +73,15 @@ class InferenceConfig:
     compile: bool = False
     cuda_graph: bool = False
     fast_fps: bool = True
+    encoder_dtype: Literal["bf16", "fp32"] = "fp32"
 
     def __post_init__(self) -> None:
         if self.dtype not in ("bf16", "fp32"):
             raise ValueError(f"InferenceConfig.dtype must be 'bf16' or 'fp32', got {self.dtype!r}")
+        if self.encoder_dtype not in ("bf16", "fp32"):
+            raise ValueError(
+                f"InferenceConfig.encoder_dtype must be 'bf16' or 'fp32', got {self.encoder_dtype!r}"
+            )
         if self.sdpa not in SDPA_BACKENDS:
             raise ValueError(f"InferenceConfig.sdpa must be one of {SDPA_BACKENDS}, got {self.sdpa!r}")
 
@@ -210,10 +224,11 @@ class ChunkRunner:
                 "InferenceConfig.cuda_graph needs deterministic encoders (augment_at_inference False)"
             )
         self.bf16 = config.dtype == "bf16"
+        self.bf16_encoders = self.bf16 and config.encoder_dtype == "bf16"
         stream = torch.promote_types(model.dtype, torch.float32)
         self.out_dtype = stream
         wdt = torch.bfloat16 if self.bf16 else model.dtype
-        self.encoders = _encoder_copy(model, wdt) if self.bf16 else model
+        self.encoders = _encoder_copy(model, torch.bfloat16) if self.bf16_encoders else model
         self.fusion = model.denoiser  # only its fusion encoder runs here, in the model's dtype
         self.decoder = PackedDecoder(model, dtype=wdt, stream_dtype=stream).to(self.device)
         if config.compile:
@@ -234,7 +249,7 @@ class ChunkRunner:
     def forward(self, pc: torch.Tensor, proprio: torch.Tensor, lang: torch.Tensor, noise: torch.Tensor):
         """The chunk from these tensors (no buffers, no graph): what is captured and what runs on the CPU."""
         with torch.no_grad(), sdpa_context(self.config.sdpa), self._fps_context():
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16_encoders):
                 tokens = self.encoders.encode_obs({"point_clouds": pc, "proprio": proprio, "lang": lang})
             # the fusion encoder in fp32: 7 tokens at batch 1 cost little, and its rounding halved the error
             context = self.fusion.context(tokens.to(self.out_dtype))
