@@ -6,7 +6,7 @@ and MP4 recordings, is :class:`fp3.data.raw.RawEpisode`.
 
 Layout (DROID's, reference/droid-stack.md 5.1)::
 
-    <root>/{success|failure}/<YYYY-MM-DD>/<asctime, spaces -> '_'>/
+    <root>/{success|failure}/<YYYY-MM-DD>/<asctime, spaces -> '_' (DROID's name)>/
         trajectory.h5                    DROID's keys (below), one row per control step
         metadata_<uuid>.json             DROID's post-processing record (read when present)
         recordings/RGBD/<serial>.h5      ours: rgb (T, H, W, 3) uint8, depth (T, H, W) float32 (attribute
@@ -28,7 +28,8 @@ camera, ``<serial>_right`` (+ ``_right_gripper_offset``), ``observation/camera_i
 {movement_enabled, controller_on, success, failure}``, ``observation/timestamp/{robot_state/
 {robot_timestamp_seconds, robot_timestamp_nanos}, cameras/<serial>_{frame_received, estimated_capture} (ms),
 cameras/<serial>_timestamp_ns, control/{step_start, step_end} (ms), skip_action}``; file attributes ``user,
-building, scene_id (omitted when empty), current_task, time, robot_serial_number, version_number, success,
+building, scene_id`` (DROID's integer, :func:`droid_scene_id`; omitted when there is no scene), ``fp3_scene_name``
+(the scene's name as the plan gives it), ``current_task, time, robot_serial_number, version_number, success,
 failure``.
 
 Crash safety: an episode is written under ``<root>/.incomplete/<name>/``; every step is written to SWMR HDF5
@@ -44,10 +45,12 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import hashlib
 import json
 import logging
 import os
 import queue
+import re
 import shutil
 import threading
 import time
@@ -90,6 +93,42 @@ def camera_type_of(role: str) -> int:
 
 
 WRITER_VERSION = "fp3-raw-1"
+#: DROID draws a scene id as ``np.random.randint(0, 1e10)`` (droid/user_interface/misc.py ``generate_scene_id``)
+DROID_SCENE_ID_RANGE = 10**10
+#: the attribute holding a scene's name (DROID's ``scene_id`` holds its integer)
+SCENE_NAME_ATTR = "fp3_scene_name"
+_INT64_MAX = 2**63 - 1
+
+
+def droid_scene_id(name: str) -> int:
+    """The integer written as DROID's ``scene_id`` for the scene ``name``.
+
+    DROID's ``parse_trajectory`` (droid/postprocessing/schema.py ``get_scene_id``) runs ``int(scene_id)`` and
+    does not catch the ``ValueError`` of a name. A name of ASCII digits is its own number (``"0042"`` -> 42);
+    any other name maps to the first 8 bytes of its UTF-8 SHA-256, big-endian, modulo 10**10 (DROID's range):
+    it depends on the name alone, so it stays the same across plan edits, sessions and machines.
+    """
+    s = str(name).strip()
+    if not s:
+        raise ValueError("a scene name must not be empty")
+    if re.fullmatch(r"[0-9]+", s) and int(s) <= _INT64_MAX:
+        return int(s)
+    return int.from_bytes(hashlib.sha256(s.encode("utf-8")).digest()[:8], "big") % DROID_SCENE_ID_RANGE
+
+
+def scene_name(attrs: Mapping[str, Any]) -> str:
+    """An episode's scene name from its ``trajectory.h5`` attributes: ``fp3_scene_name`` when present (our
+    writer), else ``scene_id`` as text (older episodes of ours held the name there; DROID's hold its integer);
+    ``""`` when neither is there."""
+    for key in (SCENE_NAME_ATTR, "scene_id"):
+        v = attrs.get(key)
+        if v is None:
+            continue
+        v = v.decode() if isinstance(v, bytes) else v
+        text = str(v.item() if isinstance(v, np.generic) else v).strip()
+        if text:
+            return text
+    return ""
 
 
 def pose_to_droid6(T: npt.ArrayLike) -> np.ndarray:
@@ -117,7 +156,9 @@ class EpisodeMetadata:
 
     Attributes:
         current_task: the language instruction (DROID's ``current_task``).
-        scene_id: the scene (DROID draws a random integer per scene).
+        scene_id: the scene's name (a plan's ``scene_id``, e.g. ``kitchen_counter``, or DROID's integer as
+            text); written as the attribute ``fp3_scene_name`` and, as DROID's integer ``scene_id``, through
+            :func:`droid_scene_id`.
         user: operator name.
         building: lab / building name.
         robot_serial_number: e.g. ``panda-<SN>`` or ``sim``.
@@ -144,7 +185,9 @@ class CameraSpec:
 
 
 def _episode_name(now: float) -> str:
-    return time.asctime(time.localtime(now)).replace(" ", "_").replace("__", "_")
+    """DROID's folder name and ``time`` attribute: ``time.asctime().replace(" ", "_")``
+    (droid/user_interface/data_collector.py), e.g. ``Thu_Feb__6_16:27:00_2023`` (asctime pads the day with a space)."""
+    return time.asctime(time.localtime(now)).replace(" ", "_")
 
 
 #: the Panda's modified (Craig) Denavit-Hartenberg parameters (a_{i-1}, d_i, alpha_{i-1}) from Franka's
@@ -230,7 +273,6 @@ def droid_action_rows(rows: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 STEPS_KEY = "fp3/steps_written"
-_WARNED_SCENES: set[str] = set()
 _INITIAL_ROWS = 64
 
 
@@ -348,15 +390,17 @@ class RawEpisodeWriter:
         self.cameras = list(cameras)
         self._by_role = {c.role: c for c in cameras}
         self.started = time.time() if now is None else now
-        name = _episode_name(self.started)
         base = self.root / INCOMPLETE_DIR
         base.mkdir(parents=True, exist_ok=True)
-        path = base / name
-        k = 1
-        while path.exists() or any(
-            (self.root / s / self._date() / path.name).exists() for s in ("success", "failure")
-        ):
-            path = base / f"{name}_{k}"
+        # a name taken (two episodes started within one second) moves on by a second, not by a suffix: DROID's
+        # parse_timestamp accepts only the asctime itself, and raises on anything else
+        k = 0
+        while True:
+            path = base / _episode_name(self.started + k)
+            if not path.exists() and not any(
+                (self.root / s / self._date() / path.name).exists() for s in ("success", "failure")
+            ):
+                break
             k += 1
         path.mkdir(parents=True)
         (path / RGBD_DIR).mkdir(parents=True)
@@ -398,19 +442,16 @@ class RawEpisodeWriter:
         # attributes cannot change once SWMR starts, so the final ones (success/failure) are written at close
         a = self._traj.file.attrs
         md = self.metadata
-        for key in ("current_task", "scene_id", "user", "building", "robot_serial_number"):
+        for key in ("current_task", "user", "building", "robot_serial_number"):
             a[key] = str(getattr(md, key))
         scene = str(md.scene_id).strip()
-        if not scene:
-            # DROID's schema reads int(attrs.get("scene_id", -1)) outside its error handling: "" would crash it
-            del a["scene_id"]
-        elif not scene.lstrip("-").isdigit() and scene not in _WARNED_SCENES:
-            _WARNED_SCENES.add(scene)
-            log.warning(
-                "scene_id %r is not an integer: DROID's parse_trajectory (int(scene_id)) will crash on its episodes",
-                scene,
-            )
-        a["time"] = time.asctime(time.localtime(self.started))
+        if scene:
+            # DROID's schema runs int(attrs["scene_id"]) outside its error handling: a name would crash it, so the
+            # attribute holds DROID's integer (an int64, as DROID's writer stores its random id) and the name
+            # its own attribute; without a scene neither is written (DROID then reads -1)
+            a["scene_id"] = np.int64(droid_scene_id(scene))
+            a[SCENE_NAME_ATTR] = scene
+        a["time"] = self.path.name  # DROID's: the folder name (data_collector.py info["time"])
         a["version_number"] = "1.3"
         a["fp3_writer"] = WRITER_VERSION
         a["fp3_camera_roles"] = json.dumps({c.serial: c.role for c in self.cameras})
@@ -750,10 +791,14 @@ def recover_episode(path: str | os.PathLike, *, success: bool = False) -> tuple[
 
     with h5py.File(src / TRAJECTORY_FILE, "r") as f:
         t = str(f.attrs.get("time", ""))
-    try:
-        date = datetime.datetime.strptime(t, "%a %b %d %H:%M:%S %Y").date().isoformat()
-    except ValueError:
-        date = datetime.date.today().isoformat()
+    # DROID's form (the folder name, "_" for spaces) and the asctime our writer wrote before
+    date = datetime.date.today().isoformat()
+    for text in (t.replace("_", " "), t):
+        try:
+            date = datetime.datetime.strptime(text, "%a %b %d %H:%M:%S %Y").date().isoformat()
+            break
+        except ValueError:
+            continue
     root = src.parent.parent
     dest = _move_to(src, root / ("success" if success else "failure") / date)
     return dest, n

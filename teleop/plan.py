@@ -183,7 +183,8 @@ class Scene:
     """One scene of the plan.
 
     Attributes:
-        scene_id: recorded as DROID's ``scene_id``; also how a resumed session finds its episodes.
+        scene_id: the scene's name: recorded as ``fp3_scene_name`` and, as DROID's integer ``scene_id``, through
+            ``robot.episode.droid_scene_id``; a resumed session finds its episodes by the name.
         object_id: the object used in this scene (recorded per episode).
         setup: what the operator should set up (free text; shown before the scene starts).
         twin: how the twin renders it (ignored on the real robot).
@@ -225,6 +226,18 @@ class CollectionPlan:
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
             raise PlanError(f"{where}: scene_id {dupes} appears more than once")
+        from robot.episode import droid_scene_id
+
+        by_droid: dict[int, str] = {}
+        for i in ids:
+            other = by_droid.setdefault(droid_scene_id(i), i)
+            if other != i:
+                # two names with one DROID integer (a hash collision, or "7" and "007"): DROID's tools would
+                # see one scene
+                raise PlanError(
+                    f"{where}: scenes {other!r} and {i!r} have the same DROID scene_id {droid_scene_id(i)}; "
+                    "rename one"
+                )
         if self.demos_per_scene < 1:
             raise PlanError(f"{where}: demos_per_scene must be >= 1, got {self.demos_per_scene}")
         if not self.max_seconds > 0:

@@ -480,10 +480,11 @@ class DemoResult:
 
 
 def count_episodes(root: Path, task: str) -> dict[str, tuple[int, int]]:
-    """Per scene id: (successes, failures) of ``task`` on disk under ``root``, read from the episode attributes."""
+    """Per scene name: (successes, failures) of ``task`` on disk under ``root``, read from the episode attributes
+    (``robot.episode.scene_name``: ``fp3_scene_name``, or ``scene_id`` in episodes written before it)."""
     import h5py
 
-    from robot.episode import TRAJECTORY_FILE, find_episodes
+    from robot.episode import TRAJECTORY_FILE, find_episodes, scene_name
 
     out: dict[str, list[int]] = {}
     if not root.is_dir():
@@ -497,7 +498,7 @@ def count_episodes(root: Path, task: str) -> dict[str, tuple[int, int]]:
             continue
         if str(attrs.get("task", "")) != task:
             continue
-        scene = str(attrs.get("scene_id", ""))
+        scene = scene_name(attrs)  # the name (DROID's scene_id holds its integer; older episodes the name)
         counts = out.setdefault(scene, [0, 0])
         counts[0 if bool(attrs.get("success", False)) else 1] += 1
     return {k: (v[0], v[1]) for k, v in out.items()}

@@ -72,6 +72,14 @@ def test_scene_twin_table_overrides_field_by_field():
             {
                 "task": "t",
                 "instruction": "i",
+                "scenes": [{"scene_id": "7", "object_id": "b"}, {"scene_id": "007", "object_id": "c"}],
+            },
+            "the same DROID scene_id 7",
+        ),
+        (
+            {
+                "task": "t",
+                "instruction": "i",
                 "scenes": [{"scene_id": "a", "object_id": "b", "twin": {"object_shape": "torus"}}],
             },
             "scenes[0].twin.object_shape",

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fp3.data.raw import RawEpisode
-from robot.episode import find_episodes, incomplete_episodes
+from robot.episode import droid_scene_id, find_episodes, incomplete_episodes
 from robot.geometry import cartesian_position_from_pose
 from robot.types import CameraRole
 from teleop.plan import parse_plan
@@ -111,8 +111,10 @@ def test_scripted_2x2_session_writes_4_labelled_episodes_and_resumes(tmp_path):
             assert bool(a["failure"]) == (not lifted)
             assert ("success" in ep_path.parts) == lifted
             # metadata
-            scenes.append(a["scene_id"])
-            want_object = {"bench_a": "red_ball", "bench_b": "blue_cube"}[a["scene_id"]]
+            # the plan's name, and DROID's integer for it (DROID's parser runs int(scene_id))
+            scenes.append(ep.scene)
+            assert a["scene_id"] == droid_scene_id(ep.scene) and a["fp3_scene_name"] == ep.scene
+            want_object = {"bench_a": "red_ball", "bench_b": "blue_cube"}[ep.scene]
             assert a["object_id"] == want_object
             assert a["task"] == "pick_ball" and a["current_task"] == "pick up the ball" == ep.instruction
             assert a["user"] == "Test Operator" == a["operator"]
@@ -143,7 +145,7 @@ def test_scripted_2x2_session_writes_4_labelled_episodes_and_resumes(tmp_path):
     means = {}
     for ep_path in episodes:
         with RawEpisode(ep_path) as ep:
-            means.setdefault(ep.attrs["scene_id"], ep.frame("third_person", 0).rgb.reshape(-1, 3).mean(0))
+            means.setdefault(ep.scene, ep.frame("third_person", 0).rgb.reshape(-1, 3).mean(0))
     assert np.abs(means["bench_a"] - means["bench_b"]).max() > 10
 
     # the converter reads every episode

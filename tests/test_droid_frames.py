@@ -68,8 +68,14 @@ def pose6_of(T: np.ndarray) -> np.ndarray:
     return np.r_[T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_euler("xyz")]
 
 
-def set_right_eyes(ep: Path, serial: str, baseline: float) -> None:
-    """Give ``serial`` a right eye ``baseline`` m along its left eye's x axis, as DROID's _right extrinsics."""
+def set_right_eyes(ep: Path, serial: str, baseline: float, *, left_right6: np.ndarray | None = None) -> None:
+    """Give ``serial`` a right eye ``baseline`` m along its left eye's x axis, as DROID's _right extrinsics, or
+    at ``left_right6`` (xyz + Euler xyz) in the left eye's frame."""
+    T_lr = np.eye(4)
+    T_lr[0, 3] = baseline
+    if left_right6 is not None:
+        T_lr[:3, :3] = Rotation.from_euler("xyz", left_right6[3:]).as_matrix()
+        T_lr[:3, 3] = left_right6[:3]
     with h5py.File(ep / "trajectory.h5", "a") as f:
         left = f[f"observation/camera_extrinsics/{serial}_left"][()]
         right = []
@@ -77,10 +83,16 @@ def set_right_eyes(ep: Path, serial: str, baseline: float) -> None:
             T = np.eye(4)
             T[:3, :3] = Rotation.from_euler("xyz", v[3:]).as_matrix()
             T[:3, 3] = v[:3]
-            T_r = T.copy()
-            T_r[:3, 3] = T[:3, 3] + T[:3, 0] * baseline
-            right.append(pose_to_droid6(T_r))
+            right.append(pose_to_droid6(T @ T_lr))
         f[f"observation/camera_extrinsics/{serial}_right"][...] = np.asarray(right)
+
+
+#: the right eye in the left eye's frame of two cameras in DROID's own droid/calibration/calibration_info.json
+#: (each eye calibrated on its own): a ZED 2 (23404442, nominal 120 mm) and a ZED mini (19824535, 63 mm)
+DROID_CALIBRATED_RIGHT_EYE = {
+    "zed2": np.array([0.11441, -0.00073, -0.00353, 0.0011, 0.00096, 0.01426]),
+    "zedmini": np.array([0.06418, 0.00569, -0.00072, 0.00663, -0.00194, 0.01067]),
+}
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -213,6 +225,41 @@ def test_an_mp4_only_droid_episode_converts_with_stereo_depth(tmp_path):
         tp = f.clouds("third_person", 0, 3)
         # the exterior camera looks straight down from z = 0.9 at the plane 0.6625 m away
         assert np.median(tp[:, :, 2]) == pytest.approx(0.9 - 132.5 * 0.12 / 24, abs=0.01)
+
+
+def test_droid_stereo_baseline_is_the_cameras_not_its_noisy_eye_calibration(tmp_path):
+    """DROID calibrates each eye on its own: its calibration_info.json puts a ZED 2's eyes 114.4 mm apart (120
+    mm) and a ZED mini's 64.2 mm (63 mm). Its stereo MP4 is rectified at the factory baseline, so depth uses the
+    camera's (4.7 % nearer otherwise); extrinsics too far from it (another camera) are refused unless the
+    baseline is given."""
+    ep = droid_without_svo(tmp_path / EP, n=2)
+    set_right_eyes(ep, EXT1, 0.12, left_right6=DROID_CALIBRATED_RIGHT_EYE["zed2"])
+    set_right_eyes(ep, HAND, 0.063, left_right6=DROID_CALIBRATED_RIGHT_EYE["zedmini"])
+    left, right = stereo_pair(180, 320, 24)
+    write_video(ep / "recordings/MP4" / f"{EXT1}-stereo.mp4", [np.concatenate([left, right], 1)] * 2)
+    with RawEpisode(ep) as r:
+        assert r.stereo_baseline("third_person") == 0.12 and r.stereo_baseline("wrist") == 0.063
+        # the pair was made at 120 mm: the plane is at f B / d
+        assert np.nanmedian(r.frame("third_person", 0).depth) == pytest.approx(132.5 * 0.12 / 24, rel=0.01)
+    set_right_eyes(ep, EXT1, 0.05)  # a 50 mm camera (a ZED X Mini), not DROID's ZED 2
+    with RawEpisode(ep) as r, pytest.raises(EpisodeFormatError, match="50.0 mm apart, not the 120 mm"):
+        r.stereo_baseline("third_person")
+    with RawEpisode(ep, stereo_baselines={EXT1: 0.0502}) as r:
+        assert r.stereo_baseline("third_person") == 0.0502
+    # the converter takes it (and keeps it in its settings), fp3 convert --stereo-baseline SERIAL=METRES too
+    from fp3.commands.convert import Config, main
+    from fp3.data.convert import _settings_from_json
+
+    write_video(ep / "recordings/MP4" / f"{HAND}-stereo.mp4", [np.concatenate([left, right], 1)] * 2)
+    with pytest.raises(EpisodeFormatError, match="50.0 mm apart"):
+        convert_episode(ep, tmp_path / "a.h5", settings=SMALL)
+    given = ConvertSettings(perception=PerceptionConfig(n_points=64), stereo_baselines=((EXT1, 0.05),))
+    assert convert_episode(ep, tmp_path / "b.h5", settings=given)["frames"] == 2
+    assert _settings_from_json(given.to_json()) == given
+    assert "stereo_baselines" not in json.loads(SMALL.to_json())  # files converted before: same settings
+    cfg = dict(input=str(ep), output=str(tmp_path / "out"), n_points=64, workers=1, progress=False)
+    assert main(Config(**cfg, stereo_baseline=("nope",))) == 2
+    assert main(Config(**cfg, stereo_baseline=(f"{EXT1}=0.05",))) == 0
 
 
 def test_stereo_needs_a_rectified_pair(tmp_path):
@@ -375,35 +422,85 @@ def test_a_cloud_outside_the_box_for_most_frames_is_flagged(tmp_path):
 # ------------------------------------------------------------------------------------------------ DROID's tools
 
 
-def droid_parse_trajectory(trajectory_dir: Path) -> tuple[bool, dict | None]:
-    """The reads of droid/postprocessing/parse.py ``parse_trajectory`` and schema.py, step by step."""
+def droid_parse_timestamp(trajectory_dir: Path) -> str:
+    """droid/postprocessing/parse.py ``parse_timestamp``: the folder name as an asctime, else AssertionError
+    (which stages.py does not catch)."""
+    from datetime import datetime
+
+    for pattern in (
+        "%a_%b__%d_%H:%M:%S_%Y",
+        "%a_%b_%d_%H:%M:%S_%Y",
+        "%a_%b__%d_%H_%M_%S_%Y",
+        "%a_%b_%d_%H_%M_%S_%Y",
+    ):
+        try:
+            return datetime.strptime(trajectory_dir.name, pattern).strftime("%Y-%m-%d-%Hh-%Mm-%Ss")
+        except ValueError:
+            continue
+    raise AssertionError(f"Invalid Directory `{trajectory_dir}` -- check timestamp format!")
+
+
+def droid_parse_trajectory(
+    data_dir: Path,
+    trajectory_dir: Path,
+    uuid: str = "LAB+abcd1234+2023-02-16-16h-27m-00s",
+    lab: str = "LAB",
+    user: str = "Jane Doe",
+    user_id: str = "abcd1234",
+    timestamp: str = "2023-02-16-16h-27m-00s",
+) -> tuple[bool, dict | None]:
+    """droid/postprocessing/parse.py ``parse_trajectory`` with schema.py's ``TRAJECTORY_SCHEMA`` in its order,
+    line by line: the reads inside the ``try``, the same caught exceptions (so a ``ValueError`` of
+    ``int(scene_id)`` or of ``relative_to``, an ``IndexError`` of a third exterior camera propagates, as
+    there), the record's keys (the path placeholders are None until DROID's SVO -> MP4 stage fills them)."""
     try:
         with h5py.File(trajectory_dir / "trajectory.h5", "r") as h5:
-            assert "action" in h5.keys()
-            attrs, length = h5.attrs, int(h5["action"]["joint_position"].shape[0])
+            assert "action" in h5.keys(), "Incomplete HDF5 file; no actual trajectory data logged!"
+            record, attrs, length = {}, h5.attrs, int(h5["action"]["joint_position"].shape[0])
             exts = ["ext1", "ext2"]
             types, extr = h5["observation"]["camera_type"], h5["observation"]["camera_extrinsics"]
             c2e = {
-                "wrist" if types[s][0] == 0 else exts.pop(0): {
-                    "serial": s,
-                    "extrinsics": extr[f"{s}_left"][0],
+                "wrist" if types[serial][0] == 0 else exts.pop(0): {
+                    "serial": serial,
+                    "extrinsics": extr[f"{serial}_left"][0],
                 }
-                for s in sorted(types.keys())
+                for serial in sorted(types.keys())
             }
-            record = {
-                "building": attrs.get("building", "N/A"),
-                "scene_id": int(attrs.get("scene_id", -1)),
-                "success": bool(attrs["success"]) if "success" in attrs else None,
-                "robot_serial": attrs.get("robot_serial_number", "unknown"),
-                "droid_version": str(attrs.get("version_number", "-1.0")),
-                "current_task": attrs["current_task"],
-                "trajectory_length": length,
-                **{f"{k}_cam_serial": c2e[k]["serial"] for k in ("wrist", "ext1", "ext2")},
-                **{f"{k}_cam_extrinsics": c2e[k]["extrinsics"].tolist() for k in ("wrist", "ext1", "ext2")},
-            }
+            hdf5_path = str(trajectory_dir.relative_to(data_dir) / "trajectory.h5")
+            record["uuid"], record["lab"], record["user"], record["user_id"] = uuid, lab, user, user_id
+            record["date"], record["timestamp"], record["hdf5_path"] = timestamp[:10], timestamp, hdf5_path
+            record["building"] = attrs.get("building", "N/A")
+            record["scene_id"] = int(attrs.get("scene_id", -1))
+            record["success"] = bool(attrs["success"]) if "success" in attrs else None
+            record["robot_serial"] = attrs.get("robot_serial_number", "unknown")
+            record["droid_version"] = str(attrs.get("version_number", "-1.0"))
+            record["current_task"] = attrs["current_task"]
+            record["trajectory_length"] = length
+            for k in ("wrist", "ext1", "ext2"):
+                record[f"{k}_cam_serial"] = c2e[k]["serial"]
+            for k in ("wrist", "ext1", "ext2"):
+                record[f"{k}_cam_extrinsics"] = c2e[k]["extrinsics"].tolist()
+            for k in (
+                "wrist_svo",
+                "wrist_mp4",
+                "ext1_svo",
+                "ext1_mp4",
+                "ext2_svo",
+                "ext2_mp4",
+                "left_mp4",
+                "right_mp4",
+            ):
+                record[f"{k}_path"] = None
             return True, record
     except (AssertionError, KeyError, OSError, RuntimeError):
         return False, None
+
+
+def droid_parse(root: Path, ep: Path) -> tuple[bool, dict | None]:
+    """stages.py's order for one episode of the lab folder ``root``: ``parse_timestamp``, then
+    ``parse_trajectory`` with the uuid ``<lab>+<user_id>+<timestamp>``."""
+    ts = droid_parse_timestamp(ep)
+    return droid_parse_trajectory(root, ep, uuid=f"LAB+abcd1234+{ts}", timestamp=ts)
 
 
 def droid_reader_timesteps(path: Path) -> list[dict]:
@@ -424,9 +521,9 @@ def droid_reader_timesteps(path: Path) -> list[dict]:
         return [load(f, i) for i in range(length(f))]
 
 
-def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
-    """With DROID's rig (wrist + two exterior ZEDs) our episode parses; every action space replay_trajectory
-    can ask for is there; the _right eyes sit one baseline to the right."""
+def write_droid_rig_episode(root: Path, metadata: EpisodeMetadata, n: int = 4) -> Path:
+    """An episode of ours from DROID's rig: a wrist ZED mini and two exterior ZED 2 (the second exterior sees
+    what the first does: the frames are not what these tests look at)."""
     from robot import CameraRole
 
     cams = [
@@ -434,22 +531,27 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
         CameraSpec("wr01", "wrist", baseline=0.063),
         CameraSpec("ex02", "exterior_2", baseline=0.12),
     ]
-    w = RawEpisodeWriter(
-        tmp_path,
-        metadata=EpisodeMetadata(
-            current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"
-        ),
-        cameras=cams,
-    )
-    for t in range(4):
+    w = RawEpisodeWriter(root, metadata=metadata, cameras=cams)
+    for t in range(n):
         obs = make_obs(t)
-        tp = obs.frames[CameraRole.THIRD_PERSON]
-        frames = {**obs.frames, "exterior_2": tp}
+        frames = {**obs.frames, "exterior_2": obs.frames[CameraRole.THIRD_PERSON]}
         poses = {**obs.T_base_cam, "exterior_2": T_TP}
         w.add_step(observation=type(obs)(obs.robot, frames, poses, obs.timestamp_ns), action=make_action(t))
-    ep = w.close(success=True)
-    ok, record = droid_parse_trajectory(ep)
+    return w.close(success=True)
+
+
+def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
+    """With DROID's rig (wrist + two exterior ZEDs) our episode parses; every action space replay_trajectory
+    can ask for is there; the _right eyes sit one baseline to the right."""
+    ep = write_droid_rig_episode(
+        tmp_path,
+        EpisodeMetadata(current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"),
+    )
+    ok, record = droid_parse(tmp_path, ep)
     assert ok, "DROID's parse_trajectory rejected the episode"
+    assert record["scene_id"] == 4242 and record["hdf5_path"] == str(
+        ep.relative_to(tmp_path) / "trajectory.h5"
+    )
     assert (record["wrist_cam_serial"], record["ext1_cam_serial"], record["ext2_cam_serial"]) == (
         "wr01",
         "ex02",
@@ -492,6 +594,52 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
         assert r.cameras["third_person"] == "ex02"
 
 
+def test_a_named_scene_passes_droids_parser_keeps_its_name_and_old_episodes_still_count(tmp_path):
+    """DROID's schema runs int(scene_id) and does not catch its ValueError: our writer stores DROID's integer
+    (droid_scene_id: the digits of a numeric name, else a hash of the name) and the name in fp3_scene_name;
+    our reader and collection's resume count use the name, and read episodes from before (name in scene_id)."""
+    from robot.episode import droid_scene_id
+    from teleop.session import count_episodes
+
+    md = dict(current_task="stack the cups", user="Jane Doe", extra={"task": "stack"})
+    named = write_droid_rig_episode(tmp_path, EpisodeMetadata(scene_id="kitchen_counter", **md), n=2)
+    ok, record = droid_parse(tmp_path, named)
+    assert ok and record["scene_id"] == droid_scene_id("kitchen_counter") == 5774975158  # the documented hash
+    assert 0 <= record["scene_id"] < 10**10  # DROID's range (np.random.randint(0, 1e10))
+    numeric = write_droid_rig_episode(tmp_path, EpisodeMetadata(scene_id="0042", **md), n=2)
+    assert droid_parse(tmp_path, numeric)[1]["scene_id"] == 42
+    with RawEpisode(named) as a, RawEpisode(numeric) as b:
+        assert (a.scene, b.scene) == ("kitchen_counter", "0042")
+    # an episode written before: the name in scene_id; DROID's parser crashes on it, ours still reads it
+    old = write_droid_rig_episode(tmp_path, EpisodeMetadata(**md), n=2)
+    with h5py.File(old / "trajectory.h5", "a") as f:
+        f.attrs["scene_id"] = "kitchen_counter"
+    with pytest.raises(ValueError, match="invalid literal for int"):
+        droid_parse(tmp_path, old)
+    with RawEpisode(old) as r:
+        assert r.scene == "kitchen_counter"
+    # collection's resume counts by name, old and new alike
+    assert count_episodes(tmp_path, "stack") == {"kitchen_counter": (2, 0), "0042": (1, 0)}
+
+
+def test_episode_folders_are_named_as_droid_names_them(tmp_path):
+    """DROID's data collector names the folder (and the ``time`` attribute) time.asctime().replace(" ", "_"),
+    keeping asctime's padded day; a second episode started within the same second moves on by a second (a
+    suffix would make DROID's parse_timestamp raise)."""
+    import time
+
+    now = time.mktime((2023, 2, 6, 16, 27, 0, 0, 0, -1))
+    eps = []
+    for _ in range(2):
+        w = RawEpisodeWriter(tmp_path, metadata=EpisodeMetadata(current_task="x"), cameras=[], now=now)
+        w.add_step(observation=type(make_obs(0))(make_obs(0).robot, {}, {}, 0), action=make_action(0))
+        eps.append(w.close(success=True))
+    assert [e.name for e in eps] == ["Mon_Feb__6_16:27:00_2023", "Mon_Feb__6_16:27:01_2023"]
+    assert [droid_parse_timestamp(e) for e in eps] == ["2023-02-06-16h-27m-00s", "2023-02-06-16h-27m-01s"]
+    with h5py.File(eps[1] / "trajectory.h5") as f:
+        assert f.attrs["time"] == eps[1].name
+
+
 def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
     """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails there with KeyError,
     whoever wrote the file; everything else it reads is present."""
@@ -503,7 +651,7 @@ def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
     for t in range(2):
         w.add_step(observation=make_obs(t), action=make_action(t))
     ep = w.close(success=True)
-    assert droid_parse_trajectory(ep) == (False, None)
+    assert droid_parse(tmp_path, ep) == (False, None)
     with h5py.File(ep / "trajectory.h5", "r") as f:
         assert "action/joint_position" in f and f["observation/camera_type/tp01"][0] == 1
 

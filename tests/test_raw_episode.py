@@ -332,7 +332,7 @@ def build_droid_episode(
         "fixed_tasks": "",
         "new_tasks": "",
         "current_task": task,
-        "time": "Thu Feb 16 16:27:00 2023",
+        "time": "Thu_Feb_16_16:27:00_2023",  # DROID's data_collector.py: time.asctime().replace(" ", "_")
         "robot_serial_number": "panda-123",
         "version_number": "1.3",
         "success": True,

@@ -49,6 +49,8 @@ class Config:
     """frame source: auto (best present: rgbd, svo with pyzed, mp4-depth, stereo-mp4), rgbd, svo, mp4-depth, stereo-mp4"""
     extrinsics_override: str = ""
     """JSON {episode uuid or folder: {serial: pose}} of corrected extrinsics, replacing the files' camera_extrinsics"""
+    stereo_baseline: tuple[str, ...] = ()
+    """SERIAL=METRES: the rectified baseline of a stereo-mp4 camera that is not DROID's ZED 2 (0.12) / ZED mini (0.063)"""
     text_encoder: str = ""
     """package.module:function (or :factory()) giving str -> embedding; empty: store the raw instruction only"""
     n_val: int = 5
@@ -132,8 +134,23 @@ def main(config: Config) -> int:
         except EpisodeFormatError as e:
             print(f"fp3 convert: {e}", file=sys.stderr)
             return 2
+    baselines = []
+    for item in config.stereo_baseline:
+        serial, _, value = item.partition("=")
+        try:
+            b = float(value)
+        except ValueError:
+            b = float("nan")
+        if not serial or not b > 0 or b == float("inf"):
+            print(
+                f"fp3 convert: --stereo-baseline takes SERIAL=METRES (e.g. 24259877=0.12), got {item!r}",
+                file=sys.stderr,
+            )
+            return 2
+        baselines.append((serial, b))
     settings = ConvertSettings(
         perception=perception,
+        stereo_baselines=tuple(baselines),
         drop_idle=not config.keep_idle,
         svo_resolution=(config.svo_width, config.svo_height),
         third_person_serial=config.third_person_serial or None,

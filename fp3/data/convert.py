@@ -65,6 +65,8 @@ class ConvertSettings:
         intrinsics_resolution: (width, height) DROID's intrinsics are for (None: the file's record, else 1280x720).
         stereo: semi-global matching settings for ``stereo-mp4``.
         png_depth_units: units of ``mp4-depth`` PNGs (DROID's: mm).
+        stereo_baselines: ``(serial, metres)`` pairs: the rectified baseline of a ``stereo-mp4`` camera that is
+            not one of DROID's (fp3.data.raw.RawEpisode.stereo_baseline).
         out_of_box_fraction: flag an episode when more than this fraction of a view's frames has fewer than N
             points in the crop box (wrong extrinsics, units or intrinsics put the cloud elsewhere).
         text_encoder: a name for the encoder used (recorded; ``""`` when none).
@@ -80,6 +82,7 @@ class ConvertSettings:
     intrinsics_resolution: tuple[int, int] | None = None
     stereo: StereoConfig = dataclasses.field(default_factory=StereoConfig)
     png_depth_units: str = "mm"
+    stereo_baselines: tuple[tuple[str, float], ...] = ()
     out_of_box_fraction: float = 0.5
     text_encoder: str = ""
 
@@ -93,6 +96,8 @@ class ConvertSettings:
             # off (the default): recorded as files converted before the option existed were, so that the
             # dataset's same-settings check does not tell the two apart
             d["perception"].pop("outlier_removal", None)
+        if not self.stereo_baselines:
+            d.pop("stereo_baselines")  # none given: as files converted before the option existed
         if self.extrinsics_override:
             import hashlib
 
@@ -220,6 +225,7 @@ def convert_episode(
         intrinsics_resolution=settings.intrinsics_resolution,
         stereo=settings.stereo,
         png_depth_units=settings.png_depth_units,
+        stereo_baselines=dict(settings.stereo_baselines),
     ) as probe:
         override = _override_for(Path(episode), probe, table) if table else {}
     with RawEpisode(
@@ -231,6 +237,7 @@ def convert_episode(
         intrinsics_resolution=settings.intrinsics_resolution,
         stereo=settings.stereo,
         png_depth_units=settings.png_depth_units,
+        stereo_baselines=dict(settings.stereo_baselines),
     ) as ep:
         # values no robot has: refused before a single cloud is made, naming the episode, key and step
         check_raw_episode(
@@ -408,6 +415,7 @@ def _settings_from_json(text: str) -> ConvertSettings:
     d["svo_resolution"] = tuple(d["svo_resolution"])
     if d.get("intrinsics_resolution") is not None:
         d["intrinsics_resolution"] = tuple(d["intrinsics_resolution"])
+    d["stereo_baselines"] = tuple((str(k), float(v)) for k, v in d.get("stereo_baselines", ()))
     stereo = StereoConfig(**d.pop("stereo", {}))
     return ConvertSettings(perception=PerceptionConfig(**p), stereo=stereo, **d)
 

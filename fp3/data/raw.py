@@ -26,6 +26,7 @@ from robot.episode import (
     INCOMPLETE_DIR,
     RGBD_DIR,
     ROLE_TO_CAMERA_TYPE,
+    SCENE_NAME_ATTR,
     STEPS_KEY,
     SVO_DIR,
     TRAJECTORY_FILE,
@@ -36,11 +37,13 @@ from robot.episode import (
     camera_type_of,
     droid6_to_pose,
     droid_action_rows,
+    droid_scene_id,
     find_episodes,
     incomplete_episodes,
     panda_fk_jacobian,
     pose_to_droid6,
     recover_episode,
+    scene_name,
 )
 from robot.errors import EpisodeFormatError
 
@@ -48,10 +51,12 @@ __all__ = [
     "CAMERA_TYPE_EXTERIOR",
     "CAMERA_TYPE_WRIST",
     "CameraSpec",
+    "DROID_BASELINE_TOLERANCE",
     "DROID_MAX_GRIPPER_DELTA",
     "DROID_MAX_JOINT_DELTA",
     "DROID_MAX_LIN_DELTA",
     "DROID_MAX_ROT_DELTA",
+    "DROID_STEREO_BASELINES",
     "EXTERIOR_NAMES",
     "EXTRA_EXTERIOR_PREFIX",
     "EpisodeFormatError",
@@ -63,6 +68,7 @@ __all__ = [
     "RawEpisode",
     "RawEpisodeWriter",
     "RawFrame",
+    "SCENE_NAME_ATTR",
     "STEPS_KEY",
     "SVO_DIR",
     "TRAJECTORY_FILE",
@@ -70,6 +76,7 @@ __all__ = [
     "camera_type_of",
     "droid6_to_pose",
     "droid_action_rows",
+    "droid_scene_id",
     "find_episodes",
     "incomplete_episodes",
     "load_extrinsics_override",
@@ -77,6 +84,7 @@ __all__ = [
     "pose_to_droid6",
     "read_metadata",
     "recover_episode",
+    "scene_name",
 ]
 
 
@@ -92,6 +100,13 @@ class RawFrame:
 
 
 METADATA_GLOB = "metadata_*.json"
+#: the rectified baselines (m) of DROID's cameras by ``camera_type`` (its shopping list: ZED mini on the wrist,
+#: ZED 2 outside; StereoLabs' datasheets: 63 mm and 120 mm)
+DROID_STEREO_BASELINES = {CAMERA_TYPE_WRIST: 0.063, CAMERA_TYPE_EXTERIOR: 0.12}
+#: how far (fraction) DROID's _left/_right extrinsics may put the eyes from the camera's nominal baseline:
+#: DROID calibrates each eye on its own, and its droid/calibration/calibration_info.json has pairs 114.4, 123.2
+#: and 125.3 mm apart for 120 mm ZED 2s and 64.2 mm for a 63 mm ZED mini (up to 4.7 % off)
+DROID_BASELINE_TOLERANCE = 0.1
 #: DROID's exterior camera names in its metadata (``ext1``/``ext2``: exterior serials sorted, parse.py)
 EXTERIOR_NAMES = ("ext1", "ext2")
 
@@ -165,6 +180,8 @@ class RawEpisode:
             DROID's 1280 x 720.
         stereo: the semi-global matching settings for ``stereo-mp4``.
         png_depth_units: units of ``mp4-depth`` PNGs (DROID's: ``"mm"``).
+        stereo_baselines: ``{serial: metres}``, the rectified baseline of a camera's stereo MP4 when it is not
+            one of DROID's (see :meth:`stereo_baseline`).
     """
 
     def __init__(
@@ -179,6 +196,7 @@ class RawEpisode:
         intrinsics_resolution: tuple[int, int] | None = None,
         stereo: Any = None,
         png_depth_units: str = "mm",
+        stereo_baselines: Mapping[str, float] | None = None,
     ) -> None:
         import h5py
 
@@ -193,6 +211,10 @@ class RawEpisode:
         self.frames_wanted = frames
         self.stereo = stereo if stereo is not None else StereoConfig()
         self.png_depth_units = png_depth_units
+        self.stereo_baselines = {str(k): float(v) for k, v in (stereo_baselines or {}).items()}
+        for k, v in self.stereo_baselines.items():
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"stereo baseline of {k} must be a positive number of metres, got {v}")
         self._override = {str(k): np.asarray(v, np.float64) for k, v in (extrinsics_override or {}).items()}
         self.metadata = read_metadata(self.path)
         try:
@@ -335,6 +357,15 @@ class RawEpisode:
         return text or str(self.metadata.get("current_task", "")).strip()
 
     @property
+    def scene(self) -> str:
+        """The scene's name: ``fp3_scene_name`` (our writer), else ``scene_id`` as text (DROID's integer, or the
+        name older episodes of ours held there), else the metadata's ``scene_id``; ``""`` when none."""
+        name = scene_name(self._f.attrs)
+        if not name and self.metadata.get("scene_id") not in (None, ""):
+            name = str(self.metadata["scene_id"])
+        return name
+
+    @property
     def success(self) -> bool | None:
         v = self._f.attrs.get("success")
         if v is None:
@@ -414,8 +445,24 @@ class RawEpisode:
             return None
         return droid6_to_pose(self.array(key).reshape(self.length, 6))
 
+    def camera_type(self, role: str) -> int | None:
+        """DROID's ``observation/camera_type`` code of ``role``'s camera (0 wrist, 1 exterior), or None."""
+        key = f"observation/camera_type/{self._serial(role)}"
+        if key not in self._f:
+            return None
+        v = np.asarray(self._f[key][()]).reshape(-1)
+        return int(v[0]) if v.size else None
+
     def stereo_baseline(self, role: str) -> float | None:
-        """The baseline (m) between the ``_left`` and ``_right`` extrinsics (median over steps), or None."""
+        """The baseline (m) of ``role``'s rectified stereo pair, or None without ``_right`` extrinsics.
+
+        The pair must be rectified: the ``_right`` eye on the ``_left`` eye's +x axis (checked per step). Then:
+        the ``stereo_baselines`` given for the serial; for our episodes the extrinsics' distance (our writer
+        puts the right eye one ``CameraSpec.baseline`` along x, exactly); for DROID's, the camera's nominal
+        baseline (:data:`DROID_STEREO_BASELINES`: its images are rectified to the factory calibration, which
+        its per-eye hand-eye calibration only approximates, by up to 5 %), after checking the extrinsics agree
+        with it within :data:`DROID_BASELINE_TOLERANCE` (else another camera: give ``stereo_baselines``).
+        """
         from fp3.data.frames import stereo_baseline
 
         right = self.T_base_right(role)
@@ -426,7 +473,24 @@ class RawEpisode:
             self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6)
         )
         what = f"{self.file_path} {serial}"
-        return float(np.median([stereo_baseline(left[t], right[t], what=what) for t in range(self.length)]))
+        measured = float(
+            np.median([stereo_baseline(left[t], right[t], what=what) for t in range(self.length)])
+        )
+        if serial in self.stereo_baselines:
+            return self.stereo_baselines[serial]
+        if self.ours:
+            return measured
+        code = self.camera_type(role)
+        nominal = DROID_STEREO_BASELINES.get(CAMERA_TYPE_EXTERIOR if code not in (None, 0) else code)
+        if code is None or nominal is None:
+            return measured
+        if abs(measured - nominal) > DROID_BASELINE_TOLERANCE * nominal:
+            raise EpisodeFormatError(
+                f"{what}: the _left/_right extrinsics are {measured * 1000:.1f} mm apart, not the "
+                f"{nominal * 1000:.0f} mm of DROID's {'ZED mini' if code == CAMERA_TYPE_WRIST else 'ZED 2'}: "
+                f"another camera? give its rectified baseline (stereo_baselines={{'{serial}': metres}})"
+            )
+        return nominal
 
     def intrinsics(self, role: str) -> np.ndarray | None:
         """(T, 3, 3) K of the left camera at :attr:`intrinsics_resolution`, or None when the file has none."""
