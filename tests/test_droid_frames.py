@@ -180,6 +180,27 @@ def test_svo_frames_whose_timestamp_does_not_match_are_dropped(tmp_path, svo_pyz
         assert f._f.attrs["fp3_unmatched_steps"] == 1
 
 
+def test_svo_frames_in_order_do_not_seek_whatever_get_svo_position_counts(tmp_path, svo_pyzed):  # noqa: F811
+    """StereoLabs' export samples (and DROID's svo2depth.py) read get_svo_position() after a grab as that
+    frame's index; the fake returns frames read. The reader counts for itself: in order it never seeks, and a
+    step back seeks to the right frame, under both readings."""
+    from fp3.data.svo import SvoReader
+
+    ep = build_droid_episode(tmp_path / EP, n=5, idle=())
+    seeks = []
+    cam = svo_pyzed.Camera
+    original_seek = cam.set_svo_position
+    cam.set_svo_position = lambda self, i: (seeks.append(i), original_seek(self, i))[1]
+    for as_index in (False, True):
+        if as_index:  # the samples' reading: the index of the frame just grabbed
+            cam.get_svo_position = lambda self: max(self.grabbed, 0)
+        seeks.clear()
+        r = SvoReader(ep / "recordings/SVO" / f"{EXT1}.svo", resolution=(32, 18))
+        got = [int(r.read(i)[0][0, 0, 0]) - 30 for i in (0, 1, 2, 3, 4, 2)]
+        assert got == [0, 1, 2, 3, 4, 2] and seeks == [2], (as_index, seeks)
+        r.close()
+
+
 # ------------------------------------------------------------------------------------------------ MP4 sources
 
 
@@ -293,6 +314,60 @@ def test_mp4_with_depth_pngs(tmp_path):
     cv2.imwrite(str(ep / "recordings/Depth" / EXT1 / "1.png"), np.full((180, 320), 7, np.uint8))
     with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="16-bit"):
         r.frame("third_person", 1)
+
+
+def test_mp4_frames_are_matched_by_droids_timestamps_json(tmp_path):
+    """DROID's MP4Reader reads ``<video path minus .mp4>_timestamps.json`` (frame i's received time, ms) and
+    drops a frame whose stamp is not the step's ``<serial>_frame_received``: ``<serial>_timestamps.json`` beside
+    ``<serial>.mp4``, ``<serial>-stereo_timestamps.json`` beside the stereo MP4."""
+    ep = droid_without_svo(tmp_path / EP, n=3)  # steps' frame_received: 0, 66, 132 ms
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 3)
+        for i in range(3):
+            write_depth_png(ep / "recordings/Depth" / serial / f"{i}.png", np.full((180, 320), 0.7))
+        set_right_eyes(ep, serial, 0.063 if serial == HAND else 0.12)
+        left, right = stereo_pair(180, 320, 24)
+        write_video(ep / "recordings/MP4" / f"{serial}-stereo.mp4", [np.concatenate([left, right], 1)] * 3)
+    (ep / "recordings/MP4" / f"{EXT1}_timestamps.json").write_text(json.dumps([0, 66, 140]))
+    (ep / "recordings/MP4" / f"{EXT1}-stereo_timestamps.json").write_text(json.dumps([66, 132, 198]))
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        assert r.alignment("third_person")[0].tolist() == [0, 1, -1]
+        assert r.alignment("third_person")[1] == "timestamps"
+        with pytest.raises(FrameMismatchError):
+            r.frame("third_person", 2)
+        assert r.alignment("wrist")[0].tolist() == [0, 1, 2] and r.alignment("wrist")[1] == "index"
+    with RawEpisode(ep, frames="stereo-mp4") as r:
+        assert r.alignment("third_person")[0].tolist() == [-1, 0, 1]  # the stereo file's own stamps
+
+
+def test_depth_pngs_as_droids_svo2depth_writes_them_are_refused(tmp_path):
+    """DROID's svo2depth.py opens the SVO with coordinate_units = MILLIMETER, then writes
+    ``(depth * 1000).astype(np.uint16)``: micrometres wrapped modulo 2**16, which nothing can undo, and which
+    can look plausible (0.721 m -> 104 "mm"; the crop-box flag misses such frames). A scene's wrapped depths
+    spread over the whole uint16 range, far past a ZED's 40 m: refused, naming the script; the same scene in
+    millimetres converts."""
+    import cv2
+
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=2)
+    ramp = np.tile(np.linspace(500.0, 1500.0, 320, dtype=np.float32), (180, 1))  # a tilted plane, 0.5-1.5 m
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 2)
+        for i in range(2):
+            with np.errstate(invalid="ignore"):
+                png = (ramp * 1000).astype(np.uint16)  # svo2depth.py's line, on the SDK's millimetres
+            (ep / "recordings/Depth" / serial).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(ep / "recordings/Depth" / serial / f"{i}.png"), png)
+    with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="svo2depth.py"):
+        r.frame("third_person", 0)
+    s = run_convert(raw, tmp_path / "bad", settings=SMALL, workers=1, progress=False)
+    assert s.converted == 0 and "beyond 40 m" in s.failed[0][1], s.lines()
+    for serial in (HAND, EXT1, EXT2):
+        for i in range(2):
+            write_depth_png(ep / "recordings/Depth" / serial / f"{i}.png", ramp / 1000)
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        np.testing.assert_allclose(r.frame("third_person", 0).depth, ramp / 1000, atol=5e-4)
+    assert run_convert(raw, tmp_path / "good", settings=SMALL, workers=1, progress=False).converted == 1
 
 
 def test_auto_prefers_the_best_source_and_a_named_source_must_exist(tmp_path):

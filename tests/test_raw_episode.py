@@ -315,6 +315,11 @@ def build_droid_episode(
         for kind in ("read_start", "read_end", "frame_received", "estimated_capture"):
             f.create_dataset(f"observation/timestamp/cameras/{serial}_{kind}", data=np.arange(n) * 66)
         f.create_dataset(f"observation/camera_type/{serial}", data=np.full(n, 0 if serial == HAND else 1))
+    # RobotEnv writes every camera of calibration_info.json, also those no longer on the rig (DROID's
+    # scripts/convert/to_tfrecord.py lists 7 serials' extrinsics beside 3 camera_type entries)
+    for serial in ("19824535", "23404442"):
+        for side in ("left", "right"):
+            f.create_dataset(f"observation/camera_extrinsics/{serial}_{side}", data=np.tile(tp, (n, 1)))
     ci = "observation/controller_info/"
     f.create_dataset(ci + "movement_enabled", data=np.array([t not in idle for t in range(n)]))
     f.create_dataset(ci + "controller_on", data=np.ones(n, bool))

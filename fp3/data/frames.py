@@ -6,7 +6,9 @@ Frame sources (``recordings/`` of an episode folder; DROID's names, reference/dr
   (``"m"`` or ``"mm"``; files of our writer before that attribute are float32 metres), ``timestamp_ns`` (T,).
 - ``svo``: ``SVO/<serial>.svo`` or ``.svo2`` through pyzed (the ZED SDK; :mod:`fp3.data.svo`).
 - ``mp4-depth``: ``MP4/<serial>.mp4`` (left eye) + ``Depth/<serial>/<i>.png`` (uint16 millimetres, frame ``i``
-  of the recording, as DROID's ``svo2depth.py`` names them; 0 is invalid).
+  of the recording, as DROID's ``svo2depth.py`` names them; 0 is invalid). That script as committed writes
+  micrometres wrapped modulo 2**16 (it asks the SDK for millimetres, then multiplies by 1000): such PNGs, values
+  beyond a ZED's range, are refused (:data:`ZED_MAX_DEPTH_MM`).
 - ``stereo-mp4``: ``MP4/<serial>-stereo.mp4``, the left and right rectified images side by side; depth comes
   from OpenCV's semi-global matching (:func:`stereo_depth`) with the baseline between the ``_left`` and
   ``_right`` extrinsics of ``trajectory.h5``. No ZED SDK, no GPU.
@@ -49,6 +51,11 @@ FRAME_CHOICES: tuple[str, ...] = ("auto", *FRAME_SOURCES)
 #: zed_camera.py): the size its trajectory.h5 intrinsics are for
 DROID_INTRINSICS_RESOLUTION: tuple[int, int] = (1280, 720)
 DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
+#: beyond any ZED's depth range (ZED 2: 20 m, 35-40 m with the NEURAL mode): a millimetre depth PNG with more than
+#: :data:`PNG_BEYOND_RANGE_FRACTION` of its valid pixels past this is not millimetres (DROID's svo2depth.py as
+#: committed writes micrometres wrapped modulo 2**16: it sets coordinate_units = MILLIMETER, then multiplies by 1000)
+ZED_MAX_DEPTH_MM = 40_000
+PNG_BEYOND_RANGE_FRACTION = 0.01
 
 
 class FrameMismatchError(EpisodeFormatError):
@@ -446,6 +453,16 @@ class Mp4DepthSource(FrameSource):
                 f"{p}: depth PNGs must be single-channel 16-bit (DROID's uint16 millimetres), got {raw.dtype} "
                 f"with shape {raw.shape}"
             )
+        if self.depth_units == "mm":
+            valid = (raw > 0) & (raw < np.iinfo(np.uint16).max)
+            beyond = float((raw[valid] > ZED_MAX_DEPTH_MM).mean()) if valid.any() else 0.0
+            if beyond > PNG_BEYOND_RANGE_FRACTION:
+                raise EpisodeFormatError(
+                    f"{p}: {beyond:.0%} of its depths are beyond {ZED_MAX_DEPTH_MM // 1000} m, a ZED's range: not "
+                    "millimetres. DROID's svo2depth.py as committed writes (millimetres x 1000) mod 65536 "
+                    "(coordinate_units = MILLIMETER, then * 1000), which cannot be undone: export the depth again "
+                    "with one of the two removed, or use the stereo MP4 (--frames stereo-mp4)"
+                )
         depth = depth_to_metres(raw, self.depth_units, what=str(p))
         rgb = self.video.read(index)
         dsize = (depth.shape[1], depth.shape[0])

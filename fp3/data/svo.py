@@ -68,6 +68,7 @@ class SvoReader:
         self._image = sl.Mat()
         self._depth = sl.Mat()
         self._runtime = sl.RuntimeParameters()
+        self._next = 0  # the frame the next grab returns (an opened SVO starts at frame 0)
 
     def read(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 m with NaN invalid, K (3, 3)) of frame ``index``."""
@@ -79,11 +80,16 @@ class SvoReader:
         sl = self.sl
         if not 0 <= index < self.n_frames:
             raise EpisodeFormatError(f"{self.path}: frame {index} not in the SVO ({self.n_frames} frames)")
-        if self.cam.get_svo_position() != index:
+        # our own count of the frame the next grab returns, not get_svo_position(): StereoLabs' export samples
+        # (and DROID's svo2depth.py) read it after a grab as that frame's index, its API text as the number of
+        # frames read; either way reading frames in order must not seek (an H.265 seek decodes from a keyframe)
+        if self._next != index:
             self.cam.set_svo_position(index)
+        self._next = -1
         err = self.cam.grab(self._runtime)
         if err != sl.ERROR_CODE.SUCCESS:
             raise EpisodeFormatError(f"{self.path}: grab failed at frame {index} ({err})")
+        self._next = index + 1
         res = sl.Resolution(self.width, self.height)
         self.cam.retrieve_image(self._image, sl.VIEW.LEFT, sl.MEM.CPU, res)
         self.cam.retrieve_measure(self._depth, sl.MEASURE.DEPTH, sl.MEM.CPU, res)
