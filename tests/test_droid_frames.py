@@ -523,6 +523,8 @@ def droid_parse_trajectory(
     user: str = "Jane Doe",
     user_id: str = "abcd1234",
     timestamp: str = "2023-02-16-16h-27m-00s",
+    *,
+    strict: bool = False,
 ) -> tuple[bool, dict | None]:
     """droid/postprocessing/parse.py ``parse_trajectory`` with schema.py's ``TRAJECTORY_SCHEMA`` in its order,
     line by line: the reads inside the ``try``, the same caught exceptions (so a ``ValueError`` of
@@ -568,6 +570,8 @@ def droid_parse_trajectory(
                 record[f"{k}_path"] = None
             return True, record
     except (AssertionError, KeyError, OSError, RuntimeError):
+        if strict:  # the tests' window on where it failed; DROID returns this
+            raise
         return False, None
 
 
@@ -716,8 +720,10 @@ def test_episode_folders_are_named_as_droid_names_them(tmp_path):
 
 
 def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
-    """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails there with KeyError,
-    whoever wrote the file; everything else it reads is present."""
+    """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails at
+    ``ctype2extrinsics["ext2"]`` (KeyError, caught: "JSON Metadata Parse Error" in stages.py), whoever wrote
+    the file; no honest file passes (camera_type must name two non-wrist cameras with _left extrinsics).
+    DROID's reader and replay take the episode. Three exterior cameras crash it (exts.pop: IndexError)."""
     w = RawEpisodeWriter(
         tmp_path,
         metadata=EpisodeMetadata(current_task="x"),
@@ -727,8 +733,19 @@ def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
         w.add_step(observation=make_obs(t), action=make_action(t))
     ep = w.close(success=True)
     assert droid_parse(tmp_path, ep) == (False, None)
+    with pytest.raises(KeyError, match="ext2"):
+        droid_parse_trajectory(tmp_path, ep, strict=True)
+    steps = droid_reader_timesteps(ep / "trajectory.h5")
+    assert len(steps) == 2 and all("joint_position" in st["action"] for st in steps)
     with h5py.File(ep / "trajectory.h5", "r") as f:
         assert "action/joint_position" in f and f["observation/camera_type/tp01"][0] == 1
+    # a third exterior camera: DROID's exts.pop(0) raises IndexError, which parse_trajectory does not catch
+    ep3 = write_droid_rig_episode(tmp_path, EpisodeMetadata(current_task="x"), n=1)
+    with h5py.File(ep3 / "trajectory.h5", "a") as f:
+        f["observation/camera_type/ex03"] = f["observation/camera_type/ex02"][()]
+        f["observation/camera_extrinsics/ex03_left"] = f["observation/camera_extrinsics/ex02_left"][()]
+    with pytest.raises(IndexError):
+        droid_parse(tmp_path, ep3)
 
 
 def test_convert_command_frames_third_person_and_override_options(tmp_path, capsys):
