@@ -456,19 +456,22 @@ class RawEpisode:
     def stereo_baseline(self, role: str) -> float | None:
         """The baseline (m) of ``role``'s rectified stereo pair, or None without ``_right`` extrinsics.
 
-        The pair must be rectified: the ``_right`` eye on the ``_left`` eye's +x axis (checked per step). Then:
-        the ``stereo_baselines`` given for the serial; for our episodes the extrinsics' distance (our writer
-        puts the right eye one ``CameraSpec.baseline`` along x, exactly); for DROID's, the camera's nominal
+        The ``stereo_baselines`` given for the serial, as given. Else the pair must be rectified: the
+        ``_right`` eye on the ``_left`` eye's +x axis (checked per step). Then: for our episodes the extrinsics'
+        distance (our writer puts the right eye one ``CameraSpec.baseline`` along x, exactly); for DROID's, the
+        camera's nominal
         baseline (:data:`DROID_STEREO_BASELINES`: its images are rectified to the factory calibration, which
         its per-eye hand-eye calibration only approximates, by up to 5 %), after checking the extrinsics agree
         with it within :data:`DROID_BASELINE_TOLERANCE` (else another camera: give ``stereo_baselines``).
         """
         from fp3.data.frames import stereo_baseline
 
+        serial = self._serial(role)
+        if serial in self.stereo_baselines:
+            return self.stereo_baselines[serial]  # given: the extrinsics may be anything
         right = self.T_base_right(role)
         if right is None:
             return None
-        serial = self._serial(role)
         left = droid6_to_pose(
             self.array(f"observation/camera_extrinsics/{serial}_left").reshape(self.length, 6)
         )
@@ -476,14 +479,15 @@ class RawEpisode:
         measured = float(
             np.median([stereo_baseline(left[t], right[t], what=what) for t in range(self.length)])
         )
-        if serial in self.stereo_baselines:
-            return self.stereo_baselines[serial]
         if self.ours:
             return measured
         code = self.camera_type(role)
-        nominal = DROID_STEREO_BASELINES.get(CAMERA_TYPE_EXTERIOR if code not in (None, 0) else code)
-        if code is None or nominal is None:
+        if code is None:
             return measured
+        # DROID's camera_type: 0 the wrist ZED mini, 1 (varied) or 2 (fixed) an exterior ZED 2
+        nominal = DROID_STEREO_BASELINES[
+            CAMERA_TYPE_WRIST if code == CAMERA_TYPE_WRIST else CAMERA_TYPE_EXTERIOR
+        ]
         if abs(measured - nominal) > DROID_BASELINE_TOLERANCE * nominal:
             raise EpisodeFormatError(
                 f"{what}: the _left/_right extrinsics are {measured * 1000:.1f} mm apart, not the "
