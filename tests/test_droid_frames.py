@@ -340,6 +340,27 @@ def test_mp4_frames_are_matched_by_droids_timestamps_json(tmp_path):
         assert r.alignment("third_person")[0].tolist() == [-1, 0, 1]  # the stereo file's own stamps
 
 
+def test_depth_pngs_every_kth_frame_as_svo2depth_frequency_writes_them(tmp_path):
+    """svo2depth.py names each PNG by its SVO frame (``svo_position``) and with ``frequency`` k writes only every
+    k-th: the steps between have no depth and are dropped and counted, the others keep their own frame."""
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=5)
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 5)
+        for i in (0, 2, 4):
+            write_depth_png(
+                ep / "recordings/Depth" / serial / f"{i}.png", np.full((180, 320), 0.7 + 0.01 * i)
+            )
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        np.testing.assert_allclose(r.frame("third_person", 4).depth, 0.74, atol=5e-4)
+        with pytest.raises(FrameMismatchError, match="3.png"):
+            r.frame("third_person", 3)
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert (s.converted, s.frames, s.unmatched_dropped) == (1, 3, 2)
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f:
+        assert json.loads(f._f.attrs["fp3_kept_steps"]) == [0, 2, 4]
+
+
 def test_depth_pngs_as_droids_svo2depth_writes_them_are_refused(tmp_path):
     """DROID's svo2depth.py opens the SVO with coordinate_units = MILLIMETER, then writes
     ``(depth * 1000).astype(np.uint16)``: micrometres wrapped modulo 2**16, which nothing can undo, and which
