@@ -68,8 +68,14 @@ def pose6_of(T: np.ndarray) -> np.ndarray:
     return np.r_[T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_euler("xyz")]
 
 
-def set_right_eyes(ep: Path, serial: str, baseline: float) -> None:
-    """Give ``serial`` a right eye ``baseline`` m along its left eye's x axis, as DROID's _right extrinsics."""
+def set_right_eyes(ep: Path, serial: str, baseline: float, *, left_right6: np.ndarray | None = None) -> None:
+    """Give ``serial`` a right eye ``baseline`` m along its left eye's x axis, as DROID's _right extrinsics, or
+    at ``left_right6`` (xyz + Euler xyz) in the left eye's frame."""
+    T_lr = np.eye(4)
+    T_lr[0, 3] = baseline
+    if left_right6 is not None:
+        T_lr[:3, :3] = Rotation.from_euler("xyz", left_right6[3:]).as_matrix()
+        T_lr[:3, 3] = left_right6[:3]
     with h5py.File(ep / "trajectory.h5", "a") as f:
         left = f[f"observation/camera_extrinsics/{serial}_left"][()]
         right = []
@@ -77,10 +83,16 @@ def set_right_eyes(ep: Path, serial: str, baseline: float) -> None:
             T = np.eye(4)
             T[:3, :3] = Rotation.from_euler("xyz", v[3:]).as_matrix()
             T[:3, 3] = v[:3]
-            T_r = T.copy()
-            T_r[:3, 3] = T[:3, 3] + T[:3, 0] * baseline
-            right.append(pose_to_droid6(T_r))
+            right.append(pose_to_droid6(T @ T_lr))
         f[f"observation/camera_extrinsics/{serial}_right"][...] = np.asarray(right)
+
+
+#: the right eye in the left eye's frame of two cameras in DROID's own droid/calibration/calibration_info.json
+#: (each eye calibrated on its own): a ZED 2 (23404442, nominal 120 mm) and a ZED mini (19824535, 63 mm)
+DROID_CALIBRATED_RIGHT_EYE = {
+    "zed2": np.array([0.11441, -0.00073, -0.00353, 0.0011, 0.00096, 0.01426]),
+    "zedmini": np.array([0.06418, 0.00569, -0.00072, 0.00663, -0.00194, 0.01067]),
+}
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -168,6 +180,27 @@ def test_svo_frames_whose_timestamp_does_not_match_are_dropped(tmp_path, svo_pyz
         assert f._f.attrs["fp3_unmatched_steps"] == 1
 
 
+def test_svo_frames_in_order_do_not_seek_whatever_get_svo_position_counts(tmp_path, svo_pyzed):  # noqa: F811
+    """StereoLabs' export samples (and DROID's svo2depth.py) read get_svo_position() after a grab as that
+    frame's index; the fake returns frames read. The reader counts for itself: in order it never seeks, and a
+    step back seeks to the right frame, under both readings."""
+    from fp3.data.svo import SvoReader
+
+    ep = build_droid_episode(tmp_path / EP, n=5, idle=())
+    seeks = []
+    cam = svo_pyzed.Camera
+    original_seek = cam.set_svo_position
+    cam.set_svo_position = lambda self, i: (seeks.append(i), original_seek(self, i))[1]
+    for as_index in (False, True):
+        if as_index:  # the samples' reading: the index of the frame just grabbed
+            cam.get_svo_position = lambda self: max(self.grabbed, 0)
+        seeks.clear()
+        r = SvoReader(ep / "recordings/SVO" / f"{EXT1}.svo", resolution=(32, 18))
+        got = [int(r.read(i)[0][0, 0, 0]) - 30 for i in (0, 1, 2, 3, 4, 2)]
+        assert got == [0, 1, 2, 3, 4, 2] and seeks == [2], (as_index, seeks)
+        r.close()
+
+
 # ------------------------------------------------------------------------------------------------ MP4 sources
 
 
@@ -215,6 +248,41 @@ def test_an_mp4_only_droid_episode_converts_with_stereo_depth(tmp_path):
         assert np.median(tp[:, :, 2]) == pytest.approx(0.9 - 132.5 * 0.12 / 24, abs=0.01)
 
 
+def test_droid_stereo_baseline_is_the_cameras_not_its_noisy_eye_calibration(tmp_path):
+    """DROID calibrates each eye on its own: its calibration_info.json puts a ZED 2's eyes 114.4 mm apart (120
+    mm) and a ZED mini's 64.2 mm (63 mm). Its stereo MP4 is rectified at the factory baseline, so depth uses the
+    camera's (4.7 % nearer otherwise); extrinsics too far from it (another camera) are refused unless the
+    baseline is given."""
+    ep = droid_without_svo(tmp_path / EP, n=2)
+    set_right_eyes(ep, EXT1, 0.12, left_right6=DROID_CALIBRATED_RIGHT_EYE["zed2"])
+    set_right_eyes(ep, HAND, 0.063, left_right6=DROID_CALIBRATED_RIGHT_EYE["zedmini"])
+    left, right = stereo_pair(180, 320, 24)
+    write_video(ep / "recordings/MP4" / f"{EXT1}-stereo.mp4", [np.concatenate([left, right], 1)] * 2)
+    with RawEpisode(ep) as r:
+        assert r.stereo_baseline("third_person") == 0.12 and r.stereo_baseline("wrist") == 0.063
+        # the pair was made at 120 mm: the plane is at f B / d
+        assert np.nanmedian(r.frame("third_person", 0).depth) == pytest.approx(132.5 * 0.12 / 24, rel=0.01)
+    set_right_eyes(ep, EXT1, 0.05)  # a 50 mm camera (a ZED X Mini), not DROID's ZED 2
+    with RawEpisode(ep) as r, pytest.raises(EpisodeFormatError, match="50.0 mm apart, not the 120 mm"):
+        r.stereo_baseline("third_person")
+    with RawEpisode(ep, stereo_baselines={EXT1: 0.0502}) as r:
+        assert r.stereo_baseline("third_person") == 0.0502
+    # the converter takes it (and keeps it in its settings), fp3 convert --stereo-baseline SERIAL=METRES too
+    from fp3.commands.convert import Config, main
+    from fp3.data.convert import _settings_from_json
+
+    write_video(ep / "recordings/MP4" / f"{HAND}-stereo.mp4", [np.concatenate([left, right], 1)] * 2)
+    with pytest.raises(EpisodeFormatError, match="50.0 mm apart"):
+        convert_episode(ep, tmp_path / "a.h5", settings=SMALL)
+    given = ConvertSettings(perception=PerceptionConfig(n_points=64), stereo_baselines=((EXT1, 0.05),))
+    assert convert_episode(ep, tmp_path / "b.h5", settings=given)["frames"] == 2
+    assert _settings_from_json(given.to_json()) == given
+    assert "stereo_baselines" not in json.loads(SMALL.to_json())  # files converted before: same settings
+    cfg = dict(input=str(ep), output=str(tmp_path / "out"), n_points=64, workers=1, progress=False)
+    assert main(Config(**cfg, stereo_baseline=("nope",))) == 2
+    assert main(Config(**cfg, stereo_baseline=(f"{EXT1}=0.05",))) == 0
+
+
 def test_stereo_needs_a_rectified_pair(tmp_path):
     ep = droid_without_svo(tmp_path / EP, n=3)  # build_droid_episode's _right equals _left: no baseline
     left, right = stereo_pair(180, 320, 24)
@@ -246,6 +314,81 @@ def test_mp4_with_depth_pngs(tmp_path):
     cv2.imwrite(str(ep / "recordings/Depth" / EXT1 / "1.png"), np.full((180, 320), 7, np.uint8))
     with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="16-bit"):
         r.frame("third_person", 1)
+
+
+def test_mp4_frames_are_matched_by_droids_timestamps_json(tmp_path):
+    """DROID's MP4Reader reads ``<video path minus .mp4>_timestamps.json`` (frame i's received time, ms) and
+    drops a frame whose stamp is not the step's ``<serial>_frame_received``: ``<serial>_timestamps.json`` beside
+    ``<serial>.mp4``, ``<serial>-stereo_timestamps.json`` beside the stereo MP4."""
+    ep = droid_without_svo(tmp_path / EP, n=3)  # steps' frame_received: 0, 66, 132 ms
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 3)
+        for i in range(3):
+            write_depth_png(ep / "recordings/Depth" / serial / f"{i}.png", np.full((180, 320), 0.7))
+        set_right_eyes(ep, serial, 0.063 if serial == HAND else 0.12)
+        left, right = stereo_pair(180, 320, 24)
+        write_video(ep / "recordings/MP4" / f"{serial}-stereo.mp4", [np.concatenate([left, right], 1)] * 3)
+    (ep / "recordings/MP4" / f"{EXT1}_timestamps.json").write_text(json.dumps([0, 66, 140]))
+    (ep / "recordings/MP4" / f"{EXT1}-stereo_timestamps.json").write_text(json.dumps([66, 132, 198]))
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        assert r.alignment("third_person")[0].tolist() == [0, 1, -1]
+        assert r.alignment("third_person")[1] == "timestamps"
+        with pytest.raises(FrameMismatchError):
+            r.frame("third_person", 2)
+        assert r.alignment("wrist")[0].tolist() == [0, 1, 2] and r.alignment("wrist")[1] == "index"
+    with RawEpisode(ep, frames="stereo-mp4") as r:
+        assert r.alignment("third_person")[0].tolist() == [-1, 0, 1]  # the stereo file's own stamps
+
+
+def test_depth_pngs_every_kth_frame_as_svo2depth_frequency_writes_them(tmp_path):
+    """svo2depth.py names each PNG by its SVO frame (``svo_position``) and with ``frequency`` k writes only every
+    k-th: the steps between have no depth and are dropped and counted, the others keep their own frame."""
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=5)
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 5)
+        for i in (0, 2, 4):
+            write_depth_png(
+                ep / "recordings/Depth" / serial / f"{i}.png", np.full((180, 320), 0.7 + 0.01 * i)
+            )
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        np.testing.assert_allclose(r.frame("third_person", 4).depth, 0.74, atol=5e-4)
+        with pytest.raises(FrameMismatchError, match="3.png"):
+            r.frame("third_person", 3)
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert (s.converted, s.frames, s.unmatched_dropped) == (1, 3, 2)
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as f:
+        assert json.loads(f._f.attrs["fp3_kept_steps"]) == [0, 2, 4]
+
+
+def test_depth_pngs_as_droids_svo2depth_writes_them_are_refused(tmp_path):
+    """DROID's svo2depth.py opens the SVO with coordinate_units = MILLIMETER, then writes
+    ``(depth * 1000).astype(np.uint16)``: micrometres wrapped modulo 2**16, which nothing can undo, and which
+    can look plausible (0.721 m -> 104 "mm"; the crop-box flag misses such frames). A scene's wrapped depths
+    spread over the whole uint16 range, far past a ZED's 40 m: refused, naming the script; the same scene in
+    millimetres converts."""
+    import cv2
+
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=2)
+    ramp = np.tile(np.linspace(500.0, 1500.0, 320, dtype=np.float32), (180, 1))  # a tilted plane, 0.5-1.5 m
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 2)
+        for i in range(2):
+            with np.errstate(invalid="ignore"):
+                png = (ramp * 1000).astype(np.uint16)  # svo2depth.py's line, on the SDK's millimetres
+            (ep / "recordings/Depth" / serial).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(ep / "recordings/Depth" / serial / f"{i}.png"), png)
+    with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="svo2depth.py"):
+        r.frame("third_person", 0)
+    s = run_convert(raw, tmp_path / "bad", settings=SMALL, workers=1, progress=False)
+    assert s.converted == 0 and "beyond 40 m" in s.failed[0][1], s.lines()
+    for serial in (HAND, EXT1, EXT2):
+        for i in range(2):
+            write_depth_png(ep / "recordings/Depth" / serial / f"{i}.png", ramp / 1000)
+    with RawEpisode(ep, frames="mp4-depth") as r:
+        np.testing.assert_allclose(r.frame("third_person", 0).depth, ramp / 1000, atol=5e-4)
+    assert run_convert(raw, tmp_path / "good", settings=SMALL, workers=1, progress=False).converted == 1
 
 
 def test_auto_prefers_the_best_source_and_a_named_source_must_exist(tmp_path):
@@ -375,35 +518,89 @@ def test_a_cloud_outside_the_box_for_most_frames_is_flagged(tmp_path):
 # ------------------------------------------------------------------------------------------------ DROID's tools
 
 
-def droid_parse_trajectory(trajectory_dir: Path) -> tuple[bool, dict | None]:
-    """The reads of droid/postprocessing/parse.py ``parse_trajectory`` and schema.py, step by step."""
+def droid_parse_timestamp(trajectory_dir: Path) -> str:
+    """droid/postprocessing/parse.py ``parse_timestamp``: the folder name as an asctime, else AssertionError
+    (which stages.py does not catch)."""
+    from datetime import datetime
+
+    for pattern in (
+        "%a_%b__%d_%H:%M:%S_%Y",
+        "%a_%b_%d_%H:%M:%S_%Y",
+        "%a_%b__%d_%H_%M_%S_%Y",
+        "%a_%b_%d_%H_%M_%S_%Y",
+    ):
+        try:
+            return datetime.strptime(trajectory_dir.name, pattern).strftime("%Y-%m-%d-%Hh-%Mm-%Ss")
+        except ValueError:
+            continue
+    raise AssertionError(f"Invalid Directory `{trajectory_dir}` -- check timestamp format!")
+
+
+def droid_parse_trajectory(
+    data_dir: Path,
+    trajectory_dir: Path,
+    uuid: str = "LAB+abcd1234+2023-02-16-16h-27m-00s",
+    lab: str = "LAB",
+    user: str = "Jane Doe",
+    user_id: str = "abcd1234",
+    timestamp: str = "2023-02-16-16h-27m-00s",
+    *,
+    strict: bool = False,
+) -> tuple[bool, dict | None]:
+    """droid/postprocessing/parse.py ``parse_trajectory`` with schema.py's ``TRAJECTORY_SCHEMA`` in its order,
+    line by line: the reads inside the ``try``, the same caught exceptions (so a ``ValueError`` of
+    ``int(scene_id)`` or of ``relative_to``, an ``IndexError`` of a third exterior camera propagates, as
+    there), the record's keys (the path placeholders are None until DROID's SVO -> MP4 stage fills them)."""
     try:
         with h5py.File(trajectory_dir / "trajectory.h5", "r") as h5:
-            assert "action" in h5.keys()
-            attrs, length = h5.attrs, int(h5["action"]["joint_position"].shape[0])
+            assert "action" in h5.keys(), "Incomplete HDF5 file; no actual trajectory data logged!"
+            record, attrs, length = {}, h5.attrs, int(h5["action"]["joint_position"].shape[0])
             exts = ["ext1", "ext2"]
             types, extr = h5["observation"]["camera_type"], h5["observation"]["camera_extrinsics"]
             c2e = {
-                "wrist" if types[s][0] == 0 else exts.pop(0): {
-                    "serial": s,
-                    "extrinsics": extr[f"{s}_left"][0],
+                "wrist" if types[serial][0] == 0 else exts.pop(0): {
+                    "serial": serial,
+                    "extrinsics": extr[f"{serial}_left"][0],
                 }
-                for s in sorted(types.keys())
+                for serial in sorted(types.keys())
             }
-            record = {
-                "building": attrs.get("building", "N/A"),
-                "scene_id": int(attrs.get("scene_id", -1)),
-                "success": bool(attrs["success"]) if "success" in attrs else None,
-                "robot_serial": attrs.get("robot_serial_number", "unknown"),
-                "droid_version": str(attrs.get("version_number", "-1.0")),
-                "current_task": attrs["current_task"],
-                "trajectory_length": length,
-                **{f"{k}_cam_serial": c2e[k]["serial"] for k in ("wrist", "ext1", "ext2")},
-                **{f"{k}_cam_extrinsics": c2e[k]["extrinsics"].tolist() for k in ("wrist", "ext1", "ext2")},
-            }
+            hdf5_path = str(trajectory_dir.relative_to(data_dir) / "trajectory.h5")
+            record["uuid"], record["lab"], record["user"], record["user_id"] = uuid, lab, user, user_id
+            record["date"], record["timestamp"], record["hdf5_path"] = timestamp[:10], timestamp, hdf5_path
+            record["building"] = attrs.get("building", "N/A")
+            record["scene_id"] = int(attrs.get("scene_id", -1))
+            record["success"] = bool(attrs["success"]) if "success" in attrs else None
+            record["robot_serial"] = attrs.get("robot_serial_number", "unknown")
+            record["droid_version"] = str(attrs.get("version_number", "-1.0"))
+            record["current_task"] = attrs["current_task"]
+            record["trajectory_length"] = length
+            for k in ("wrist", "ext1", "ext2"):
+                record[f"{k}_cam_serial"] = c2e[k]["serial"]
+            for k in ("wrist", "ext1", "ext2"):
+                record[f"{k}_cam_extrinsics"] = c2e[k]["extrinsics"].tolist()
+            for k in (
+                "wrist_svo",
+                "wrist_mp4",
+                "ext1_svo",
+                "ext1_mp4",
+                "ext2_svo",
+                "ext2_mp4",
+                "left_mp4",
+                "right_mp4",
+            ):
+                record[f"{k}_path"] = None
             return True, record
     except (AssertionError, KeyError, OSError, RuntimeError):
+        if strict:  # the tests' window on where it failed; DROID returns this
+            raise
         return False, None
+
+
+def droid_parse(root: Path, ep: Path) -> tuple[bool, dict | None]:
+    """stages.py's order for one episode of the lab folder ``root``: ``parse_timestamp``, then
+    ``parse_trajectory`` with the uuid ``<lab>+<user_id>+<timestamp>``."""
+    ts = droid_parse_timestamp(ep)
+    return droid_parse_trajectory(root, ep, uuid=f"LAB+abcd1234+{ts}", timestamp=ts)
 
 
 def droid_reader_timesteps(path: Path) -> list[dict]:
@@ -424,9 +621,9 @@ def droid_reader_timesteps(path: Path) -> list[dict]:
         return [load(f, i) for i in range(length(f))]
 
 
-def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
-    """With DROID's rig (wrist + two exterior ZEDs) our episode parses; every action space replay_trajectory
-    can ask for is there; the _right eyes sit one baseline to the right."""
+def write_droid_rig_episode(root: Path, metadata: EpisodeMetadata, n: int = 4) -> Path:
+    """An episode of ours from DROID's rig: a wrist ZED mini and two exterior ZED 2 (the second exterior sees
+    what the first does: the frames are not what these tests look at)."""
     from robot import CameraRole
 
     cams = [
@@ -434,22 +631,27 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
         CameraSpec("wr01", "wrist", baseline=0.063),
         CameraSpec("ex02", "exterior_2", baseline=0.12),
     ]
-    w = RawEpisodeWriter(
-        tmp_path,
-        metadata=EpisodeMetadata(
-            current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"
-        ),
-        cameras=cams,
-    )
-    for t in range(4):
+    w = RawEpisodeWriter(root, metadata=metadata, cameras=cams)
+    for t in range(n):
         obs = make_obs(t)
-        tp = obs.frames[CameraRole.THIRD_PERSON]
-        frames = {**obs.frames, "exterior_2": tp}
+        frames = {**obs.frames, "exterior_2": obs.frames[CameraRole.THIRD_PERSON]}
         poses = {**obs.T_base_cam, "exterior_2": T_TP}
         w.add_step(observation=type(obs)(obs.robot, frames, poses, obs.timestamp_ns), action=make_action(t))
-    ep = w.close(success=True)
-    ok, record = droid_parse_trajectory(ep)
+    return w.close(success=True)
+
+
+def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
+    """With DROID's rig (wrist + two exterior ZEDs) our episode parses; every action space replay_trajectory
+    can ask for is there; the _right eyes sit one baseline to the right."""
+    ep = write_droid_rig_episode(
+        tmp_path,
+        EpisodeMetadata(current_task="stack the cups", scene_id="4242", user="Jane Doe", building="B1"),
+    )
+    ok, record = droid_parse(tmp_path, ep)
     assert ok, "DROID's parse_trajectory rejected the episode"
+    assert record["scene_id"] == 4242 and record["hdf5_path"] == str(
+        ep.relative_to(tmp_path) / "trajectory.h5"
+    )
     assert (record["wrist_cam_serial"], record["ext1_cam_serial"], record["ext2_cam_serial"]) == (
         "wr01",
         "ex02",
@@ -492,9 +694,57 @@ def test_our_episodes_pass_droids_parser_reader_and_replay(tmp_path):
         assert r.cameras["third_person"] == "ex02"
 
 
+def test_a_named_scene_passes_droids_parser_keeps_its_name_and_old_episodes_still_count(tmp_path):
+    """DROID's schema runs int(scene_id) and does not catch its ValueError: our writer stores DROID's integer
+    (droid_scene_id: the digits of a numeric name, else a hash of the name) and the name in fp3_scene_name;
+    our reader and collection's resume count use the name, and read episodes from before (name in scene_id)."""
+    from robot.episode import droid_scene_id
+    from teleop.session import count_episodes
+
+    md = dict(current_task="stack the cups", user="Jane Doe", extra={"task": "stack"})
+    named = write_droid_rig_episode(tmp_path, EpisodeMetadata(scene_id="kitchen_counter", **md), n=2)
+    ok, record = droid_parse(tmp_path, named)
+    assert ok and record["scene_id"] == droid_scene_id("kitchen_counter") == 5774975158  # the documented hash
+    assert 0 <= record["scene_id"] < 10**10  # DROID's range (np.random.randint(0, 1e10))
+    numeric = write_droid_rig_episode(tmp_path, EpisodeMetadata(scene_id="0042", **md), n=2)
+    assert droid_parse(tmp_path, numeric)[1]["scene_id"] == 42
+    with RawEpisode(named) as a, RawEpisode(numeric) as b:
+        assert (a.scene, b.scene) == ("kitchen_counter", "0042")
+    # an episode written before: the name in scene_id; DROID's parser crashes on it, ours still reads it
+    old = write_droid_rig_episode(tmp_path, EpisodeMetadata(**md), n=2)
+    with h5py.File(old / "trajectory.h5", "a") as f:
+        f.attrs["scene_id"] = "kitchen_counter"
+    with pytest.raises(ValueError, match="invalid literal for int"):
+        droid_parse(tmp_path, old)
+    with RawEpisode(old) as r:
+        assert r.scene == "kitchen_counter"
+    # collection's resume counts by name, old and new alike
+    assert count_episodes(tmp_path, "stack") == {"kitchen_counter": (2, 0), "0042": (1, 0)}
+
+
+def test_episode_folders_are_named_as_droid_names_them(tmp_path):
+    """DROID's data collector names the folder (and the ``time`` attribute) time.asctime().replace(" ", "_"),
+    keeping asctime's padded day; a second episode started within the same second moves on by a second (a
+    suffix would make DROID's parse_timestamp raise)."""
+    import time
+
+    now = time.mktime((2023, 2, 6, 16, 27, 0, 0, 0, -1))
+    eps = []
+    for _ in range(2):
+        w = RawEpisodeWriter(tmp_path, metadata=EpisodeMetadata(current_task="x"), cameras=[], now=now)
+        w.add_step(observation=type(make_obs(0))(make_obs(0).robot, {}, {}, 0), action=make_action(0))
+        eps.append(w.close(success=True))
+    assert [e.name for e in eps] == ["Mon_Feb__6_16:27:00_2023", "Mon_Feb__6_16:27:01_2023"]
+    assert [droid_parse_timestamp(e) for e in eps] == ["2023-02-06-16h-27m-00s", "2023-02-06-16h-27m-01s"]
+    with h5py.File(eps[1] / "trajectory.h5") as f:
+        assert f.attrs["time"] == eps[1].name
+
+
 def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
-    """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails there with KeyError,
-    whoever wrote the file; everything else it reads is present."""
+    """DROID's schema reads ext1 and ext2 unconditionally: a one-exterior rig (ours) fails at
+    ``ctype2extrinsics["ext2"]`` (KeyError, caught: "JSON Metadata Parse Error" in stages.py), whoever wrote
+    the file; no honest file passes (camera_type must name two non-wrist cameras with _left extrinsics).
+    DROID's reader and replay take the episode. Three exterior cameras crash it (exts.pop: IndexError)."""
     w = RawEpisodeWriter(
         tmp_path,
         metadata=EpisodeMetadata(current_task="x"),
@@ -503,9 +753,20 @@ def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
     for t in range(2):
         w.add_step(observation=make_obs(t), action=make_action(t))
     ep = w.close(success=True)
-    assert droid_parse_trajectory(ep) == (False, None)
+    assert droid_parse(tmp_path, ep) == (False, None)
+    with pytest.raises(KeyError, match="ext2"):
+        droid_parse_trajectory(tmp_path, ep, strict=True)
+    steps = droid_reader_timesteps(ep / "trajectory.h5")
+    assert len(steps) == 2 and all("joint_position" in st["action"] for st in steps)
     with h5py.File(ep / "trajectory.h5", "r") as f:
         assert "action/joint_position" in f and f["observation/camera_type/tp01"][0] == 1
+    # a third exterior camera: DROID's exts.pop(0) raises IndexError, which parse_trajectory does not catch
+    ep3 = write_droid_rig_episode(tmp_path, EpisodeMetadata(current_task="x"), n=1)
+    with h5py.File(ep3 / "trajectory.h5", "a") as f:
+        f["observation/camera_type/ex03"] = f["observation/camera_type/ex02"][()]
+        f["observation/camera_extrinsics/ex03_left"] = f["observation/camera_extrinsics/ex02_left"][()]
+    with pytest.raises(IndexError):
+        droid_parse(tmp_path, ep3)
 
 
 def test_convert_command_frames_third_person_and_override_options(tmp_path, capsys):
