@@ -154,6 +154,8 @@ class PandaKinematics:
             )
         self._T_link7_flange = np.eye(4)
         self._T_link7_flange[2, 3] = panda.FLANGE_OFFSET
+        #: every joint turns about its own z (the Panda's MJCF): the chain then needs no general rotation
+        self._z_axes = all(np.array_equal(axis, [0.0, 0.0, 1.0]) for _, axis in self._frames)
 
     def _chain_poses(self, q: FloatArray) -> tuple[FloatArray, list[tuple[FloatArray, FloatArray]]]:
         """T_base_flange and, per joint, (its axis, its origin) in the base frame."""
@@ -162,7 +164,15 @@ class PandaKinematics:
         for (F, axis), theta in zip(self._frames, q):
             T = T @ F
             joints.append((T[:3, :3] @ axis, T[:3, 3].copy()))
-            T = T @ _axis_rotation(axis, float(theta))
+            if self._z_axes:
+                # T @ Rz(theta), written out on T's first two columns: the same product as the general
+                # rotation below (to rounding), for a quarter of an IK iteration's cost.
+                c, s = math.cos(theta), math.sin(theta)
+                x = T[:, 0].copy()
+                T[:, 0] = x * c + T[:, 1] * s
+                T[:, 1] = T[:, 1] * c - x * s
+            else:
+                T = T @ _axis_rotation(axis, float(theta))
         return T @ self._T_link7_flange, joints
 
     def _fk_jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:

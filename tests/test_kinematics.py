@@ -180,3 +180,30 @@ def test_rotation_error_is_the_rotation_vector_at_every_angle() -> None:
         rotvec = axis / np.linalg.norm(axis) * angle
         R = Rotation.from_rotvec(rotvec).as_matrix() @ R0
         np.testing.assert_allclose(_rotation_error(R, R0), rotvec, atol=1e-9)
+
+
+def test_the_z_axis_chain_solves_as_the_general_rotation_did() -> None:
+    """The written-out rotation about each joint's z (the Panda's MJCF) against the general Rodrigues rotation
+    the chain used before: FK, Jacobian and the IK's solutions, iterations and errors at random targets."""
+    fast = PandaKinematics()
+    general = PandaKinematics()
+    assert fast._z_axes
+    general._z_axes = False
+    rng = np.random.default_rng(5)
+    for _ in range(150):
+        q = _random_q(rng, 0.0)
+        T_fast, J_fast = fast._fk_jacobian(q)
+        T_gen, J_gen = general._fk_jacobian(q)
+        np.testing.assert_allclose(T_fast, T_gen, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(J_fast, J_gen, rtol=0, atol=1e-14)
+        # A target a tick away (a policy's step) and one far away (many iterations, limits, the best-so-far).
+        near = fast.forward(q + rng.normal(0.0, 0.02, 7))
+        far = fast.forward(_random_q(rng))
+        for target in (near, far):
+            a, b = fast.inverse(target, q), general.inverse(target, q)
+            assert (a.iterations, a.converged) == (b.iterations, b.converged)
+            # Converged: the same joints to 1e-13 here. A solve that runs all 50 iterations against the joint
+            # limits without converging amplifies the last-digit differences (7.7e-7 rad at most here, the
+            # float32 the joints are sent in).
+            np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-9 if a.converged else 1e-5)
+            assert abs(a.position_error - b.position_error) < (1e-9 if a.converged else 1e-6)
