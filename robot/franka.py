@@ -78,10 +78,15 @@ class FrankaConfig:
         check_controller_every_tick: ask the server whether the controller still runs before each update, so a
             controller ended by a reflex is reported at once instead of after a rejected update.
         send_in_thread: send the joint targets and gripper commands from a sender thread, as DROID does, so the
-            control loop does not wait for them: ``update_desired_joint_positions`` scripts and serialises a
-            TorchScript module per call (10-20 ms on a workstation CPU, see bench/hardware.py). The newest target
+            control loop does not wait for them (an update is an RPC and a TorchScript save, see
+            ``script_updates_once`` and bench/hardware.py). The newest target
             replaces one not yet sent; a failure of the sender is raised by the next call of the control loop.
             False: everything on the control thread (the baseline of bench/hardware.py).
+        script_updates_once: script the client's ``ParamDictContainer`` once at connect and per update only
+            replace its parameters and ``torch.jit.save`` it, streamed with the client's own
+            ``_get_msg_generator`` to ``grpc_connection.UpdateController``: the archive the server loads is the
+            same, byte for byte, as ``update_desired_joint_positions`` makes (it scripts anew per call, 8-20 ms
+            of Python holding the GIL; the save is 0.1-0.3 ms). False: ``update_desired_joint_positions``.
         robot_state_stale_s: the server's robot state must get a new timestamp between two readings this far
             apart (s, our clock): the robot client sends one every 1 ms, and stops during a reflex (it waits 1 s
             before recovering, while the server repeats its last state and accepts updates it cannot run).
@@ -125,6 +130,7 @@ class FrankaConfig:
     max_joint_delta_per_tick: float = DROID_MAX_JOINT_DELTA
     check_controller_every_tick: bool = True
     send_in_thread: bool = True
+    script_updates_once: bool = True
     robot_state_stale_s: float = 0.05
     reflex_restarts_per_episode: int = 0
     reflex_recovery_timeout_s: float = 4.0
@@ -326,6 +332,7 @@ class FrankaRobot(Robot):
         self._sender_busy = False
         self.n_replaced = 0
         self._first_update = True
+        self._scripter: Any = None
         self.sender_executor: concurrent.futures.ThreadPoolExecutor | None = None
         # Every SDK call runs on this worker so that a call that never returns is caught by a timeout; after
         # one, the (stuck) worker is abandoned and a fresh one is made at the next connect.
@@ -388,20 +395,23 @@ class FrankaRobot(Robot):
         try:
             return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
         except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the robot link
-            if "no controller running" in _describe(exc):
-                # The server is up, but the policy is gone (a reflex ended it): say that, not "lost".
-                if self._restarts_left():
-                    raise _NoController(_describe(exc)) from exc
-                self._controller_stopped(f" ({_describe(exc)})")
-            self._raise_fault(
-                f"lost the Polymetis robot server at {self.config.robot_address} while {what} ({_describe(exc)}). "
-                f"The driver has stopped sending commands. Check on the NUC that launch_robot.py "
-                f"(robot_client=franka_hardware) is still running and what its log says, check the Franka in Desk "
-                f"(reflex, safety error, e-stop; unlock and clear it), and the network to {self.config.host}; then "
-                f"reconnect.",
-                exc,
-            )
-            raise AssertionError("unreachable") from exc  # _raise_fault always raises
+            self._robot_failed(what, exc)
+            raise AssertionError("unreachable") from exc  # _robot_failed always raises
+
+    def _robot_failed(self, what: str, exc: BaseException) -> None:
+        if "no controller running" in _describe(exc):
+            # The server is up, but the policy is gone (a reflex ended it): say that, not "lost".
+            if self._restarts_left():
+                raise _NoController(_describe(exc)) from exc
+            self._controller_stopped(f" ({_describe(exc)})")
+        self._raise_fault(
+            f"lost the Polymetis robot server at {self.config.robot_address} while {what} ({_describe(exc)}). "
+            f"The driver has stopped sending commands. Check on the NUC that launch_robot.py "
+            f"(robot_client=franka_hardware) is still running and what its log says, check the Franka in Desk "
+            f"(reflex, safety error, e-stop; unlock and clear it), and the network to {self.config.host}; then "
+            f"reconnect.",
+            exc,
+        )
 
     def _gripper_call(
         self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None, **kwargs: Any
@@ -410,13 +420,39 @@ class FrankaRobot(Robot):
         try:
             return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
         except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the gripper link
-            self._raise_fault(
-                f"lost the Robotiq gripper server at {self.config.gripper_address} while {what} ({_describe(exc)}). "
-                f"The driver has stopped sending commands. Check on the NUC that launch_gripper.py "
-                f"(gripper=robotiq_2f gripper.comport=/dev/ttyUSB0) is still running, and the gripper's USB/RS-485 "
-                f"cable; then reconnect.",
-                exc,
-            )
+            self._gripper_failed(what, exc)
+            raise AssertionError("unreachable") from exc
+
+    def _gripper_failed(self, what: str, exc: BaseException) -> None:
+        self._raise_fault(
+            f"lost the Robotiq gripper server at {self.config.gripper_address} while {what} ({_describe(exc)}). "
+            f"The driver has stopped sending commands. Check on the NUC that launch_gripper.py "
+            f"(gripper=robotiq_2f gripper.comport=/dev/ttyUSB0) is still running, and the gripper's USB/RS-485 "
+            f"cable; then reconnect.",
+            exc,
+        )
+
+    def _read_both(self) -> tuple[Any, Any, int]:
+        """The robot and the gripper state in one call of the SDK worker (one thread hand-off per tick instead
+        of two: on a loaded CPU each costs a wake-up of that thread), with the time of the robot's reading (the
+        middle of its round trip, our clock). A failure or a hang is reported as the server's where it happened."""
+        self._require_healthy()
+        robot, gripper = self._robot, self._gripper
+        at = ["robot"]
+
+        def both() -> tuple[Any, Any, int]:
+            t0 = time.monotonic_ns()
+            proto = robot.get_robot_state()
+            t1 = time.monotonic_ns()
+            at[0] = "gripper"
+            return proto, gripper.get_state(), (t0 + t1) // 2
+
+        try:
+            return self._bounded(both, (), {}, self.config.rpc_timeout_s)
+        except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of that link
+            if at[0] == "robot":
+                self._robot_failed("reading the robot state", exc)
+            self._gripper_failed("reading the gripper state", exc)
             raise AssertionError("unreachable") from exc
 
     # Lifecycle -----------------------------------------------------------------------------------
@@ -536,10 +572,7 @@ class FrankaRobot(Robot):
     # State ---------------------------------------------------------------------------------------
 
     def _read_state(self) -> RobotState:
-        t0 = time.monotonic_ns()
-        proto = self._robot_call("reading the robot state", self._robot.get_robot_state)
-        t1 = time.monotonic_ns()
-        gripper = self._gripper_call("reading the gripper state", self._gripper.get_state)
+        proto, gripper, stamp_ns = self._read_both()
         q = np.asarray(proto.joint_positions, dtype=np.float64)
         dq = np.asarray(proto.joint_velocities, dtype=np.float64)
         if q.shape != (7,) or dq.shape != (7,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
@@ -557,7 +590,7 @@ class FrankaRobot(Robot):
             T_base_flange=self._kin.forward(q),
             gripper_position=gripper_position_from_width(gripper.width, self.max_width),
             # The NUC's clock is not ours; the reading is dated by the middle of the round trip.
-            timestamp_ns=(t0 + t1) // 2,
+            timestamp_ns=stamp_ns,
         )
 
     # Commands ------------------------------------------------------------------------------------
@@ -606,22 +639,39 @@ class FrankaRobot(Robot):
                 self._handle_no_controller("the server reports that the controller is no longer running")
                 return
             self._controller_stopped()
-        torch = self._torch
         try:
-            self._robot_call(
-                "sending joint targets",
-                self._robot.update_desired_joint_positions,
-                torch.tensor(q, dtype=torch.float32),
-                _timeout_s=self._update_timeout_s(),
-            )
+            self._update_joints("sending joint targets", q)
         except _NoController as exc:
             self._handle_no_controller(f"the server rejected the update ({exc})")
             return
         self.n_sent += 1
         self._command_gripper(gripper_position)
 
+    def _update_joints(self, what: str, q: FloatArray) -> None:
+        """``update_desired_joint_positions(q)``, through the scripted-once container when the client allows it
+        (see :class:`robot._torchscript.UpdateScripter`): the same archive to the same RPC, without the 8-20 ms
+        of scripting per call. The errors are then the channel's own (with ``details()``), not re-raised bare."""
+        positions = self._torch.tensor(q, dtype=self._torch.float32)
+        scripter = self._scripter
+        if scripter is None:
+            self._robot_call(
+                what,
+                self._robot.update_desired_joint_positions,
+                positions,
+                _timeout_s=self._update_timeout_s(),
+            )
+            return
+        self._robot_call(
+            what,
+            scripter.send,
+            {"joint_pos_desired": positions},
+            self._robot._get_msg_generator,
+            self._robot.grpc_connection.UpdateController,
+            _timeout_s=self._update_timeout_s(),
+        )
+
     def _update_timeout_s(self) -> float:
-        """The deadline of an update: the client scripts it locally before the RPC, and the first time in a
+        """The deadline of an update: the client may script it locally before the RPC, and the first time in a
         process TorchScript compiles the container class (seconds on a loaded CPU), which is no server fault."""
         first, self._first_update = self._first_update, False
         return self.config.rpc_timeout_s + (10.0 if first else 0.5)
@@ -727,6 +777,19 @@ class FrankaRobot(Robot):
             version,
             _torchscript.SERVER_MAX_FILE_FORMAT,
         )
+        self._scripter = None
+        stub = getattr(self._robot, "grpc_connection", None)
+        if (
+            self.config.script_updates_once
+            and callable(getattr(self._robot, "_get_msg_generator", None))
+            and callable(getattr(stub, "UpdateController", None))
+        ):
+            self._scripter = _torchscript.UpdateScripter()
+        elif self.config.script_updates_once:
+            log.warning(
+                "this polymetis client has no _get_msg_generator / grpc_connection.UpdateController (fairo's "
+                "robot_interface.py): each update is scripted anew by update_desired_joint_positions (8-20 ms)"
+            )
 
     # Liveness and reflexes -----------------------------------------------------------------------
 
@@ -901,13 +964,7 @@ class FrankaRobot(Robot):
         proto = self._robot_call("reading the joints to hold them", self._robot.get_robot_state)
         q = np.asarray(proto.joint_positions, dtype=np.float64)
         if self._robot_call("checking the controller", self._robot.is_running_policy):
-            torch = self._torch
-            self._robot_call(
-                "holding the pose",
-                self._robot.update_desired_joint_positions,
-                torch.tensor(q, dtype=torch.float32),
-                _timeout_s=self._update_timeout_s(),
-            )
+            self._update_joints("holding the pose", q)
 
     def _require_writable(self, what: str) -> None:
         self._require_healthy()

@@ -647,6 +647,111 @@ def test_connect_checks_that_this_torch_writes_torchscript_the_server_reads(serv
         _robot().connect()
 
 
+def _archive(param_dict: dict) -> bytes:
+    """What ``update_current_policy`` streams for ``param_dict``: a new container, scripted and saved."""
+    import io
+
+    from robot._torchscript import ParamDictContainer
+
+    buffer = io.BytesIO()
+    torch.jit.save(torch.jit.script(ParamDictContainer(param_dict)), buffer)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("in_thread", [False, True])
+def test_updates_are_scripted_once_and_the_server_gets_the_clients_archive(
+    servers,  # noqa: ANN001
+    fake_polymetis,  # noqa: ANN001, F811
+    monkeypatch,  # noqa: ANN001
+    in_thread: bool,
+) -> None:
+    """``script_updates_once``: one ``torch.jit.script`` at connect, none per tick, and each update the same
+    bytes, chunked as the client chunks them, as a freshly scripted container of the same parameters."""
+    robot_server, _ = servers
+    scripted = []
+    real_script = torch.jit.script
+    monkeypatch.setattr(
+        torch.jit, "script", lambda obj, *a, **k: scripted.append(obj) or real_script(obj, *a, **k)
+    )
+    robot = _robot(send_in_thread=in_thread)
+    with robot:
+        at_connect = len(scripted)
+        for k in range(4):
+            target = robot.state().T_base_flange.copy()
+            target[1, 3] += 0.005 * (k + 1)
+            robot.command(Action(T_base_flange=target, gripper_position=0.0))
+            robot.wait_sent()
+        assert len(scripted) == at_connect  # not once more per update
+    sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+    assert len(sent) == 4 and len(robot_server.streamed_bytes) == 4
+    for q, blob in zip(sent, robot_server.streamed_bytes):
+        assert blob == _archive({"joint_pos_desired": torch.tensor(q, dtype=torch.float32)})
+    # The client's own path (script per call) for comparison: the scripting is what the option saves.
+    client = fake_polymetis.RobotInterface(ip_address="127.0.0.1")
+    client.start_joint_impedance()
+    before = len(scripted)
+    client.update_desired_joint_positions(torch.zeros(7))
+    assert len(scripted) == before + 1
+
+
+def test_without_script_updates_once_or_a_client_without_the_stub_the_client_scripts_each_update(
+    servers,  # noqa: ANN001
+    fake_polymetis,  # noqa: ANN001, F811
+    monkeypatch,  # noqa: ANN001
+    caplog,  # noqa: ANN001
+) -> None:
+    import logging
+
+    robot_server, _ = servers
+    calls = []
+    real = fake_polymetis.RobotInterface.update_desired_joint_positions
+    monkeypatch.setattr(
+        fake_polymetis.RobotInterface,
+        "update_desired_joint_positions",
+        lambda self, positions: calls.append(positions) or real(self, positions),
+    )
+    with _robot(script_updates_once=False) as robot:
+        robot.command(Action.hold(robot.state()))
+    assert len(calls) == 1
+
+    class ClientWithoutTheHelper(fake_polymetis.RobotInterface):
+        """A polymetis whose client has no ``_get_msg_generator`` (the driver cannot stream its own archive)."""
+
+        _get_msg_generator = None
+
+        def update_current_policy(self, param_dict):  # noqa: ANN001, ANN202
+            generator = fake_polymetis.BaseRobotInterface._get_msg_generator(
+                fake_polymetis._script(param_dict)
+            )
+            return self.grpc_connection.UpdateController(generator()).start
+
+    monkeypatch.setattr(fake_polymetis, "RobotInterface", ClientWithoutTheHelper)
+    with caplog.at_level(logging.WARNING, logger="robot.franka"):
+        with _robot() as robot:
+            robot.command(Action.hold(robot.state()))
+    assert len(calls) == 2 and any("scripted anew" in r.getMessage() for r in caplog.records)
+    assert robot_server.loaded_blobs == 2
+
+
+def test_a_tick_reads_both_states_in_one_hand_off_and_a_hang_names_its_server(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot = _robot(rpc_timeout_s=0.2)
+    robot.connect()
+    submitted = []
+    executor = robot._executor
+    real_submit = executor.submit
+    executor.submit = lambda fn, *a, **k: submitted.append(fn) or real_submit(fn, *a, **k)  # type: ignore[method-assign]
+    state = robot.state()
+    assert len(submitted) == 1 and state.gripper_position == 0.0
+    gripper_server.hang()
+    with pytest.raises(
+        RobotFaultError, match=r"Robotiq gripper server at 127.0.0.1:50052 while reading the grip"
+    ):
+        robot.state()
+    gripper_server.unhang()
+    robot.disconnect()
+
+
 # No SDK, no default address ---------------------------------------------------------------------------
 
 

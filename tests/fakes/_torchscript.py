@@ -19,14 +19,12 @@ class ParamDictContainer(torch.nn.Module):
         return self.param_dict
 
 
-def script_and_save(param_dict: dict[str, torch.Tensor]) -> bytes:
-    """The bytes ``update_current_policy`` streams: ``torch.jit.script(ParamDictContainer(...))``, ``jit.save``d."""
-    scripted = torch.jit.script(ParamDictContainer(param_dict))
-    buffer = io.BytesIO()
-    torch.jit.save(scripted, buffer)
-    return buffer.getvalue()
+def script(param_dict: dict[str, torch.Tensor]) -> torch.jit.ScriptModule:
+    """What ``update_current_policy`` does first, every call: ``torch.jit.script(ParamDictContainer(param_dict))``
+    (raises as TorchScript does for what it cannot script)."""
+    return torch.jit.script(ParamDictContainer(param_dict))
 
 
 def load_params(blob: bytes) -> dict[str, torch.Tensor]:
-    """What the server's libtorch does with them (``param_dict_load``): load the module and call it."""
+    """What the server's libtorch does with the streamed bytes (``param_dict_load``): load the module, call it."""
     return dict(torch.jit.load(io.BytesIO(blob))())

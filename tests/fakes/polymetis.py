@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import io
 import threading
 import time
 from collections.abc import Callable
@@ -53,7 +54,7 @@ import numpy as np
 import torch
 
 from fakes._torchscript import load_params as _load_params
-from fakes._torchscript import script_and_save as _script_and_save
+from fakes._torchscript import script as _script
 
 __version__ = "0.2.0-fake"
 
@@ -93,6 +94,9 @@ def _server_error(exc: _InactiveRpcError) -> RpcError:
     """What robot_interface.py's ``update_current_policy`` / ``send_torch_policy`` re-raise."""
     return RpcError(f"POLYMETIS SERVER ERROR --\n{exc.details()}")
 
+
+#: robot_interface.py MAX_BYTES_PER_MSG: the size of the chunks a TorchScript archive is streamed in.
+MAX_BYTES_PER_MSG = 1024
 
 #: polymetis_server.hpp THRESHOLD_NS and franka_panda_client.hpp RECOVERY_WAIT_SECS / RECOVERY_MAX_TRIES.
 THRESHOLD_NS = 1_000_000_000
@@ -251,6 +255,9 @@ class FakeRobotServer(_FaultSwitches):
         self.policy_gains: dict[str, Any] = {}
         self.commands: list[tuple[str, Any]] = []
         self.loaded_blobs = 0
+        #: every TorchScript archive streamed to UpdateController, as the server received it
+        self.streamed_bytes: list[bytes] = []
+        self.episode_begin = 0
         self._reflex_at: int | None = None
         self._reflex_recoverable = True
         self._frozen_state: RobotState | None = None
@@ -401,6 +408,70 @@ class FakeGripperServer(_FaultSwitches):
         )
 
 
+@dataclasses.dataclass
+class ControllerChunk:
+    """polymetis_pb2.ControllerChunk: one piece of a streamed TorchScript archive."""
+
+    torchscript_binary_chunk: bytes
+
+
+@dataclasses.dataclass
+class LogInterval:
+    """polymetis_pb2.LogInterval (-1: not set)."""
+
+    start: int = -1
+    end: int = -1
+
+
+#: robot_interface.py's EMPTY (polymetis_pb2.Empty()).
+EMPTY = None
+
+
+class _ControllerServerStub:
+    """The client's ``grpc_connection`` (polymetis_pb2_grpc.PolymetisControllerServerStub): the RPCs of
+    polymetis_server.cpp, answered by the in-process server; a failed call raises ``_InactiveRpcError``."""
+
+    def __init__(self, server: FakeRobotServer) -> None:
+        self._server = server
+
+    def GetEpisodeInterval(self, _: Any) -> LogInterval:  # noqa: N802 - the RPC's name
+        self._server._rpc("GetEpisodeInterval")
+        if self._server.policy is None:
+            return LogInterval(start=self._server.episode_begin, end=len(self._server.commands))
+        return LogInterval(start=self._server.episode_begin, end=-1)
+
+    def UpdateController(self, chunks: Any) -> LogInterval:  # noqa: N802 - the RPC's name
+        """polymetis_server.cpp: read every chunk, ``param_dict_load`` them, then update the controller if it is
+        RUNNING (else CANCELLED "... with no controller running.")."""
+        server = self._server
+        server._rpc("UpdateController")
+        blob = b"".join(chunk.torchscript_binary_chunk for chunk in chunks)
+        try:
+            params = _load_params(blob)
+        except Exception:  # noqa: BLE001 - libtorch's load error, as the server reports it
+            raise _InactiveRpcError(StatusCode.CANCELLED, "Failed to load new controller params.") from None
+        server.loaded_blobs += 1
+        server.streamed_bytes.append(blob)
+        if server.policy is None:
+            raise _InactiveRpcError(
+                StatusCode.CANCELLED, "Tried to perform a controller update with no controller running."
+            )
+        if "joint_pos_desired" in params:
+            q = params["joint_pos_desired"].detach().cpu().numpy().astype(np.float64)
+            if q.shape != (7,):
+                raise _InactiveRpcError(
+                    StatusCode.CANCELLED,
+                    f"Failed to update controller: joint_pos_desired has shape {q.shape}",
+                )
+            if server._reflex_at is not None:
+                # The server accepts it (the controller is RUNNING) but no robot client runs it.
+                server.commands.append(("ignored_update", q.copy()))
+            else:
+                server.commands.append(("update_desired_joint_positions", q.copy()))
+                server.q = q.copy()
+        return LogInterval(start=len(server.commands), end=-1)
+
+
 # The client API ----------------------------------------------------------------------------------
 
 
@@ -411,6 +482,7 @@ class BaseRobotInterface:
         self, ip_address: str = "localhost", port: int = 50051, enforce_version: bool = True
     ) -> None:
         self._server: FakeRobotServer = _lookup(ip_address, port, FakeRobotServer)
+        self.grpc_connection = _ControllerServerStub(self._server)
         self._server._rpc("GetRobotClientMetadata")
         if self._server.client_gave_up:
             raise _InactiveRpcError(
@@ -442,34 +514,34 @@ class BaseRobotInterface:
         self._server.commands.append(("terminate_current_policy", None))
         return [] if return_log else None  # type: ignore[return-value]
 
+    @staticmethod
+    def _get_msg_generator(scripted_module: Any) -> Callable[[], Any]:
+        """As fairo's: ``torch.jit.save`` the scripted module now, and return a generator (function) of its bytes
+        in ``ControllerChunk``s of at most ``MAX_BYTES_PER_MSG``."""
+        buffer = io.BytesIO()
+        torch.jit.save(scripted_module, buffer)
+        buffer.seek(0)
+
+        def msg_generator() -> Any:
+            while True:
+                chunk = buffer.read(MAX_BYTES_PER_MSG)
+                if not chunk:
+                    break
+                yield ControllerChunk(torchscript_binary_chunk=chunk)
+
+        return msg_generator
+
     def update_current_policy(self, param_dict: dict[str, torch.Tensor]) -> int:
-        blob = _script_and_save(param_dict)  # raises as torch.jit.script does for what it cannot script
+        """As fairo's: script a new ``ParamDictContainer`` (what cannot be scripted raises here, before any RPC),
+        stream it to ``UpdateController`` (a failure re-raised as a bare ``RpcError``), then ``GetEpisodeInterval``."""
+        scripted_params = _script(param_dict)
+        msg_generator = self._get_msg_generator(scripted_params)
         try:
-            self._server._rpc("UpdateController")
-            params = _load_params(blob)
-            self._server.loaded_blobs += 1
-            if self._server.policy is None:
-                raise _InactiveRpcError(
-                    StatusCode.CANCELLED, "Tried to perform a controller update with no controller running."
-                )
+            update_interval = self.grpc_connection.UpdateController(msg_generator())
         except _InactiveRpcError as exc:
             raise _server_error(exc) from None
-        if "joint_pos_desired" in params:
-            q = params["joint_pos_desired"].detach().cpu().numpy().astype(np.float64)
-            if q.shape != (7,):
-                raise _server_error(
-                    _InactiveRpcError(
-                        StatusCode.CANCELLED,
-                        f"Failed to update controller: joint_pos_desired has shape {q.shape}",
-                    )
-                )
-            if self._server._reflex_at is not None:
-                # The server accepts it (the controller is RUNNING) but no robot client runs it.
-                self._server.commands.append(("ignored_update", q.copy()))
-            else:
-                self._server.commands.append(("update_desired_joint_positions", q.copy()))
-                self._server.q = q.copy()
-        return len(self._server.commands)
+        episode_interval = self.grpc_connection.GetEpisodeInterval(EMPTY)
+        return update_interval.start - episode_interval.start
 
 
 class RobotInterface(BaseRobotInterface):
