@@ -130,6 +130,9 @@ def test_ik_keeps_joint_limits_for_an_unreachable_target(kin: PandaKinematics) -
     assert not result.converged
     lo, hi = panda.JOINT_LIMITS
     m = kin.config.joint_limit_margin
+    # The bounds are the Polymetis server's limits (not the datasheet's) less the margin.
+    np.testing.assert_allclose(kin.q_min, lo + m)
+    np.testing.assert_allclose(kin.q_max, hi - m)
     assert np.all(result.q >= lo + m - 1e-12) and np.all(result.q <= hi - m + 1e-12)
     # The best effort still moved towards the target.
     start = np.linalg.norm(kin.forward(panda.HOME_JOINT_POSITIONS)[:3, 3] - target[:3, 3])
