@@ -7,8 +7,9 @@ talks to both over gRPC. ``polymetis`` is imported when the driver connects, nev
 Control, as FP3 and DROID use it: at 15 Hz an absolute flange target (base frame, already filtered by the shared
 safety layer in :meth:`robot.Robot.command`) is turned into joint targets by damped-least-squares IK on the
 twin's Panda model (:mod:`robot.kinematics`), scaled as a whole to the per-tick bound, clamped to the joint
-limits less a margin, and streamed (from a sender thread, by default) with ``update_desired_joint_positions`` to
-a joint impedance controller started once at connect.
+limits less a margin, and streamed (from a sender thread, by default) to a joint impedance controller started
+once at connect: as ``update_desired_joint_positions`` would, but with the client's parameter container scripted
+once instead of per update (``FrankaConfig.script_updates_once``).
 
 Faults: a refused or lost connection, a controller that stopped (a Franka reflex, a limit, the user stop), or an
 absent gripper server each become a :class:`~robot.errors.RobotFaultError` that names the host and port and what
