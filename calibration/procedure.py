@@ -110,6 +110,111 @@ def pose_candidates(
                 )
 
 
+@dataclasses.dataclass(frozen=True)
+class ReachConfig:
+    """How the planned views are checked against the arm's reach before it moves to any of them.
+
+    A view is kept when the IK (the drivers' own, :class:`robot.kinematics.PandaKinematics`) from the joints at
+    the start pose converges to it with every joint at least ``joint_margin`` inside the IK's limits. Moving to
+    a view that fails this leaves the arm stretched against a joint limit, from where the next moves fail too.
+
+    Attributes:
+        max_iterations: IK iterations per check (views near the start converge in under 15; an unreachable
+            one costs them all).
+        joint_margin: rad inside the IK's joint limits (which already keep clear of the server's push-back).
+        max_misses: after this many unreachable draws in a row, the spread of the views shrinks ...
+        shrink: ... by this factor (rotation and offsets) ...
+        min_spread: ... down to this fraction of the planned spread; beyond it the plan gives up.
+    """
+
+    max_iterations: int = 60
+    joint_margin: float = 0.1
+    max_misses: int = 30
+    shrink: float = 0.75
+    min_spread: float = 0.4
+
+
+def ik_reach_check(q_start: FloatArray, config: ReachConfig | None = None) -> Callable[[FloatArray], bool]:
+    """Whether the flange can get to a ``T_base_flange`` from joints ``q_start``, by :class:`ReachConfig`."""
+    from robot.kinematics import IKConfig, PandaKinematics
+
+    config = config or ReachConfig()
+    kinematics = PandaKinematics(IKConfig(max_iterations=config.max_iterations))
+    q0 = np.asarray(q_start, float).copy()
+
+    def reachable(T: FloatArray) -> bool:
+        r = kinematics.inverse(T, q0)
+        margin = min(np.min(r.q - kinematics.q_min), np.min(kinematics.q_max - r.q))
+        return bool(r.converged and margin >= config.joint_margin)
+
+    return reachable
+
+
+class ReachablePoses:
+    """The draws of :func:`pose_candidates` that ``reachable`` accepts, so every planned view (and every
+    replacement) is one the arm can get to. When ``reach.max_misses`` draws in a row are out of reach, the
+    spread (rotation and offsets) shrinks by ``reach.shrink``, down to ``reach.min_spread`` of the plan's;
+    beyond that :class:`NotEnoughViewsError` says so. ``skipped`` counts the draws left out, ``spread`` is the
+    fraction of the plan's spread in use."""
+
+    def __init__(
+        self,
+        T_start: FloatArray,
+        *,
+        setup: Setup,
+        reachable: Callable[[FloatArray], bool],
+        config: PoseSetConfig | None = None,
+        safety: SafetyConfig | None = None,
+        reach: ReachConfig | None = None,
+    ) -> None:
+        self._T_start, self._setup, self._safety = T_start, setup, safety
+        self._config = config or PoseSetConfig()
+        self._reachable = reachable
+        self._reach = reach or ReachConfig()
+        self.skipped = 0
+        self.spread = 1.0
+        self._misses = 0
+        self._draws = pose_candidates(T_start, setup=setup, config=self._config, safety=safety)
+
+    def __iter__(self) -> ReachablePoses:
+        return self
+
+    def __next__(self) -> FloatArray:
+        reach = self._reach
+        while True:
+            T = next(self._draws)
+            if self._reachable(T):
+                self._misses = 0
+                return T
+            self.skipped += 1
+            self._misses += 1
+            if self._misses < reach.max_misses:
+                continue
+            if self.spread * reach.shrink < reach.min_spread - 1e-9:
+                raise NotEnoughViewsError(
+                    f"the arm cannot reach the views around the start pose: {reach.max_misses} in a row are "
+                    f"out of reach (IK from the start joints, {reach.joint_margin} rad inside the joint limits) "
+                    f"even with {self.spread:.0%} of the planned rotation and offsets; start nearer the middle "
+                    "of the arm's reach (--start) or give a smaller --max-rotation"
+                )
+            self.spread *= reach.shrink
+            self._misses = 0
+            c = self._config
+            smaller = dataclasses.replace(
+                c,
+                max_rotation=c.max_rotation * self.spread,
+                max_translation=tuple(v * self.spread for v in c.max_translation),
+                seed=c.seed + int(round(100 * (1 - self.spread))),  # fresh draws, not the ones just refused
+            )
+            log.info(
+                "views out of the arm's reach: drawing them with %.0f%% of the planned spread",
+                100 * self.spread,
+            )
+            self._draws = pose_candidates(
+                self._T_start, setup=self._setup, config=smaller, safety=self._safety
+            )
+
+
 def pose_set(
     T_start: FloatArray,
     *,
@@ -236,6 +341,9 @@ class Collected:
         image_size: (width, height) of its frames.
         views: every stop, usable or not.
         seconds: wall time of the collection.
+        out_of_reach: planned poses left out before moving, because the arm cannot reach them (IK check).
+        spread: the fraction of the planned rotation and offsets the views were drawn with (less than 1 where
+            the full spread was out of the arm's reach).
     """
 
     role: CameraRole
@@ -244,6 +352,8 @@ class Collected:
     image_size: tuple[int, int]
     views: list[View]
     seconds: float
+    out_of_reach: int = 0
+    spread: float = 1.0
 
     def pairs(self) -> list[Pair]:
         return [
@@ -269,6 +379,11 @@ class Collected:
             f"{len(self.views) - len(bad)} of {len(self.views)} views usable ({self.seconds:.1f} s)"
             + (f", {spares} of them drawn to replace lost views" if spares else "")
         ]
+        if self.out_of_reach:
+            lines.append(
+                f"  {self.out_of_reach} planned pose(s) out of the arm's reach left out before moving"
+                + (f"; views drawn with {self.spread:.0%} of the planned spread" if self.spread < 1 else "")
+            )
         lines += [f"  view {v.index}: rejected, {v.reason}" for v in bad]
         s = self.scale()
         if s.n_corners:
@@ -413,14 +528,18 @@ class StartConfig:
 
 
 def _closest_about(R: FloatArray, axis: FloatArray, reference: FloatArray) -> FloatArray:
-    """``R`` turned about ``axis`` (base frame) to the orientation closest to ``reference``."""
-    best, best_angle = R, np.inf
-    for theta in np.linspace(-np.pi, np.pi, 144, endpoint=False):
-        Rt = Rotation.from_rotvec(axis * theta).as_matrix() @ R
-        angle = Rotation.from_matrix(Rt.T @ reference).magnitude()
-        if angle < best_angle:
-            best, best_angle = Rt, angle
-    return best
+    """``R`` turned about the unit ``axis`` (base frame) to the orientation closest to ``reference``.
+
+    Closed form: with ``Rt = Rot(axis, t) @ R`` the angle between ``Rt`` and ``reference`` is smallest where
+    ``trace(Rot(axis, t) @ M)`` (``M = R @ reference.T``) is largest, which is ``a cos t + b sin t + c`` with the
+    ``a``, ``b`` below, so at ``t = atan2(b, a)``.
+    """
+    a_hat = np.asarray(axis, float) / np.linalg.norm(axis)
+    M = R @ reference.T
+    along = float(a_hat @ M @ a_hat)
+    skew = np.array([[0.0, -a_hat[2], a_hat[1]], [a_hat[2], 0.0, -a_hat[0]], [-a_hat[1], a_hat[0], 0.0]])
+    theta = np.arctan2(float(np.trace(skew @ M)), float(np.trace(M)) - along)
+    return Rotation.from_rotvec(a_hat * theta).as_matrix() @ R
 
 
 def _align(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -575,6 +694,8 @@ def calibrate(
     prior: FloatArray | None = None,
     max_scale_error: float = MAX_SCALE_ERROR,
     replace_lost_views: bool = True,
+    reach: ReachConfig | None = None,
+    check_reach: bool = True,
     on_view: Callable[[View], None] | None = None,
 ) -> tuple[Collected, HandEyeResult]:
     """The whole procedure for one camera: move to the start pose, collect the views, solve and validate.
@@ -583,8 +704,9 @@ def calibrate(
     wrist camera; a few cm and degrees off is fine): with it the views pivot on the board's centre as the
     first detection places it, instead of on a fixed point of the flange. Lost views are replaced by others
     around the same pivot (``replace_lost_views``). The board's printed size is checked against the depth at
-    its corners; beyond ``max_scale_error`` the result is refused. ``on_view`` is called after each view (a
-    progress line).
+    its corners; beyond ``max_scale_error`` the result is refused. With ``check_reach`` every view is first
+    checked against the arm's reach from the start joints (:class:`ReachConfig`; both drivers run the same IK)
+    and only reachable ones are visited. ``on_view`` is called after each view (a progress line).
     """
     board = board or BoardConfig()
     poses = poses or PoseSetConfig()
@@ -616,7 +738,19 @@ def calibrate(
             pivot = (np.asarray(prior, float) @ centre_cam)[:3]
         poses = dataclasses.replace(poses, pivot_in_flange=tuple(float(v) for v in pivot))
         log.info("views pivot on the board's centre, %s m in the flange frame", np.round(pivot, 3).tolist())
-    candidates = pose_candidates(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
+    safety = safety or env.robot.safety.config
+    candidates: Iterator[FloatArray]
+    if check_reach:
+        candidates = ReachablePoses(
+            T_start,
+            setup=setup,
+            reachable=ik_reach_check(env.robot.state().joint_positions, reach),
+            config=poses,
+            safety=safety,
+            reach=reach,
+        )
+    else:
+        candidates = pose_candidates(T_start, setup=setup, config=poses, safety=safety)
     targets = [next(candidates) for _ in range(poses.n_views)]
     collected = collect(
         env,
@@ -628,6 +762,8 @@ def calibrate(
         spares=candidates if replace_lost_views else None,
         on_view=on_view,
     )
+    if isinstance(candidates, ReachablePoses):
+        collected = dataclasses.replace(collected, out_of_reach=candidates.skipped, spread=candidates.spread)
     try:
         result = solve_hand_eye(collected.pairs(), setup=setup, K=collected.K, config=solve)
     except CalibrationError as exc:  # say which views were lost, and why
