@@ -474,8 +474,19 @@ def detection_range(board: BoardConfig, K: FloatArray) -> float:
     return float(K[1, 1]) * board.square_length / MIN_SQUARE_PX
 
 
+#: The fewest squares a suggested board has: at 1.16 m from the camera, 6 x 4 squares of 45 mm (15 corners) were
+#: refused (held-out 0.67 deg) where 7 x 5 of 45 mm (24 corners) calibrated to 0.50 mm / 0.017 deg (twin, 720p).
+MIN_BOARD_SQUARES = (7, 5)
+#: The largest board suggested (m): an A3 sheet, the largest common print size.
+MAX_BOARD_SIZE = (0.42, 0.297)
+
+
 def board_for_distance(
-    distance: float, K: FloatArray, board: BoardConfig, *, min_squares: tuple[int, int] = (5, 4)
+    distance: float,
+    K: FloatArray,
+    board: BoardConfig,
+    *,
+    min_squares: tuple[int, int] = MIN_BOARD_SQUARES,
 ) -> BoardConfig:
     """A board of about ``board``'s outer size (at least ``min_squares``) whose squares are large enough at
     ``distance`` (m)."""
@@ -489,13 +500,39 @@ def board_for_distance(
 
 
 def out_of_range_message(distance: float, K: FloatArray, board: BoardConfig, role: CameraRole) -> str:
-    """What to do when the camera is farther from the board than the board can be detected."""
+    """What to do when the camera is farther from the board than the board can be detected: the board that
+    would work, or, when none of :data:`MIN_BOARD_SQUARES` fits on :data:`MAX_BOARD_SIZE`, how near the camera
+    must be."""
     big = board_for_distance(distance, K, board)
     w, h = (1000 * v for v in big.size)
-    return (
-        f"the {role.value} camera is {distance:.2f} m from the nearest place the arm can hold the board, but "
+    resolution = f"{int(round(2 * K[0, 2] + 1))}x{int(round(2 * K[1, 2] + 1))}"
+    where = (
+        "the arm can hold the board"
+        if role is CameraRole.THIRD_PERSON
+        else "the camera can look at the board"
+    )
+    said = (
+        f"the {role.value} camera is {distance:.2f} m from the nearest place {where}, but "
         f"this board ({board.square_length * 1000:g} mm squares) is detectable only to about "
-        f"{detection_range(board, K):.2f} m at {int(round(2 * K[0, 2] + 1))}x{int(round(2 * K[1, 2] + 1))}. "
+        f"{detection_range(board, K):.2f} m at {resolution}. "
+    )
+    if big.size[0] > MAX_BOARD_SIZE[0] + 1e-9 or big.size[1] > MAX_BOARD_SIZE[1] + 1e-9:
+        square = (
+            np.floor(
+                min(MAX_BOARD_SIZE[0] / MIN_BOARD_SQUARES[0], MAX_BOARD_SIZE[1] / MIN_BOARD_SQUARES[1])
+                / 0.005
+            )
+            * 0.005
+        )
+        largest = dataclasses.replace(board, square_length=float(square), marker_length=0.75 * float(square))
+        reach = detection_range(largest, K) / 1.15  # the margin board_for_distance keeps
+        return said + (
+            f"No board of {MIN_BOARD_SQUARES[0]} x {MIN_BOARD_SQUARES[1]} squares or more that fits an A3 sheet "
+            f"({MAX_BOARD_SIZE[0] * 1000:.0f} x {MAX_BOARD_SIZE[1] * 1000:.0f} mm; squares up to "
+            f"{square * 1000:g} mm) is detectable that far: put the camera within about {reach:.2f} m of where "
+            f"{where} (nearer the table), or calibrate at a higher resolution (--width/--height)"
+        )
+    return said + (
         f"A board of {big.squares_x} x {big.squares_y} squares of {big.square_length * 1000:g} mm "
         f"({w:.0f} x {h:.0f} mm) would work: print it with `fp3 calibrate board --board.squares-x "
         f"{big.squares_x} --board.squares-y {big.squares_y} --board.square-length {big.square_length:g} "
@@ -506,6 +543,43 @@ def out_of_range_message(distance: float, K: FloatArray, board: BoardConfig, rol
 
 class BoardOutOfRangeError(NotEnoughViewsError):
     """The camera is beyond the detection range of the board wherever the arm can hold it."""
+
+
+class BoardOutOfViewError(NotEnoughViewsError):
+    """The camera does not see any place where the arm can hold the board."""
+
+
+#: The board's centre must lie in this central fraction of the image (each way), so most of it is in view.
+VIEW_FRACTION = 0.8
+
+
+def in_view(T_base_cam: FloatArray, K: FloatArray, point: FloatArray) -> bool:
+    """Whether ``point`` (base frame) is in front of the camera and inside :data:`VIEW_FRACTION` of its image."""
+    x, y, z = invert_pose(T_base_cam)[:3, :3] @ np.asarray(point, float) + invert_pose(T_base_cam)[:3, 3]
+    if z <= 0:
+        return False
+    return abs(x / z) <= VIEW_FRACTION * K[0, 2] / K[0, 0] and abs(y / z) <= VIEW_FRACTION * K[1, 2] / K[1, 1]
+
+
+def out_of_view_message(T_base_cam: FloatArray, K: FloatArray, places: list[FloatArray]) -> str:
+    """What to do when none of ``places`` (base frame) where the arm can hold the board is in the camera's view."""
+    eye, axis = T_base_cam[:3, 3], T_base_cam[:3, 2]
+
+    def off_axis(point: FloatArray) -> float:
+        to = (np.asarray(point, float) - eye) / np.linalg.norm(np.asarray(point, float) - eye)
+        return float(np.rad2deg(np.arccos(np.clip(axis @ to, -1.0, 1.0))))
+
+    nearest = min(places, key=off_axis)
+    off = off_axis(nearest)
+    half_w = float(np.rad2deg(np.arctan(K[0, 2] / K[0, 0])))
+    half_h = float(np.rad2deg(np.arctan(K[1, 2] / K[1, 1])))
+    return (
+        f"the third_person camera at {np.round(eye, 2).tolist()} m looking along {np.round(axis, 2).tolist()} "
+        f"does not see anywhere the arm can hold the board: the place nearest its line of sight, "
+        f"{np.round(nearest, 2).tolist()} m, is {off:.0f} deg off its optical axis (its view is +-{half_w:.0f} x "
+        f"+-{half_h:.0f} deg). Turn the camera towards the arm's workspace (e.g. to look at (0.45, 0, 0.2) m in "
+        "the base frame, the middle of the table) and give its new pose"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -570,9 +644,10 @@ def start_facing_camera(
     ``T_base_cam``, about ``config.distance`` along its optical axis, inside the safety box.
 
     With ``position`` the flange goes there, turned so the board faces the camera. ``reachable`` (e.g. an IK
-    check) picks, among the places near the wanted distance, the first the arm can reach. Raises
-    :class:`BoardOutOfRangeError` (naming a board that would work) when the nearest reachable place is beyond
-    the board's detection range.
+    check) picks, among the places near the wanted distance that the camera sees, the first the arm can reach.
+    Raises :class:`BoardOutOfViewError` when the camera sees none of them (it looks away from the workspace)
+    and :class:`BoardOutOfRangeError` (naming a board that would work, or how near the camera must be) when the
+    place chosen is beyond the board's detection range.
     """
     config = config or StartConfig()
     safety = safety or SafetyConfig()
@@ -610,9 +685,12 @@ def start_facing_camera(
                 (outside * 10.0 + abs(float(np.linalg.norm(b - eye)) - config.distance), inside, R, b)
             )
         candidates.sort(key=lambda c: c[0])
-        chosen = candidates[0]
+        seen = [c for c in candidates if in_view(T_base_cam, K, c[3])]
+        if not seen:
+            raise BoardOutOfViewError(out_of_view_message(T_base_cam, K, [c[3] for c in candidates]))
+        chosen = seen[0]
         if reachable is not None:  # the first the arm can reach, in order of preference
-            chosen = next((c for c in candidates[:12] if reachable(make_pose(c[2], c[1]))), chosen)
+            chosen = next((c for c in seen[:12] if reachable(make_pose(c[2], c[1]))), chosen)
         _, p, R, b = chosen
     distance = float(np.linalg.norm(b - eye))
     if distance > detection_range(board, K):

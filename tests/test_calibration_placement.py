@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from calibration.board import BoardConfig
 from calibration.procedure import (
     BoardOutOfRangeError,
+    BoardOutOfViewError,
     detection_range,
     start_above_board,
     start_facing_camera,
@@ -148,6 +149,41 @@ def test_a_camera_beyond_the_boards_range_is_told_which_board_works():
     assert detection_range(BoardConfig(square_length=sq, marker_length=0.75 * sq), K_720) >= distance
 
 
+def test_a_camera_too_far_for_any_printable_board_is_told_how_near_it_must_be():
+    gb = GripperBoard()
+    far = pose_from_cartesian_position(look_at_pose((2.6, 0.0, 1.0), (0.5, 0.0, 0.2)))
+    with pytest.raises(BoardOutOfRangeError, match="fits an A3 sheet") as info:
+        start_facing_camera(
+            far,
+            board_centre_in_flange=gb.centre_in_flange,
+            board_normal_in_flange=gb.normal_in_flange,
+            K=K_720,
+            board=BoardConfig(),
+        )
+    assert "put the camera within about 1.45 m" in str(info.value)
+    assert "fp3 calibrate board" not in str(info.value)  # no board to print would do
+
+
+@pytest.mark.parametrize(
+    "eye,target,up",
+    [
+        ((1.0, 0.65, 0.65), (2.0, 1.5, 0.65), (0.0, 0.0, 1.0)),  # level, facing away from the robot
+        ((1.0, 0.65, 0.65), (1.0, 0.65, 2.0), (1.0, 0.0, 0.0)),  # at the ceiling
+    ],
+)
+def test_a_camera_that_sees_no_place_for_the_board_is_told_to_turn(eye, target, up):
+    gb = GripperBoard()
+    T_cam = pose_from_cartesian_position(look_at_pose(eye, target, up))
+    with pytest.raises(BoardOutOfViewError, match="does not see anywhere the arm can hold the board"):
+        start_facing_camera(
+            T_cam,
+            board_centre_in_flange=gb.centre_in_flange,
+            board_normal_in_flange=gb.normal_in_flange,
+            K=K_720,
+            board=BoardConfig(),
+        )
+
+
 def test_scale_from_depth_and_ruler():
     from calibration.detect import BoardDetection
 
@@ -249,6 +285,12 @@ PLACEMENTS = {
         "--third-person-pose",
         look_at_pose((1.0, -0.65, 0.65), (0.4, 0.0, 0.15)),
     ),
+    "third_person yawed 30 deg": ("third_person", "--third-person-pose", _yawed(-30.0)),
+    "third_person low at the back": (
+        "third_person",
+        "--third-person-pose",
+        look_at_pose((1.25, 0.0, 0.35), (0.45, 0.0, 0.2)),
+    ),
     "wrist turned 90 deg": (
         "wrist",
         "--wrist-mount",
@@ -270,33 +312,18 @@ PLACEMENTS = {
 }
 
 
-YAWED = ("third_person", "--third-person-pose", _yawed(-30.0))
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name",
-    [
-        *PLACEMENTS,
-        pytest.param(
-            "third_person yawed 30 deg",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known limitation: the start is reached but 17 of 20 views are not (IK): too few usable",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("name", list(PLACEMENTS))
 def test_cli_calibrates_a_moved_camera(name, tmp_path, capsys):
     import re
 
     from calibration.store import CalibrationStore
     from fp3.cli import main as fp3_main
 
-    camera, option, pose = PLACEMENTS[name] if name in PLACEMENTS else YAWED
+    camera, option, pose, *board = PLACEMENTS[name]
     path = tmp_path / "calibration.json"
     args = ["calibrate", "run", "--robot", "sim", "--camera", camera, "--views", "10", "--file", str(path)]
-    rc = fp3_main(args + [option, *map(str, pose)])
+    rc = fp3_main(args + [option, *map(str, pose), *board])
     captured = capsys.readouterr()
     assert rc == 0, captured.out + captured.err
     mm, deg = map(
@@ -379,15 +406,56 @@ def test_cli_verify_builds_the_files_placement_and_fails_a_5mm_wrist_error(tmp_p
 
 
 @pytest.mark.slow
-def test_cli_says_which_board_a_camera_30cm_further_out_needs(tmp_path, capsys):
-    """Moved 30 cm sideways and up, the camera is 0.71 m from anywhere the arm can hold DROID's board."""
+@pytest.mark.parametrize(
+    "eye,target,distance,squares",
+    [
+        ((1.0, 0.95, 0.95), (0.4, 0.0, 0.15), "0.71", "9 x 6 squares of 30 mm"),
+        ((1.5, 0.2, 0.75), (0.45, 0.0, 0.2), "0.75", "9 x 6 squares of 30 mm"),
+        # beyond the target's 1.2 m: 6 x 4 squares of 45 mm (15 corners) were refused here, 7 x 5 calibrate
+        ((1.9, 0.0, 0.9), (0.5, 0.0, 0.2), "1.16", "7 x 5 squares of 45 mm"),
+    ],
+    ids=["30 cm sideways and up", "1.2 m away", "1.56 m away"],
+)
+def test_cli_names_the_board_a_far_camera_needs_and_calibrates_with_it(
+    eye, target, distance, squares, tmp_path, capsys
+):
+    """Beyond DROID's board's range the run says which board to print; with that board the run calibrates."""
+    import re
+
+    from calibration.store import CalibrationStore
     from fp3.cli import main as fp3_main
 
-    pose = look_at_pose((1.0, 0.95, 0.95), (0.4, 0.0, 0.15))
+    pose = look_at_pose(eye, target)
     path = tmp_path / "calibration.json"
     args = ["calibrate", "run", "--robot", "sim", "--views", "10", "--file", str(path)]
-    rc = fp3_main(args + ["--third-person-pose", *map(str, pose)])
+    args += ["--third-person-pose", *map(str, pose)]
+    rc = fp3_main(args)
     err = capsys.readouterr().err
     assert rc == 1 and not path.exists()
+    assert f"the third_person camera is {distance}" in err and squares in err, err
     assert "is detectable only to about 0.60 m at 1280x720" in err
-    assert "fp3 calibrate board --board.squares-x 9 --board.squares-y 6 --board.square-length 0.03" in err
+    board = re.search(r"`fp3 calibrate board (--board\.\S+ \S+(?: --board\.\S+ \S+)*) --out", err).group(1)
+    rc = fp3_main(args + board.split())
+    captured = capsys.readouterr()
+    assert rc == 0, captured.out + captured.err
+    mm, deg = map(
+        float, re.search(r"twin ground truth: error ([\d.]+) mm, ([\d.]+) deg", captured.out).groups()
+    )
+    assert mm < TOL_MM and deg < TOL_DEG, captured.out
+    entry = CalibrationStore.load(path).entry(CameraRole.THIRD_PERSON)
+    np.testing.assert_allclose(
+        pose_from_cartesian_position(entry.twin_pose), pose_from_cartesian_position(pose), atol=1e-6
+    )
+
+
+@pytest.mark.slow
+def test_cli_refuses_a_camera_that_looks_away_from_the_workspace(tmp_path, capsys):
+    from fp3.cli import main as fp3_main
+
+    pose = look_at_pose((1.0, 0.65, 0.65), (2.0, 1.5, 0.65))  # level, facing away from the robot
+    path = tmp_path / "calibration.json"
+    args = ["calibrate", "run", "--robot", "sim", "--views", "10", "--file", str(path)]
+    assert fp3_main(args + ["--third-person-pose", *map(str, pose)]) == 1
+    err = capsys.readouterr().err
+    assert "does not see anywhere the arm can hold the board" in err and "Turn the camera towards" in err
+    assert not path.exists()
