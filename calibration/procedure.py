@@ -690,7 +690,17 @@ def start_facing_camera(
             raise BoardOutOfViewError(out_of_view_message(T_base_cam, K, [c[3] for c in candidates]))
         chosen = seen[0]
         if reachable is not None:  # the first the arm can reach, in order of preference
-            chosen = next((c for c in seen[:12] if reachable(make_pose(c[2], c[1]))), chosen)
+            found = next((c for c in seen[:12] if reachable(make_pose(c[2], c[1]))), None)
+            if found is None:
+                raise NotEnoughViewsError(
+                    f"the arm cannot hold the board facing the third_person camera at {np.round(eye, 2).tolist()} m "
+                    f"anywhere it sees (IK: {min(12, len(seen))} places along its line of sight, "
+                    f"{config.min_distance}-{max(reach, 2.5):.1f} m away, all out of reach with the board turned "
+                    "to the camera): the gripper would have to turn past its joints' limits. Move the camera "
+                    "so that it looks at the table from the front or the sides of the workspace, or give a start "
+                    "flange position the arm reaches (--start)"
+                )
+            chosen = found
         _, p, R, b = chosen
     distance = float(np.linalg.norm(b - eye))
     if distance > detection_range(board, K):

@@ -223,6 +223,19 @@ def _reachable(twin):
     return lambda T: kinematics.inverse(T, q0).converged
 
 
+def _place_arm_at(twin, T) -> None:  # noqa: ANN001 - robot.sim.Twin
+    """Put the twin's arm at the start pose ``T``, as the operator puts the robot's there by hand.
+
+    Moving there from home in Cartesian steps can fail where the pose itself is reachable: a board facing a
+    camera beside the base needs the flange turned some 150 deg, and the straight path runs joints into their
+    limits (the camera 0.9 m to the right, beside the base: "could not reach the calibration start pose")."""
+    from robot.kinematics import IKConfig, PandaKinematics
+
+    ik = PandaKinematics(IKConfig(max_iterations=300)).inverse(T, twin.world.q_arm.copy())
+    if ik.converged:
+        twin.reset(ik.q)
+
+
 def _run_sim(cmd: Run) -> int:
     import numpy as np
 
@@ -302,6 +315,7 @@ def _run_sim(cmd: Run) -> int:
                         position=position,
                         reachable=_reachable(twin),
                     )
+                _place_arm_at(twin, start)
                 bar = _ViewProgress(cmd)
                 collected, result = calibrate(
                     env,
