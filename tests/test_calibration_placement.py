@@ -272,8 +272,8 @@ def test_lost_views_are_replaced_around_the_same_pivot(monkeypatch):
 TOL_MM, TOL_DEG = 1.0, 0.1
 
 
-def _yawed(deg: float) -> tuple[float, ...]:
-    eye = np.array([1.0, 0.65, 0.65])
+def _yawed(deg: float, eye: tuple[float, float, float] = (1.0, 0.65, 0.65)) -> tuple[float, ...]:
+    eye = np.array(eye)
     d = np.array([0.4, 0.0, 0.15]) - eye
     return look_at_pose(eye, eye + Rotation.from_euler("z", deg, degrees=True).as_matrix() @ d)
 
@@ -286,6 +286,12 @@ PLACEMENTS = {
         look_at_pose((1.0, -0.65, 0.65), (0.4, 0.0, 0.15)),
     ),
     "third_person yawed 30 deg": ("third_person", "--third-person-pose", _yawed(-30.0)),
+    # the board turned some 150 deg from home: the arm is placed at the start, not driven there
+    "third_person right side yawed 30 deg": (
+        "third_person",
+        "--third-person-pose",
+        _yawed(-30.0, eye=(1.0, -0.65, 0.65)),
+    ),
     "third_person low at the back": (
         "third_person",
         "--third-person-pose",
