@@ -292,6 +292,12 @@ PLACEMENTS = {
         "--third-person-pose",
         _yawed(-30.0, eye=(1.0, -0.65, 0.65)),
     ),
+    # placed at the start, the arm's elbow moves on for seconds (the IK's pull towards home): it must settle
+    "third_person beside the base, right": (
+        "third_person",
+        "--third-person-pose",
+        look_at_pose((0.3, -0.85, 0.6), (0.45, 0.0, 0.15)),
+    ),
     "third_person low at the back": (
         "third_person",
         "--third-person-pose",

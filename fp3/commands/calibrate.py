@@ -227,13 +227,23 @@ def _place_arm_at(twin, T) -> None:  # noqa: ANN001 - robot.sim.Twin
     """Put the twin's arm at the start pose ``T``, as the operator puts the robot's there by hand.
 
     Moving there from home in Cartesian steps can fail where the pose itself is reachable: a board facing a
-    camera beside the base needs the flange turned some 150 deg, and the straight path runs joints into their
-    limits (the camera 0.9 m to the right, beside the base: "could not reach the calibration start pose")."""
+    right-side camera yawed 30 deg needs the flange turned some 150 deg, and the straight path runs joints into
+    their limits ("could not reach the calibration start pose")."""
+    import numpy as np
+
     from robot.kinematics import IKConfig, PandaKinematics
+    from robot.types import Action
 
     ik = PandaKinematics(IKConfig(max_iterations=300)).inverse(T, twin.world.q_arm.copy())
-    if ik.converged:
-        twin.reset(ik.q)
+    if not ik.converged:
+        return
+    twin.reset(ik.q)
+    # the IK's pull towards home then moves the elbow with the flange held still (a camera beside the base:
+    # 0.03 rad/s after 60 ticks); let it settle here, so the procedure finds the arm at rest
+    for _ in range(300):
+        twin.robot.command(Action(T_base_flange=T, gripper_position=0.0))
+        if float(np.max(np.abs(twin.world.qd_arm))) < 0.005:
+            break
 
 
 def _run_sim(cmd: Run) -> int:
