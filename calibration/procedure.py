@@ -110,6 +110,111 @@ def pose_candidates(
                 )
 
 
+@dataclasses.dataclass(frozen=True)
+class ReachConfig:
+    """How the planned views are checked against the arm's reach before it moves to any of them.
+
+    A view is kept when the IK (the drivers' own, :class:`robot.kinematics.PandaKinematics`) from the joints at
+    the start pose converges to it with every joint at least ``joint_margin`` inside the IK's limits. Moving to
+    a view that fails this leaves the arm stretched against a joint limit, from where the next moves fail too.
+
+    Attributes:
+        max_iterations: IK iterations per check (views near the start converge in under 15; an unreachable
+            one costs them all).
+        joint_margin: rad inside the IK's joint limits (which already keep clear of the server's push-back).
+        max_misses: after this many unreachable draws in a row, the spread of the views shrinks ...
+        shrink: ... by this factor (rotation and offsets) ...
+        min_spread: ... down to this fraction of the planned spread; beyond it the plan gives up.
+    """
+
+    max_iterations: int = 60
+    joint_margin: float = 0.1
+    max_misses: int = 30
+    shrink: float = 0.75
+    min_spread: float = 0.4
+
+
+def ik_reach_check(q_start: FloatArray, config: ReachConfig | None = None) -> Callable[[FloatArray], bool]:
+    """Whether the flange can get to a ``T_base_flange`` from joints ``q_start``, by :class:`ReachConfig`."""
+    from robot.kinematics import IKConfig, PandaKinematics
+
+    config = config or ReachConfig()
+    kinematics = PandaKinematics(IKConfig(max_iterations=config.max_iterations))
+    q0 = np.asarray(q_start, float).copy()
+
+    def reachable(T: FloatArray) -> bool:
+        r = kinematics.inverse(T, q0)
+        margin = min(np.min(r.q - kinematics.q_min), np.min(kinematics.q_max - r.q))
+        return bool(r.converged and margin >= config.joint_margin)
+
+    return reachable
+
+
+class ReachablePoses:
+    """The draws of :func:`pose_candidates` that ``reachable`` accepts, so every planned view (and every
+    replacement) is one the arm can get to. When ``reach.max_misses`` draws in a row are out of reach, the
+    spread (rotation and offsets) shrinks by ``reach.shrink``, down to ``reach.min_spread`` of the plan's;
+    beyond that :class:`NotEnoughViewsError` says so. ``skipped`` counts the draws left out, ``spread`` is the
+    fraction of the plan's spread in use."""
+
+    def __init__(
+        self,
+        T_start: FloatArray,
+        *,
+        setup: Setup,
+        reachable: Callable[[FloatArray], bool],
+        config: PoseSetConfig | None = None,
+        safety: SafetyConfig | None = None,
+        reach: ReachConfig | None = None,
+    ) -> None:
+        self._T_start, self._setup, self._safety = T_start, setup, safety
+        self._config = config or PoseSetConfig()
+        self._reachable = reachable
+        self._reach = reach or ReachConfig()
+        self.skipped = 0
+        self.spread = 1.0
+        self._misses = 0
+        self._draws = pose_candidates(T_start, setup=setup, config=self._config, safety=safety)
+
+    def __iter__(self) -> ReachablePoses:
+        return self
+
+    def __next__(self) -> FloatArray:
+        reach = self._reach
+        while True:
+            T = next(self._draws)
+            if self._reachable(T):
+                self._misses = 0
+                return T
+            self.skipped += 1
+            self._misses += 1
+            if self._misses < reach.max_misses:
+                continue
+            if self.spread * reach.shrink < reach.min_spread - 1e-9:
+                raise NotEnoughViewsError(
+                    f"the arm cannot reach the views around the start pose: {reach.max_misses} in a row are "
+                    f"out of reach (IK from the start joints, {reach.joint_margin} rad inside the joint limits) "
+                    f"even with {self.spread:.0%} of the planned rotation and offsets; start nearer the middle "
+                    "of the arm's reach (--start) or give a smaller --max-rotation"
+                )
+            self.spread *= reach.shrink
+            self._misses = 0
+            c = self._config
+            smaller = dataclasses.replace(
+                c,
+                max_rotation=c.max_rotation * self.spread,
+                max_translation=tuple(v * self.spread for v in c.max_translation),
+                seed=c.seed + int(round(100 * (1 - self.spread))),  # fresh draws, not the ones just refused
+            )
+            log.info(
+                "views out of the arm's reach: drawing them with %.0f%% of the planned spread",
+                100 * self.spread,
+            )
+            self._draws = pose_candidates(
+                self._T_start, setup=self._setup, config=smaller, safety=self._safety
+            )
+
+
 def pose_set(
     T_start: FloatArray,
     *,
@@ -236,6 +341,9 @@ class Collected:
         image_size: (width, height) of its frames.
         views: every stop, usable or not.
         seconds: wall time of the collection.
+        out_of_reach: planned poses left out before moving, because the arm cannot reach them (IK check).
+        spread: the fraction of the planned rotation and offsets the views were drawn with (less than 1 where
+            the full spread was out of the arm's reach).
     """
 
     role: CameraRole
@@ -244,6 +352,8 @@ class Collected:
     image_size: tuple[int, int]
     views: list[View]
     seconds: float
+    out_of_reach: int = 0
+    spread: float = 1.0
 
     def pairs(self) -> list[Pair]:
         return [
@@ -269,6 +379,11 @@ class Collected:
             f"{len(self.views) - len(bad)} of {len(self.views)} views usable ({self.seconds:.1f} s)"
             + (f", {spares} of them drawn to replace lost views" if spares else "")
         ]
+        if self.out_of_reach:
+            lines.append(
+                f"  {self.out_of_reach} planned pose(s) out of the arm's reach left out before moving"
+                + (f"; views drawn with {self.spread:.0%} of the planned spread" if self.spread < 1 else "")
+            )
         lines += [f"  view {v.index}: rejected, {v.reason}" for v in bad]
         s = self.scale()
         if s.n_corners:
@@ -359,8 +474,19 @@ def detection_range(board: BoardConfig, K: FloatArray) -> float:
     return float(K[1, 1]) * board.square_length / MIN_SQUARE_PX
 
 
+#: The fewest squares a suggested board has: at 1.16 m from the camera, 6 x 4 squares of 45 mm (15 corners) were
+#: refused (held-out 0.67 deg) where 7 x 5 of 45 mm (24 corners) calibrated to 0.50 mm / 0.017 deg (twin, 720p).
+MIN_BOARD_SQUARES = (7, 5)
+#: The largest board suggested (m): an A3 sheet, the largest common print size.
+MAX_BOARD_SIZE = (0.42, 0.297)
+
+
 def board_for_distance(
-    distance: float, K: FloatArray, board: BoardConfig, *, min_squares: tuple[int, int] = (5, 4)
+    distance: float,
+    K: FloatArray,
+    board: BoardConfig,
+    *,
+    min_squares: tuple[int, int] = MIN_BOARD_SQUARES,
 ) -> BoardConfig:
     """A board of about ``board``'s outer size (at least ``min_squares``) whose squares are large enough at
     ``distance`` (m)."""
@@ -374,13 +500,39 @@ def board_for_distance(
 
 
 def out_of_range_message(distance: float, K: FloatArray, board: BoardConfig, role: CameraRole) -> str:
-    """What to do when the camera is farther from the board than the board can be detected."""
+    """What to do when the camera is farther from the board than the board can be detected: the board that
+    would work, or, when none of :data:`MIN_BOARD_SQUARES` fits on :data:`MAX_BOARD_SIZE`, how near the camera
+    must be."""
     big = board_for_distance(distance, K, board)
     w, h = (1000 * v for v in big.size)
-    return (
-        f"the {role.value} camera is {distance:.2f} m from the nearest place the arm can hold the board, but "
+    resolution = f"{int(round(2 * K[0, 2] + 1))}x{int(round(2 * K[1, 2] + 1))}"
+    where = (
+        "the arm can hold the board"
+        if role is CameraRole.THIRD_PERSON
+        else "the camera can look at the board"
+    )
+    said = (
+        f"the {role.value} camera is {distance:.2f} m from the nearest place {where}, but "
         f"this board ({board.square_length * 1000:g} mm squares) is detectable only to about "
-        f"{detection_range(board, K):.2f} m at {int(round(2 * K[0, 2] + 1))}x{int(round(2 * K[1, 2] + 1))}. "
+        f"{detection_range(board, K):.2f} m at {resolution}. "
+    )
+    if big.size[0] > MAX_BOARD_SIZE[0] + 1e-9 or big.size[1] > MAX_BOARD_SIZE[1] + 1e-9:
+        square = (
+            np.floor(
+                min(MAX_BOARD_SIZE[0] / MIN_BOARD_SQUARES[0], MAX_BOARD_SIZE[1] / MIN_BOARD_SQUARES[1])
+                / 0.005
+            )
+            * 0.005
+        )
+        largest = dataclasses.replace(board, square_length=float(square), marker_length=0.75 * float(square))
+        reach = detection_range(largest, K) / 1.15  # the margin board_for_distance keeps
+        return said + (
+            f"No board of {MIN_BOARD_SQUARES[0]} x {MIN_BOARD_SQUARES[1]} squares or more that fits an A3 sheet "
+            f"({MAX_BOARD_SIZE[0] * 1000:.0f} x {MAX_BOARD_SIZE[1] * 1000:.0f} mm; squares up to "
+            f"{square * 1000:g} mm) is detectable that far: put the camera within about {reach:.2f} m of where "
+            f"{where} (nearer the table), or calibrate at a higher resolution (--width/--height)"
+        )
+    return said + (
         f"A board of {big.squares_x} x {big.squares_y} squares of {big.square_length * 1000:g} mm "
         f"({w:.0f} x {h:.0f} mm) would work: print it with `fp3 calibrate board --board.squares-x "
         f"{big.squares_x} --board.squares-y {big.squares_y} --board.square-length {big.square_length:g} "
@@ -391,6 +543,43 @@ def out_of_range_message(distance: float, K: FloatArray, board: BoardConfig, rol
 
 class BoardOutOfRangeError(NotEnoughViewsError):
     """The camera is beyond the detection range of the board wherever the arm can hold it."""
+
+
+class BoardOutOfViewError(NotEnoughViewsError):
+    """The camera does not see any place where the arm can hold the board."""
+
+
+#: The board's centre must lie in this central fraction of the image (each way), so most of it is in view.
+VIEW_FRACTION = 0.8
+
+
+def in_view(T_base_cam: FloatArray, K: FloatArray, point: FloatArray) -> bool:
+    """Whether ``point`` (base frame) is in front of the camera and inside :data:`VIEW_FRACTION` of its image."""
+    x, y, z = invert_pose(T_base_cam)[:3, :3] @ np.asarray(point, float) + invert_pose(T_base_cam)[:3, 3]
+    if z <= 0:
+        return False
+    return abs(x / z) <= VIEW_FRACTION * K[0, 2] / K[0, 0] and abs(y / z) <= VIEW_FRACTION * K[1, 2] / K[1, 1]
+
+
+def out_of_view_message(T_base_cam: FloatArray, K: FloatArray, places: list[FloatArray]) -> str:
+    """What to do when none of ``places`` (base frame) where the arm can hold the board is in the camera's view."""
+    eye, axis = T_base_cam[:3, 3], T_base_cam[:3, 2]
+
+    def off_axis(point: FloatArray) -> float:
+        to = (np.asarray(point, float) - eye) / np.linalg.norm(np.asarray(point, float) - eye)
+        return float(np.rad2deg(np.arccos(np.clip(axis @ to, -1.0, 1.0))))
+
+    nearest = min(places, key=off_axis)
+    off = off_axis(nearest)
+    half_w = float(np.rad2deg(np.arctan(K[0, 2] / K[0, 0])))
+    half_h = float(np.rad2deg(np.arctan(K[1, 2] / K[1, 1])))
+    return (
+        f"the third_person camera at {np.round(eye, 2).tolist()} m looking along {np.round(axis, 2).tolist()} "
+        f"does not see anywhere the arm can hold the board: the place nearest its line of sight, "
+        f"{np.round(nearest, 2).tolist()} m, is {off:.0f} deg off its optical axis (its view is +-{half_w:.0f} x "
+        f"+-{half_h:.0f} deg). Turn the camera towards the arm's workspace (e.g. to look at (0.45, 0, 0.2) m in "
+        "the base frame, the middle of the table) and give its new pose"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -413,14 +602,18 @@ class StartConfig:
 
 
 def _closest_about(R: FloatArray, axis: FloatArray, reference: FloatArray) -> FloatArray:
-    """``R`` turned about ``axis`` (base frame) to the orientation closest to ``reference``."""
-    best, best_angle = R, np.inf
-    for theta in np.linspace(-np.pi, np.pi, 144, endpoint=False):
-        Rt = Rotation.from_rotvec(axis * theta).as_matrix() @ R
-        angle = Rotation.from_matrix(Rt.T @ reference).magnitude()
-        if angle < best_angle:
-            best, best_angle = Rt, angle
-    return best
+    """``R`` turned about the unit ``axis`` (base frame) to the orientation closest to ``reference``.
+
+    Closed form: with ``Rt = Rot(axis, t) @ R`` the angle between ``Rt`` and ``reference`` is smallest where
+    ``trace(Rot(axis, t) @ M)`` (``M = R @ reference.T``) is largest, which is ``a cos t + b sin t + c`` with the
+    ``a``, ``b`` below, so at ``t = atan2(b, a)``.
+    """
+    a_hat = np.asarray(axis, float) / np.linalg.norm(axis)
+    M = R @ reference.T
+    along = float(a_hat @ M @ a_hat)
+    skew = np.array([[0.0, -a_hat[2], a_hat[1]], [a_hat[2], 0.0, -a_hat[0]], [-a_hat[1], a_hat[0], 0.0]])
+    theta = np.arctan2(float(np.trace(skew @ M)), float(np.trace(M)) - along)
+    return Rotation.from_rotvec(a_hat * theta).as_matrix() @ R
 
 
 def _align(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -451,9 +644,10 @@ def start_facing_camera(
     ``T_base_cam``, about ``config.distance`` along its optical axis, inside the safety box.
 
     With ``position`` the flange goes there, turned so the board faces the camera. ``reachable`` (e.g. an IK
-    check) picks, among the places near the wanted distance, the first the arm can reach. Raises
-    :class:`BoardOutOfRangeError` (naming a board that would work) when the nearest reachable place is beyond
-    the board's detection range.
+    check) picks, among the places near the wanted distance that the camera sees, the first the arm can reach.
+    Raises :class:`BoardOutOfViewError` when the camera sees none of them (it looks away from the workspace)
+    and :class:`BoardOutOfRangeError` (naming a board that would work, or how near the camera must be) when the
+    place chosen is beyond the board's detection range.
     """
     config = config or StartConfig()
     safety = safety or SafetyConfig()
@@ -491,9 +685,22 @@ def start_facing_camera(
                 (outside * 10.0 + abs(float(np.linalg.norm(b - eye)) - config.distance), inside, R, b)
             )
         candidates.sort(key=lambda c: c[0])
-        chosen = candidates[0]
+        seen = [c for c in candidates if in_view(T_base_cam, K, c[3])]
+        if not seen:
+            raise BoardOutOfViewError(out_of_view_message(T_base_cam, K, [c[3] for c in candidates]))
+        chosen = seen[0]
         if reachable is not None:  # the first the arm can reach, in order of preference
-            chosen = next((c for c in candidates[:12] if reachable(make_pose(c[2], c[1]))), chosen)
+            found = next((c for c in seen[:12] if reachable(make_pose(c[2], c[1]))), None)
+            if found is None:
+                raise NotEnoughViewsError(
+                    f"the arm cannot hold the board facing the third_person camera at {np.round(eye, 2).tolist()} m "
+                    f"anywhere it sees (IK: {min(12, len(seen))} places along its line of sight, "
+                    f"{config.min_distance}-{max(reach, 2.5):.1f} m away, all out of reach with the board turned "
+                    "to the camera): the gripper would have to turn past its joints' limits. Move the camera "
+                    "so that it looks at the table from the front or the sides of the workspace, or give a start "
+                    "flange position the arm reaches (--start)"
+                )
+            chosen = found
         _, p, R, b = chosen
     distance = float(np.linalg.norm(b - eye))
     if distance > detection_range(board, K):
@@ -575,6 +782,8 @@ def calibrate(
     prior: FloatArray | None = None,
     max_scale_error: float = MAX_SCALE_ERROR,
     replace_lost_views: bool = True,
+    reach: ReachConfig | None = None,
+    check_reach: bool = True,
     on_view: Callable[[View], None] | None = None,
 ) -> tuple[Collected, HandEyeResult]:
     """The whole procedure for one camera: move to the start pose, collect the views, solve and validate.
@@ -583,8 +792,9 @@ def calibrate(
     wrist camera; a few cm and degrees off is fine): with it the views pivot on the board's centre as the
     first detection places it, instead of on a fixed point of the flange. Lost views are replaced by others
     around the same pivot (``replace_lost_views``). The board's printed size is checked against the depth at
-    its corners; beyond ``max_scale_error`` the result is refused. ``on_view`` is called after each view (a
-    progress line).
+    its corners; beyond ``max_scale_error`` the result is refused. With ``check_reach`` every view is first
+    checked against the arm's reach from the start joints (:class:`ReachConfig`; both drivers run the same IK)
+    and only reachable ones are visited. ``on_view`` is called after each view (a progress line).
     """
     board = board or BoardConfig()
     poses = poses or PoseSetConfig()
@@ -616,7 +826,19 @@ def calibrate(
             pivot = (np.asarray(prior, float) @ centre_cam)[:3]
         poses = dataclasses.replace(poses, pivot_in_flange=tuple(float(v) for v in pivot))
         log.info("views pivot on the board's centre, %s m in the flange frame", np.round(pivot, 3).tolist())
-    candidates = pose_candidates(T_start, setup=setup, config=poses, safety=safety or env.robot.safety.config)
+    safety = safety or env.robot.safety.config
+    candidates: Iterator[FloatArray]
+    if check_reach:
+        candidates = ReachablePoses(
+            T_start,
+            setup=setup,
+            reachable=ik_reach_check(env.robot.state().joint_positions, reach),
+            config=poses,
+            safety=safety,
+            reach=reach,
+        )
+    else:
+        candidates = pose_candidates(T_start, setup=setup, config=poses, safety=safety)
     targets = [next(candidates) for _ in range(poses.n_views)]
     collected = collect(
         env,
@@ -628,6 +850,8 @@ def calibrate(
         spares=candidates if replace_lost_views else None,
         on_view=on_view,
     )
+    if isinstance(candidates, ReachablePoses):
+        collected = dataclasses.replace(collected, out_of_reach=candidates.skipped, spread=candidates.spread)
     try:
         result = solve_hand_eye(collected.pairs(), setup=setup, K=collected.K, config=solve)
     except CalibrationError as exc:  # say which views were lost, and why
