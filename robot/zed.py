@@ -439,7 +439,6 @@ class ZedCamera(Camera):
                 if self._stop.is_set():
                     break
                 failures += 1
-                self.grab_failures += 1
                 if failures >= cfg.max_consecutive_failures and self._failure is None:
                     self._fail(
                         CameraError(
@@ -449,6 +448,8 @@ class ZedCamera(Camera):
                             f"or fps). The other cameras keep running."
                         )
                     )
+                # counted once handled: whoever sees this count (a test stepping the fake) sees the failure too
+                self.grab_failures += 1
                 # A failing grab often returns at once; do not spin on it.
                 self._stop.wait(min(0.05, 1.0 / cfg.fps))
                 continue
@@ -477,10 +478,10 @@ class ZedCamera(Camera):
         )
 
     def _fail(self, error: CameraError) -> None:
-        log.error("%s", error)
         with self._cond:
             self._failure = error
             self._cond.notify_all()
+        log.error("%s", error)
 
     def _serve_requests(self) -> None:
         while True:
