@@ -56,12 +56,15 @@ import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from robot.errors import EpisodeFormatError, EpisodeStateError
+
+if TYPE_CHECKING:
+    from robot.types import CameraFrame
 
 log = logging.getLogger(__name__)
 
@@ -336,6 +339,23 @@ def _trim_file(path: Path, n: int) -> None:
         )
 
 
+def droid_camera_stamps_ms(frame: CameraFrame) -> tuple[int, int]:
+    """(``frame_received``, ``estimated_capture``) in ms, as DROID's ZED reader writes them.
+
+    A real ZED frame (:class:`robot.zed.ZedFrame`) carries the SDK's IMAGE timestamp: ``frame_received`` is
+    that number in ms (``get_timestamp(IMAGE).get_milliseconds()``), the one the SVO recorded meanwhile holds
+    for the frame, so DROID's ``SVOReader`` and our ``fp3 convert --frames svo`` find the step's frame in it;
+    ``estimated_capture`` is it less the driver's capture latency. A frame without an SDK stamp (the twin, a
+    fake) has both equal to its own ``timestamp_ns`` in ms."""
+    sdk_ns = int(getattr(frame, "sdk_timestamp_ns", 0) or 0)
+    if sdk_ns <= 0:
+        own = int(frame.timestamp_ns) // 1_000_000
+        return own, own
+    latency_ns = max(0, int(getattr(frame, "received_ns", 0) or 0) - int(frame.timestamp_ns))
+    received = sdk_ns // 1_000_000
+    return received, (sdk_ns - latency_ns) // 1_000_000
+
+
 class RawEpisodeWriter:
     """Records one episode in DROID's layout, crash-safe (see the module docstring).
 
@@ -549,12 +569,9 @@ class RawEpisodeWriter:
                     )
                 rows[f"observation/camera_intrinsics/{s}_right"] = np.array(frame.K, np.float64)
             rows[f"observation/camera_type/{s}"] = np.int64(camera_type_of(role))
-            rows[f"observation/timestamp/cameras/{s}_frame_received"] = np.int64(
-                frame.timestamp_ns // 1_000_000
-            )
-            rows[f"observation/timestamp/cameras/{s}_estimated_capture"] = np.int64(
-                frame.timestamp_ns // 1_000_000
-            )
+            received_ms, capture_ms = droid_camera_stamps_ms(frame)
+            rows[f"observation/timestamp/cameras/{s}_frame_received"] = np.int64(received_ms)
+            rows[f"observation/timestamp/cameras/{s}_estimated_capture"] = np.int64(capture_ms)
             rows[f"observation/timestamp/cameras/{s}_timestamp_ns"] = np.int64(frame.timestamp_ns)
             frames_rows[s] = {
                 "rgb": np.array(frame.rgb, np.uint8),

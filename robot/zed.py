@@ -172,6 +172,8 @@ class ZedFrame(CameraFrame):
         sequence: the capture thread's frame counter (consecutive reads with the same value got the same frame).
         received_ns: the SDK's IMAGE timestamp (extraction from the USB stream) on the monotonic clock;
             ``timestamp_ns`` is the estimated exposure, ``capture_latency_frames`` earlier.
+        sdk_timestamp_ns: that IMAGE timestamp as the SDK gives it (its wall clock): the number an SVO
+            recorded meanwhile carries for this frame, which DROID's episodes store as ``frame_received`` (ms).
         warning: the SDK's warning code for this frame's grab (``CORRUPTED_FRAME``...), or "".
     """
 
@@ -179,6 +181,7 @@ class ZedFrame(CameraFrame):
     age_ns: int = 0
     sequence: int = 0
     received_ns: int = 0
+    sdk_timestamp_ns: int = 0
     warning: str = ""
 
 
@@ -475,6 +478,7 @@ class ZedCamera(Camera):
             K=self.K.copy(),
             timestamp_ns=received - self.config.capture_latency_ns,
             received_ns=received,
+            sdk_timestamp_ns=max(0, image_ns),
         )
 
     def _fail(self, error: CameraError) -> None:

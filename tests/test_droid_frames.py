@@ -180,6 +180,64 @@ def test_svo_frames_whose_timestamp_does_not_match_are_dropped(tmp_path, svo_pyz
         assert f._f.attrs["fp3_unmatched_steps"] == 1
 
 
+def test_our_zed_episodes_svo_frames_are_found_by_the_sdks_stamp_between_frames_of_the_camera_rate(
+    tmp_path,
+    svo_pyzed,  # noqa: F811 - fixture
+):
+    """Our ZED driver grabs at the camera's rate on its own thread, so its SVO holds frames between the control
+    steps. The writer stores the SDK's IMAGE stamp of each step's frame as ``frame_received`` (ms, as DROID does;
+    ``estimated_capture`` that less the driver's latency), and the SVO source finds each step's frame by it,
+    skipping the frames recorded in between; a step whose frame is missing from the SVO is a mismatch."""
+    import dataclasses
+
+    from robot import CameraFrame, CameraRole
+    from robot.zed import ZedFrame
+
+    base_ms, period_ms, latency_ns = 1_734_000_000_000, 33, 41_000_000
+    n = 4
+    w = RawEpisodeWriter(
+        tmp_path,
+        metadata=EpisodeMetadata(current_task="x"),
+        cameras=[CameraSpec("tp01", "third_person"), CameraSpec("wr01", "wrist")],
+    )
+    for t in range(n):
+        obs = make_obs(t)
+        tp = obs.frames[CameraRole.THIRD_PERSON]
+        # the step read SVO frame 2t + 1 (the camera at 30 fps, the loop at 15 Hz); the SDK stamps in ns
+        sdk_ns = (base_ms + period_ms * (2 * t + 1)) * 1_000_000 + 654_321
+        zed = ZedFrame(
+            **{f.name: getattr(tp, f.name) for f in dataclasses.fields(CameraFrame)},
+            received_ns=tp.timestamp_ns + latency_ns,
+            sdk_timestamp_ns=sdk_ns,
+        )
+        frames = {**obs.frames, CameraRole.THIRD_PERSON: zed}
+        w.add_step(observation=dataclasses.replace(obs, frames=frames), action=make_action(t))
+    ep = w.close(success=True)
+    stamps = [base_ms + period_ms * i for i in range(2 * n + 2)]
+    stamps.remove(base_ms + period_ms * 5)  # step 2's frame was not recorded
+    (ep / "recordings/SVO").mkdir(parents=True, exist_ok=True)
+    (ep / "recordings/SVO/tp01.svo").write_text(
+        json.dumps({"frames": len(stamps), "depth_m": 0.5, "stamps": stamps})
+    )
+    with h5py.File(ep / "trajectory.h5", "r") as f:
+        received = f["observation/timestamp/cameras/tp01_frame_received"][:]
+        capture = f["observation/timestamp/cameras/tp01_estimated_capture"][:]
+        wrist = f["observation/timestamp/cameras/wr01_frame_received"][:]
+    assert received.tolist() == [base_ms + period_ms * (2 * t + 1) for t in range(n)]
+    assert (received - capture).tolist() == [41] * n
+    assert wrist.tolist() == [
+        make_obs(t).frames[CameraRole.WRIST].timestamp_ns // 1_000_000 for t in range(n)
+    ]
+    with RawEpisode(ep, frames="svo") as r:
+        # the fake SDK's frame i is BGRA (10, 20, 30 + i): step t is frame 2t + 1, step 3 frame 6 (one lost)
+        assert r.frame("third_person", 0).rgb[0, 0].tolist() == [31, 20, 10]
+        assert r.frame("third_person", 1).rgb[0, 0].tolist() == [33, 20, 10]
+        with pytest.raises(FrameMismatchError, match="frame 5 has"):
+            r.frame("third_person", 2)
+        assert r.frame("third_person", 3).rgb[0, 0].tolist() == [36, 20, 10]
+        assert r.frame("third_person", 0).rgb[0, 0].tolist() == [31, 20, 10]  # back again (fp3 view's slider)
+
+
 def test_svo_frames_in_order_do_not_seek_whatever_get_svo_position_counts(tmp_path, svo_pyzed):  # noqa: F811
     """StereoLabs' export samples (and DROID's svo2depth.py) read get_svo_position() after a grab as that
     frame's index; the fake returns frames read. The reader counts for itself: in order it never seeks, and a

@@ -178,6 +178,7 @@ def test_frame_content_units_intrinsics_and_timestamp(stepped) -> None:  # noqa:
     # The IMAGE timestamp is the extraction; the capture is estimated 2.5 frames (25 ms at 100 fps) before it,
     # as DROID does. (The fake's true exposure was 10 ms before the extraction: an estimate, not a measurement.)
     assert frame.received_ns == t_grab
+    assert frame.sdk_timestamp_ns == t_grab  # the SDK's own number (its wall clock: the fake's is this one)
     assert frame.timestamp_ns == t_grab - 25_000_000
     assert device.exposure_ns == t_grab - 10_000_000
     assert frame.age_ns == 25_000_000 and not frame.stale

@@ -518,8 +518,14 @@ class StereoMp4Source(FrameSource):
 
 
 class SvoSource(FrameSource):
-    """A ZED recording through pyzed; each grabbed frame's SDK timestamp (ms) is checked against the step's
-    ``frame_received``, as DROID's ``SVOReader.read_camera`` does."""
+    """A ZED recording through pyzed; a step's frame is the one whose SDK timestamp (ms) is the step's
+    ``frame_received``, as DROID's ``SVOReader.read_camera`` checks.
+
+    DROID grabs once per control step, so its SVO frame ``t`` is step ``t``'s (or a mismatch, dropped). A camera
+    grabbed by its own thread at the camera's rate (our ZED driver, :mod:`robot.zed`) records frames between
+    the steps too: reading in step order, frames older than the step's stamp are skipped, and a frame newer
+    than it (the step's own was lost) is a mismatch kept for the next step. Without stamps (an SDK build that
+    has none, or no ``frame_received``) frame ``t`` is step ``t``."""
 
     name = "svo"
 
@@ -532,14 +538,43 @@ class SvoSource(FrameSource):
             path = path.with_suffix(".svo2")
         self.reader = SvoReader(path, resolution=resolution)
         self.n_frames = self.reader.n_frames
+        self._index_of_stamp: dict[int, int] = {}  # the stamps seen so far -> their frame index
+        self._next = 0  # the first frame no step has been matched to or passed over
+        self._held: tuple[int, tuple] | None = None  # (index, frame) read, newer than its step: the next's?
 
     def read(self, index, *, K, K_size, step_stamp) -> FrameData:
-        rgb, depth, K_svo, stamp = self.reader.read_with_timestamp(index)
-        if step_stamp is not None and stamp is not None and stamp != step_stamp:
-            raise FrameMismatchError(
-                f"{self.reader.path}: frame {index} has timestamp {stamp} ms, the step {step_stamp} ms"
-            )
-        return FrameData(rgb, depth, K_svo)
+        if step_stamp is None:
+            return FrameData(*self.reader.read_with_timestamp(index)[:3])
+        target = int(round(float(step_stamp)))
+        if target in self._index_of_stamp:  # read before (random access, as fp3 view's slider does)
+            rgb, depth, K_svo, _ = self._frame(self._index_of_stamp[target])
+            return FrameData(rgb, depth, K_svo)
+        j = self._next
+        while j < self.n_frames:
+            rgb, depth, K_svo, stamp = self._frame(j)
+            if stamp is None:  # no stamps in this SDK build: frame t is step t
+                return FrameData(*self.reader.read_with_timestamp(index)[:3])
+            if stamp == target:
+                self._next, self._held = j + 1, None
+                return FrameData(rgb, depth, K_svo)
+            if stamp > target:
+                self._next, self._held = j, (j, (rgb, depth, K_svo, stamp))
+                raise FrameMismatchError(
+                    f"{self.reader.path}: no frame has the step's timestamp {target} ms (frame {j} has {stamp} ms)"
+                )
+            j += 1  # recorded between two steps
+        self._next = j
+        raise FrameMismatchError(
+            f"{self.reader.path}: no frame has the step's timestamp {target} ms (the recording ends before it)"
+        )
+
+    def _frame(self, j: int) -> tuple:
+        if self._held is not None and self._held[0] == j:
+            return self._held[1]
+        out = self.reader.read_with_timestamp(j)
+        if out[3] is not None:
+            self._index_of_stamp[int(out[3])] = j
+        return out
 
     def close(self) -> None:
         self.reader.close()

@@ -2,10 +2,10 @@
 
 pyzed (the ZED SDK's Python API) is imported only here and only when an SVO is read; without it a clear error
 says how to install it. Settings follow the released converter (``svo_reader.py``): playback not in real time,
-``DEPTH_MODE.ULTRA``, metres, images and depth retrieved at a resize resolution (320 x 180 there). SVO frame
-``i`` is read for trajectory step ``i`` (DROID grabs once per control step, reference/droid-stack.md 2.3) and its
-image timestamp (ms) is returned so the caller can check it against the step's ``frame_received``, as DROID's
-``SVOReader.read_camera`` (droid/camera_utils/recording_readers/svo_reader.py) does.
+``DEPTH_MODE.ULTRA``, metres, images and depth retrieved at a resize resolution (320 x 180 there). Each frame's
+image timestamp (ms) is returned so the caller can match it with a step's ``frame_received``, as DROID's
+``SVOReader.read_camera`` (droid/camera_utils/recording_readers/svo_reader.py) does
+(:class:`fp3.data.frames.SvoSource` finds each step's frame by it).
 """
 
 from __future__ import annotations
