@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fakes.terminal import FakeTerminal
 
 from fp3.data.raw import RawEpisode
 from robot.episode import droid_scene_id, find_episodes, incomplete_episodes
@@ -266,21 +267,6 @@ def test_console_ui_keys():
     assert ui.before_demo(scene, 4, 10) == "quit"  # end of input: nobody is there
 
 
-class _Terminal:
-    def __init__(self) -> None:
-        self.text = ""
-
-    def write(self, s: str) -> int:
-        self.text += s
-        return len(s)
-
-    def flush(self) -> None:
-        pass
-
-    def isatty(self) -> bool:
-        return True
-
-
 class _NoRobotBackend:
     """Scenes without a twin: the progress lines depend only on the demos' outcomes."""
 
@@ -319,7 +305,7 @@ def test_collection_progress_line_per_demo_and_summary(where, tmp_path, monkeypa
             ok, dropped, steps = next(outcomes)
             return DemoResult(scene.scene_id, ok, steps, "", None if dropped else tmp_path, dropped)
 
-    stream = _Terminal() if where != "pipe" else io.StringIO()
+    stream = FakeTerminal() if where != "pipe" else io.StringIO()
     monkeypatch.setattr(sys, "stderr", stream)
     plan = parse_plan(PLAN, source="test plan")
     ui = AutoUI()

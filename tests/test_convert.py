@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fakes.terminal import FakeTerminal
 from test_raw_episode import build_droid_episode, svo_pyzed, write_episode  # noqa: F401 - svo_pyzed is a fixture
 
 from fp3.data.convert import ConvertSettings, parse_shard, run_convert
@@ -224,28 +225,11 @@ def test_a_worker_that_dies_fails_only_its_episode(tmp_path, monkeypatch):
     assert len(read_manifest(tmp_path / "out" / "manifest.json")) == len(good)
 
 
-class _Terminal:
-    """stderr as a terminal: what the progress line draws is kept."""
-
-    def __init__(self) -> None:
-        self.text = ""
-
-    def write(self, s: str) -> int:
-        self.text += s
-        return len(s)
-
-    def flush(self) -> None:
-        pass
-
-    def isatty(self) -> bool:
-        return True
-
-
 def test_progress_counts_episodes_on_a_terminal_and_is_quiet_elsewhere(tmp_path, monkeypatch, capsys):
     raw = tmp_path / "raw"
     for k in range(3):
         write_episode(raw, 4, idle=(1,), now=1_700_000_000 + 100 * k)
-    term = _Terminal()
+    term = FakeTerminal()
     monkeypatch.setattr(sys, "stderr", term)
     s = run_convert(raw, tmp_path / "a", settings=SMALL, workers=1)
     assert (s.converted, s.frames) == (3, 9)

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from fakes.terminal import FakeTerminal
 from scipy.stats import binomtest
 
 from fp3.evaluation import EvalConfig, Evaluation, TrialResult, markdown_table, plan_trials, wilson_interval
@@ -157,16 +158,11 @@ def test_fp3_eval_command(tmp_path, capsys):
     assert main(Config(policy="checkpoint")) == 2
 
 
-class _Terminal(io.StringIO):
-    def isatty(self) -> bool:
-        return True
-
-
 @pytest.mark.parametrize("where", ["terminal", "pipe", "no-progress"])
 def test_fp3_eval_progress(where, tmp_path, capsys, monkeypatch):
     from fp3.commands.eval import Config, main
 
-    term = _Terminal() if where != "pipe" else io.StringIO()
+    term = FakeTerminal() if where != "pipe" else io.StringIO()
     monkeypatch.setattr(sys, "stderr", term)
     config = Config(
         policy="hold",

@@ -5,13 +5,9 @@ from __future__ import annotations
 import io
 
 import pytest
+from fakes.terminal import FakeTerminal
 
 from robot.progress import Progress, format_duration
-
-
-class FakeTerminal(io.StringIO):
-    def isatty(self) -> bool:
-        return True
 
 
 class Clock:

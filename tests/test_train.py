@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from fakes.terminal import FakeTerminal
 
 from fp3.training.config import OptimConfig, TrainConfig, accumulation_steps
 from fp3.training.optim import lr_factor, param_groups
@@ -293,27 +294,12 @@ def test_nan_loss_stops_saves_and_names_the_batch(manifest, tmp_path, monkeypatc
     assert latest_checkpoint(tmp_path / "run").name == "step_00000001"  # the last good one is intact
 
 
-class _Terminal:
-    def __init__(self) -> None:
-        self.text = ""
-
-    def write(self, s: str) -> int:
-        self.text += s
-        return len(s)
-
-    def flush(self) -> None:
-        pass
-
-    def isatty(self) -> bool:
-        return True
-
-
 def test_progress_shows_steps_eta_and_loss_then_a_summary(manifest, tmp_path, monkeypatch):
     import sys
 
     from fp3.training.loop import run_training
 
-    term = _Terminal()
+    term = FakeTerminal()
     monkeypatch.setattr(sys, "stderr", term)
     cfg = small_config(manifest, tmp_path / "a", steps=3, progress=True)
     result = run_training(cfg)
