@@ -68,22 +68,23 @@ def step(device, cam: ZedCamera, n: int = 1) -> None:  # noqa: ANN001
         _wait_for(lambda done=done: cam.frames_captured + cam.grab_failures >= done)
 
 
-def while_stepping(device, cam: ZedCamera, fn: Callable[[], object]) -> tuple[object, int]:  # noqa: ANN001
-    """Run ``fn`` (which the capture thread serves between two grabs) while stepping frames one by one;
-    returns its result and how many frames were stepped meanwhile (the first is grabbed before ``fn`` is
-    served, the others after)."""
+def while_stepping(device, cam: ZedCamera, fn: Callable[[], object]) -> object:  # noqa: ANN001
+    """Run ``fn`` (which the capture thread serves between two grabs) with exactly one frame grabbed before it
+    is served; returns its result. Deterministic: ``fn``'s request is queued while the capture thread is blocked
+    in a grab, so the thread grabs the one frame stepped, then serves the request before its next grab."""
+    _wait_for(lambda: device.grabs_waiting > 0)
     out: list = []
     errors: list = []
     worker = threading.Thread(target=lambda: _capture(fn, out, errors), daemon=True)
     worker.start()
-    n = 0
-    while worker.is_alive():
-        step(device, cam)
-        n += 1
-        worker.join(timeout=0.005)
+    # The camera's request queue is private; a test peeking at it is how it knows the request is in.
+    _wait_for(lambda: cam._requests.qsize() > 0 or not worker.is_alive())
+    step(device, cam)
+    worker.join(timeout=5.0)
+    assert not worker.is_alive(), "the capture thread did not serve the request after its grab"
     if errors:
         raise errors[0]
-    return out[0], n
+    return out[0]
 
 
 def _capture(fn, out: list, errors: list) -> None:  # noqa: ANN001
@@ -369,16 +370,16 @@ def test_the_fake_follows_the_sdks_defaults_and_strings(fake_zed) -> None:  # no
 def test_svo_recording_per_episode(stepped, tmp_path: Path) -> None:  # noqa: ANN001
     _, open_camera = stepped
     with open_camera(30000011, role=CameraRole.THIRD_PERSON) as (device, cam):
-        path, n_start = while_stepping(
+        path = while_stepping(
             device, cam, lambda: cam.start_recording(svo_path(tmp_path / "episode_0", "30000011"))
         )
         step(device, cam, 5)
-        stopped, _ = while_stepping(device, cam, cam.stop_recording)
+        stopped = while_stepping(device, cam, cam.stop_recording)
         lines = path.read_text().splitlines()
     assert stopped == path == tmp_path / "episode_0" / "recordings" / "SVO" / "30000011.svo"
-    # One SVO frame per grab while recording: those after the start was served, the 5 stepped, and the one
-    # grabbed before the stop was served.
-    assert lines[0] == "fake SVO H265" and len(lines) - 1 == (n_start - 1) + 5 + 1
+    # One SVO frame per grab while recording: the 5 stepped and the one grabbed before the stop was served (the
+    # one grabbed before the start was served is not in it).
+    assert lines[0] == "fake SVO H265" and len(lines) - 1 == 5 + 1
 
 
 def test_sdk_5_records_svo2(stepped, tmp_path: Path) -> None:  # noqa: ANN001
@@ -387,9 +388,7 @@ def test_sdk_5_records_svo2(stepped, tmp_path: Path) -> None:  # noqa: ANN001
     sl.SDK_VERSION = "5.4.0"
     _, open_camera = stepped
     with open_camera(30000017, role=CameraRole.THIRD_PERSON) as (device, cam):
-        path, _ = while_stepping(
-            device, cam, lambda: cam.start_recording(svo_path(tmp_path / "ep", "30000017"))
-        )
+        path = while_stepping(device, cam, lambda: cam.start_recording(svo_path(tmp_path / "ep", "30000017")))
         step(device, cam, 2)
         while_stepping(device, cam, cam.stop_recording)
     assert path == tmp_path / "ep" / "recordings" / "SVO" / "30000017.svo2" and path.is_file()

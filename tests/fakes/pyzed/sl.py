@@ -471,6 +471,9 @@ class FakeZedDevice:
         self._running = threading.Event()
         self._running.set()
         self.grabs = 0
+        # Stepped devices: how many grabs are blocked now waiting for a delivery (lets a test know the
+        # capture thread sits in a grab, not between two).
+        self.grabs_waiting = 0
         self.exposure_ns = 0
         self.opened_with: InitParameters | None = None
         self.in_use = False
@@ -616,10 +619,14 @@ class Camera:
         if device.clock is not None:
             # Stepped: wait for the test to deliver a frame.
             with device._step:
-                while device._deliverable <= 0:
-                    device._step.wait(timeout=0.01)
-                    if self._device is None:
-                        return ERROR_CODE.CAMERA_NOT_INITIALIZED
+                device.grabs_waiting += 1
+                try:
+                    while device._deliverable <= 0:
+                        device._step.wait(timeout=0.01)
+                        if self._device is None:
+                            return ERROR_CODE.CAMERA_NOT_INITIALIZED
+                finally:
+                    device.grabs_waiting -= 1
                 device._deliverable -= 1
         else:
             # Pace to the frame rate, as the SDK does (grab waits for the next frame).
