@@ -186,3 +186,41 @@ def test_fp3_eval_progress(where, tmp_path, capsys, monkeypatch):
         assert line.startswith("[eval] 0/2 trials succeeded, ") and "\r" not in term.getvalue()
     else:
         assert "[eval]" not in term.getvalue()
+
+
+@pytest.mark.slow
+def test_a_slow_chunk_scores_as_a_fast_one(tmp_path):
+    """In sync mode the twin waits for each chunk: a first chunk that takes longer than a real robot's 2 s
+    bound (a loaded machine, ``large`` on a CPU) changes nothing of the trial. Was: the chunk was discarded as
+    late and the arm held, so the score depended on the machine."""
+    import time
+
+    from teleop.experts import ExpertChunkPolicy, make_expert
+
+    task = get_task("clean_table")
+    config = EvalConfig(
+        task="clean_table", trials=1, trials_per_scene=1, settings=("in_domain",), max_seconds=8.0, cameras=()
+    )
+
+    class SlowFirstChunk(ExpertChunkPolicy):
+        def predict_chunk(self, history, instruction):
+            if not getattr(self, "_slowed", False):
+                self._slowed = True
+                time.sleep(2.5)
+            return super().predict_chunk(history, instruction)
+
+    def run(policy_class):
+        def factory(twin, rng):
+            return policy_class(make_expert(task, twin, rng))
+
+        (result,) = Evaluation(config, factory).run()
+        return result
+
+    fast, slow = run(ExpertChunkPolicy), run(SlowFirstChunk)
+    assert fast.success and fast.ticks < 120
+    assert (slow.success, slow.ticks, slow.placement, slow.end_state) == (
+        fast.success,
+        fast.ticks,
+        fast.placement,
+        fast.end_state,
+    )

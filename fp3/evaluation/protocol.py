@@ -58,6 +58,10 @@ class EvalConfig:
             in sync mode, while in async mode they do (the chunk's latency is then real time).
         scene: a ``robot.sim.SceneConfig`` placing the cameras elsewhere (camera-angle robustness); None: the
             default layout.
+        inference_timeout_s: the longest the runner waits (wall time) for a chunk it needs now. Unbounded by
+            default: the twin does not advance while the loop waits, so in sync mode a slow or loaded machine
+            scores exactly as a fast one (a bound would discard a late chunk and hold the pose, a failure the
+            policy did not make).
     """
 
     task: str = "clean_table"
@@ -74,6 +78,7 @@ class EvalConfig:
     record_rollouts: bool = False
     realtime: bool = False
     scene: Any = None
+    inference_timeout_s: float = math.inf
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.trials_per_scene < 1:
@@ -242,7 +247,9 @@ class Evaluation:
         )
         max_seconds = cfg.max_seconds if cfg.max_seconds is not None else self.task.max_seconds
         runner_config = RunnerConfig(
-            mode=cfg.mode, max_steps=max(1, round(max_seconds * twin.config.control_hz))
+            mode=cfg.mode,
+            max_steps=max(1, round(max_seconds * twin.config.control_hz)),
+            inference_timeout_s=cfg.inference_timeout_s,
         )
         try:
             with twin.env(roles=roles) as env:
