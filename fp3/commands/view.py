@@ -100,11 +100,9 @@ def perception_for(config: Config):
     return cfg, origin
 
 
-def build_viewer(config: Config):
-    """The replay viewer of ``config.path``'s episodes (not started)."""
+def browse_episodes(config: Config):
+    """(perception settings, where they came from, the episodes found) for ``config.path``."""
     from fp3.data.replay import browse
-    from viewer.replay import ReplayViewer
-    from viewer.server import ViewerConfig
 
     perception, origin = perception_for(config)
     found = browse(
@@ -114,6 +112,15 @@ def build_viewer(config: Config):
         frames=config.frames,
         third_person=config.third_person,
     )
+    return perception, origin, found
+
+
+def build_viewer(config: Config):
+    """The replay viewer of ``config.path``'s episodes (not started)."""
+    from viewer.replay import ReplayViewer
+    from viewer.server import ViewerConfig
+
+    perception, origin, found = browse_episodes(config)
     viewer = ReplayViewer(
         found.entries, ViewerConfig(host=config.host, port=config.port, point_size_mm=config.point_size_mm)
     )
@@ -134,19 +141,11 @@ def save_clouds(config: Config) -> int:
     import re
     from pathlib import Path
 
-    from fp3.data.replay import browse
     from robot.cloud_io import require_open3d, write_cloud
     from robot.progress import Progress
 
     require_open3d()  # before any work: a missing open3d is one line, not an error after the first episode
-    perception, origin = perception_for(config)
-    found = browse(
-        config.path,
-        perception=perception,
-        perception_origin=origin,
-        frames=config.frames,
-        third_person=config.third_person,
-    )
+    perception, origin, found = browse_episodes(config)
     out = Path(config.save_clouds)
     written = 0
     progress = Progress(
