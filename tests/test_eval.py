@@ -217,7 +217,7 @@ def test_a_slow_chunk_scores_as_a_fast_one(tmp_path):
         return result
 
     fast, slow = run(ExpertChunkPolicy), run(SlowFirstChunk)
-    assert fast.success and fast.ticks < 120
+    assert fast.success and fast.ticks < 120 and fast.holds == slow.holds == 0
     assert (slow.success, slow.ticks, slow.placement, slow.end_state) == (
         fast.success,
         fast.ticks,

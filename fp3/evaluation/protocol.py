@@ -143,6 +143,8 @@ class TrialResult:
     placement: str
     wall_seconds: float
     rollout: str = ""
+    #: ticks on which the runner's watchdog held the pose (no chunk in time, an inference failure)
+    holds: int = 0
 
 
 def plan_trials(task: Any, config: EvalConfig) -> list[TrialSpec]:
@@ -319,6 +321,7 @@ class Evaluation:
             placement=json.dumps(placement, sort_keys=True),
             wall_seconds=time.perf_counter() - t_wall,
             rollout=rollout,
+            holds=episode.holds,
         )
 
     def _recorder(self, env: Any, spec: TrialSpec) -> Any:
