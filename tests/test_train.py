@@ -191,7 +191,9 @@ def test_resume_is_bit_for_bit(manifest, tmp_path):
     from fp3.training.loop import run_training
     from fp3.training.state import latest_checkpoint
 
-    cfg = small_config(manifest, tmp_path / "a", ema=True)
+    # one thread in every run: --threads 0 follows the machine's load, and another thread count rounds the
+    # floats of a step differently (CI: the weights differed after a resume on a loaded machine)
+    cfg = small_config(manifest, tmp_path / "a", ema=True, threads=1)
     full = run_training(cfg)
     b = dataclasses.replace(cfg, out=str(tmp_path / "b"))
     first = run_training(b, stop_after=2)

@@ -131,7 +131,7 @@ class TrainConfig:
     action_eval_items: int = 16
     """held-out windows sampled (DDIM) for the action-prediction error"""
     resume: bool = False
-    """continue from the newest complete checkpoint in ``out`` (bit-for-bit on CPU)"""
+    """continue from the newest complete checkpoint in ``out`` (bit-for-bit on CPU at the same ``threads``)"""
     overwrite: bool = False
     """start a new run in an ``out`` that holds an earlier one, deleting its checkpoints and metrics (without
     this or ``resume``, such an ``out`` is refused)"""
