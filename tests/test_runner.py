@@ -114,6 +114,24 @@ def decode(action: Action) -> int:
     return int(round(action.gripper_position * 15))
 
 
+def _witness_posts(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """When the runner's inference worker posts each result (``time.monotonic_ns()``, in post order), seen from
+    outside the runner's records. The worker builds a result under the lock the loop takes results under, so a
+    result posted before a tick's ``checked_ns`` was there to take. (The policy's own return time is no witness:
+    a preempted worker posts an unbounded while after the policy returned.)"""
+    from fp3.runner import loop
+
+    posted: list[int] = []
+
+    class Witnessed(loop._Result):
+        def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+            super().__init__(*args, **kwargs)
+            posted.append(time.monotonic_ns())
+
+    monkeypatch.setattr(loop, "_Result", Witnessed)
+    return posted
+
+
 def test_sync_executes_exactly_indices_1_to_8_of_each_chunk() -> None:
     env = make_env()
     policy = CodedPolicy()
@@ -152,15 +170,19 @@ def test_chunk_agent_plays_the_same_indices_through_run_episode() -> None:
     assert [c[0] // TICK_NS for c in policy.calls] == [0, 8, 16]
 
 
-def test_async_always_executes_the_newest_chunk_and_never_jumps() -> None:
+def test_async_always_executes_the_newest_chunk_and_never_jumps(monkeypatch: pytest.MonkeyPatch) -> None:
     env = make_env(step_sleep=0.015)
     policy = CodedPolicy(latency=0.02, offset=0.03)  # each chunk 3 cm off the last: a jump to smooth out
     cfg = RunnerConfig(mode="async", max_steps=90)
+    posted_ns = _witness_posts(monkeypatch)
     with env:
         runner = Runner(env, policy, cfg)
         result = runner.run_episode("")
     robot = env.robot
     assert result.state == "done" and result.chunks >= 8
+    # Each result was posted after the policy returned it, in order.
+    assert len(posted_ns) == len(policy.returned_ns)
+    assert all(r <= p for r, p in zip(policy.returned_ns, posted_ns, strict=True))
     ready = {c.chunk_id: c.ready_ns for c in runner.chunks}
     for rec in runner.records:
         if rec.chunk_id == 0:
@@ -169,9 +191,9 @@ def test_async_always_executes_the_newest_chunk_and_never_jumps() -> None:
         assert rec.chunk_id == newest_ready, (
             f"tick {rec.tick} ran chunk {rec.chunk_id}, newest was {newest_ready}"
         )
-        # Independent of the runner's bookkeeping: the fake policy's own return times.
-        returned = [k + 1 for k, t in enumerate(policy.returned_ns) if t < rec.checked_ns - 20_000_000]
-        assert not returned or rec.chunk_id >= max(returned)
+        # Independent of the runner's bookkeeping: every chunk posted before the loop last took results.
+        posted = [k + 1 for k, t in enumerate(posted_ns) if t < rec.checked_ns]
+        assert not posted or rec.chunk_id >= max(posted)
     # The arm never waits after the first chunk: no held tick.
     first = next(r.tick for r in runner.records if r.chunk_id)
     assert all(not r.hold for r in runner.records[first:])
@@ -243,7 +265,9 @@ def test_watchdog_holds_the_pose_when_the_policy_stalls(caplog: pytest.LogCaptur
 def test_sync_watchdog_discards_a_late_chunk_and_replans() -> None:
     env = make_env(step_sleep=0.005)
     policy = CodedPolicy(stall_on=2)
-    cfg = RunnerConfig(mode="sync", max_steps=40, inference_timeout_s=0.05)
+    # Chunks 1 and 3 must arrive within the timeout, however loaded the machine: a generous one (the default),
+    # which the stalled chunk 2 still exceeds (it is released from tick 15, after the loop gave up on it).
+    cfg = RunnerConfig(mode="sync", max_steps=40, inference_timeout_s=2.0)
 
     def on_tick(rec, obs, current):  # noqa: ANN001, ANN202
         if rec.tick == 15:
@@ -296,10 +320,18 @@ def test_emergency_stop_from_another_thread_halts_within_one_tick() -> None:
 
     def press() -> None:
         time.sleep(0.25)
-        stamp.append(time.monotonic_ns())
         runner.emergency_stop("test")
 
     with env:
+        # Stamped as the stop latches (emergency_stop has raised the runner's flag just before): a stamp taken in
+        # press() before the call would count the ticks a preempted presser thread let run before it pressed.
+        latch = env.robot.safety.latch_stop
+
+        def stamped_latch(reason: str) -> None:
+            stamp.append(time.monotonic_ns())
+            latch(reason)
+
+        env.robot.safety.latch_stop = stamped_latch
         runner = Runner(env, policy, RunnerConfig(mode="sync", max_steps=500))
         presser = threading.Thread(target=press)
         presser.start()
