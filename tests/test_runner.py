@@ -219,6 +219,48 @@ def test_async_always_executes_the_newest_chunk_and_never_jumps(monkeypatch: pyt
     )
 
 
+def test_async_a_switch_during_a_blend_continues_from_the_blended_command(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A chunk that arrives while the last switch is still blending (what a late chunk causes: the next one is
+    asked for at once) blends from the command the old plan would send now, not from the old chunk's raw target
+    (that jumps by the blend still to go). The arrivals are made deterministic: chunk 2 is adopted on tick 6,
+    chunk 3 on tick 7."""
+    gates = {2: threading.Event(), 3: threading.Event()}
+
+    class Gated(CodedPolicy):
+        def predict_chunk(self, history, instruction):  # noqa: ANN001, ANN202
+            k = len(self.calls) + 1
+            if k in gates:
+                assert gates[k].wait(10.0), f"chunk {k} was never released"
+            return super().predict_chunk(history, instruction)
+
+    env = make_env()
+    policy = Gated(offset=0.03)  # chunk k sits at y = 0.03 k
+    posted_ns = _witness_posts(monkeypatch)
+    # Lead 8: the next chunk is asked for as soon as the last one is adopted.
+    cfg = RunnerConfig(mode="async", max_steps=9, async_lead_ticks=8)
+
+    def on_tick(rec, obs, current):  # noqa: ANN001, ANN202
+        for tick, k in ((5, 2), (6, 3)):  # released and posted before the next tick takes results
+            if rec.tick == tick:
+                gates[k].set()
+                deadline = time.monotonic() + 10.0
+                while len(posted_ns) < k:
+                    assert time.monotonic() < deadline, f"chunk {k} was not posted"
+                    time.sleep(0.001)
+
+    with env:
+        runner = Runner(env, policy, cfg, on_tick=on_tick)
+        runner.run_episode("")
+    assert [r.chunk_id for r in runner.records[5:8]] == [1, 2, 3]
+    y = [a.T_base_flange[1, 3] for a in env.robot.sent]
+    # By hand (blend_ticks 4: weights 4/5, 3/5, ...): tick 6 is 1/5 of the way from chunk 1 (0.03) to chunk 2
+    # (0.06); on tick 7 chunk 2's plan would send 0.06 - 3/5 * 0.03 = 0.042, and the command is 1/5 of the way
+    # from there to chunk 3 (0.09). Blending from chunk 2's raw 0.06 instead would send 0.066: a 3 cm step.
+    np.testing.assert_allclose(y[5:8], [0.03, 0.036, 0.0516], atol=1e-12)
+
+
 def test_async_step_limiter_bounds_a_large_switch() -> None:
     env = make_env(step_sleep=0.01)
     policy = CodedPolicy(latency=0.015, offset=0.2)  # 20 cm between chunks, no blending

@@ -9,9 +9,9 @@ target while the policy thinks.
 ``async``: the next chunk is requested while the current one still executes, early enough (from the measured
 latency, in ticks) that it arrives before the current chunk's 8 actions are used up. The newest chunk that
 has arrived is always the one executed, at the index meant for the current tick (``index_for``); the switch
-is smoothed by blending: the offset between the old chunk's target and the new chunk's target at the switch
-tick decays linearly to zero over ``blend_ticks`` ticks, so the executed action still comes from the newest
-chunk but never jumps. A final step limiter keeps consecutive commands within the safety bounds (7.5 cm,
+is smoothed by blending: the offset between the old chunk's target (with its own blend, where that still runs)
+and the new chunk's target at the switch tick decays linearly to zero over ``blend_ticks`` ticks, so the executed
+action still comes from the newest chunk but never jumps. A final step limiter keeps consecutive commands within the safety bounds (7.5 cm,
 0.15 rad per tick) whatever the policy does.
 
 The watchdog: when no chunk has an action for this tick (inference late, stalled, or failed), the loop
@@ -462,9 +462,10 @@ class Runner:
                             self.chunks.append(planned)
                             if self.on_chunk is not None:
                                 self.on_chunk(planned)
-                            blend = None
                             if cfg.mode == "async" and cfg.blend_ticks > 0 and prev_sent is not None:
-                                blend = self._blend_offset(previous, planned, tick, prev_sent)
+                                blend = self._blend_offset(previous, planned, tick, prev_sent, blend)
+                            else:
+                                blend = None
                     if end_state == "error":
                         break
                     if cfg.mode == "async" and current is not None and not worker.busy:
@@ -551,10 +552,17 @@ class Runner:
     # Blending and limiting ------------------------------------------------------------------------
 
     def _blend_offset(
-        self, old: PlannedChunk | None, new: PlannedChunk, tick: int, prev_sent: Action
+        self,
+        old: PlannedChunk | None,
+        new: PlannedChunk,
+        tick: int,
+        prev_sent: Action,
+        old_blend: tuple[np.ndarray, np.ndarray, float, int] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, float, int] | None:
-        """The (translation, rotation vector, gripper) offset from the new chunk's target to the old one at
-        ``tick``, and the tick the blend starts."""
+        """The (translation, rotation vector, gripper) offset from the new chunk's target to the old plan's at
+        ``tick``, and the tick the blend starts. The old plan's target includes its own blend where that is still
+        going (a chunk that lands mid-blend, as the one after a late chunk does): from the old chunk's raw target
+        the command would jump by the blend still to go."""
         cfg = self.config
         i_new = new.index_for(tick, cfg.obs_horizon)
         if not 0 <= i_new < new.chunk.horizon:
@@ -564,6 +572,8 @@ class Runner:
             i_old = old.index_for(tick, cfg.obs_horizon)
             if 0 <= i_old < old.chunk.horizon:
                 target = old.chunk.action(i_old)
+                if old_blend is not None:
+                    target, _ = self._apply_blend(target, old_blend, tick)
         T_new = new.chunk.T_base_flange[i_new]
         dp = target.T_base_flange[:3, 3] - T_new[:3, 3]
         rotvec = Rotation.from_matrix(target.T_base_flange[:3, :3] @ T_new[:3, :3].T).as_rotvec()
