@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import os
 import socket
+import threading
 import time
 
 import numpy as np
@@ -23,12 +24,30 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _returns(fn, what: str) -> None:  # noqa: ANN001
+    """``fn()`` returns: run on a thread, whose end is waited for with a deadline that only keeps a ``fn``
+    that blocks (for ever: nothing it could wait for ever happens) from hanging the test. Not timed: a loaded
+    machine makes a non-blocking ``fn`` slow, never blocking."""
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - re-raised below
+            errors.append(exc)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(timeout=60.0)
+    assert not thread.is_alive(), f"{what} blocked"
+    if errors:
+        raise errors[0]
+
+
 def test_latest_queue_keeps_the_newest_and_counts_the_dropped() -> None:
     q: LatestQueue[int] = LatestQueue(maxlen=2)
-    t0 = time.perf_counter()
-    for i in range(1000):
-        q.put(i)
-    assert time.perf_counter() - t0 < 0.1
+    # No consumer: a put that waited for room would wait for ever.
+    _returns(lambda: [q.put(i) for i in range(1000)], "put on a full queue")
     assert len(q) == 2
     assert q.get_latest(timeout=0) == 999
     assert q.dropped == 999 and q.get_latest(timeout=0) is None
@@ -107,18 +126,26 @@ def test_publish_never_blocks_on_a_slow_viewer(twin, monkeypatch: pytest.MonkeyP
     from viewer.server import LiveViewer, ViewerConfig, ViewerFrame
 
     viewer = LiveViewer(ViewerConfig(port=free_port(), draw_robot=False))
-    monkeypatch.setattr(viewer, "_apply", lambda frame: time.sleep(0.5))
+    # The slowest viewer: its thread, once drawing a frame, is stuck until the test ends. A publish that waited on
+    # it would wait for ever.
+    drawing, done = threading.Event(), threading.Event()
+
+    def stuck(frame: ViewerFrame) -> None:
+        drawing.set()
+        done.wait(60.0)
+
+    monkeypatch.setattr(viewer, "_apply", stuck)
     with twin.env() as env:
         obs = env.observe()
     viewer.start()
     try:
-        t0 = time.perf_counter()
-        for _ in range(2000):
-            viewer.publish(ViewerFrame(observation=obs))
-        elapsed = time.perf_counter() - t0
-        assert elapsed < 0.2, f"2000 publishes took {elapsed:.3f} s"
-        assert len(viewer.queue) <= 2 and viewer.queue.dropped >= 1990
+        viewer.publish(ViewerFrame(observation=obs))
+        assert drawing.wait(60.0), "the viewer thread never took a frame"
+        _returns(lambda: [viewer.publish(ViewerFrame(observation=obs)) for _ in range(2000)], "publish")
+        # The thread holds the first frame: of the 2000 since, the queue keeps the newest 2.
+        assert len(viewer.queue) == 2 and viewer.queue.dropped == 1998
     finally:
+        done.set()
         viewer.close()
 
 
