@@ -246,6 +246,13 @@ def test_version_mismatch_is_refused(fake_polymetis) -> None:  # noqa: ANN001, F
         _robot().connect()
 
 
+def _tighten_rpc_timeout(robot: FrankaRobot, seconds: float) -> None:
+    """From now on a call unanswered after ``seconds`` is a fault. For the call a test hangs: the calls before
+    it (connecting, a first state) keep the default timeout, which a loaded machine cannot run out on a fake
+    server that answers at once, where a short one can (one answer 0.3 s late fails ``connect``)."""
+    robot.config = dataclasses.replace(robot.config, rpc_timeout_s=seconds)
+
+
 def _run_until_fault(robot: FrankaRobot, ticks: int = 20) -> RobotFaultError:
     for _ in range(ticks):
         try:
@@ -324,8 +331,9 @@ def test_server_raising_mid_run(servers) -> None:  # noqa: ANN001
 
 def test_a_server_that_stops_answering_is_a_fault_not_a_hang(servers) -> None:  # noqa: ANN001
     robot_server, gripper_server = servers
-    robot = _robot(rpc_timeout_s=0.2)
+    robot = _robot()
     robot.connect()
+    _tighten_rpc_timeout(robot, 0.2)
     robot_server.hang()
     t = time.monotonic()
     error = _run_until_fault(robot)
@@ -735,7 +743,7 @@ def test_without_script_updates_once_or_a_client_without_the_stub_the_client_scr
 
 def test_a_tick_reads_both_states_in_one_hand_off_and_a_hang_names_its_server(servers) -> None:  # noqa: ANN001
     robot_server, gripper_server = servers
-    robot = _robot(rpc_timeout_s=0.2)
+    robot = _robot()
     robot.connect()
     submitted = []
     executor = robot._executor
@@ -743,6 +751,7 @@ def test_a_tick_reads_both_states_in_one_hand_off_and_a_hang_names_its_server(se
     executor.submit = lambda fn, *a, **k: submitted.append(fn) or real_submit(fn, *a, **k)  # type: ignore[method-assign]
     state = robot.state()
     assert len(submitted) == 1 and state.gripper_position == 0.0
+    _tighten_rpc_timeout(robot, 0.2)
     gripper_server.hang()
     with pytest.raises(
         RobotFaultError, match=r"Robotiq gripper server at 127.0.0.1:50052 while reading the grip"
