@@ -9,10 +9,10 @@ target while the policy thinks.
 ``async``: the next chunk is requested while the current one still executes, early enough (from the measured
 latency, in ticks) that it arrives before the current chunk's 8 actions are used up. The newest chunk that
 has arrived is always the one executed, at the index meant for the current tick (``index_for``); the switch
-is smoothed by blending: the offset between the old chunk's target (with its own blend, where that still runs)
-and the new chunk's target at the switch tick decays linearly to zero over ``blend_ticks`` ticks, so the executed
-action still comes from the newest chunk but never jumps. A final step limiter keeps consecutive commands within the safety bounds (7.5 cm,
-0.15 rad per tick) whatever the policy does.
+is smoothed by blending: the offset between the old chunk's target (with its own blend, where that still
+runs) and the new chunk's target at the switch tick decays linearly to zero over ``blend_ticks`` ticks, so the
+executed action still comes from the newest chunk but never jumps. A final step limiter keeps consecutive
+commands within the safety bounds (7.5 cm, 0.15 rad per tick) whatever the policy does.
 
 The watchdog: when no chunk has an action for this tick (inference late, stalled, or failed), the loop
 commands the measured pose (``Action.hold``), says so in the log and in the viewer, and carries on; the arm
@@ -559,10 +559,10 @@ class Runner:
         prev_sent: Action,
         old_blend: tuple[np.ndarray, np.ndarray, float, int] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, float, int] | None:
-        """The (translation, rotation vector, gripper) offset from the new chunk's target to the old plan's at
-        ``tick``, and the tick the blend starts. The old plan's target includes its own blend where that is still
-        going (a chunk that lands mid-blend, as the one after a late chunk does): from the old chunk's raw target
-        the command would jump by the blend still to go."""
+        """The (translation, rotation vector, gripper) offset from the new chunk's target to the old plan's
+        at ``tick``, and the tick the blend starts. The old plan's target includes its own blend where that is
+        still going (a chunk that lands mid-blend, as the one after a late chunk does): from the old chunk's raw
+        target the command would jump by the blend still to go."""
         cfg = self.config
         i_new = new.index_for(tick, cfg.obs_horizon)
         if not 0 <= i_new < new.chunk.horizon:
