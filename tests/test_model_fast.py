@@ -197,15 +197,16 @@ def test_triton_fps_kernel_picks_what_the_torch_loop_picks():
 
 @pytest.mark.parametrize("skip", [False, True])
 def test_triton_fps_kernel_compiles_for_hopper_without_spilling(skip):
-    """The kernel compiled ahead for an H100 (sm_90, no GPU needed): at the largest block it holds the cloud in
-    registers (no local-memory spills in the PTX)."""
+    """The kernel compiled ahead for an H100 (sm_90, no GPU needed) with the options it is launched with: at the
+    largest block it holds the cloud in registers (no local-memory spills in the PTX), and it has no fused
+    multiply-add (its distances round as the torch loop's, so a near-tie picks the same point)."""
     triton = pytest.importorskip("triton")
     try:
         from triton.backends.compiler import GPUTarget
         from triton.compiler import ASTSource
     except ImportError:
         pytest.skip("this Triton has no ahead-of-time compile API")
-    from fp3.model.fps_kernel import MAX_RESIDENT, _kernel
+    from fp3.model.fps_kernel import LAUNCH_OPTIONS, MAX_RESIDENT, _kernel
 
     sig = {
         "xyz_ptr": "*fp32",
@@ -216,6 +217,9 @@ def test_triton_fps_kernel_compiles_for_hopper_without_spilling(skip):
     }
     sig |= {"N": "i32", "n_pick": "i32", "SKIP": "constexpr", "BLOCK": "constexpr"}
     src = ASTSource(fn=_kernel(), signature=sig, constexprs={"SKIP": skip, "BLOCK": MAX_RESIDENT})
-    compiled = triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": 16})
+    compiled = triton.compile(
+        src, target=GPUTarget("cuda", 90, 32), options={"num_warps": 16, **LAUNCH_OPTIONS}
+    )
     assert "cubin" in compiled.asm
     assert ".local" not in compiled.asm["ptx"]
+    assert "fma." not in compiled.asm["ptx"]

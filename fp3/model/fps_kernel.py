@@ -25,6 +25,11 @@ import torch
 MAX_RESIDENT = 8192
 """Largest cloud the Triton kernel takes (points kept in one program's registers)."""
 
+LAUNCH_OPTIONS = {"enable_fp_fusion": False}
+"""Compile options of every launch: no fused multiply-adds, so the squared distances round as the torch loop's
+(``(dx*dx + dy*dy) + dz*dz``, each product rounded) and a near-tie picks the same point on the GPU as there
+(with FMAs a 1-ulp difference flips such a tie, and every later pick differs)."""
+
 _TRITON_FPS: contextvars.ContextVar[bool] = contextvars.ContextVar("fp3_triton_fps", default=False)
 
 
@@ -110,7 +115,9 @@ def _kernel():
     import triton
     import triton.language as tl
 
-    @triton.jit
+    # N and n_pick not specialised: perception's part sizes change every tick, and Triton would otherwise compile
+    # a new variant whenever one of them changes divisibility by 16 (a second-long stall inside a timed tick)
+    @triton.jit(do_not_specialize=["N", "n_pick"])
     def fps_kernel(
         xyz_ptr, counts_ptr, start_ptr, out_ptr, pri_ptr, N, n_pick, SKIP: tl.constexpr, BLOCK: tl.constexpr
     ):
@@ -178,7 +185,19 @@ def fps_triton_priorities(
     pri = torch.empty((B, n), device=xyz.device, dtype=torch.float32)
     block = max(16, triton.next_power_of_2(N))
     warps = 4 if block <= 1024 else (8 if block <= 4096 else 16)
-    _kernel()[(B,)](p, counts, start, out, pri, N, n, SKIP=skip_near_origin, BLOCK=block, num_warps=warps)
+    _kernel()[(B,)](
+        p,
+        counts,
+        start,
+        out,
+        pri,
+        N,
+        n,
+        SKIP=skip_near_origin,
+        BLOCK=block,
+        num_warps=warps,
+        **LAUNCH_OPTIONS,
+    )
     return out, pri
 
 
