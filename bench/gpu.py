@@ -21,7 +21,8 @@ them). ``--quick``: fewer chunks and tiny only, to try the script. ``--device cp
 (a dry run of the script's logic where there is no GPU: no compile, no graph, no memory figures, Triton only
 under TRITON_INTERPRET=1; its times are not GPU figures).
 
-Each row is printed as soon as it is measured, and the whole table at the end; if the run is stopped
+The configs are measured last first (large, the target, before a time limit can cut the run short); each
+row is printed as soon as it is measured, and the whole table at the end in the given order; if the run is stopped
 (bench/gpu.sh's time limit sends SIGTERM), the table of the rows measured so far is printed before it exits.
 """
 
@@ -60,7 +61,7 @@ def failed(rows: list, checks: list, case: str, variant: str, e: Exception) -> N
         raise Stopped from e
     traceback.print_exc()
     add_row(rows, (case, variant, "", "", "", f"FAILED: {type(e).__name__}: {str(e).splitlines()[0][:160]}"))
-    checks.append((f"{case}, {variant}: ran", False))
+    checks.append((f"{case}{', ' + variant if variant else ''}: ran", False))
 
 
 def _sync() -> None:
@@ -361,6 +362,7 @@ def main() -> int:
         raise Stopped
 
     signal.signal(signal.SIGTERM, stop)
+    configs = args.configs.split(",")
     rows: list = []
     checks: list = []
     chunk: dict[str, float] = {}
@@ -373,7 +375,9 @@ def main() -> int:
         except Exception as e:
             failed(rows, checks, "perception", "", e)
         print(f"  perception done ({time.perf_counter() - t0:.0f} s)", flush=True)
-        for name in args.configs.split(","):
+        # the last config (large: the issue's target) first, so a run cut short by the time limit loses the
+        # small ones; the table keeps the given order
+        for name in reversed(configs):
             try:
                 chunk[name] = bench_chunks(name, args.chunks, rows, checks)
             except Exception as e:  # e.g. out of memory: the other configs still run
@@ -384,8 +388,10 @@ def main() -> int:
     except Stopped:
         stopped = time.perf_counter() - t0
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # let the table print (timeout -k still kills)
-    if chunk:
-        last = list(chunk)[-1]
+    order = {f"{name} chunk": i for i, name in enumerate(configs)}
+    rows.sort(key=lambda r: order.get(r[0], -1))  # stable: perception first, then the configs as given
+    if configs[-1] in chunk:
+        last = configs[-1]
         on_tick = perc_gpu + chunk[last]
         rows.append(
             (
