@@ -13,12 +13,14 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def test_fps_validity_is_one_for_exact_fps_and_flags_a_wrong_pick():
+def test_fps_validity_is_one_for_exact_fps_and_flags_a_wrong_pick(monkeypatch):
+    # bench/ on sys.path for this test only (restored after it, with what gpu.py adds itself): its modules'
+    # names (calibration, sim, train, ...) would shadow the project's packages for every later import
+    monkeypatch.syspath_prepend(str(ROOT / "bench"))
     from gpu import fps_validity
 
     from fp3.model.fps_kernel import fps_torch
