@@ -459,10 +459,10 @@ class RawEpisode:
         The ``stereo_baselines`` given for the serial, as given. Else the pair must be rectified: the
         ``_right`` eye on the ``_left`` eye's +x axis (checked per step). Then: for our episodes the extrinsics'
         distance (our writer puts the right eye one ``CameraSpec.baseline`` along x, exactly); for DROID's, the
-        camera's nominal
-        baseline (:data:`DROID_STEREO_BASELINES`: its images are rectified to the factory calibration, which
-        its per-eye hand-eye calibration only approximates, by up to 5 %), after checking the extrinsics agree
-        with it within :data:`DROID_BASELINE_TOLERANCE` (else another camera: give ``stereo_baselines``).
+        camera's nominal baseline (:data:`DROID_STEREO_BASELINES`: its images are rectified to the factory
+        calibration, which its per-eye hand-eye calibration only approximates, by up to 5 %), after checking
+        the extrinsics agree with it within :data:`DROID_BASELINE_TOLERANCE` (else another camera: give
+        ``stereo_baselines``).
         """
         from fp3.data.frames import stereo_baseline
 
