@@ -19,7 +19,7 @@ from fp3.model import FP3Model, get_config
 from fp3.model.fast import ChunkRunner, InferenceConfig, chunk_errors
 from fp3.model.normalization import NormStats
 from fp3.model.policy import FP3Policy
-from robot.geometry import rotation_to_6d
+from robot.geometry import rotation_from_6d, rotation_to_6d
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 ROOT = Path(__file__).resolve().parents[1]
@@ -223,3 +223,51 @@ def test_triton_fps_kernel_compiles_for_hopper_without_spilling(skip):
     assert "cubin" in compiled.asm
     assert ".local" not in compiled.asm["ptx"]
     assert "fma." not in compiled.asm["ptx"]
+
+
+def test_fast_and_policy_do_not_import_each_other():
+    """policy.py imports fast.py (ChunkRunner, InferenceConfig), so fast.py must not import policy.py, not
+    even lazily inside a function (issue 26 item 9). Read from the source, as tests/test_import_graph.py does;
+    then no cycle at all among fp3.model's modules."""
+    from test_import_graph import imported_modules
+
+    pkg = ROOT / "fp3" / "model"
+    graph = {
+        f"fp3.model.{p.stem}": {
+            name
+            for _, name in imported_modules(p.read_text(), package="fp3.model")
+            if name.startswith("fp3.model.")
+        }
+        for p in sorted(pkg.glob("*.py"))
+        if p.name != "__init__.py"
+    }
+    assert "fp3.model.fast" in graph["fp3.model.policy"]
+    assert "fp3.model.policy" not in graph["fp3.model.fast"]
+
+    def cycle_from(start: str, node: str, seen: tuple[str, ...]) -> tuple[str, ...] | None:
+        for nxt in sorted(graph.get(node, ())):
+            if nxt == start:
+                return (*seen, nxt)
+            if nxt not in seen:
+                found = cycle_from(start, nxt, (*seen, nxt))
+                if found:
+                    return found
+        return None
+
+    cycles = [c for m in graph if (c := cycle_from(m, m, (m,)))]
+    assert cycles == []
+
+
+def test_chunk_errors_measures_in_robot_units():
+    """chunk_errors un-normalises and compares flange positions (mm) and rotations (degrees): a chunk moved
+    by 2 mm and turned by 0.3 degrees about z reads exactly that."""
+    stats = _stats()
+    rng = np.random.default_rng(3)
+    a = stats.unnormalize_action(rng.uniform(-0.9, 0.9, (16, 10)))
+    b = a.copy()
+    b[:, 0] += 0.002
+    turn = Rotation.from_euler("z", 0.3, degrees=True).as_matrix()
+    b[:, 3:9] = rotation_to_6d(rotation_from_6d(a[:, 3:9]) @ turn)
+    mm, deg = chunk_errors(stats.normalize_action(a), stats.normalize_action(b), stats=stats)
+    assert mm == pytest.approx(2.0, abs=1e-6)
+    assert deg == pytest.approx(0.3, abs=1e-4)

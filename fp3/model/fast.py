@@ -333,14 +333,16 @@ def _encoder_copy(model: FP3Model, dtype: torch.dtype) -> FP3Model:
 def chunk_errors(a: torch.Tensor, b: torch.Tensor, *, stats) -> tuple[float, float]:
     """Largest position (mm) and rotation (degrees) difference between two normalised (Tp, 10) chunks in robot
     units (un-normalised with ``stats``): how far a bf16 chunk lies from the fp32 one on the same noise."""
+    # The 6D -> rotation step is robot.geometry's (what FP3Policy.actions_to_robot uses too), called here
+    # directly: fp3.model.policy imports this module, so this one must not import it back (issue 26 item 9).
     import numpy as np
 
-    from fp3.model.policy import actions_to_robot
+    from robot.geometry import rotation_from_6d
 
-    Ta, _ = actions_to_robot(stats.unnormalize_action(np.asarray(a, dtype=np.float64)))
-    Tb, _ = actions_to_robot(stats.unnormalize_action(np.asarray(b, dtype=np.float64)))
-    pos = float(np.abs(Ta[:, :3, 3] - Tb[:, :3, 3]).max() * 1000.0)
-    R = np.einsum("tji,tjk->tik", Ta[:, :3, :3], Tb[:, :3, :3])
+    ua = stats.unnormalize_action(np.asarray(a, dtype=np.float64))
+    ub = stats.unnormalize_action(np.asarray(b, dtype=np.float64))
+    pos = float(np.abs(ua[:, :3] - ub[:, :3]).max() * 1000.0)
+    R = np.einsum("tji,tjk->tik", rotation_from_6d(ua[:, 3:9]), rotation_from_6d(ub[:, 3:9]))
     cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     return pos, float(np.degrees(np.arccos(cos)).max())
 
