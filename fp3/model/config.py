@@ -11,6 +11,8 @@ Three named configs:
 * ``tiny``: for CPU work and tests: Uni3D-Ti-width point encoders (``eva02_tiny_patch14_224`` blocks, width
   192) cut to 2 blocks, each cloud thinned to 1024 points, 64 groups of 16 points and a narrow mini-PointNet;
   a 128-wide transformer with 2 + 2 layers; 3.3M parameters.
+* ``twin``: ``tiny`` cut to what trains a twin task on two CPU cores: 256 points and 32 groups per view, one
+  ViT block, one observation frame, the clean chunk as the diffusion target (``prediction_type`` "sample").
 
 Departures from the release are switches on :class:`ModelConfig`; their defaults are what a user expects
 (see the field docstrings and docs/model.md).
@@ -21,6 +23,9 @@ from __future__ import annotations
 import dataclasses
 import json
 from typing import Any, Literal
+
+#: what the denoiser may predict: the noise (the release) or the clean chunk (DP3's choice, a departure)
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "sample")
 
 #: names of the camera views, in the released token order (hand camera first). Our roles (robot.types.CameraRole).
 DEFAULT_VIEWS: tuple[str, ...] = ("wrist", "third_person")
@@ -145,8 +150,10 @@ class ModelConfig:
     """DDIM sampling steps (release 10; the paper says 16)"""
     beta_schedule: str = "squaredcos_cap_v2"
     """diffusers beta schedule"""
-    prediction_type: str = "epsilon"
-    """the denoiser predicts the noise"""
+    prediction_type: Literal["epsilon", "sample"] = "epsilon"
+    """what the denoiser predicts: "epsilon", the noise, as released; DEPARTURE when "sample": the clean
+    (normalised) chunk, as DP3 does, trained by MSE to the chunk, each DDIM step taking epsilon from the
+    predicted x0. On a CPU budget it gives far smoother chunks for the same training (docs/model.md)"""
     clip_sample: bool = True
     """clip the predicted x0 to [-1, 1] at every DDIM step"""
     set_alpha_to_one: bool = True
@@ -189,8 +196,11 @@ class ModelConfig:
             raise ConfigError(
                 f"model config {self.name!r}: num_inference_steps must be in 1..num_train_timesteps"
             )
-        if self.prediction_type != "epsilon":
-            raise ConfigError(f"model config {self.name!r}: only prediction_type 'epsilon' is implemented")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ConfigError(
+                f"model config {self.name!r}: prediction_type must be one of {list(PREDICTION_TYPES)}, "
+                f"got {self.prediction_type!r}"
+            )
 
     @property
     def num_obs_tokens(self) -> int:
@@ -349,11 +359,33 @@ def _tiny() -> ModelConfig:
     )
 
 
-CONFIGS = {"large": _large, "base": _base, "tiny": _tiny}
+def _twin() -> ModelConfig:
+    """``tiny`` cut to what trains a twin task on two CPU cores (docs/model.md, "The twin config").
+
+    Each view: 256 points (converted so: the first 256 of the converter's FPS order), 32 groups of 16, one ViT
+    block; one observation frame; the clean chunk as the target. Per step this is about 4.5x tiny's samples/s,
+    and it trains to far smoother chunks (docs/training.md gives the side-by-side curves)."""
+    tiny = _tiny()
+    return dataclasses.replace(
+        tiny,
+        name="twin",
+        point_encoder=dataclasses.replace(
+            tiny.point_encoder, depth=1, num_group=32, max_points=256, patch_dropout=0.25
+        ),
+        num_points=256,
+        obs_horizon=1,
+        noise_samples=4,
+        proprio_angles="sincos",
+        prediction_type="sample",
+    )
+
+
+CONFIGS = {"large": _large, "base": _base, "tiny": _tiny, "twin": _twin}
 
 
 def get_config(name: str) -> ModelConfig:
-    """The named config: ``large`` (released FP3), ``base`` (FP3-Base, our choice) or ``tiny`` (CPU/tests)."""
+    """The named config: ``large`` (released FP3), ``base`` (FP3-Base, our choice), ``tiny`` (CPU/tests) or
+    ``twin`` (tiny cut to train a twin task on two CPU cores)."""
     try:
         return CONFIGS[name]()
     except KeyError:

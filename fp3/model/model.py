@@ -170,7 +170,8 @@ class FP3Model(nn.Module):
         noise: torch.Tensor | None = None,
         timesteps: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The release's epsilon-MSE: each item noised ``k_noise`` times (default ``cfg.noise_samples``, 8).
+        """The release's diffusion MSE: each item noised ``k_noise`` times (default ``cfg.noise_samples``, 8),
+        the target the noise (``cfg.prediction_type`` "epsilon", as released) or the clean chunk ("sample").
 
         The observation is encoded once per item and its tokens repeated K times (the K copies share one
         diffusion timestep, as released); the fusion encoder runs on the copies, so its dropout differs per copy
@@ -219,14 +220,24 @@ class FP3Model(nn.Module):
             t = t.to(dev, torch.long)
         noisy = torch.cat([self.scheduler.add_noise(actions, noise[i], t) for i in range(K)], dim=0)
         pred = self.denoiser(noisy, t.repeat(K), tokens.repeat(K, 1, 1))
-        return F.mse_loss(pred.to(actions.dtype), noise.reshape(K * B, *actions.shape[1:]))
+        target = (
+            actions.repeat(K, 1, 1)
+            if cfg.prediction_type == "sample"
+            else noise.reshape(K * B, *actions.shape[1:])
+        )
+        return F.mse_loss(pred.to(actions.dtype), target)
 
     # ----------------------------------------------------------------------------------------------- sampling
     def sampler(self, num_inference_steps: int | None = None) -> DDIMSampler:
         n = self.cfg.num_inference_steps if num_inference_steps is None else int(num_inference_steps)
         if n not in self._samplers:
             with torch.device("cpu"):
-                self._samplers[n] = DDIMSampler(make_scheduler(self.cfg), n, clip_sample=self.cfg.clip_sample)
+                self._samplers[n] = DDIMSampler(
+                    make_scheduler(self.cfg),
+                    n,
+                    clip_sample=self.cfg.clip_sample,
+                    prediction_type=self.cfg.prediction_type,
+                )
         return self._samplers[n]
 
     def sample_from_context(
