@@ -71,6 +71,21 @@ def test_lr_warmup_then_cosine_by_hand():
     assert f(110) == pytest.approx(0.0, abs=1e-12)
 
 
+def test_wsd_holds_the_peak_then_decays_over_its_last_steps_by_hand():
+    def f(s, total=110):
+        return lr_factor(s, total_steps=total, warmup_steps=10, schedule="wsd", decay_steps=40)
+
+    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
+    assert f(10) == f(69) == 1.0  # stable until the decay's 40 steps
+    assert f(70) == pytest.approx(1.0) and f(90) == pytest.approx(0.5)  # half way through the decay
+    assert f(80) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.25)))
+    assert f(110) == pytest.approx(0.0, abs=1e-12)
+    # lengthened on a resume: the stable part grows, the decay moves to the new end
+    assert f(90, total=200) == 1.0 and f(180, total=200) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="decay_steps"):
+        OptimConfig(schedule="wsd")
+
+
 def test_no_weight_decay_on_norms_and_biases():
     from fp3.model import FP3Model, get_config
 
@@ -226,6 +241,32 @@ def test_resume_is_bit_for_bit(manifest, tmp_path):
     params = dict(exported.named_parameters())
     assert all(torch.equal(params[k], v) for k, v in ea.items())
     assert any(not torch.equal(ea[k], wa[k]) for k in ea)  # the average is not the last weights
+
+
+@pytest.mark.slow
+def test_max_minutes_stops_with_a_checkpoint_that_resumes_to_the_same_run(manifest, tmp_path, monkeypatch):
+    """A budget stop saves the step it stopped on, and --resume continues to exactly the run without one."""
+    from safetensors.torch import load_file
+
+    import fp3.training.loop as loop
+    from fp3.training.state import latest_checkpoint
+
+    cfg = small_config(manifest, tmp_path / "a", ema=True, threads=1, save_every=100)
+    full = loop.run_training(cfg)
+    # a clock that passes a minute per call to perf_counter: the 2.5-minute budget runs out after 3 steps
+    clock = iter(range(10_000))
+    monkeypatch.setattr(loop.time, "perf_counter", lambda: 60.0 * next(clock) / 2)
+    b = dataclasses.replace(cfg, out=str(tmp_path / "b"), max_minutes=2.5)
+    first = loop.run_training(b)
+    monkeypatch.undo()
+    assert first.budget_stop and 0 < first.step < cfg.steps
+    assert latest_checkpoint(tmp_path / "b").name == f"step_{first.step:08d}"  # not on a save_every step
+    second = loop.run_training(dataclasses.replace(b, resume=True, max_minutes=0))
+    assert not second.budget_stop and second.step == cfg.steps
+    assert first.losses + second.losses == full.losses
+    wa = load_file(str(full.checkpoint / "ema.safetensors"))
+    wb = load_file(str(second.checkpoint / "ema.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 @pytest.mark.slow

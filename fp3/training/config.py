@@ -30,8 +30,13 @@ class OptimConfig:
     """decoupled weight decay (paper 0.1); never applied to norms, biases, or other 1-D/scalar parameters"""
     grad_clip: float = 1.0
     """clip the global gradient L2 norm to this (paper 1.0); 0 turns clipping off"""
-    schedule: Literal["cosine", "constant"] = "cosine"
-    """learning-rate schedule after the warm-up (paper: cosine)"""
+    schedule: Literal["cosine", "constant", "wsd"] = "cosine"
+    """learning-rate schedule after the warm-up (paper: cosine). "wsd" (warm-up, stable, decay) holds the peak
+    lr and decays it by a cosine over the last ``decay_steps`` steps only, so a run whose length is not known
+    in advance can be lengthened (``--steps`` on ``--resume``) while it is still stable, and a branch of it
+    decayed for a release (docs/training.md, "A run longer than a session")"""
+    decay_steps: int = 0
+    """"wsd": the steps of the closing cosine decay (ignored by the other schedules)"""
     warmup_steps: int = 2000
     """linear warm-up from 0 to ``lr`` over this many optimiser steps (the paper gives no number: our choice)"""
     min_lr_ratio: float = 0.0
@@ -40,8 +45,12 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if self.lr <= 0:
             raise ValueError(f"optim.lr must be > 0, got {self.lr}")
-        if self.weight_decay < 0 or self.grad_clip < 0 or self.warmup_steps < 0:
-            raise ValueError("optim.weight_decay, optim.grad_clip and optim.warmup_steps must be >= 0")
+        if self.weight_decay < 0 or self.grad_clip < 0 or self.warmup_steps < 0 or self.decay_steps < 0:
+            raise ValueError(
+                "optim.weight_decay, optim.grad_clip, optim.warmup_steps and optim.decay_steps must be >= 0"
+            )
+        if self.schedule == "wsd" and self.decay_steps < 1:
+            raise ValueError("optim.schedule 'wsd' needs optim.decay_steps >= 1 (the closing decay)")
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"optim.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
 
@@ -148,6 +157,9 @@ class TrainConfig:
     """rank 0: a status line on stderr (steps, ETA, loss) on a terminal, and a summary line at the end"""
     max_grad_norm_warn: float = 0.0
     """if > 0, warn when the pre-clip gradient norm exceeds this"""
+    max_minutes: float = 0.0
+    """stop cleanly after this many minutes of this invocation (wall time), with a resumable checkpoint at
+    the step it stopped on; 0: no budget. ``--resume`` continues from there"""
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -165,6 +177,8 @@ class TrainConfig:
             raise ValueError(f"log_every must be >= 1, got {self.log_every}")
         if self.noise_samples < 0:
             raise ValueError(f"noise_samples must be >= 0 (0: the model config's), got {self.noise_samples}")
+        if self.max_minutes < 0:
+            raise ValueError(f"max_minutes must be >= 0 (0: no budget), got {self.max_minutes}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -186,6 +200,7 @@ class TrainConfig:
             "device",
             "out",
             "keep_last",
+            "max_minutes",
         ):
             d.pop(k, None)
         return d

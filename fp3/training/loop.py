@@ -54,6 +54,8 @@ class RunResult:
     out: Path
     val: list[dict[str, float]] = dataclasses.field(default_factory=list)
     samples_per_s: float = 0.0
+    budget_stop: bool = False
+    """whether the run stopped at its ``max_minutes`` budget before ``steps``"""
 
 
 # ------------------------------------------------------------------------------------------------ building
@@ -408,7 +410,7 @@ def _run(
     t_window, n_window = time.perf_counter(), 0
     it = iter(loader)
     step = start_step
-    finished = False
+    finished = budget_stop = False
     try:
         for step in range(start_step, end_step):
             tlora.set_train_mode(model, cfg.lora)
@@ -494,7 +496,8 @@ def _run(
                             100 * v["val/cloud_sensitivity"],
                             100 * v.get("val/proprio_sensitivity", 0.0),
                         )
-            if done % cfg.save_every == 0 or done == cfg.steps or done == end_step:
+            out_of_time = _over_budget(cfg, ctx, t_start, device)
+            if done % cfg.save_every == 0 or done == cfg.steps or done == end_step or out_of_time:
                 last_ckpt = save_training_checkpoint(
                     out,
                     done,
@@ -510,11 +513,26 @@ def _run(
                     device=device,
                     perception=train_ds.perception,
                 )
+            if out_of_time:
+                budget_stop = True
+                if ctx.is_main:
+                    log.info(
+                        "stopped at step %d: the %g-minute budget (--max-minutes) is spent; --resume continues",
+                        done,
+                        cfg.max_minutes,
+                    )
+                break
         finished = True
     finally:
         last = f", last loss {losses[-1]:.4f}" if losses else ""
         ran = bar.done - start_step
-        how = ("step" if ran == 1 else "steps") + ("" if finished else ", then stopped")
+        how = ("step" if ran == 1 else "steps") + (
+            ", then stopped at the --max-minutes budget"
+            if budget_stop
+            else ""
+            if finished
+            else ", then stopped"
+        )
         bar.close(f"{ran} {how} (at {bar.done}/{cfg.steps}){last}")
         logger.close()
     elapsed = time.perf_counter() - t_start
@@ -526,10 +544,23 @@ def _run(
         out=out,
         val=vals,
         samples_per_s=n_steps * cfg.global_batch / elapsed if elapsed > 0 else 0.0,
+        budget_stop=budget_stop,
     )
 
 
 # ------------------------------------------------------------------------------------------------ pieces
+def _over_budget(cfg: TrainConfig, ctx: DistContext, t_start: float, device: torch.device) -> bool:
+    """Whether this invocation's ``max_minutes`` are spent; under torchrun every rank takes rank 0's word, so
+    all stop on the same step."""
+    if not cfg.max_minutes:
+        return False
+    over = time.perf_counter() - t_start >= 60.0 * cfg.max_minutes
+    if ctx.active:
+        flag = torch.tensor(1.0 if over and ctx.is_main else 0.0, device=device)
+        return float(ctx.mean(flag)) > 0
+    return over
+
+
 def _optimizer_state(optimizer: torch.optim.Optimizer, wrapped: nn.Module, cfg: TrainConfig) -> dict:
     if cfg.distributed == "fsdp" and torch.distributed.is_initialized():
         from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict

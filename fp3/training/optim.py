@@ -1,4 +1,4 @@
-"""AdamW with the paper's values, parameter groups without decay on norms and biases, cosine + warm-up."""
+"""AdamW with the paper's values, parameter groups without decay on norms and biases, cosine (or warm-up, stable, decay) + warm-up."""
 
 from __future__ import annotations
 
@@ -51,17 +51,31 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
 
 
 def lr_factor(
-    step: int, *, total_steps: int, warmup_steps: int, schedule: str = "cosine", min_ratio: float = 0.0
+    step: int,
+    *,
+    total_steps: int,
+    warmup_steps: int,
+    schedule: str = "cosine",
+    min_ratio: float = 0.0,
+    decay_steps: int = 0,
 ) -> float:
-    """The multiplier of the peak lr at optimiser step ``step`` (0-based): linear warm-up, then cosine to ``min_ratio``."""
+    """The multiplier of the peak lr at optimiser step ``step`` (0-based): linear warm-up, then cosine to
+    ``min_ratio`` over the rest ("cosine"), or 1 ("constant"), or 1 until the last ``decay_steps`` steps and a
+    cosine to ``min_ratio`` over those ("wsd")."""
     if warmup_steps > 0 and step < warmup_steps:
         return (step + 1) / warmup_steps
     if schedule == "constant":
         return 1.0
-    if schedule != "cosine":
-        raise ValueError(f"unknown lr schedule {schedule!r} (cosine, constant)")
-    span = max(1, total_steps - warmup_steps)
-    progress = min(1.0, (step - warmup_steps) / span)
+    if schedule == "wsd":
+        decay_start = max(warmup_steps, total_steps - decay_steps)
+    elif schedule == "cosine":
+        decay_start = warmup_steps
+    else:
+        raise ValueError(f"unknown lr schedule {schedule!r} (cosine, constant, wsd)")
+    if step < decay_start:
+        return 1.0
+    span = max(1, total_steps - decay_start)
+    progress = min(1.0, (step - decay_start) / span)
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
@@ -72,7 +86,12 @@ def build_scheduler(
     return torch.optim.lr_scheduler.LambdaLR(
         optimizer,
         lambda s: lr_factor(
-            s, total_steps=total_steps, warmup_steps=warm, schedule=cfg.schedule, min_ratio=cfg.min_lr_ratio
+            s,
+            total_steps=total_steps,
+            warmup_steps=warm,
+            schedule=cfg.schedule,
+            min_ratio=cfg.min_lr_ratio,
+            decay_steps=cfg.decay_steps,
         ),
     )
 
