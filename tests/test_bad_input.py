@@ -204,14 +204,16 @@ def test_eval_refuses_an_out_holding_an_earlier_eval(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (("--trials", "3", "--trials-per-scene", "5"), "trials_per_scene (5) exceeds trials (3)"),
-        (("--max-seconds", "-1"), "max_seconds must be > 0"),
-        (("--max-seconds", "0"), "max_seconds must be > 0"),
+        (("--trials", "3", "--trials-per-scene", "5"), "--trials-per-scene (5) exceeds --trials (3)"),
+        (("--max-seconds", "-1"), "--max-seconds must be > 0"),
+        (("--max-seconds", "0"), "--max-seconds must be > 0"),
     ],
 )
 def test_eval_refuses_options_that_cannot_score(args, words, tmp_path, capsys):
     rc, _, err = run_cli(capsys, "eval", "--policy", "hold", "--out", str(tmp_path / "ev"), *args)
-    assert rc == 2 and words in one_error_line(err, "eval")
+    line = one_error_line(err, "eval")
+    assert rc == 2 and words in line
+    assert "eval: eval:" not in line  # the command is named once
     assert not (tmp_path / "ev").exists()
 
 

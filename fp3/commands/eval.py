@@ -50,6 +50,9 @@ class Config(TwinPlacement):
     """base seed of every placement and of the policy's diffusion noise"""
     mode: Literal["sync", "async"] = "sync"
     """chunk execution, as in fp3 run (sync: as released)"""
+    action_horizon: int | None = None
+    """actions executed per chunk (default: the checkpoint's; fewer replans sooner, more is refused). The
+    observation and prediction horizons are always the checkpoint's"""
     max_seconds: float | None = None
     """time limit of a trial (s); default: the task's (30 s)"""
     record_rollouts: bool = False
@@ -101,6 +104,7 @@ def main(config: Config) -> int:
             width=config.width,
             height=config.height,
             record_rollouts=config.record_rollouts,
+            action_horizon=config.action_horizon,
             scene=config.scene_config() if config.placement_given() else None,
             # the scripted policies read the true state: render only when something looks at the frames
             cameras=("third_person", "wrist")
@@ -191,6 +195,14 @@ def _policy_factory(config: Config):
     except CheckpointOptionError as e:
         print(e, file=sys.stderr)
         return None, e.status
+    from fp3.runner.policies import runner_horizons
+    from robot.errors import ConfigError
+
+    try:
+        runner_horizons(loaded.policy, action_horizon=config.action_horizon)
+    except ConfigError as e:
+        print(f"fp3 eval: {e}", file=sys.stderr)
+        return None, 2
     return (lambda twin, rng: loaded.policy), loaded.name
 
 

@@ -27,8 +27,11 @@ class Config(TwinPlacement):
     instruction: str = ""
     """language instruction of the episode"""
     mode: Literal["sync", "async"] = "sync"
-    """sync: wait for each chunk and execute 8 of its 16 actions (as released); async: predict the next chunk
-    while the current one executes"""
+    """sync: wait for each chunk and execute its action horizon (the checkpoint's: 8 of 16 as released);
+    async: predict the next chunk while the current one executes"""
+    action_horizon: int | None = None
+    """actions executed per chunk (default: the checkpoint's; fewer replans sooner, more is refused). The
+    observation and prediction horizons are always the checkpoint's"""
     scripted: bool = False
     """ignore --checkpoint and run a scripted circle-tracing chunk policy (to try the loop and the viewer
     without a trained model)"""
@@ -152,6 +155,16 @@ def main(config: Config) -> int:
         except CheckpointOptionError as exc:
             print(exc, file=sys.stderr)
             return exc.status
+    from fp3.runner.policies import runner_horizons
+
+    try:
+        # the horizons the network was trained with (a scripted policy keeps the runner's defaults)
+        runner_config = dataclasses.replace(
+            runner_config, **runner_horizons(policy, action_horizon=config.action_horizon)
+        )
+    except ValueError as exc:
+        print(f"fp3 run: {exc}", file=sys.stderr)
+        return 2
 
     viewer = None
     try:

@@ -62,6 +62,8 @@ class EvalConfig:
             default: the twin does not advance while the loop waits, so in sync mode a slow or loaded machine
             scores exactly as a fast one (a bound would discard a late chunk and hold the pose, a failure the
             policy did not make).
+        action_horizon: actions executed per chunk; None: the policy's trained horizon (a checkpoint's), fewer
+            replans sooner, more is refused.
     """
 
     task: str = "clean_table"
@@ -79,28 +81,27 @@ class EvalConfig:
     realtime: bool = False
     scene: Any = None
     inference_timeout_s: float = math.inf
+    action_horizon: int | None = None
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.trials_per_scene < 1:
             raise ConfigError(
-                f"eval: trials ({self.trials}) and trials_per_scene ({self.trials_per_scene}) must be >= 1"
+                f"--trials ({self.trials}) and --trials-per-scene ({self.trials_per_scene}) must be >= 1"
             )
         bad = [s for s in self.settings if s not in SETTINGS]
         if bad or not self.settings:
-            raise ConfigError(f"eval: settings must be a non-empty subset of {SETTINGS}, got {self.settings}")
+            raise ConfigError(f"--settings must be a non-empty subset of {SETTINGS}, got {self.settings}")
         if self.success_hold_ticks < 1:
-            raise ConfigError(f"eval: success_hold_ticks must be >= 1, got {self.success_hold_ticks}")
+            raise ConfigError(f"success_hold_ticks must be >= 1, got {self.success_hold_ticks}")
         if self.trials_per_scene > self.trials:
             raise ConfigError(
-                f"eval: trials_per_scene ({self.trials_per_scene}) exceeds trials ({self.trials}): every trial "
+                f"--trials-per-scene ({self.trials_per_scene}) exceeds --trials ({self.trials}): every trial "
                 "would be in one scene; lower --trials-per-scene"
             )
         if self.max_seconds is not None and not self.max_seconds > 0:
-            raise ConfigError(
-                f"eval: max_seconds must be > 0 (or unset for the task's), got {self.max_seconds}"
-            )
+            raise ConfigError(f"--max-seconds must be > 0 (or unset for the task's), got {self.max_seconds}")
         if self.width < 1 or self.height < 1:
-            raise ConfigError(f"eval: width and height must be >= 1, got {self.width} x {self.height}")
+            raise ConfigError(f"--width and --height must be >= 1, got {self.width} x {self.height}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,6 +233,7 @@ class Evaluation:
 
     def _run_scene(self, scene: Any, specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
         from fp3.runner import RunnerConfig
+        from fp3.runner.policies import runner_horizons
         from robot.sim import TwinConfig
         from robot.types import CameraRole
 
@@ -248,14 +250,16 @@ class Evaluation:
             ),
         )
         max_seconds = cfg.max_seconds if cfg.max_seconds is not None else self.task.max_seconds
-        runner_config = RunnerConfig(
-            mode=cfg.mode,
-            max_steps=max(1, round(max_seconds * twin.config.control_hz)),
-            inference_timeout_s=cfg.inference_timeout_s,
-        )
         try:
             with twin.env(roles=roles) as env:
                 policy = self.policy_factory(twin, np.random.default_rng(specs[0].seed))
+                # the horizons the policy was trained with, not the runner's defaults (To 2, Ta 8)
+                runner_config = RunnerConfig(
+                    mode=cfg.mode,
+                    max_steps=max(1, round(max_seconds * twin.config.control_hz)),
+                    inference_timeout_s=cfg.inference_timeout_s,
+                    **runner_horizons(policy, action_horizon=cfg.action_horizon),
+                )
                 for spec in specs:
                     yield self._run_trial(twin, env, scene, spec, policy, runner_config)
         finally:
@@ -276,7 +280,11 @@ class Evaluation:
             policy.seed = spec.seed % (2**31)
             if hasattr(policy, "_calls"):
                 policy._calls = 0
-        recorder = self._recorder(env, spec) if cfg.record_rollouts and self.out is not None else None
+        recorder = (
+            self._recorder(env, spec, runner_config.pred_horizon)
+            if cfg.record_rollouts and self.out is not None
+            else None
+        )
         streak = [0]
         achieved = [False]
         runner_ref: list[Any] = []
@@ -324,7 +332,7 @@ class Evaluation:
             holds=episode.holds,
         )
 
-    def _recorder(self, env: Any, spec: TrialSpec) -> Any:
+    def _recorder(self, env: Any, spec: TrialSpec, pred_horizon: int) -> Any:
         from fp3.runner import RolloutRecorder
 
         assert self.out is not None
@@ -334,7 +342,7 @@ class Evaluation:
             task=self.task.instruction,
             mode=self.config.mode,
             robot_serial="sim",
-            pred_horizon=16,
+            pred_horizon=pred_horizon,
         )
 
 

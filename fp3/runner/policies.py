@@ -96,6 +96,16 @@ class FP3ChunkPolicy:
     def views(self) -> tuple[str, ...]:
         return tuple(self.policy.cfg.views)
 
+    @property
+    def horizons(self) -> dict[str, int]:
+        """The observation, prediction and action horizons the network was trained with (its config's)."""
+        cfg = self.policy.cfg
+        return {
+            "obs_horizon": int(cfg.obs_horizon),
+            "pred_horizon": int(cfg.pred_horizon),
+            "action_horizon": int(cfg.action_horizon),
+        }
+
     def reset(self) -> None:
         self._cloud_cache.clear()
 
@@ -133,6 +143,30 @@ class FP3ChunkPolicy:
                 self._cloud_cache.pop(next(iter(self._cloud_cache)))
             self._cloud_cache[key] = self._clouds(obs, self.perception)
         return self._cloud_cache[key]
+
+
+def runner_horizons(policy: Any, *, action_horizon: int | None = None) -> dict[str, int]:
+    """The ``RunnerConfig`` horizons for ``policy``: those it was trained with (its ``horizons``; the runner's
+    defaults for a policy without them, such as the scripted ones), with ``action_horizon`` executing fewer
+    of each chunk's actions when given.
+
+    Raises:
+        ConfigError: ``action_horizon`` is not in 1 .. the trained one (a chunk past it was never trained).
+    """
+    from robot.errors import ConfigError
+
+    horizons = dict(getattr(policy, "horizons", None) or {})
+    if action_horizon is None:
+        return horizons
+    trained = horizons.get("action_horizon")
+    if trained is not None and not 1 <= action_horizon <= trained:
+        raise ConfigError(
+            f"--action-horizon {action_horizon} contradicts the checkpoint, trained to execute {trained} "
+            f"actions per chunk: give 1..{trained}, or leave it out"
+        )
+    if action_horizon < 1:
+        raise ConfigError(f"--action-horizon must be >= 1, got {action_horizon}")
+    return {**horizons, "action_horizon": int(action_horizon)}
 
 
 def checkpoint_perception(path: str | Path) -> Any:
