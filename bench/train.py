@@ -2,7 +2,8 @@
 
 Run: python bench/train.py [--quick]; python bench/train.py --recipe [--quick] for the clean_table recipe, whole
 (data loading included): before issue 14 on the code before it, and now, as the machine is and beside a
-CPU-bound process.
+CPU-bound process; python bench/train.py --twin [--quick]: the twin recipe (issue 24) against the
+clean_table_tiny recipe, whole steps, side by side.
 
 A "sample" is one dataset window (To = 2 frames of two 4000-point clouds, a 16-step chunk) noised K = 8 times,
 as in pre-training. Each row times the whole optimiser step the loop runs (per-item noise, forward, backward,
@@ -290,8 +291,13 @@ def main() -> None:
 #: the clean_table recipe before issue 14 (checkpoint README of clean_table_tiny, first version): 4000-point
 #: clouds that the model thinned to 1024, K = 8, micro-batch 32, torch's default threads (one per core)
 RECIPE_BEFORE = {"n_points": 4000, "noise_samples": 8, "micro_batch": 32, "threads": "cores"}
-#: the recipe now: clouds converted at the 1024 points tiny encodes, K = 4, one micro-batch, threads from the load
-RECIPE_NOW = {"n_points": 1024, "noise_samples": 4, "micro_batch": 64, "threads": "auto"}
+_TINY_OVERRIDES = {"proprio_angles": "sincos", "point_encoder": {"patch_dropout": 0.25}}
+#: the clean_table_tiny recipe (issue 14): clouds converted at the 1024 points tiny encodes, K = 4, one
+#: micro-batch, threads from the load
+RECIPE_TINY = {"n_points": 1024, "noise_samples": 4, "micro_batch": 64, "threads": "auto"}
+#: the twin recipe (issue 24): the twin config (256 points and 32 groups per view, one ViT block, To 1, the
+#: clean chunk as target; its own K 4 and overrides), the rest as the tiny recipe
+RECIPE_TWIN = {"n_points": 256, "noise_samples": 4, "micro_batch": 64, "threads": "auto", "model": "twin"}
 #: the code before issue 14 (the parent of its first commit): "today's code" of the issue, the baseline
 CODE_BEFORE = "d8b4b52"
 
@@ -341,8 +347,8 @@ def recipe_samples_per_s(
         env["PYTHONPATH"] = str(code)
     cmd = [
         sys.executable, "-m", "fp3.cli", "train", "--manifest", str(manifest), "--out", str(out),
-        "--model", "tiny", "--model-overrides",
-        json.dumps({"proprio_angles": "sincos", "point_encoder": {"patch_dropout": 0.25}}),
+        "--model", recipe.get("model", "tiny"), "--model-overrides",
+        json.dumps(_TINY_OVERRIDES if recipe.get("model", "tiny") == "tiny" else {}),
         "--noise-samples", str(recipe["noise_samples"]), "--steps", str(steps), "--global-batch", "64",
         "--micro-batch", str(recipe["micro_batch"]), "--num-workers", "1", "--ema", "--log-every", "1",
         "--val-every", "0", "--action-eval-every", "0", "--save-every", str(steps), "--no-progress",
@@ -352,6 +358,46 @@ def recipe_samples_per_s(
     rates = [json.loads(x)["train/samples_per_s"] for x in (out / "metrics.jsonl").read_text().splitlines()]
     threads = re.search(r"training on (\d+) CPU thread", run.stderr)
     return float(np.median(rates[1:])), int(threads.group(1)) if threads else cores
+
+
+def bench_twin_recipe(*, steps: int, repeats: int) -> None:
+    """The twin recipe against the clean_table_tiny recipe (the baseline), whole ``fp3 train`` steps in fresh
+    processes, alternating, on the machine as it is (its 1-minute load printed)."""
+    import os
+    import tempfile
+
+    from fp3.training.synthetic import write_synthetic_dataset
+
+    variants = [
+        ("tiny recipe (clean_table_tiny): 1024 pts, To 2, 64 groups, 2 blocks, K 4", RECIPE_TINY),
+        ("twin recipe: 256 pts, To 1, 32 groups, 1 block, K 4, clean-chunk target", RECIPE_TWIN),
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        manifests = {
+            r["n_points"]: write_synthetic_dataset(
+                root / f"data{r['n_points']}", n_train=8, n_val=0, length=40, n_points=r["n_points"], seed=0
+            )
+            for _, r in variants
+        }
+        load = f"load {os.getloadavg()[0]:.1f}"
+        got: list[list[float]] = [[] for _ in variants]
+        threads: list[set[int]] = [set() for _ in variants]
+        for rep in range(repeats):
+            for i, (_, recipe) in enumerate(variants):
+                rate, n = recipe_samples_per_s(
+                    recipe, manifests[recipe["n_points"]], root / f"run-{i}-{rep}", steps=steps
+                )
+                got[i].append(rate)
+                threads[i].add(n)
+    base = float(np.median(got[0]))
+    rows = [
+        (load, name, "/".join(map(str, sorted(ns))), f"{np.median(r):.1f}", f"{np.median(r) / base:.2f}")
+        for (name, _), r, ns in zip(variants, got, threads)
+    ]
+    print()
+    print_table(rows, ("machine", "recipe, whole fp3 train step", "threads", "samples/s", "ratio"))
+    print(f"medians of {repeats} alternated runs of {steps} steps each; ratio: against the tiny recipe")
 
 
 def bench_recipe(*, steps: int, repeats: int) -> None:
@@ -370,13 +416,13 @@ def bench_recipe(*, steps: int, repeats: int) -> None:
         root = Path(tmp)
         manifests = {
             n: write_synthetic_dataset(root / f"data{n}", n_train=8, n_val=0, length=40, n_points=n, seed=0)
-            for n in (RECIPE_BEFORE["n_points"], RECIPE_NOW["n_points"])
+            for n in (RECIPE_BEFORE["n_points"], RECIPE_TINY["n_points"])
         }
         old = checkout_code(CODE_BEFORE, root / "code-before")
         variants = [
             (f"before: code {CODE_BEFORE}, 4000 pts, K 8, micro 32, threads = cores", RECIPE_BEFORE, old),
             ("before's recipe on today's code", RECIPE_BEFORE, None),
-            ("now: today's code, 1024 pts, K 4, micro 64, threads from load", RECIPE_NOW, None),
+            ("now: today's code, 1024 pts, K 4, micro 64, threads from load", RECIPE_TINY, None),
         ]
         if old is None:
             print(f"no git history with {CODE_BEFORE} here: the baseline row is left out")
@@ -414,8 +460,10 @@ def bench_recipe(*, steps: int, repeats: int) -> None:
 
 
 if __name__ == "__main__":
-    if "--recipe" in sys.argv:
-        quick = "--quick" in sys.argv
+    quick = "--quick" in sys.argv
+    if "--twin" in sys.argv:
+        bench_twin_recipe(steps=4 if quick else 12, repeats=1 if quick else 3)
+    elif "--recipe" in sys.argv:
         bench_recipe(steps=4 if quick else 8, repeats=1 if quick else 2)
     else:
         main()
