@@ -5,7 +5,8 @@ stand-in in front of the table and a ZED mini stand-in on the wrist) in the ``cl
 scenes, loads the checkpoint that ships with the package (``tiny``, trained with ``fp3 train`` on 80 twin
 demos: fp3/checkpoints/clean_table_tiny/README.md), and runs it as ``fp3 run`` does on the robot: async
 chunk execution at 15 Hz, through the same contract, safety layer and watchdog. Each episode places the
-paper ball anew and ends on the task's success check or after 30 s; the success count comes at the end.
+paper ball anew and ends on the task's success check or after 30 s (a failure says how far it got: reached,
+grasped, lifted, over the bin); the success count comes at the end.
 The viewer (http://127.0.0.1:8080, printed) shows both cameras' clouds, the robot and the predicted chunk.
 
 Examples::
@@ -54,6 +55,14 @@ class Config:
 
 
 TASK = "clean_table"
+#: a failure's furthest phase (robot.sim.tasks.PHASES), as the episode line says it
+_PHASE_WORDS = {
+    "none": "nothing: the gripper never reached the ball",
+    "reached": "reaching the ball",
+    "grasped": "grasping the ball",
+    "lifted": "lifting the ball",
+    "over_target": "holding the ball over the bin",
+}
 
 
 def main(config: Config) -> int:
@@ -106,10 +115,14 @@ def main(config: Config) -> int:
         secs = f"{r.sim_seconds:.1f} s" + ("" if config.realtime else f" in {r.wall_seconds:.1f} s wall")
         if r.success:
             why = ""
-        elif r.end_state == "done":
-            why = f" (the task's {evaluation.task.max_seconds:.0f} s limit)"
+        elif r.no_chunk:
+            why = " (no chunk: the policy never produced one" + (f"; {r.message})" if r.message else ")")
         else:
-            why = f" ({r.end_state}: {r.message})" if r.message else f" ({r.end_state})"
+            if r.end_state == "done":
+                why = f" (the task's {evaluation.task.max_seconds:.0f} s limit"
+            else:
+                why = f" ({r.end_state}: {r.message}" if r.message else f" ({r.end_state}"
+            why += f"; got as far as {_PHASE_WORDS.get(r.furthest_phase, r.furthest_phase)})"
         bar.write(
             f"[demo] episode {i}/{total} {r.scene_id} / {r.object_id}: "
             f"{'SUCCESS' if r.success else 'failure'}, {r.ticks} ticks, {secs}{why}"

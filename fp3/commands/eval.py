@@ -3,8 +3,11 @@
 Per task, ``--trials`` trials (the paper: 20) in the training scenes with the training objects (in-domain)
 and as many in unseen scenes with unseen objects (in the wild), ``--trials-per-scene`` (5) in each scene.
 Every trial is seeded from ``--seed`` and its scene, so the same command gives the same trials; each one is
-written to OUT/trials.jsonl and OUT/trials.csv as it ends, and the table (OUT/results.md, OUT/results.csv)
-gives the success rate with its 95% Wilson interval per cell, in the paper's layout. See docs/eval.md.
+written to OUT/trials.jsonl and OUT/trials.csv as it ends (with how far it got: the furthest phase, the
+closest gripper-object distance, the gripper command's crossings, the chunks' jerk), and the table
+(OUT/results.md, OUT/results.csv) gives the success rate with its 95% Wilson interval per cell, in the
+paper's layout, then the phase funnel. A trial whose policy never produced a chunk is an error, counted
+apart; when every trial ended so, the command exits 1. See docs/eval.md.
 
 Examples::
 
@@ -145,9 +148,15 @@ def main(config: Config) -> int:
     def progress(r, i, total):
         nonlocal successes
         successes += bool(r.success)
+        if r.success:
+            outcome = "SUCCESS"
+        elif r.no_chunk:
+            outcome = "NO CHUNK (an error: the policy produced none)"
+        else:
+            outcome = f"failure, furthest phase {r.furthest_phase}"
         bar.write(
             f"[eval] {i:>3}/{total} {r.setting:<11} {r.scene_id:<24} trial {r.trial} "
-            f"{'SUCCESS' if r.success else 'failure'} ({r.ticks} ticks, {r.wall_seconds:.1f} s)"
+            f"{outcome} ({r.ticks} ticks, {r.wall_seconds:.1f} s)"
         )
         bar.set(i, note=f"{successes} succeeded")
 
@@ -165,6 +174,21 @@ def main(config: Config) -> int:
     print()
     print(markdown_table(results, policy=name))
     print(f"[eval] written: {out / 'results.md'}, {out / 'results.csv'}, {out / 'trials.csv'}")
+    errors = [r for r in results if r.no_chunk]
+    if errors and len(errors) == len(results):
+        # nothing was scored: a checkpoint that cannot run here is not a 0% policy
+        print(
+            f"fp3 eval: every trial ({len(errors)}/{len(results)}) ended without a chunk: the policy never "
+            f"produced one ({' '.join(errors[0].message.split()) or 'no message'}); nothing was scored",
+            file=sys.stderr,
+        )
+        return 1
+    if errors:
+        print(
+            f"[eval] {len(errors)} of {len(results)} trials ended without a chunk (errors, left out of the "
+            f"rates; end_state no_chunk in {out / 'trials.csv'})",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -10,6 +10,11 @@ arm, and run the policy with :class:`fp3.runner.Runner` (the loop ``fp3 run`` ru
 up to the task's time limit. The trial succeeds when the task's success check (simulator state) holds for
 ``success_hold_ticks`` consecutive ticks; the episode then ends. Everything is seeded from
 ``(seed, setting, scene, trial)``, so the same command gives the same trials.
+
+Each trial also records how far it got, from the twin's ground truth (the furthest phase and the closest
+gripper-object distance: :class:`robot.sim.tasks.PhaseTracker`), and what the policy sent (the gripper
+command's first close and crossings, the chunks' jerk: :mod:`fp3.evaluation.metrics`). A trial whose policy
+never produced a chunk ends as :data:`NO_CHUNK`: an error, which the reports count apart.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from fp3.evaluation.metrics import GripperCommands, mean_chunk_jerk_mm
 from robot.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -126,9 +132,31 @@ class TrialSpec:
         return np.random.default_rng(self.seed)
 
 
+#: the end_state of a trial whose policy never produced a chunk: an error of the policy or its set-up (a
+#: checkpoint that cannot run here), not a failure at the task; the reports count it apart
+NO_CHUNK = "no_chunk"
+
+
 @dataclasses.dataclass(frozen=True)
 class TrialResult:
-    """What one trial did (one row of ``trials.csv``)."""
+    """What one trial did (one row of ``trials.csv``, one line of ``trials.jsonl``).
+
+    The fields after ``holds`` came later: an older ``trials.jsonl`` lacks them, and reads back
+    (:meth:`from_record`) with their defaults (None, ``""``: not recorded).
+
+    Attributes:
+        end_state: ``success``; the runner's end otherwise (``done``: the time limit, ``error``, ...);
+            :data:`NO_CHUNK` when the policy never produced a chunk (``chunks`` 0), which is not a failure.
+        holds: ticks on which the runner's watchdog held the pose (no chunk in time, an inference failure).
+        chunks: chunks the policy produced (the runner received).
+        closest_distance_mm: the closest the gripper's collision geoms came to the object (mm, 0: touching).
+        first_close_tick: the first tick the commanded gripper crossed 0.5 upwards; -1: it never closed.
+        gripper_crossings: how many times the commanded gripper crossed 0.5, either way (a demo: 2).
+        chunk_jerk_mm: the mean over the trial's chunks of their within-chunk jerk (mm; the mean norm of the
+            second difference of each chunk's positions); None without chunks.
+        furthest_phase: the furthest of ``reached``, ``grasped``, ``lifted``, ``over_target``, ``success``
+            the trial got to, or ``none`` (:class:`robot.sim.tasks.PhaseTracker`).
+    """
 
     task: str
     setting: str
@@ -144,8 +172,48 @@ class TrialResult:
     placement: str
     wall_seconds: float
     rollout: str = ""
-    #: ticks on which the runner's watchdog held the pose (no chunk in time, an inference failure)
     holds: int = 0
+    chunks: int | None = None
+    closest_distance_mm: float | None = None
+    first_close_tick: int | None = None
+    gripper_crossings: int | None = None
+    chunk_jerk_mm: float | None = None
+    furthest_phase: str = ""
+
+    @property
+    def no_chunk(self) -> bool:
+        """Whether the policy never produced a chunk (an error, counted apart from the failures)."""
+        return self.end_state == NO_CHUNK
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> TrialResult:
+        """A result from a ``trials.jsonl`` line (an older one lacks the later fields: their defaults)."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        missing = [
+            n
+            for n, f in fields.items()
+            if n not in record
+            and f.default is dataclasses.MISSING
+            and f.default_factory is dataclasses.MISSING
+        ]
+        if missing:
+            raise ValueError(f"a trial record lacks {', '.join(missing)}")
+        return cls(**{k: v for k, v in record.items() if k in fields})
+
+
+def load_trials(path: str | Path) -> list[TrialResult]:
+    """The results in ``path`` (an eval's ``trials.jsonl``, or the folder holding it)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "trials.jsonl"
+    out = []
+    for i, line in enumerate(p.read_text().splitlines()):
+        if line.strip():
+            try:
+                out.append(TrialResult.from_record(json.loads(line)))
+            except ValueError as e:
+                raise ConfigError(f"{p}: line {i + 1}: {e}") from e
+    return out
 
 
 def plan_trials(task: Any, config: EvalConfig) -> list[TrialSpec]:
@@ -288,8 +356,14 @@ class Evaluation:
         streak = [0]
         achieved = [False]
         runner_ref: list[Any] = []
+        # the ground truth (the closest distance, the phases) and the commanded gripper, tick by tick
+        phases = self.task.phase_tracker(twin)
+        gripper = GripperCommands()
 
         def on_tick(record: Any, obs: Any, current: Any) -> bool:
+            phases.update()
+            if record.chunk_id:  # a watchdog hold repeats the measured gripper: not the policy's command
+                gripper.add(record.tick, record.requested.gripper_position)
             if recorder is not None:
                 recorder.add_tick(
                     obs,
@@ -314,6 +388,13 @@ class Evaluation:
         episode = runner.run_episode(self.task.instruction)
         success = achieved[0]
         rollout = "" if recorder is None else str(recorder.close(success=success))
+        if success:
+            end_state = "success"
+        elif episode.chunks == 0:
+            end_state = NO_CHUNK
+        else:
+            end_state = episode.state
+        jerk = mean_chunk_jerk_mm(runner.chunks)
         return TrialResult(
             task=self.task.name,
             setting=spec.setting,
@@ -324,12 +405,18 @@ class Evaluation:
             success=success,
             ticks=episode.ticks,
             sim_seconds=(twin.world.time_ns - t0) * 1e-9,
-            end_state="success" if success else episode.state,
+            end_state=end_state,
             message=episode.message if not success else "",
             placement=json.dumps(placement, sort_keys=True),
             wall_seconds=time.perf_counter() - t_wall,
             rollout=rollout,
             holds=episode.holds,
+            chunks=episode.chunks,
+            closest_distance_mm=round(1e3 * phases.closest, 2) if math.isfinite(phases.closest) else None,
+            first_close_tick=gripper.first_close_tick,
+            gripper_crossings=gripper.crossings,
+            chunk_jerk_mm=None if jerk is None else round(jerk, 3),
+            furthest_phase=phases.furthest(success),
         )
 
     def _recorder(self, env: Any, spec: TrialSpec, pred_horizon: int) -> Any:

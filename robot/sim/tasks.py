@@ -15,12 +15,17 @@ documented in docs/eval.md: objects anywhere in a 17 x 30 cm patch of the table 
 (x 0.45-0.62 m, y -0.15-0.15 m in the base frame), yaw uniform, and the task's receptacle or pose drawn per
 episode as described in each task.
 
+Each task also says how far an episode got (:class:`PhaseTracker`, for ``fp3 eval``'s phase funnel), again
+from the simulator's state alone: the phases :data:`PHASES` (reached, grasped, lifted, over the target,
+success) with the thresholds of :class:`Task` and each task's own "over the target".
+
 Frames: the base frame (x forward, y left, z up), the table's top is z = 0; metres and radians.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -311,6 +316,68 @@ def gripper_touches(twin: Any, body: str) -> bool:
     return False
 
 
+#: the root body of the Robotiq 2F-85 in the twin (its subtree is the gripper: base, fingers, pads)
+GRIPPER_ROOT = "base_mount"
+
+
+def _gripper_bodies(model: mujoco.MjModel) -> set[int]:
+    return _subtree(model, model.body(GRIPPER_ROOT).id)
+
+
+def finger_contacts(twin: Any, body: str) -> tuple[bool, bool]:
+    """Whether the left finger and whether the right finger (the bodies ``left_*`` / ``right_*`` of the
+    gripper: driver, coupler, spring link, follower, pad) are in contact with ``body``."""
+    model, data = twin.model, twin.data
+    hand = _gripper_bodies(model)
+    left = {b for b in hand if model.body(b).name.startswith("left_")}
+    right = {b for b in hand if model.body(b).name.startswith("right_")}
+    return _finger_contacts(model, data, model.body(body).id, left, right)
+
+
+def _finger_contacts(
+    model: mujoco.MjModel, data: mujoco.MjData, target: int, left: set[int], right: set[int]
+) -> tuple[bool, bool]:
+    touch_left = touch_right = False
+    for i in range(data.ncon):
+        c = data.contact[i]
+        b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
+        other = b2 if b1 == target else b1 if b2 == target else -1
+        touch_left |= other in left
+        touch_right |= other in right
+    return touch_left, touch_right
+
+
+def _collision_geoms(model: mujoco.MjModel, bodies: set[int]) -> list[int]:
+    return [
+        g
+        for g in range(model.ngeom)
+        if int(model.geom_bodyid[g]) in bodies and (model.geom_contype[g] or model.geom_conaffinity[g])
+    ]
+
+
+def gripper_distance(twin: Any, body: str = "obj", *, max_distance: float = 1.0) -> float:
+    """The closest distance (m) between the gripper's collision geoms and ``body``'s (0 when they touch;
+    ``max_distance`` when farther)."""
+    model = twin.model
+    return _closest(
+        model,
+        twin.data,
+        _collision_geoms(model, _gripper_bodies(model)),
+        _collision_geoms(model, {model.body(body).id}),
+        max_distance,
+    )
+
+
+def _closest(
+    model: mujoco.MjModel, data: mujoco.MjData, geoms_a: list[int], geoms_b: list[int], max_distance: float
+) -> float:
+    best = max_distance
+    for a in geoms_a:
+        for b in geoms_b:
+            best = min(best, float(mujoco.mj_geomDistance(model, data, a, b, max_distance, None)))
+    return max(best, 0.0)
+
+
 def settle(twin: Any, seconds: float = 0.3) -> None:
     mujoco.mj_forward(twin.model, twin.data)
     twin.world.advance(seconds)
@@ -330,6 +397,14 @@ class Task:
         unseen_scenes: the 4 evaluation-only scenes with unseen objects.
         max_seconds: an episode (demo or trial) longer than this is a failure.
         object_xy_min, object_xy_max: the object's centre is drawn uniformly in this box (m, base frame).
+        reach_distance: the phase "reached" (:class:`PhaseTracker`): some collision geom of the gripper came
+            this close (m) to the object. 2.5 cm: the expert's open jaws, centred on an object, leave at most
+            2.3 cm on each side (the capsule of ``clean_table_train_07``, grasped across its 3.6 cm).
+        grasp_closure: the phase "grasped": both fingers touch the object with the fingers closed at least
+            this far (the true driver joint, 0 open, 1 closed; a finger pressing on the object with open jaws
+            is no grasp). The expert's closed grasps read 0.35-0.6.
+        lift_height: the phase "lifted": grasped, with the object's centre this far (m) above its height at
+            the episode's start.
     """
 
     name: str
@@ -339,6 +414,9 @@ class Task:
     max_seconds: float = 30.0
     object_xy_min: XY = (0.45, -0.15)
     object_xy_max: XY = (0.62, 0.15)
+    reach_distance: float = 0.025
+    grasp_closure: float = 0.1
+    lift_height: float = 0.03
 
     def scene(self, scene_id: str) -> TaskScene:
         for s in (*self.train_scenes, *self.unseen_scenes):
@@ -375,6 +453,14 @@ class Task:
         """Whether the task is achieved in the twin's current state."""
         raise NotImplementedError
 
+    def over_target(self, twin: Any) -> bool:
+        """The task's phase "over the target" in the twin's current state (the phase before success)."""
+        raise NotImplementedError
+
+    def phase_tracker(self, twin: Any) -> PhaseTracker:
+        """A :class:`PhaseTracker` of the episode that starts now (call it after :meth:`place`)."""
+        return PhaseTracker(self, twin)
+
     def _edit_task(self, spec: mujoco.MjSpec, scene: TaskScene) -> None:
         pass
 
@@ -397,6 +483,9 @@ class CleanTable(Task):
 
     Success: the object's centre is inside the bin's inner walls and below their top, and the gripper does
     not touch it (it was dropped, not held there).
+
+    Over the target (the phase before success): the object's centre is above the bin's opening, inside its
+    inner walls in x and y and at least as high as the rim.
     """
 
     bin_xy_min: XY = (0.42, -0.36)
@@ -447,6 +536,9 @@ class CleanTable(Task):
     def success(self, twin: Any) -> bool:
         return object_in_bin(twin) and not gripper_touches(twin, "obj")
 
+    def over_target(self, twin: Any) -> bool:
+        return object_over_bin(twin)
+
 
 def object_in_bin(twin: Any) -> bool:
     """Whether the ``obj`` centre is inside the ``bin``'s inner walls, above its bottom and below its rim."""
@@ -454,6 +546,14 @@ def object_in_bin(twin: Any) -> bool:
     p = T_bin[:3, :3].T @ (twin.data.body("obj").xpos - T_bin[:3, 3])
     hx, hy = BIN_INNER
     return bool(abs(p[0]) < hx and abs(p[1]) < hy and BIN_WALL <= p[2] < BIN_HEIGHT)
+
+
+def object_over_bin(twin: Any) -> bool:
+    """Whether the ``obj`` centre is above the ``bin``'s opening: inside its inner walls, at or above its rim."""
+    T_bin = body_pose(twin, "bin")
+    p = T_bin[:3, :3].T @ (twin.data.body("obj").xpos - T_bin[:3, 3])
+    hx, hy = BIN_INNER
+    return bool(abs(p[0]) < hx and abs(p[1]) < hy and p[2] >= BIN_HEIGHT)
 
 
 # Stand up cup -----------------------------------------------------------------------------------
@@ -469,6 +569,9 @@ class StandUpCup(Task):
 
     Success: the cup stands on its bottom (its axis within ``upright_tolerance`` of vertical, its bottom
     within 1 cm of the table) and the gripper does not touch it.
+
+    Over the target (the phase before success): the cup is turned upright, its axis within
+    ``upright_tolerance`` of vertical, at any height (in the hand, or set down but still held).
     """
 
     yaw_min: float = np.pi / 2 - 0.7
@@ -486,6 +589,9 @@ class StandUpCup(Task):
     def success(self, twin: Any) -> bool:
         return cup_upright(twin, self.upright_tolerance) and not gripper_touches(twin, "obj")
 
+    def over_target(self, twin: Any) -> bool:
+        return bool(body_pose(twin, "obj")[2, 2] > np.cos(self.upright_tolerance))
+
 
 def lying_cup_quat(yaw: float) -> np.ndarray:
     """The cup's orientation (w, x, y, z) lying on its side with its axis (+z of the cup) along ``yaw``."""
@@ -500,6 +606,88 @@ def cup_upright(twin: Any, tolerance: float = np.deg2rad(15.0)) -> bool:
     """Whether ``obj`` (a cup) stands on its bottom: axis within ``tolerance`` of +z, bottom on the table."""
     T = body_pose(twin, "obj")
     return bool(T[2, 2] > np.cos(tolerance) and T[2, 3] < 0.01)
+
+
+# ---------------------------------------------------------------------------------------------- phases
+
+#: how far an episode got, in order; a trial's furthest phase is the last of these it reached, or
+#: :data:`NO_PHASE`
+PHASES = ("reached", "grasped", "lifted", "over_target", "success")
+NO_PHASE = "none"
+
+
+def phase_rank(phase: str) -> int:
+    """0 for :data:`NO_PHASE`, 1 for ``reached`` ... 5 for ``success``; -1 for anything else (not recorded)."""
+    if phase == NO_PHASE:
+        return 0
+    return PHASES.index(phase) + 1 if phase in PHASES else -1
+
+
+class PhaseTracker:
+    """Follows one episode tick by tick from the twin's ground truth (never from images): the closest
+    gripper-object distance and the furthest phase of :data:`PHASES`.
+
+    The phases, in order (thresholds: the task's attributes, documented in :class:`Task`):
+
+    - ``reached``: some collision geom of the gripper came within ``task.reach_distance`` of the object;
+    - ``grasped``: both fingers touch the object and the fingers are closed at least ``task.grasp_closure``;
+    - ``lifted``: grasped, with the object's centre ``task.lift_height`` above its height at the start;
+    - ``over_target``: the task's :meth:`Task.over_target` (``clean_table``: the object above the bin's
+      opening; ``stand_up_cup``: the cup turned upright);
+    - ``success``: the trial succeeded (the caller's verdict: the success check held long enough).
+
+    A phase counts only once the one before it has been reached (on an earlier tick or the same one): a ball
+    knocked over the bin without being lifted is not "over the target". A success is always the furthest
+    phase, whatever came before (a ball pushed into the bin succeeded).
+
+    Args:
+        task: the episode's task.
+        twin: its twin, placed (the object's start height is read now).
+    """
+
+    def __init__(self, task: Task, twin: Any) -> None:
+        model, data = twin.model, twin.data
+        self.task = task
+        self.twin = twin
+        hand = _gripper_bodies(model)
+        self._obj = model.body("obj").id
+        self._left = {b for b in hand if model.body(b).name.startswith("left_")}
+        self._right = {b for b in hand if model.body(b).name.startswith("right_")}
+        self._hand_geoms = _collision_geoms(model, hand)
+        self._obj_geoms = _collision_geoms(model, {self._obj})
+        self.start_z = float(data.body("obj").xpos[2])
+        #: the closest gripper-object distance so far (m); inf before the first update
+        self.closest = math.inf
+        #: the phases reached so far (0: none; at most 4, since success is the caller's verdict)
+        self.level = 0
+        #: the tick (the count of updates before it, from 0) each reached phase was first reached
+        self.first_tick: dict[str, int] = {}
+        self._ticks = 0
+
+    def update(self) -> None:
+        """Read the twin's current state (call once per control tick)."""
+        model, data, task = self.twin.model, self.twin.data, self.task
+        distance = _closest(model, data, self._hand_geoms, self._obj_geoms, 1.0)
+        self.closest = min(self.closest, distance)
+        left, right = _finger_contacts(model, data, self._obj, self._left, self._right)
+        grasped = left and right and self.twin.world.gripper_position >= task.grasp_closure
+        checks = (
+            lambda: distance <= task.reach_distance,
+            lambda: grasped,
+            lambda: grasped and float(data.body("obj").xpos[2]) - self.start_z >= task.lift_height,
+            lambda: task.over_target(self.twin),
+        )
+        while self.level < len(checks) and checks[self.level]():
+            self.first_tick[PHASES[self.level]] = self._ticks
+            self.level += 1
+        self._ticks += 1
+
+    def furthest(self, success: bool) -> str:
+        """The furthest phase: ``success`` when the trial succeeded, else the last phase reached (or
+        :data:`NO_PHASE`)."""
+        if success:
+            return PHASES[-1]
+        return PHASES[self.level - 1] if self.level else NO_PHASE
 
 
 # ---------------------------------------------------------------------------------------------- the scenes
