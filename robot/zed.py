@@ -1,8 +1,17 @@
 """The real ZED 2 / ZED mini cameras, through the ZED SDK's Python API (``pyzed.sl``).
 
-Each camera is opened by serial and read by its own capture thread, which grabs continuously and keeps only the
-newest frame, so :meth:`ZedCamera.read` hands the control loop a frame without waiting for the USB link or the
-depth computation. ``pyzed`` is imported when a camera connects, never at ``import robot``.
+Each camera is opened by serial and grabbed continuously, keeping only the newest frame, so
+:meth:`ZedCamera.read` hands the control loop a frame without waiting for the USB link or the depth computation.
+``pyzed`` is imported when a camera connects, never at ``import robot``.
+
+Where the grabbing runs (``ZedConfig.capture``): pyzed before 5.0.2 calls the SDK's ``grab`` with the GIL held
+(zed-python-api's ``sl.pyx`` has no ``with nogil`` before 5.0.2), for the whole wait for the next frame and the
+depth computation: a camera at 60 fps holds the GIL almost all the time, and two of them starve the 15 Hz loop,
+the Franka sender and its RPC time-outs. So by default (``"auto"``) a camera whose SDK reports a version before
+5.0.2 is grabbed in a child process of its own (``"process"``): it opens the camera, grabs, converts each frame
+into shared memory and says so through a pipe; ``read()`` copies the newest frame out. From 5.0.2 (``grab``,
+``retrieve_*`` and ``get_timestamp`` release the GIL) each camera is grabbed by a thread of this process
+(``"thread"``). Either can be forced.
 
 Frames and units: the left rectified image (rgb uint8) and the SDK's DEPTH measure of the left eye, in metres
 (``UNIT.METER`` is requested explicitly: SDK 4.0 defaults to millimetres, a trap DROID fell into), NaN where the
@@ -14,24 +23,39 @@ exposure. As DROID does (``zed_camera.py``: ``estimated_capture = received - 2.5
 that time less ``capture_latency_frames`` frame periods, moved onto this machine's monotonic clock; the
 extraction time is kept as ``ZedFrame.received_ns``.
 
-Return codes: negative ``ERROR_CODE`` values are warnings in SDK 4 and 5 (``CORRUPTED_FRAME``,
-``CAMERA_REBOOTING``, ``SENSORS_DATA_REQUIRED``, ``CONFIGURATION_FALLBACK``, ...): the grab still delivered a
-frame, which is used, marked with the warning and counted. Positive codes are failures: a camera whose grab fails
+Return codes: negative ``ERROR_CODE`` values are warnings in SDK 4 and 5, positive ones failures (5.x maps a code
+it does not know to ``FAILURE``). Two warnings mean the grab has no good new frame: ``CORRUPTED_FRAME`` (its
+colours are invalid; the SDK checks only with ``enable_image_validity_check``, which is off by default in 4.x and
+asked for here) and ``CAMERA_REBOOTING`` (no new frame; asked for with ``async_grab_camera_recovery``, so that a
+rebooting camera's grab returns instead of blocking). Such a frame is rejected: counted
+(``ZedCamera.frames_rejected``), never returned, so ``read()`` keeps returning the last good frame, which ages
+and goes stale. The other warnings (``SENSORS_DATA_REQUIRED``, ``CONFIGURATION_FALLBACK``, ...) come with a good
+frame, which is used, marked with the warning and counted. A camera whose grabs fail or are rejected
 ``max_consecutive_failures`` times in a row is reported by serial (its ``read()`` raises
-:class:`~robot.errors.CameraError` until frames flow again); the other cameras keep running, each in its own
-thread with its own ``sl.Camera``. A camera whose ``open()`` fails is closed before the error is raised (the SDK
-keeps a half-opened device claimed). SDK 5 records ``.svo2`` files; ``start_recording`` names them so.
+:class:`~robot.errors.CameraError` until frames flow again); the other cameras keep running, each with its own
+``sl.Camera``. A camera whose ``open()`` fails is closed before the error is raised (the SDK keeps a half-opened
+device claimed). SDK 5 records ``.svo2`` files; ``start_recording`` names them so.
 """
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
+import importlib
 import logging
 import math
 import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+import weakref
 from collections.abc import Callable
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +87,21 @@ METRES_PER_UNIT: dict[str, float] = {
 RESOLUTIONS = ("HD2K", "HD1080", "HD720", "VGA")
 DEPTH_MODES = ("PERFORMANCE", "QUALITY", "ULTRA", "NEURAL")
 SVO_COMPRESSIONS = ("LOSSLESS", "H264", "H265", "H264_LOSSLESS", "H265_LOSSLESS")
+CAPTURE_MODES = ("auto", "thread", "process")
+
+#: The first pyzed whose ``grab`` releases the GIL (``with nogil`` in ``sl.pyx``).
+NOGIL_PYZED = (5, 0, 2)
+
+#: Warnings whose grab has no good new frame, and what they mean (zed-python-api ``sl.pyx``, 5.x's wording).
+REJECTED_WARNINGS: dict[str, str] = {
+    "CORRUPTED_FRAME": "the image is corrupted with invalid colors: a serious hardware or driver issue",
+    "CAMERA_REBOOTING": "the camera is rebooting: no new frame",
+}
+
+#: Frames a camera's capture process keeps in shared memory (read() copies the newest one out).
+_SHM_SLOTS = 4
+#: The longest connect() waits for a capture process to open its camera.
+_PROCESS_OPEN_TIMEOUT_S = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +130,13 @@ class ZedConfig:
             and it smears depth on a moving wrist camera; DROID turns it off, as the default 0 does.
         capture_latency_frames: frames between exposure and the SDK's IMAGE timestamp, subtracted to estimate
             the capture time (DROID's 2.5).
+        capture: where the camera is grabbed: ``"process"`` (a child process per camera, frames through shared
+            memory), ``"thread"`` (a thread of this process), or ``"auto"``: ``"process"`` when the SDK reports
+            a version before 5.0.2, whose pyzed holds the GIL for the whole of every grab, ``"thread"`` from
+            5.0.2. A pyzed wheel older than its SDK (built for 5.0.0 or 5.0.1, on a 5.0.2 SDK) needs
+            ``"process"`` set by hand: re-run ``get_python_api.py`` after upgrading the SDK.
+        image_validity_check: ask the SDK to check every image for corruption (``enable_image_validity_check``;
+            off by default in 4.x, on in 5.x), so that a corrupted frame is flagged and rejected.
     """
 
     resolution: str = "HD720"
@@ -106,8 +152,16 @@ class ZedConfig:
     svo_compression: str = "H265"
     depth_stabilization: int = 0
     capture_latency_frames: float = 2.5
+    capture: str = "auto"
+    image_validity_check: bool = True
 
     def __post_init__(self) -> None:
+        if self.capture not in CAPTURE_MODES:
+            raise ConfigError(f"cameras.capture must be one of {CAPTURE_MODES}, got {self.capture!r}")
+        if not isinstance(self.image_validity_check, bool):
+            raise ConfigError(
+                f"cameras.image_validity_check must be true or false, got {self.image_validity_check!r}"
+            )
         if self.resolution not in RESOLUTIONS:
             raise ConfigError(f"cameras.resolution must be one of {RESOLUTIONS}, got {self.resolution!r}")
         if self.depth_mode not in DEPTH_MODES:
@@ -205,22 +259,54 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> FloatArray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def depth_to_metres(depth: npt.ArrayLike, unit: str) -> npt.NDArray[np.float32]:
+def depth_to_metres(
+    depth: npt.ArrayLike, unit: str, out: npt.NDArray[np.float32] | None = None
+) -> npt.NDArray[np.float32]:
     """The SDK's depth in ``unit`` (a ``UNIT`` name) as float32 metres, NaN wherever it is not a valid distance
-    (NaN, +inf, -inf or <= 0). Always a new array: the SDK reuses its buffers."""
+    (NaN, +inf, -inf or <= 0). A new array (the SDK reuses its buffers), or written into ``out``."""
     if unit not in METRES_PER_UNIT:
         raise ValueError(f"unknown depth unit {unit!r}; expected one of {sorted(METRES_PER_UNIT)}")
-    d = np.asarray(depth, dtype=np.float32) * np.float32(METRES_PER_UNIT[unit])
+    scale = np.float32(METRES_PER_UNIT[unit])
+    if out is None:
+        d = np.asarray(depth, dtype=np.float32) * scale
+    else:
+        d = out
+        np.multiply(np.asarray(depth, dtype=np.float32), scale, out=d)
     d[~(np.isfinite(d) & (d > 0))] = np.nan
     return d
 
 
-def bgra_to_rgb(bgra: npt.ArrayLike) -> npt.NDArray[np.uint8]:
-    """The SDK's (H, W, 4) BGRA uint8 image as a new (H, W, 3) RGB array."""
+_CV2: Any = None
+
+
+def _cv2() -> Any:
+    """OpenCV if it imports (its BGRA -> RGB is 30 times numpy's strided copy at 1280x720), else None."""
+    global _CV2
+    if _CV2 is None:
+        try:
+            import cv2
+        except ImportError:
+            _CV2 = False
+        else:
+            _CV2 = cv2
+    return _CV2 or None
+
+
+def bgra_to_rgb(bgra: npt.ArrayLike, out: npt.NDArray[np.uint8] | None = None) -> npt.NDArray[np.uint8]:
+    """The SDK's (H, W, 4) BGRA uint8 image as a new (H, W, 3) RGB array, or written into ``out``."""
     a = np.asarray(bgra)
     if a.ndim != 3 or a.shape[2] != 4 or a.dtype != np.uint8:
         raise ValueError(f"expected an (H, W, 4) uint8 BGRA image, got {a.shape} {a.dtype}")
-    return np.ascontiguousarray(a[:, :, 2::-1])
+    cv2 = _cv2()
+    if cv2 is not None and a.flags.c_contiguous and (out is None or out.flags.c_contiguous):
+        if out is None:
+            return cv2.cvtColor(a, cv2.COLOR_BGRA2RGB)
+        cv2.cvtColor(a, cv2.COLOR_BGRA2RGB, dst=out)
+        return out
+    if out is None:
+        return np.ascontiguousarray(a[:, :, 2::-1])
+    np.copyto(out, a[:, :, 2::-1])
+    return out
 
 
 def _import_sl() -> Any:
@@ -242,11 +328,34 @@ def is_warning(code: Any) -> bool:
     return isinstance(value, int) and value < 0
 
 
-def sdk_major(sl: Any) -> int:
+def parse_version(text: str) -> tuple[int, ...]:
+    """``"4.0.8"`` -> (4, 0, 8); ``"5.0.0-ea"`` -> (5, 0, 0); () when there is no number."""
+    return tuple(int(x) for x in re.findall(r"\d+", str(text))[:3])
+
+
+def sdk_version(sl: Any) -> str:
     try:
-        return int(str(sl.Camera.get_sdk_version()).split(".")[0])
-    except (ValueError, AttributeError):
-        return 0
+        return str(sl.Camera.get_sdk_version())
+    except Exception:  # noqa: BLE001 - an SDK that cannot say is treated as an old one
+        return ""
+
+
+def sdk_major(sl: Any) -> int:
+    version = parse_version(sdk_version(sl))
+    return version[0] if version else 0
+
+
+def grab_releases_gil(version: str) -> bool:
+    """Whether pyzed of this SDK version releases the GIL in ``grab`` (5.0.2 on; unknown: no)."""
+    parsed = parse_version(version)
+    return bool(parsed) and parsed >= NOGIL_PYZED
+
+
+def resolve_capture(capture: str, version: str) -> str:
+    """``ZedConfig.capture`` made concrete: ``"auto"`` is ``"process"`` before pyzed 5.0.2, else ``"thread"``."""
+    if capture != "auto":
+        return capture
+    return "thread" if grab_releases_gil(version) else "process"
 
 
 def _enum(sl: Any, enum_name: str, member: str) -> Any:
@@ -259,8 +368,356 @@ def _enum(sl: Any, enum_name: str, member: str) -> Any:
         ) from None
 
 
+# What every capture layout shares ------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _CameraInfo:
+    """What an opened camera says about itself (crosses the pipe from a capture process)."""
+
+    model: str
+    sensor_size: tuple[int, int]
+    sensor_fps: float
+    K_sensor: tuple[tuple[float, ...], ...]
+    size: tuple[int, int]
+    sdk_version: str
+
+
+def _open_camera(sl: Any, serial: str, role: CameraRole, cfg: ZedConfig) -> tuple[Any, _CameraInfo]:
+    """Open camera ``serial`` as ``cfg`` says; a failed open is closed and raised as a CameraError."""
+    init = sl.InitParameters()
+    init.camera_resolution = _enum(sl, "RESOLUTION", cfg.resolution)
+    init.camera_fps = cfg.fps
+    init.depth_mode = _enum(sl, "DEPTH_MODE", cfg.depth_mode)
+    init.coordinate_units = sl.UNIT.METER
+    init.depth_minimum_distance = cfg.depth_minimum_distance
+    if cfg.depth_maximum_distance is not None:
+        init.depth_maximum_distance = cfg.depth_maximum_distance
+    init.camera_image_flip = sl.FLIP_MODE.OFF
+    init.depth_stabilization = cfg.depth_stabilization
+    if hasattr(init, "enable_image_validity_check"):  # 4.0.8 on
+        init.enable_image_validity_check = cfg.image_validity_check
+    if hasattr(init, "async_grab_camera_recovery"):
+        # A rebooting camera's grab then returns CAMERA_REBOOTING at once (rejected, counted, reported) instead
+        # of blocking until the camera is back: in a 4.x thread, with the GIL held all that time.
+        init.async_grab_camera_recovery = True
+    init.set_from_serial_number(int(serial))
+    cam = sl.Camera()
+    err = cam.open(init)
+    if is_warning(err):
+        log.warning("camera %s: open() warns %s (%s); going on", serial, code_name(err), err)
+    elif err != sl.ERROR_CODE.SUCCESS:
+        try:
+            cam.close()  # a failed open can leave the device claimed
+        except Exception as exc:  # noqa: BLE001 - the open error is the one to report
+            log.warning("camera %s: close after the failed open: %s", serial, exc)
+        try:
+            seen = [str(d.serial_number) for d in sl.Camera.get_device_list()]
+        except Exception:  # noqa: BLE001 - only for the message
+            seen = []
+        raise CameraError(
+            f"camera {serial} ({role.value}): open failed with {code_name(err)}. Cameras this machine "
+            f"sees: "
+            f"{seen or 'none'}. Check that it is plugged directly into the workstation (no hub or extension; a "
+            f"ZED mini's USB-C cable works one way round), that the serial is right (ZED_Explorer lists it), "
+            f"and that no other process has it open."
+        )
+    info = cam.get_camera_information()
+    conf = getattr(info, "camera_configuration", info)  # SDK 3.8 has the fields on info itself
+    resolution = getattr(conf, "resolution", None) or info.camera_resolution
+    sensor_size = (int(resolution.width), int(resolution.height))
+    left = conf.calibration_parameters.left_cam
+    K = intrinsics_matrix(left.fx, left.fy, left.cx, left.cy)
+    size = tuple(cfg.retrieve_size) if cfg.retrieve_size is not None else sensor_size
+    return cam, _CameraInfo(
+        model=str(getattr(info, "camera_model", "")),
+        sensor_size=sensor_size,
+        sensor_fps=float(getattr(conf, "fps", None) or getattr(info, "camera_fps", 0.0)),
+        K_sensor=tuple(tuple(float(v) for v in row) for row in K),
+        size=(int(size[0]), int(size[1])),
+        sdk_version=sdk_version(sl),
+    )
+
+
+def _start_recording(sl: Any, cam: Any, serial: str, path: str, compression: str) -> None:
+    params = sl.RecordingParameters(path, _enum(sl, "SVO_COMPRESSION_MODE", compression))
+    err = cam.enable_recording(params)
+    if err != sl.ERROR_CODE.SUCCESS:
+        raise CameraError(f"camera {serial}: enable_recording({path}) failed with {err}")
+
+
+class _Grabber:
+    """One camera's grab and retrieve calls, with the return codes sorted out."""
+
+    def __init__(self, sl: Any, cam: Any, cfg: ZedConfig, size: tuple[int, int]) -> None:
+        self.sl, self.cam = sl, cam
+        self.runtime = sl.RuntimeParameters()
+        self.image, self.depth = sl.Mat(), sl.Mat()
+        self.res = sl.Resolution(*size) if cfg.retrieve_size is not None else sl.Resolution(0, 0)
+
+    def grab(self) -> str:
+        """Grab; returns "" or the warning of a frame to use. Raises :class:`_Rejected` for a frame flagged
+        bad, CameraError for a failed grab."""
+        err = self.cam.grab(self.runtime)
+        if is_warning(err):
+            name = code_name(err)
+            if name in REJECTED_WARNINGS:
+                raise _Rejected(name)
+            return name
+        if err != self.sl.ERROR_CODE.SUCCESS:
+            raise CameraError(f"grab returned {code_name(err)}")
+        return ""
+
+    def retrieve(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """The grabbed frame: BGRA image, depth in metres (the SDK's buffers) and the IMAGE timestamp (ns)."""
+        sl, cam = self.sl, self.cam
+        for what, code in (
+            ("retrieve_image", cam.retrieve_image(self.image, sl.VIEW.LEFT, sl.MEM.CPU, self.res)),
+            ("retrieve_measure", cam.retrieve_measure(self.depth, sl.MEASURE.DEPTH, sl.MEM.CPU, self.res)),
+        ):
+            if code != sl.ERROR_CODE.SUCCESS and not is_warning(code):
+                raise CameraError(f"{what} returned {code_name(code)}")
+        image_ns = int(cam.get_timestamp(sl.TIME_REFERENCE.IMAGE).get_nanoseconds())
+        return self.image.get_data(), self.depth.get_data(), image_ns
+
+
+class _Rejected(Exception):  # noqa: N818 - not an error: a grab whose frame is not used
+    def __init__(self, code: str) -> None:
+        super().__init__(code)
+        self.code = code
+
+
+def _capture(
+    grabber: _Grabber,
+    fps: int,
+    *,
+    stopped: Callable[[], bool],
+    serve: Callable[[], None],
+    deliver: Callable[[np.ndarray, np.ndarray, int, str], None],
+    bad: Callable[[str, str | None], None],
+    wait: Callable[[float], object],
+) -> None:
+    """The grab loop of a capture thread or process: grab, hand good frames to ``deliver`` and report
+    rejected frames and failures to ``bad(description, rejected_code or None)``."""
+    backoff = min(0.05, 1.0 / fps)
+    while not stopped():
+        serve()
+        if stopped():
+            break
+        t0 = time.monotonic()
+        try:
+            warning = grabber.grab()
+            bgra, depth, image_ns = grabber.retrieve()
+            deliver(bgra, depth, image_ns, warning)
+        except _Rejected as rejected:
+            bad(f"grab returned {rejected.code} ({REJECTED_WARNINGS[rejected.code]})", rejected.code)
+            if time.monotonic() - t0 < backoff / 4:  # a grab that returns at once must not spin
+                wait(backoff)
+        except Exception as exc:  # noqa: BLE001 - a failing grab is counted and reported, never fatal here
+            if stopped():
+                break
+            bad(str(exc), None)
+            # A failing grab often returns at once; do not spin on it.
+            wait(backoff)
+
+
+class _ShmLayout:
+    """Shared memory of a capture process: a header of per-slot sequence numbers (-1 while the slot is being
+    written), then ``slots`` frames, each an (H, W, 3) uint8 rgb and an (H, W) float32 depth in metres."""
+
+    def __init__(self, size: tuple[int, int], slots: int) -> None:
+        w, h = size
+        self.size, self.slots = (w, h), slots
+
+        def align(n: int) -> int:
+            return (n + 63) // 64 * 64
+
+        self.header = align(8 * slots)
+        self.rgb = align(h * w * 3)
+        self.slot = self.rgb + align(h * w * 4)
+        self.total = self.header + slots * self.slot
+
+    def views(self, buf: Any) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+        w, h = self.size
+        header = np.ndarray((self.slots,), np.int64, buffer=buf, offset=0)
+        rgbs = [
+            np.ndarray((h, w, 3), np.uint8, buffer=buf, offset=self.header + k * self.slot)
+            for k in range(self.slots)
+        ]
+        depths = [
+            np.ndarray((h, w), np.float32, buffer=buf, offset=self.header + k * self.slot + self.rgb)
+            for k in range(self.slots)
+        ]
+        return header, rgbs, depths
+
+
+def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:
+    """Attach the parent's shared memory without this process's resource tracker adopting it (it would
+    unlink it when this process ends; the parent owns it)."""
+    try:
+        return shared_memory.SharedMemory(name=name, track=False)  # type: ignore[call-arg] # Python 3.13+
+    except TypeError:
+        pass
+    shm = shared_memory.SharedMemory(name=name)
+    try:
+        from multiprocessing import resource_tracker
+
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001 - at worst a warning at exit
+        pass
+    return shm
+
+
+def _capture_process_main(conn: Connection, sl_name: str, serial: str, role: str, cfg: ZedConfig) -> None:
+    """A camera's capture process (``capture="process"``): open it, then grab into shared memory until told
+    to stop. Messages to the parent: ("opened", info) | ("error", text), then ("frame", seq, slot, image_ns,
+    warning), ("bad", description, rejected_code), ("reply", request, error), and ("closed",) at the end."""
+    try:
+        signal.signal(
+            signal.SIGINT, signal.SIG_IGN
+        )  # Ctrl-C reaches the whole process group: the parent closes us
+    except ValueError:
+        pass
+    gone = threading.Event()  # the parent is gone (its end of the pipe closed)
+
+    def send(message: tuple) -> None:
+        if gone.is_set():
+            return
+        try:
+            conn.send(message)
+        except (OSError, EOFError):
+            gone.set()
+
+    try:
+        sl = importlib.import_module(sl_name)
+        cam, info = _open_camera(sl, serial, CameraRole(role), cfg)
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        send(
+            (
+                "error",
+                str(exc) if isinstance(exc, CameraError) else f"camera {serial}: {type(exc).__name__}: {exc}",
+            )
+        )
+        conn.close()
+        return
+    shm: shared_memory.SharedMemory | None = None
+    views: list[Any] = []
+    recording = False
+    try:
+        send(("opened", info))
+        message = conn.recv()
+        if message[0] != "shm":
+            return
+        _, name, slots = message
+        shm = _attach_shared_memory(name)
+        layout = _ShmLayout(info.size, slots)
+        header, rgbs, depths = views = list(layout.views(shm.buf))
+        grabber = _Grabber(sl, cam, cfg, info.size)
+        stop = threading.Event()
+        sequence = 0
+
+        def serve() -> None:
+            nonlocal recording
+            while not stop.is_set():
+                try:
+                    if not conn.poll():
+                        return
+                    request = conn.recv()
+                except (OSError, EOFError):
+                    stop.set()
+                    return
+                if request[0] == "stop":
+                    stop.set()
+                    return
+                _, rid, op, args = request
+                error = None
+                try:
+                    if op == "start_recording":
+                        _start_recording(sl, cam, serial, *args)
+                        recording = True
+                    elif op == "stop_recording":
+                        cam.disable_recording()
+                        recording = False
+                except Exception as exc:  # noqa: BLE001 - handed back to the caller
+                    error = str(exc)
+                send(("reply", rid, error))
+
+        def deliver(bgra: np.ndarray, depth: np.ndarray, image_ns: int, warning: str) -> None:
+            nonlocal sequence
+            sequence += 1
+            slot = sequence % slots
+            header[slot] = -1
+            bgra_to_rgb(bgra, out=rgbs[slot])
+            depth_to_metres(depth, "METER", out=depths[slot])
+            header[slot] = sequence
+            send(("frame", sequence, slot, image_ns, warning))
+
+        _capture(
+            grabber,
+            cfg.fps,
+            stopped=lambda: stop.is_set() or gone.is_set(),
+            serve=serve,
+            deliver=deliver,
+            bad=lambda description, code: send(("bad", description, code)),
+            wait=stop.wait,
+        )
+    except (OSError, EOFError):
+        pass  # the parent went away
+    finally:
+        try:
+            if recording:
+                cam.disable_recording()
+            cam.close()
+        except Exception as exc:  # noqa: BLE001 - closing must not raise
+            log.warning("camera %s: error while closing: %s", serial, exc)
+        views.clear()
+        if shm is not None:
+            header = rgbs = depths = None  # noqa: F841 - no view of the buffer may outlive it
+            try:
+                shm.close()
+            except BufferError:
+                pass
+        send(("closed",))
+        conn.close()
+
+
+def _capture_child(fd: int) -> None:
+    """The entry point of a capture process (``python -c``): the socket ``fd`` is its line to the parent."""
+    conn = Connection(fd)
+    try:
+        sl_name, serial, role, cfg = conn.recv()
+    except (EOFError, OSError):
+        return
+    _capture_process_main(conn, sl_name, serial, role, cfg)
+
+
+#: Capture processes still running: terminated at exit if their camera was never disconnected.
+_CHILDREN: weakref.WeakSet[subprocess.Popen] = weakref.WeakSet()
+
+
+@atexit.register
+def _end_children() -> None:
+    for process in list(_CHILDREN):
+        if process.poll() is None:
+            process.terminate()
+
+
+@dataclasses.dataclass(frozen=True)
+class _SharedFrame:
+    """A frame a capture process wrote into shared memory, not yet copied out (``read()`` does that)."""
+
+    sequence: int
+    child_sequence: int
+    slot: int
+    timestamp_ns: int
+    received_ns: int
+    sdk_timestamp_ns: int
+    warning: str
+
+
 class ZedCamera(Camera):
-    """One ZED, opened by serial, read by a capture thread that keeps the newest frame.
+    """One ZED, opened by serial, grabbed continuously by a thread or a child process (``config.capture``);
+    ``read()`` returns the newest good frame.
 
     Args:
         serial: the camera's serial number (``ZED_Explorer`` lists it), as a string of digits.
@@ -268,6 +725,10 @@ class ZedCamera(Camera):
         config: how it is opened and read.
         clock: monotonic ns (``time.monotonic_ns``); tests pass a fake clock.
         wall_clock: wall-clock ns (``time.time_ns``), the SDK's time base; the same fake clock in tests.
+
+    Counters: ``frames_captured`` (good frames), ``grab_failures``, ``frames_rejected`` (grabs flagged
+    CORRUPTED_FRAME or CAMERA_REBOOTING), ``grab_warnings`` (good frames that came with a warning), ``n_stale``.
+    ``capture_mode`` is ``"thread"`` or ``"process"`` once connected.
     """
 
     def __init__(
@@ -292,15 +753,28 @@ class ZedCamera(Camera):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._cond = threading.Condition()
-        self._latest: ZedFrame | None = None
+        self._latest: ZedFrame | _SharedFrame | None = None
         self._sequence = 0
         self._last_read_sequence = -1
         self._failure: CameraError | None = None
+        self._bad_in_row = 0
         self._requests: queue.Queue[tuple[Callable[[], None], threading.Event, list[BaseException]]] = (
             queue.Queue()
         )
+        # capture="process"
+        self._process: Any = None
+        self._conn: Connection | None = None
+        self._send_lock = threading.Lock()
+        self._shm: shared_memory.SharedMemory | None = None
+        self._views: tuple[np.ndarray, list[np.ndarray], list[np.ndarray]] | None = None
+        self._replies: dict[int, list[Any]] = {}
+        self._next_request = 0
+        self._copied: ZedFrame | None = None
+        self.capture_mode = ""
+        self.sdk_version = ""
         self.frames_captured = 0
         self.grab_failures = 0
+        self.frames_rejected = 0
         self.n_stale = 0
         self.model = ""
         self.sensor_size: tuple[int, int] = (0, 0)
@@ -314,54 +788,23 @@ class ZedCamera(Camera):
     def _connect(self) -> None:
         sl = _import_sl()
         cfg = self.config
-        init = sl.InitParameters()
-        init.camera_resolution = _enum(sl, "RESOLUTION", cfg.resolution)
-        init.camera_fps = cfg.fps
-        init.depth_mode = _enum(sl, "DEPTH_MODE", cfg.depth_mode)
-        init.coordinate_units = sl.UNIT.METER
-        init.depth_minimum_distance = cfg.depth_minimum_distance
-        if cfg.depth_maximum_distance is not None:
-            init.depth_maximum_distance = cfg.depth_maximum_distance
-        init.camera_image_flip = sl.FLIP_MODE.OFF
-        init.depth_stabilization = cfg.depth_stabilization
-        init.set_from_serial_number(int(self.serial))
-        cam = sl.Camera()
-        err = cam.open(init)
-        if is_warning(err):
-            log.warning("camera %s: open() warns %s (%s); going on", self.serial, code_name(err), err)
-        elif err != sl.ERROR_CODE.SUCCESS:
-            try:
-                cam.close()  # a failed open can leave the device claimed
-            except Exception as exc:  # noqa: BLE001 - the open error is the one to report
-                log.warning("camera %s: close after the failed open: %s", self.serial, exc)
-            try:
-                seen = [str(d.serial_number) for d in sl.Camera.get_device_list()]
-            except Exception:  # noqa: BLE001 - only for the message
-                seen = []
-            raise CameraError(
-                f"camera {self.serial} ({self.role.value}): open failed with {code_name(err)}. Cameras this machine "
-                f"sees: "
-                f"{seen or 'none'}. Check that it is plugged directly into the workstation (no hub or extension; a "
-                f"ZED mini's USB-C cable works one way round), that the serial is right (ZED_Explorer lists it), "
-                f"and that no other process has it open."
-            )
-        self._sl, self._cam = sl, cam
-        info = cam.get_camera_information()
-        conf = getattr(info, "camera_configuration", info)  # SDK 3.8 has the fields on info itself
-        resolution = getattr(conf, "resolution", None) or info.camera_resolution
-        self.sensor_size = (int(resolution.width), int(resolution.height))
-        self.sensor_fps = float(getattr(conf, "fps", None) or getattr(info, "camera_fps", 0.0))
-        left = conf.calibration_parameters.left_cam
-        K_sensor = intrinsics_matrix(left.fx, left.fy, left.cx, left.cy)
-        self.size = tuple(cfg.retrieve_size) if cfg.retrieve_size is not None else self.sensor_size  # type: ignore[assignment]
-        self.K = scale_intrinsics(K_sensor, self.sensor_size, self.size)
-        self.model = str(getattr(info, "camera_model", ""))
+        self._sl = sl
+        self.sdk_version = sdk_version(sl)
+        self.capture_mode = resolve_capture(cfg.capture, self.sdk_version)
         self._stop.clear()
         self._failure = None
         self._latest = None
+        self._copied = None
+        self._bad_in_row = 0
         self._last_read_sequence = -1
-        self._thread = threading.Thread(target=self._capture_loop, name=f"zed-{self.serial}", daemon=True)
-        self._thread.start()
+        if self.capture_mode == "thread":
+            cam, info = _open_camera(sl, self.serial, self.role, cfg)
+            self._cam = cam
+            self._apply(info)
+            self._thread = threading.Thread(target=self._capture_loop, name=f"zed-{self.serial}", daemon=True)
+            self._thread.start()
+        else:
+            self._start_process(sl)
         with self._cond:
             self._cond.wait_for(
                 lambda: self._latest is not None or self._failure is not None, timeout=cfg.open_timeout_s
@@ -374,20 +817,87 @@ class ZedCamera(Camera):
                 f"{cfg.open_timeout_s:.1f} s; check its USB link (try a lower resolution or fps)."
             )
         log.info(
-            "camera %s (%s, %s): %dx%d @ %.0f fps, retrieved at %dx%d",
+            "camera %s (%s, %s): %dx%d @ %.0f fps, retrieved at %dx%d, grabbed in a %s (ZED SDK %s)",
             self.serial,
             self.role.value,
             self.model,
             *self.sensor_size,
             self.sensor_fps,
             *self.size,
+            "child process" if self.capture_mode == "process" else "thread",
+            self.sdk_version or "?",
         )
+
+    def _apply(self, info: _CameraInfo) -> None:
+        self.model = info.model
+        self.sensor_size = info.sensor_size
+        self.sensor_fps = info.sensor_fps
+        self.size = info.size
+        self.K = scale_intrinsics(np.array(info.K_sensor), self.sensor_size, self.size)
+        if info.sdk_version:
+            self.sdk_version = info.sdk_version
+
+    def _start_process(self, sl: Any) -> None:
+        """Start the capture process, wait for it to open the camera, give it its shared memory.
+
+        A fresh interpreter (``python -c``), never a fork (the parent may hold CUDA, locks and threads) and not
+        multiprocessing's spawn either, which re-runs the caller's main script: a user's script without an
+        ``if __name__ == "__main__":`` guard would open the cameras again in every child.
+        """
+        ours, theirs = socket.socketpair()
+        code = (
+            f"import sys; sys.path[:0] = {[p for p in sys.path if isinstance(p, str)]!r}; "
+            f"from robot.zed import _capture_child; _capture_child({theirs.fileno()})"
+        )
+        try:
+            process = subprocess.Popen([sys.executable, "-c", code], pass_fds=(theirs.fileno(),))
+        finally:
+            theirs.close()
+        _CHILDREN.add(process)
+        conn = Connection(ours.detach())
+        self._process, self._conn = process, conn
+        conn.send((sl.__name__, self.serial, self.role.value, self.config))
+        deadline = time.monotonic() + _PROCESS_OPEN_TIMEOUT_S
+        while not conn.poll(0.05):
+            if process.poll() is not None and not conn.poll(0):
+                self._shutdown()
+                raise CameraError(
+                    f"camera {self.serial} ({self.role.value}): its capture process ended (exit code "
+                    f"{process.returncode}) before it opened the camera"
+                )
+            if time.monotonic() > deadline:
+                self._shutdown()
+                raise CameraError(
+                    f"camera {self.serial} ({self.role.value}): its capture process did not open the camera "
+                    f"within {_PROCESS_OPEN_TIMEOUT_S:.0f} s"
+                )
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            message = ("error", f"camera {self.serial} ({self.role.value}): its capture process ended")
+        if message[0] == "error":
+            self._shutdown()
+            raise CameraError(message[1])
+        info: _CameraInfo = message[1]
+        self._apply(info)
+        layout = _ShmLayout(info.size, _SHM_SLOTS)
+        self._shm = shared_memory.SharedMemory(create=True, size=layout.total)
+        self._views = layout.views(self._shm.buf)
+        self._views[0][:] = 0
+        conn.send(("shm", self._shm.name, _SHM_SLOTS))
+        self._thread = threading.Thread(
+            target=self._receive, args=(conn, process), name=f"zed-{self.serial}-receiver", daemon=True
+        )
+        self._thread.start()
 
     def _disconnect(self) -> None:
         self._shutdown()
 
     def _shutdown(self) -> None:
         self._stop.set()
+        if self._process is not None:
+            self._shutdown_process()
+            return
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         cam, self._cam = self._cam, None
@@ -405,71 +915,109 @@ class ZedCamera(Camera):
         self._thread = None
         self.recording = None
 
+    def _shutdown_process(self) -> None:
+        process, conn = self._process, self._conn
+        try:
+            with self._send_lock:
+                conn.send(("stop",))
+        except (OSError, EOFError, AttributeError):
+            pass
+        try:
+            process.wait(timeout=3.0)  # it closes the camera (and its recording) first
+        except subprocess.TimeoutExpired:
+            log.warning("camera %s: capture process did not stop; terminating it", self.serial)
+            process.terminate()
+            try:
+                process.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(timeout=2.0)
+        _CHILDREN.discard(process)
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if conn is not None:
+            conn.close()
+        self._views = None
+        if self._shm is not None:
+            try:
+                self._shm.close()
+                self._shm.unlink()
+            except (BufferError, FileNotFoundError) as exc:
+                log.warning("camera %s: shared memory: %s", self.serial, exc)
+        self._process = self._conn = self._shm = self._thread = None
+        self.recording = None
+
     # Capture -------------------------------------------------------------------------------------
 
     def _capture_loop(self) -> None:
-        sl, cam, cfg = self._sl, self._cam, self.config
-        runtime = sl.RuntimeParameters()
-        image, depth = sl.Mat(), sl.Mat()
-        res = sl.Resolution(*self.size) if cfg.retrieve_size is not None else sl.Resolution(0, 0)
-        failures = 0
-        while not self._stop.is_set():
-            self._serve_requests()
-            try:
-                err = cam.grab(runtime)
-                warning = code_name(err) if is_warning(err) else ""
-                if err != sl.ERROR_CODE.SUCCESS and not warning:
-                    raise CameraError(f"grab returned {code_name(err)}")
-                for what, code in (
-                    ("retrieve_image", cam.retrieve_image(image, sl.VIEW.LEFT, sl.MEM.CPU, res)),
-                    ("retrieve_measure", cam.retrieve_measure(depth, sl.MEASURE.DEPTH, sl.MEM.CPU, res)),
-                ):
-                    if code != sl.ERROR_CODE.SUCCESS and not is_warning(code):
-                        raise CameraError(f"{what} returned {code_name(code)}")
-                image_ns = int(cam.get_timestamp(sl.TIME_REFERENCE.IMAGE).get_nanoseconds())
-                frame = self._make_frame(image.get_data(), depth.get_data(), image_ns)
-                if warning:
-                    self.grab_warnings += 1
-                    if self.grab_warnings == 1 or self.grab_warnings % 100 == 0:
-                        log.warning(
-                            "camera %s: grab warns %s (%d warnings so far); the frame is used",
-                            self.serial,
-                            warning,
-                            self.grab_warnings,
-                        )
-                    frame = dataclasses.replace(frame, warning=warning)
-            except Exception as exc:  # noqa: BLE001 - a failing grab is counted and reported, never fatal here
-                if self._stop.is_set():
-                    break
-                failures += 1
-                if failures >= cfg.max_consecutive_failures and self._failure is None:
-                    self._fail(
-                        CameraError(
-                            f"camera {self.serial} ({self.role.value}): {failures} grabs failed in a row (last: {exc}). "
-                            f"Check its USB cable (directly into the workstation, no hub; a ZED mini's USB-C plug works "
-                            f"one way round) and that the USB controller can carry every camera (lower the resolution "
-                            f"or fps). The other cameras keep running."
-                        )
-                    )
-                # counted once handled: whoever sees this count (a test stepping the fake) sees the failure too
-                self.grab_failures += 1
-                # A failing grab often returns at once; do not spin on it.
-                self._stop.wait(min(0.05, 1.0 / cfg.fps))
-                continue
-            if self._failure is not None:
-                log.warning("camera %s: frames flow again after %d failed grabs", self.serial, failures)
-            failures = 0
-            with self._cond:
-                self._failure = None
-                self._sequence += 1
-                self._latest = dataclasses.replace(frame, sequence=self._sequence)
-                self.frames_captured += 1
-                self._cond.notify_all()
+        """capture="thread": the grab loop, in a thread of this process."""
+        _capture(
+            _Grabber(self._sl, self._cam, self.config, self.size),
+            self.config.fps,
+            stopped=self._stop.is_set,
+            serve=self._serve_requests,
+            deliver=lambda bgra, depth, image_ns, warning: self._publish(
+                self._make_frame(bgra, depth, image_ns, warning), warning
+            ),
+            bad=self._bad,
+            wait=self._stop.wait,
+        )
 
-    def _make_frame(self, bgra: np.ndarray, depth: np.ndarray, image_ns: int) -> ZedFrame:
+    def _receive(self, conn: Connection, process: Any) -> None:
+        """capture="process": what the capture process says, in a thread of this process."""
+        while True:
+            try:
+                message = conn.recv()
+            except (EOFError, OSError):
+                break
+            kind = message[0]
+            if kind == "frame":
+                _, child_sequence, slot, image_ns, warning = message
+                received, sdk_ns = self._stamp(image_ns)
+                self._publish(
+                    _SharedFrame(
+                        sequence=0,
+                        child_sequence=child_sequence,
+                        slot=slot,
+                        timestamp_ns=received - self.config.capture_latency_ns,
+                        received_ns=received,
+                        sdk_timestamp_ns=sdk_ns,
+                        warning=warning,
+                    ),
+                    warning,
+                )
+            elif kind == "bad":
+                self._bad(message[1], message[2])
+            elif kind == "reply":
+                _, rid, error = message
+                waiting = self._replies.get(rid)
+                if waiting is not None:
+                    waiting[1] = error
+                    waiting[0].set()
+            elif kind == "closed":
+                break
+        if not self._stop.is_set():
+            try:
+                process.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                pass
+            self._fail(
+                CameraError(
+                    f"camera {self.serial} ({self.role.value}): its capture process ended (exit code "
+                    f"{process.returncode}); the SDK may have crashed (a hub or a bad cable often makes it). "
+                    f"Reconnect the camera."
+                )
+            )
+
+    def _stamp(self, image_ns: int) -> tuple[int, int]:
+        """(received on the monotonic clock, the SDK's own stamp) of a frame the SDK dated ``image_ns``."""
         now_mono, now_wall = self._clock(), self._wall_clock()
         # The SDK dates images by the wall clock; move that onto the monotonic clock every reading uses.
         received = min(image_ns - (now_wall - now_mono) if image_ns > 0 else now_mono, now_mono)
+        return received, max(0, image_ns)
+
+    def _make_frame(self, bgra: np.ndarray, depth: np.ndarray, image_ns: int, warning: str = "") -> ZedFrame:
+        received, sdk_ns = self._stamp(image_ns)
         return ZedFrame(
             serial=self.serial,
             role=self.role,
@@ -478,8 +1026,56 @@ class ZedCamera(Camera):
             K=self.K.copy(),
             timestamp_ns=received - self.config.capture_latency_ns,
             received_ns=received,
-            sdk_timestamp_ns=max(0, image_ns),
+            sdk_timestamp_ns=sdk_ns,
+            warning=warning,
         )
+
+    def _publish(self, frame: ZedFrame | _SharedFrame, warning: str) -> None:
+        """A good new frame: it becomes the newest."""
+        if warning:
+            self.grab_warnings += 1
+            if self.grab_warnings == 1 or self.grab_warnings % 100 == 0:
+                log.warning(
+                    "camera %s: grab warns %s (%d warnings so far); the frame is used",
+                    self.serial,
+                    warning,
+                    self.grab_warnings,
+                )
+        if self._failure is not None:
+            log.warning("camera %s: frames flow again after %d bad grabs", self.serial, self._bad_in_row)
+        self._bad_in_row = 0
+        with self._cond:
+            self._failure = None
+            self._sequence += 1
+            self._latest = dataclasses.replace(frame, sequence=self._sequence)
+            self.frames_captured += 1
+            self._cond.notify_all()
+
+    def _bad(self, description: str, rejected: str | None) -> None:
+        """A grab that failed, or whose frame the SDK flagged bad (``rejected``: its code): no new frame."""
+        self._bad_in_row += 1
+        n, cfg = self._bad_in_row, self.config
+        if n >= cfg.max_consecutive_failures and self._failure is None:
+            self._fail(
+                CameraError(
+                    f"camera {self.serial} ({self.role.value}): {n} grabs failed in a row (last: {description}). "
+                    f"Check its USB cable (directly into the workstation, no hub; a ZED mini's USB-C plug works "
+                    f"one way round) and that the USB controller can carry every camera (lower the resolution "
+                    f"or fps). The other cameras keep running."
+                )
+            )
+        # counted once handled: whoever sees this count (a test stepping the fake) sees the failure too
+        if rejected is None:
+            self.grab_failures += 1
+            return
+        self.frames_rejected += 1
+        if self.frames_rejected == 1 or self.frames_rejected % 100 == 0:
+            log.warning(
+                "camera %s: %s; frame rejected (%d so far): read() keeps the last good frame, which ages",
+                self.serial,
+                description,
+                self.frames_rejected,
+            )
 
     def _fail(self, error: CameraError) -> None:
         with self._cond:
@@ -509,7 +1105,62 @@ class ZedCamera(Camera):
         if errors:
             raise errors[0]
 
+    def _in_capture_process(self, op: str, args: tuple, what: str, timeout_s: float = 3.0) -> None:
+        """Have the capture process run ``op`` between two grabs."""
+        self.require_connected()
+        with self._send_lock:
+            rid = self._next_request
+            self._next_request += 1
+            waiting: list[Any] = [threading.Event(), None]
+            self._replies[rid] = waiting
+            assert self._conn is not None
+            self._conn.send(("call", rid, op, args))
+        try:
+            if not waiting[0].wait(timeout_s):
+                raise CameraError(f"camera {self.serial}: {what} did not complete within {timeout_s:.0f} s")
+        finally:
+            self._replies.pop(rid, None)
+        if waiting[1] is not None:
+            raise CameraError(waiting[1])
+
     # Reading -------------------------------------------------------------------------------------
+
+    def _copy_out(self, item: _SharedFrame) -> ZedFrame:
+        """The frame a capture process wrote, copied out of shared memory (a newer one if it was overwritten)."""
+        copied = self._copied
+        if copied is not None and copied.sequence == item.sequence:
+            return copied
+        assert self._views is not None
+        header, rgbs, depths = self._views
+        for _ in range(8):
+            slot, expected = item.slot, item.child_sequence
+            if header[slot] == expected:
+                rgb, depth = rgbs[slot].copy(), depths[slot].copy()
+                if header[slot] == expected:  # not rewritten meanwhile
+                    frame = ZedFrame(
+                        serial=self.serial,
+                        role=self.role,
+                        rgb=rgb,
+                        depth=depth,
+                        K=self.K.copy(),
+                        timestamp_ns=item.timestamp_ns,
+                        received_ns=item.received_ns,
+                        sdk_timestamp_ns=item.sdk_timestamp_ns,
+                        warning=item.warning,
+                        sequence=item.sequence,
+                    )
+                    self._copied = frame
+                    return frame
+            # Newer frames took its slot: their messages are on their way.
+            with self._cond:
+                seen = item.sequence
+                self._cond.wait_for(
+                    lambda seen=seen: self._latest is not None and self._latest.sequence != seen, timeout=0.1
+                )
+                newer = self._latest
+            assert isinstance(newer, _SharedFrame)
+            item = newer
+        raise CameraError(f"camera {self.serial}: its frames were overwritten faster than read() copied them")
 
     def _read(self) -> ZedFrame:
         cfg = self.config
@@ -521,11 +1172,12 @@ class ZedCamera(Camera):
                 ),
                 timeout=cfg.read_timeout_s,
             )
-            failure, frame = self._failure, self._latest
+            failure, item = self._failure, self._latest
         if failure is not None:
             raise CameraError(str(failure))
-        if frame is None:
+        if item is None:
             raise CameraError(f"camera {self.serial} ({self.role.value}): no frame yet")
+        frame = self._copy_out(item) if isinstance(item, _SharedFrame) else item
         self._last_read_sequence = frame.sequence
         age = self._clock() - frame.timestamp_ns
         stale = age > cfg.stale_after_ns
@@ -550,22 +1202,19 @@ class ZedCamera(Camera):
         """Record an SVO (one frame per grab) to ``path`` until :meth:`stop_recording`; returns the path written,
         which SDK 5 makes ``.svo2`` (its recording format) where ``path`` says ``.svo``."""
         path = Path(path)
-        if path.suffix == ".svo" and sdk_major(self._sl) >= 5:
+        if path.suffix == ".svo" and (parse_version(self.sdk_version) or (0,))[0] >= 5:
             path = path.with_suffix(".svo2")
         if self.recording is not None:
             raise CameraError(f"camera {self.serial} is already recording to {self.recording}")
         path.parent.mkdir(parents=True, exist_ok=True)
-        sl = self._sl
-
-        def start() -> None:
-            params = sl.RecordingParameters(
-                str(path), _enum(sl, "SVO_COMPRESSION_MODE", self.config.svo_compression)
+        what = "starting the SVO recording"
+        if self._process is not None:
+            self._in_capture_process("start_recording", (str(path), self.config.svo_compression), what)
+        else:
+            sl, cam = self._sl, self._cam
+            self._in_capture_thread(
+                lambda: _start_recording(sl, cam, self.serial, str(path), self.config.svo_compression), what
             )
-            err = self._cam.enable_recording(params)
-            if err != sl.ERROR_CODE.SUCCESS:
-                raise CameraError(f"camera {self.serial}: enable_recording({path}) failed with {err}")
-
-        self._in_capture_thread(start, "starting the SVO recording")
         self.recording = path
         return path
 
@@ -574,7 +1223,11 @@ class ZedCamera(Camera):
         path = self.recording
         if path is None:
             return None
-        self._in_capture_thread(self._cam.disable_recording, "stopping the SVO recording")
+        what = "stopping the SVO recording"
+        if self._process is not None:
+            self._in_capture_process("stop_recording", (), what)
+        else:
+            self._in_capture_thread(self._cam.disable_recording, what)
         self.recording = None
         return path
 

@@ -5,34 +5,64 @@ Names, signatures and defaults follow ``src/pyzed/sl.pyx`` of zed-python-api at 
 ``Camera`` (``open``, ``close``, ``is_opened``, ``grab``, ``retrieve_image``, ``retrieve_measure``,
 ``get_timestamp``, ``get_camera_information``, ``enable_recording``, ``disable_recording``, static
 ``get_device_list`` and ``get_sdk_version``), ``InitParameters`` (4.0.8: ``camera_resolution=RESOLUTION.AUTO``,
-``depth_mode=DEPTH_MODE.PERFORMANCE``, ``depth_stabilization=1``; 5.4: ``DEPTH_MODE.NEURAL`` and
-``depth_stabilization=30``; both ``coordinate_units=UNIT.MILLIMETER``: a driver that forgets to ask for metres
-gets millimetres), ``RuntimeParameters``, ``RecordingParameters``, ``Mat`` (``get_data`` gives BGRA uint8 images
-and float32 depth), ``Resolution`` and the enums. ``ERROR_CODE`` has the SDK's negative values for warnings (a
-grab that returns one still delivers its frame): 4.0.8 has ``CORRUPTED_FRAME`` (-2) and ``CAMERA_REBOOTING``
-(-1), 4.2 adds ``SENSORS_DATA_REQUIRED`` (-3) and ``CONFIGURATION_FALLBACK`` (-4), 5.x
-``POTENTIAL_CALIBRATION_ISSUE`` (-5) and ``SENSOR_CONFIGURATION_CHANGED`` (-6). ``str()`` of an ``ERROR_CODE``
-or ``MODEL`` is the SDK's ``toString`` ("CAMERA NOT DETECTED", "ZED 2", "ZED Mini"), not the member's name. The
-IMAGE timestamp is when the SDK extracted the frame from the USB stream, after the exposure (``latency_s``).
+``depth_mode=DEPTH_MODE.PERFORMANCE``, ``depth_stabilization=1``, ``enable_image_validity_check=False``; 5.4:
+``DEPTH_MODE.NEURAL``, ``depth_stabilization=30`` and the validity check on; both
+``coordinate_units=UNIT.MILLIMETER``: a driver that forgets to ask for metres gets millimetres, and
+``async_grab_camera_recovery=False``), ``RuntimeParameters``, ``RecordingParameters``, ``Mat`` (``get_data`` gives
+BGRA uint8 images and float32 depth), ``Resolution`` and the enums. ``str()`` of an ``ERROR_CODE`` or ``MODEL`` is
+the SDK's ``toString`` ("CAMERA NOT DETECTED", "ZED 2", "ZED Mini"), not the member's name. The IMAGE timestamp is
+when the SDK extracted the frame from the USB stream, after the exposure (``latency_s``).
+
+The GIL, as the wrapper's source has it: up to 5.0.0-ea ``Camera.grab`` calls the C++ ``grab`` with the GIL held
+(no ``with nogil`` anywhere in ``sl.pyx`` before 5.0.2; 21 blocks in 5.0.2, ``grab``, ``retrieve_*`` and
+``get_timestamp`` among them). So a grab under an SDK older than 5.0.2 holds the GIL while it waits for the next
+frame and while it computes the depth (``compute_s``): it sleeps in C through ``ctypes.PyDLL``, and no other
+Python thread of the process runs meanwhile. From 5.0.2 on it waits with the GIL released.
+
+Warnings, as the SDK signals them: ``ERROR_CODE`` has the SDK's negative values for warnings (4.0.8:
+``CORRUPTED_FRAME`` -2 and ``CAMERA_REBOOTING`` -1; 4.2 adds ``SENSORS_DATA_REQUIRED`` -3 and
+``CONFIGURATION_FALLBACK`` -4; 5.x ``POTENTIAL_CALIBRATION_ISSUE`` -5 and ``SENSOR_CONFIGURATION_CHANGED`` -6;
+every failure is positive, and 5.x maps a C value it does not know to ``FAILURE``). 5.x's ``ERROR_CODE`` orders
+by value (``err <= ERROR_CODE.SUCCESS``: success or a warning); 4.x's does not (a ``TypeError``). What a
+warning grab delivers: ``CORRUPTED_FRAME`` a new frame whose colours are invalid (5.x: "green/purple images";
+4.x reports it only with ``enable_image_validity_check``, off by default there); ``CAMERA_REBOOTING`` no new
+frame at all (the IMAGE timestamp and the retrieved image stay those of the last frame; with
+``async_grab_camera_recovery`` off the grab instead blocks through the reboot and returns the next frame); the
+others a good new frame.
 
 Cameras are :class:`FakeZedDevice` objects registered by serial with :func:`add_device`. Each sees a flat
 wall ``wall_depth_m`` in front of it (depth is exactly that, in the units asked for, except a few
 invalid pixels: NaN, +inf and -inf as the SDK reports them), and the left image is a constant colour with a
 known BGR order. By default ``grab()`` paces itself to the camera's frame rate on the wall clock; a device made
 with ``clock=`` (a :class:`fakes.clock.FakeClock`) is stepped instead: each :meth:`FakeZedDevice.deliver` lets
-one grab return, dated by that clock, so no test depends on the scheduler. Fault switches on the device:
-``unplug()`` (grab returns CAMERA_NOT_DETECTED), ``drop_next(n)`` (n grabs fail with FAILURE), ``warn_next(n,
-code)`` (n grabs return a negative warning code, with their frames), ``raise_next(n)`` (n grabs raise),
-``stall()`` / ``resume()`` (grab blocks: frames stop arriving), ``refuse_open`` and ``open_error`` (open fails;
-with ``open_error`` the failed camera keeps the device claimed until it is closed, as the SDK's does).
+one grab return, dated by that clock, so no test depends on the scheduler (a stepped grab waits for its
+delivery with the GIL released, whatever the version: the test thread must run to deliver). Fault switches on
+the device: ``unplug()`` (grab returns CAMERA_NOT_DETECTED), ``drop_next(n)`` (n grabs fail with FAILURE),
+``warn_next(n, code)`` (n grabs return a warning code, delivering what the SDK delivers with it),
+``raise_next(n)`` (n grabs raise), ``stall()`` / ``resume()`` (grab blocks: frames stop arriving),
+``refuse_open`` and ``open_error`` (open fails; with ``open_error`` the failed camera keeps the device claimed
+until it is closed, as the SDK's does).
+
+Other processes: a driver that grabs in a child process (``robot.zed``'s ``capture="process"``) imports this
+module there by name. The first :func:`add_device` of a process starts a hub (a thread serving a Unix socket in
+a temporary folder, named in the environment that children inherit); a ``Camera`` made in a child of that
+process is a proxy of a ``Camera`` in the hub, so the devices, their fault switches, stepped deliveries, clocks
+and ``SDK_VERSION`` are the parent's, while the child's grab waits (and holds its own GIL) in the child. Images
+and depth are made in the child from a small description of the frame, so no frame crosses the socket.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import enum
+import os
+import re
+import shutil
+import tempfile
 import threading
 import time
+from multiprocessing.connection import Client, Connection, Listener
 from pathlib import Path
 from typing import Any
 
@@ -41,9 +71,63 @@ import numpy as np
 #: What ``Camera.get_sdk_version()`` returns; tests set "5.4.0" for SDK 5 behaviour.
 SDK_VERSION = "4.0.8"
 
+#: The first wrapper version whose ``grab`` releases the GIL (``with nogil``).
+NOGIL_VERSION = (5, 0, 2)
+
+
+_CHILD_VERSION: str | None = None
+
+
+def _version() -> str:
+    """This process's SDK version: :data:`SDK_VERSION`, or (asked once) the hub's in a child process."""
+    global _CHILD_VERSION
+    if _remote_hub() is None:
+        return SDK_VERSION
+    if _CHILD_VERSION is None:
+        _CHILD_VERSION = str(_hub_call(None, "version"))
+    return _CHILD_VERSION
+
+
+def _parse(version: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in re.findall(r"\d+", version)[:3])
+
 
 def _sdk_major() -> int:
-    return int(SDK_VERSION.split(".")[0])
+    return _parse(_version())[0]
+
+
+def grab_releases_gil() -> bool:
+    """Whether this version's ``grab`` waits with the GIL released (from 5.0.2: ``with nogil``)."""
+    return _parse(_version()) >= NOGIL_VERSION
+
+
+_LIBC: Any = None
+
+#: Seconds this process's grabs have spent holding the GIL (only an SDK before 5.0.2 holds it).
+gil_held_s = 0.0
+
+
+def hold_gil_sleep(seconds: float) -> None:
+    """Sleep in C through ``ctypes.PyDLL`` (which does not release the GIL): no other Python thread runs."""
+    global _LIBC, gil_held_s
+    gil_held_s += max(seconds, 0.0)
+    if _LIBC is None:
+        _LIBC = ctypes.PyDLL(None)  # the process's own symbols: libc's usleep
+    us = int(seconds * 1e6)
+    while us > 0:
+        chunk = min(us, 999_999)  # usleep takes less than a second
+        _LIBC.usleep(ctypes.c_uint(chunk))
+        us -= chunk
+
+
+def _sdk_wait(seconds: float) -> None:
+    """How the SDK's grab waits: holding the GIL before 5.0.2, releasing it from 5.0.2 on."""
+    if seconds <= 0:
+        return
+    if grab_releases_gil():
+        time.sleep(seconds)
+    else:
+        hold_gil_sleep(seconds)
 
 
 class _Enum(enum.Enum):
@@ -101,6 +185,28 @@ class ERROR_CODE(_Enum):
 
     def __repr__(self) -> str:
         return str(self)
+
+    # 5.x orders the codes by value (``err <= SUCCESS``: success or a warning); 4.x's plain Enum does not.
+    def _order(self, other: object) -> tuple[int, int] | None:
+        if not isinstance(other, ERROR_CODE) or _sdk_major() < 5:
+            return None
+        return self.value, other.value
+
+    def __lt__(self, other: object) -> bool:
+        pair = self._order(other)
+        return NotImplemented if pair is None else pair[0] < pair[1]
+
+    def __le__(self, other: object) -> bool:
+        pair = self._order(other)
+        return NotImplemented if pair is None else pair[0] <= pair[1]
+
+    def __gt__(self, other: object) -> bool:
+        pair = self._order(other)
+        return NotImplemented if pair is None else pair[0] > pair[1]
+
+    def __ge__(self, other: object) -> bool:
+        pair = self._order(other)
+        return NotImplemented if pair is None else pair[0] >= pair[1]
 
 
 class RESOLUTION(_Enum):
@@ -315,7 +421,11 @@ class Timestamp:
 
 
 class InitParameters:
-    """The SDK's defaults (4.0.8, or 5.4 when :data:`SDK_VERSION` is 5.x); every field is a settable attribute."""
+    """The SDK's defaults (4.0.8, or 5.4 when :data:`SDK_VERSION` is 5.x); every field is a settable attribute.
+
+    ``enable_image_validity_check``: 4.0.8 False, 5.4 True (an int there); ``async_grab_camera_recovery``: False
+    in both (a rebooting camera's grab blocks until it is back or times out).
+    """
 
     def __init__(
         self,
@@ -333,9 +443,17 @@ class InitParameters:
         camera_image_flip: FLIP_MODE = FLIP_MODE.AUTO,
         enable_right_side_measure: bool = False,
         depth_stabilization: int | None = None,
+        enable_image_validity_check: bool | int | None = None,
+        async_grab_camera_recovery: bool = False,
+        grab_compute_capping_fps: float = 0.0,
         **kwargs: Any,
     ) -> None:
         sdk5 = _sdk_major() >= 5
+        if enable_image_validity_check is None:
+            enable_image_validity_check = 1 if sdk5 else False
+        self.enable_image_validity_check = enable_image_validity_check
+        self.async_grab_camera_recovery = async_grab_camera_recovery
+        self.grab_compute_capping_fps = grab_compute_capping_fps
         if depth_mode is None:
             depth_mode = DEPTH_MODE.NEURAL if sdk5 else DEPTH_MODE.PERFORMANCE
         if depth_stabilization is None:
@@ -432,6 +550,9 @@ _UNIT_PER_METRE = {
     UNIT.FOOT: 1 / 0.3048,
 }
 
+#: The colour (B, G, R, A) of a frame the SDK flags CORRUPTED_FRAME: "invalid colors (green/purple images)".
+CORRUPTED_BGRA = (255, 0, 255, 255)
+
 
 class FakeZedDevice:
     """One plugged-in camera and its fault switches.
@@ -441,8 +562,10 @@ class FakeZedDevice:
         model: ``MODEL.ZED2`` or ``MODEL.ZED_M``...
         wall_depth_m: the depth (m) of the flat wall every pixel sees.
         latency_s: how long before its IMAGE timestamp (the extraction from the USB stream) the frame was exposed.
+        compute_s: how long a grab computes (rectification, depth) once its frame is there; with the GIL held
+            before SDK 5.0.2, as the frame wait.
         clock: None (paced on the wall clock) or a ``FakeClock``: stepped by :meth:`deliver`, dated by it.
-        grabs: successful grabs so far; ``exposure_ns``: the true exposure time of the last one;
+        grabs: grabs that returned a new frame so far; ``exposure_ns``: the true exposure time of the last one;
         ``opened_with``: the InitParameters of the last ``open``.
     """
 
@@ -453,12 +576,14 @@ class FakeZedDevice:
         model: MODEL = MODEL.ZED2,
         wall_depth_m: float = 1.25,
         latency_s: float = 0.01,
+        compute_s: float = 0.002,
         clock: Any = None,
     ) -> None:
         self.serial = int(serial)
         self.model = model
         self.wall_depth_m = wall_depth_m
         self.latency_s = latency_s
+        self.compute_s = compute_s
         self.clock = clock
         self.refuse_open = False
         self.open_error: ERROR_CODE | None = None
@@ -489,7 +614,10 @@ class FakeZedDevice:
         self._drop = n
 
     def warn_next(self, n: int, code: ERROR_CODE = ERROR_CODE.CORRUPTED_FRAME) -> None:
-        """The next ``n`` grabs return the negative (warning) ``code``; their frames are there."""
+        """The next ``n`` grabs return the negative (warning) ``code``, with what the SDK delivers with it:
+        CORRUPTED_FRAME a new frame of invalid colours, CAMERA_REBOOTING no new frame (or, with
+        ``async_grab_camera_recovery`` off, a grab that blocks ``n`` frame periods and then delivers), the others
+        a good new frame."""
         if code.value >= 0:
             raise ValueError(f"{code.name} is not a warning")
         self._warn = [code] * n
@@ -521,6 +649,8 @@ _DEVICES: dict[int, FakeZedDevice] = {}
 
 
 def add_device(serial: int, **kwargs: Any) -> FakeZedDevice:
+    if _remote_hub() is None:
+        _start_hub()
     device = FakeZedDevice(serial, **kwargs)
     _DEVICES[device.serial] = device
     return device
@@ -547,121 +677,238 @@ def _left_params(size: tuple[int, int]) -> CameraParameters:
     )
 
 
-class Camera:
+@dataclasses.dataclass(frozen=True)
+class _Frame:
+    """What a grab delivered, small enough to cross the hub's socket: the retrieved image and depth are made
+    from it where the ``Camera`` is."""
+
+    image_ns: int
+    bgra: tuple[int, int, int, int]
+    depth: float  # in the units the camera was opened with
+
+
+def _device_list() -> list[DeviceProperties]:
+    return [
+        DeviceProperties(
+            serial_number=d.serial,
+            camera_model=d.model,
+            camera_state=CAMERA_STATE.NOT_AVAILABLE if d.in_use else CAMERA_STATE.AVAILABLE,
+            id=i,
+            path=f"/dev/video{2 * i}",
+        )
+        for i, d in enumerate(_DEVICES.values())
+        if d.plugged
+    ]
+
+
+class _DeviceSide:
+    """The part of a ``Camera`` that touches the devices: in this process, or in the hub for a child's camera."""
+
     def __init__(self) -> None:
-        self._device: FakeZedDevice | None = None
-        self._init: InitParameters | None = None
-        self._size = (0, 0)
-        self._fps = 0
-        self._next_frame = 0.0
-        self._image_ns = 0
-        self._recording: Path | None = None
-        self._recorded = 0
+        self.device: FakeZedDevice | None = None
+        self.init: InitParameters | None = None
+        self.size = (0, 0)
+        self.fps = 0
+        self.recording: Path | None = None
+        self.recorded = 0
 
-    @staticmethod
-    def get_device_list() -> list[DeviceProperties]:
-        return [
-            DeviceProperties(
-                serial_number=d.serial,
-                camera_model=d.model,
-                camera_state=CAMERA_STATE.NOT_AVAILABLE if d.in_use else CAMERA_STATE.AVAILABLE,
-                id=i,
-                path=f"/dev/video{2 * i}",
-            )
-            for i, d in enumerate(_DEVICES.values())
-            if d.plugged
-        ]
-
-    @staticmethod
-    def get_sdk_version() -> str:
-        return SDK_VERSION
-
-    def open(self, py_init: InitParameters | None = None) -> ERROR_CODE:
-        init = py_init or InitParameters()
+    def open(self, init: InitParameters) -> tuple[ERROR_CODE, int, tuple[int, int], bool]:
         device = (
             _DEVICES.get(init._serial) if init._serial is not None else next(iter(_DEVICES.values()), None)
         )
         if device is None or not device.plugged or device.refuse_open:
-            return ERROR_CODE.CAMERA_NOT_DETECTED
+            return ERROR_CODE.CAMERA_NOT_DETECTED, 0, (0, 0), False
         if device.in_use:
-            return ERROR_CODE.CAMERA_DETECTION_ISSUE
+            return ERROR_CODE.CAMERA_DETECTION_ISSUE, 0, (0, 0), False
         if device.open_error is not None:
             # The SDK claimed the device before the setup failed; it stays claimed until close().
-            self._device = device
+            self.device = device
             device.in_use = True
-            return device.open_error
+            return device.open_error, 0, (0, 0), False
         size, rates = _MODES.get(init.camera_resolution, _MODES[RESOLUTION.HD720])
         fps = init.camera_fps if init.camera_fps in rates else rates[min(1, len(rates) - 1)]
-        self._device, self._init, self._size, self._fps = device, init, size, fps
+        self.device, self.init, self.size, self.fps = device, init, size, fps
         device.in_use = True
         device.opened_with = init
-        self._next_frame = time.monotonic()
-        return ERROR_CODE.SUCCESS
-
-    def is_opened(self) -> bool:
-        return self._device is not None
+        return ERROR_CODE.SUCCESS, fps, size, device.clock is not None
 
     def close(self) -> None:
-        if self._device is not None:
-            self._device.in_use = False
-        self._device = None
-        self._recording = None
+        if self.device is not None:
+            self.device.in_use = False
+        self.device = None
+        self.recording = None
 
-    def _require(self) -> FakeZedDevice:
-        if self._device is None:
+    def require(self) -> FakeZedDevice:
+        if self.device is None:
             raise RuntimeError("camera not opened")
-        return self._device
+        return self.device
 
-    def grab(self, py_runtime: RuntimeParameters | None = None) -> ERROR_CODE:
-        device = self._device
+    def wait_delivery(self) -> bool:
+        """Stepped devices: wait (GIL released) for the test to deliver a frame; False if closed meanwhile."""
+        device = self.device
         if device is None:
-            return ERROR_CODE.CAMERA_NOT_INITIALIZED
-        if device.clock is not None:
-            # Stepped: wait for the test to deliver a frame.
-            with device._step:
-                device.grabs_waiting += 1
-                try:
-                    while device._deliverable <= 0:
-                        device._step.wait(timeout=0.01)
-                        if self._device is None:
-                            return ERROR_CODE.CAMERA_NOT_INITIALIZED
-                finally:
-                    device.grabs_waiting -= 1
-                device._deliverable -= 1
-        else:
-            # Pace to the frame rate, as the SDK does (grab waits for the next frame).
-            period = 1.0 / self._fps
-            now = time.monotonic()
-            if self._next_frame > now:
-                time.sleep(self._next_frame - now)
-            self._next_frame = max(self._next_frame + period, time.monotonic())
+            return False
+        with device._step:
+            device.grabs_waiting += 1
+            try:
+                while device._deliverable <= 0:
+                    device._step.wait(timeout=0.01)
+                    if self.device is None:
+                        return False
+            finally:
+                device.grabs_waiting -= 1
+            device._deliverable -= 1
+        return True
+
+    def now_ns(self) -> int:
+        device = self.device
+        return device.clock() if device is not None and device.clock is not None else time.time_ns()
+
+    def outcome(self, stepped_wait: bool) -> tuple[ERROR_CODE, _Frame | None, float, float]:
+        """One grab's result once its frame period has passed: (code, the new frame or None, seconds the grab
+        computes, seconds it blocks more: a rebooting camera without async recovery)."""
+        device = self.device
+        if device is None:
+            return ERROR_CODE.CAMERA_NOT_INITIALIZED, None, 0.0, 0.0
+        if stepped_wait and device.clock is not None and not self.wait_delivery():
+            return ERROR_CODE.CAMERA_NOT_INITIALIZED, None, 0.0, 0.0
         while not device._running.wait(timeout=0.01):
-            if self._device is None:
-                return ERROR_CODE.CAMERA_NOT_INITIALIZED
+            if self.device is None:
+                return ERROR_CODE.CAMERA_NOT_INITIALIZED, None, 0.0, 0.0
         if device._raise > 0:
             device._raise -= 1
             raise RuntimeError(f"fake ZED {device.serial}: grab raised (fault switch)")
         if not device.plugged:
-            return ERROR_CODE.CAMERA_NOT_DETECTED
+            return ERROR_CODE.CAMERA_NOT_DETECTED, None, 0.0, 0.0
         if device._drop > 0:
             device._drop -= 1
-            return ERROR_CODE.FAILURE
-        # IMAGE time: when the frame was taken off the USB stream, latency_s after its exposure.
-        self._image_ns = device.clock() if device.clock is not None else time.time_ns()
-        device.exposure_ns = self._image_ns - int(device.latency_s * 1e9)
-        device.grabs += 1
-        if self._recording is not None:
-            self._recorded += 1
-            with self._recording.open("a") as f:
-                f.write(f"frame {self._recorded} {self._image_ns}\n")
+            return ERROR_CODE.FAILURE, None, 0.0, 0.0
+        assert self.init is not None
+        code, bgra, block_s = ERROR_CODE.SUCCESS, BGRA, 0.0
         if device._warn:
-            return device._warn.pop()
+            code = device._warn.pop()
+            if code is ERROR_CODE.CAMERA_REBOOTING:
+                if self.init.async_grab_camera_recovery:
+                    return code, None, 0.0, 0.0  # no new frame: the last one stays in the buffers
+                # Without async recovery the grab blocks through the reboot and returns the next frame.
+                block_s = (len(device._warn) + 1) / max(self.fps, 1)
+                device._warn.clear()
+                code = ERROR_CODE.SUCCESS
+            elif code is ERROR_CODE.CORRUPTED_FRAME:
+                if not self.init.enable_image_validity_check:
+                    code = ERROR_CODE.SUCCESS  # not checked: the bad frame is handed out as good
+                bgra = CORRUPTED_BGRA
+        # IMAGE time: when the frame was taken off the USB stream, latency_s after its exposure.
+        image_ns = self.now_ns()
+        device.exposure_ns = image_ns - int(device.latency_s * 1e9)
+        device.grabs += 1
+        if self.recording is not None:
+            self.recorded += 1
+            with self.recording.open("a") as f:
+                f.write(f"frame {self.recorded} {image_ns}\n")
+        depth = device.wall_depth_m * _UNIT_PER_METRE[self.init.coordinate_units]
+        return code, _Frame(image_ns, bgra, depth), device.compute_s, block_s
+
+    def information(self, resizer: Resolution | None) -> CameraInformation:
+        device = self.require()
+        size = _out_size(self.size, resizer)
+        left = _left_params(size)
+        calib = CalibrationParameters(left_cam=left, right_cam=dataclasses.replace(left))
+        config = CameraConfiguration(
+            resolution=Resolution(*size),
+            fps=float(self.fps),
+            calibration_parameters=calib,
+            calibration_parameters_raw=calib,
+        )
+        return CameraInformation(
+            serial_number=device.serial, camera_model=device.model, camera_configuration=config
+        )
+
+    def init_parameters(self) -> InitParameters:
+        assert self.init is not None
+        return self.init
+
+    def enable_recording(self, record: RecordingParameters) -> ERROR_CODE:
+        self.require()
+        path = Path(record.video_filename)
+        if not path.parent.is_dir():
+            return ERROR_CODE.SVO_RECORDING_ERROR
+        path.write_text(f"fake SVO {record.compression_mode.name}\n")
+        self.recording = path
+        self.recorded = 0
         return ERROR_CODE.SUCCESS
 
-    def _out_size(self, resolution: Resolution | None) -> tuple[int, int]:
-        if resolution is None or resolution.width == 0 or resolution.height == 0:
-            return self._size
-        return resolution.width, resolution.height
+    def disable_recording(self) -> None:
+        self.recording = None
+
+
+def _out_size(size: tuple[int, int], resolution: Resolution | None) -> tuple[int, int]:
+    if resolution is None or resolution.width == 0 or resolution.height == 0:
+        return size
+    return resolution.width, resolution.height
+
+
+class Camera:
+    def __init__(self) -> None:
+        hub = _remote_hub()
+        self._side: _DeviceSide | None = _DeviceSide() if hub is None else None
+        self._conn: Connection | None = None  # to the hub, in a child process
+        self._opened = False
+        self._size = (0, 0)
+        self._fps = 0
+        self._stepped = False
+        self._next_frame = 0.0
+        self._frame: _Frame | None = None
+
+    def _call(self, method: str, *args: Any) -> Any:
+        """A device-side call: here, or in the hub for a camera made in a child process."""
+        if self._side is not None:
+            return getattr(self._side, method)(*args)
+        if self._conn is None:
+            self._conn = _hub_connect()
+        return _hub_call(self._conn, method, *args)
+
+    @staticmethod
+    def get_device_list() -> list[DeviceProperties]:
+        return _device_list() if _remote_hub() is None else _hub_call(None, "devices")
+
+    @staticmethod
+    def get_sdk_version() -> str:
+        return _version()
+
+    def open(self, py_init: InitParameters | None = None) -> ERROR_CODE:
+        init = py_init or InitParameters()
+        err, fps, size, stepped = self._call("open", init)
+        if err is ERROR_CODE.SUCCESS:
+            self._opened, self._fps, self._size, self._stepped = True, fps, size, stepped
+            self._next_frame = time.monotonic()
+        return err
+
+    def is_opened(self) -> bool:
+        return self._opened
+
+    def close(self) -> None:
+        self._opened = False
+        self._fps = 0
+        self._call("close")
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def grab(self, py_runtime: RuntimeParameters | None = None) -> ERROR_CODE:
+        if not self._opened or self._fps <= 0:
+            return ERROR_CODE.CAMERA_NOT_INITIALIZED
+        if not self._stepped:
+            # Pace to the frame rate, as the SDK does (grab waits for the next frame): with the GIL held
+            # before 5.0.2.
+            period = 1.0 / self._fps
+            _sdk_wait(self._next_frame - time.monotonic())
+            self._next_frame = max(self._next_frame + period, time.monotonic())
+        code, frame, compute_s, block_s = self._call("outcome", self._stepped)
+        if frame is not None:
+            _sdk_wait(block_s + compute_s)  # rectification and depth (and a reboot waited through)
+            self._frame = frame
+        return code
 
     def retrieve_image(
         self,
@@ -670,12 +917,13 @@ class Camera:
         type: MEM = MEM.CPU,  # noqa: A002
         resolution: Resolution | None = None,
     ) -> ERROR_CODE:
-        self._require()
+        if not self._opened:
+            raise RuntimeError("camera not opened")
         if view is not VIEW.LEFT:
             return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
-        w, h = self._out_size(resolution)
+        w, h = _out_size(self._size, resolution)
         image = np.empty((h, w, 4), dtype=np.uint8)
-        image[...] = BGRA
+        image[...] = self._frame.bgra if self._frame is not None else BGRA
         py_mat._data = image
         return ERROR_CODE.SUCCESS
 
@@ -686,14 +934,13 @@ class Camera:
         type: MEM = MEM.CPU,  # noqa: A002
         resolution: Resolution | None = None,
     ) -> ERROR_CODE:
-        device = self._require()
+        if not self._opened:
+            raise RuntimeError("camera not opened")
         if measure is not MEASURE.DEPTH:
             return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
-        assert self._init is not None
-        w, h = self._out_size(resolution)
-        depth = np.full(
-            (h, w), device.wall_depth_m * _UNIT_PER_METRE[self._init.coordinate_units], dtype=np.float32
-        )
+        w, h = _out_size(self._size, resolution)
+        value = self._frame.depth if self._frame is not None else 0.0
+        depth = np.full((h, w), value, dtype=np.float32)
         # The SDK's invalid values: NaN (occlusion), +inf (too far), -inf (too close).
         depth[0, 0] = np.nan
         depth[0, 1] = np.inf
@@ -703,41 +950,112 @@ class Camera:
 
     def get_timestamp(self, time_reference: TIME_REFERENCE) -> Timestamp:
         if time_reference is TIME_REFERENCE.IMAGE:
-            return Timestamp(self._image_ns)
-        device = self._device
-        return Timestamp(
-            device.clock() if device is not None and device.clock is not None else time.time_ns()
-        )
+            return Timestamp(self._frame.image_ns if self._frame is not None else 0)
+        return Timestamp(self._call("now_ns"))
 
     def get_camera_information(self, resizer: Resolution | None = None) -> CameraInformation:
-        device = self._require()
-        size = self._out_size(resizer)
-        left = _left_params(size)
-        right = dataclasses.replace(left)
-        calib = CalibrationParameters(left_cam=left, right_cam=right)
-        config = CameraConfiguration(
-            resolution=Resolution(*size),
-            fps=float(self._fps),
-            calibration_parameters=calib,
-            calibration_parameters_raw=calib,
-        )
-        return CameraInformation(
-            serial_number=device.serial, camera_model=device.model, camera_configuration=config
-        )
+        return self._call("information", resizer)
 
     def get_init_parameters(self) -> InitParameters:
-        assert self._init is not None
-        return self._init
+        return self._call("init_parameters")
 
     def enable_recording(self, record: RecordingParameters) -> ERROR_CODE:
-        self._require()
-        path = Path(record.video_filename)
-        if not path.parent.is_dir():
-            return ERROR_CODE.SVO_RECORDING_ERROR
-        path.write_text(f"fake SVO {record.compression_mode.name}\n")
-        self._recording = path
-        self._recorded = 0
-        return ERROR_CODE.SUCCESS
+        return self._call("enable_recording", record)
 
     def disable_recording(self) -> None:
-        self._recording = None
+        self._call("disable_recording")
+
+
+# The hub: this process's devices for cameras made in its child processes ----------------------------
+
+_HUB_ENV = "FAKE_PYZED_HUB"
+_hub_listener: Listener | None = None
+
+
+def _remote_hub() -> tuple[str, bytes] | None:
+    """(address, key) of the parent's hub when this is a child process of a process with fake devices."""
+    spec = os.environ.get(_HUB_ENV)
+    if not spec:
+        return None
+    pid, address, key = spec.split("|")
+    if int(pid) == os.getpid():
+        return None
+    return address, bytes.fromhex(key)
+
+
+def _start_hub() -> None:
+    global _hub_listener
+    if _hub_listener is not None:
+        return
+    folder = tempfile.mkdtemp(prefix="fake-pyzed-")
+    key = os.urandom(16)
+    address = os.path.join(folder, "hub")
+    _hub_listener = Listener(address, family="AF_UNIX", authkey=key)
+    threading.Thread(
+        target=_hub_accept, args=(_hub_listener, folder), name="fake-pyzed-hub", daemon=True
+    ).start()
+    os.environ[_HUB_ENV] = f"{os.getpid()}|{address}|{key.hex()}"
+
+
+def _hub_accept(listener: Listener, folder: str) -> None:
+    try:
+        while True:
+            try:
+                conn = listener.accept()
+            except OSError:
+                return
+            except Exception:  # noqa: BLE001 - a client that failed the handshake
+                continue
+            threading.Thread(
+                target=_hub_serve, args=(conn,), name="fake-pyzed-hub-client", daemon=True
+            ).start()
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _hub_serve(conn: Connection) -> None:
+    side = _DeviceSide()
+    try:
+        while True:
+            try:
+                method, args = conn.recv()
+            except (EOFError, OSError):
+                return
+            try:
+                if method == "version":
+                    result: Any = SDK_VERSION
+                elif method == "devices":
+                    result = _device_list()
+                else:
+                    result = getattr(side, method)(*args)
+                reply: tuple[str, Any] = ("ok", result)
+            except Exception as exc:  # noqa: BLE001 - raised again in the child
+                reply = ("raise", f"{type(exc).__name__}: {exc}")
+            try:
+                conn.send(reply)
+            except (EOFError, OSError):
+                return
+    finally:
+        side.close()  # the child is gone: its camera is closed, as the SDK's process exit closes it
+        conn.close()
+
+
+def _hub_connect() -> Connection:
+    hub = _remote_hub()
+    assert hub is not None
+    return Client(hub[0], family="AF_UNIX", authkey=hub[1])
+
+
+def _hub_call(conn: Connection | None, method: str, *args: Any) -> Any:
+    own = conn is None
+    if conn is None:
+        conn = _hub_connect()
+    try:
+        conn.send((method, args))
+        status, result = conn.recv()
+    finally:
+        if own:
+            conn.close()
+    if status == "raise":
+        raise RuntimeError(result)
+    return result
