@@ -360,3 +360,95 @@ def test_progress_shows_steps_eta_and_loss_then_a_summary(manifest, tmp_path, mo
     term.text = ""
     run_training(dataclasses.replace(cfg, out=str(tmp_path / "b"), progress=False))
     assert "[train]" not in term.text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["tiny", "twin"])  # epsilon with obs horizon 2; the clean chunk with 1
+def test_validation_logs_chunk_quality_beside_the_demos(manifest, tmp_path, caplog, name):
+    """Every validation logs the chunk-quality figures (metrics.jsonl, TensorBoard, the log line), each beside
+    the demos' value, which is computed here by hand from the recorded actions. Validation changes no step:
+    the losses are those of a run without it, and the action error is the same with or without the figures."""
+    import logging
+
+    from fp3.data.dataset import DatasetConfig, FP3Dataset, window_indices
+    from fp3.model import get_config
+    from fp3.training.chunk_quality import FIGURES, held_out_windows
+    from fp3.training.loop import run_training
+
+    mc = get_config(name)
+    kw = {
+        "model": name,
+        "steps": 2,
+        "threads": 1,
+        "val_every": 1,
+        "action_eval_every": 2,
+        "action_eval_items": 3,
+    }
+    cfg = small_config(manifest, tmp_path / "a", chunk_seeds=2, tensorboard=True, **kw)
+    with caplog.at_level(logging.INFO, logger="fp3.training.loop"):
+        r = run_training(cfg)
+    lines = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    logged = [x for x in lines if "val/loss" in x]
+    assert [x["step"] for x in logged] == [1, 2] == [v["step"] for v in r.val]
+    keys = {f"val/{f}{s}" for f in FIGURES for s in ("", "_demos")}
+    for v in logged:
+        assert keys <= set(v) and all(math.isfinite(v[k]) for k in keys)
+        assert (
+            v["val/chunk_jerk_mm"] > 0 and v["val/chunk_seed_spread_mm"] > 0 and v["val/chunk_pos_err_mm"] > 0
+        )
+    assert "val/action_pos_err_mm" not in logged[0] and "val/action_pos_err_mm" in logged[1]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "a" / "tensorboard"))
+    acc.Reload()
+    assert keys <= set(acc.Tags()["scalars"])
+    said = [m.getMessage() for m in caplog.records if m.getMessage().startswith("step 2: ")]
+    v = logged[1]
+    for f in FIGURES:
+        assert f"val/{f} {v[f'val/{f}']:.4g} (demos {v[f'val/{f}_demos']:.4g})" in said[0], said
+
+    # the demos' own figures, by hand: the recorded (raw) action windows of the same held-out windows
+    val = FP3Dataset(manifest, split="val", config=DatasetConfig(obs_horizon=mc.obs_horizon))
+    jerks, crossings = [], []
+    for i in held_out_windows(len(val), 3):
+        item = val[i]
+        _, act = window_indices(
+            item["step"], len(val.actions[item["episode"]]), obs_horizon=mc.obs_horizon, pred_horizon=16
+        )
+        a = val.actions[item["episode"]][act]
+        jerks.append(
+            np.mean([np.linalg.norm(a[t + 1, :3] - 2 * a[t, :3] + a[t - 1, :3]) for t in range(1, 15)])
+        )
+        crossings.append(sum((a[t, 9] >= 0.5) != (a[t - 1, 9] >= 0.5) for t in range(1, 16)))
+    assert v["val/chunk_jerk_mm_demos"] == pytest.approx(1000 * np.mean(jerks), rel=1e-4)
+    assert v["val/chunk_gripper_crossings_demos"] == pytest.approx(np.mean(crossings))
+    assert v["val/chunk_seed_spread_mm_demos"] == v["val/chunk_pos_err_mm_demos"] == 0.0
+
+    # without the figures: the same action error (it is seed 0 of theirs); without validation: the same losses
+    plain = run_training(small_config(manifest, tmp_path / "b", chunk_seeds=0, **kw))
+    assert plain.losses == r.losses
+    assert not any(k.startswith("val/chunk_") for k in plain.val[1])
+    assert {k: x for k, x in plain.val[1].items() if "action" in k} == {
+        k: x for k, x in r.val[1].items() if "action" in k
+    }
+    blind = run_training(small_config(manifest, tmp_path / "c", **{**kw, "val_every": 0}))
+    assert blind.losses == r.losses and not blind.val
+
+
+@pytest.mark.slow
+def test_a_run_saved_before_chunk_seeds_existed_resumes(manifest, tmp_path):
+    """``chunk_seeds`` (the chunk-quality noise seeds) came after runs that are still going: their saved config
+    lacks it, and it changes no step, so a resume takes them (and may set it)."""
+    from fp3.training.loop import run_training
+    from fp3.training.state import STATE_FILE, latest_checkpoint
+
+    cfg = small_config(manifest, tmp_path / "run", steps=2, save_every=1)
+    run_training(cfg, stop_after=1)
+    f = latest_checkpoint(tmp_path / "run") / STATE_FILE
+    state = torch.load(f, weights_only=True)
+    saved = json.loads(state["train_config"])
+    del saved["chunk_seeds"]
+    state["train_config"] = json.dumps(saved, sort_keys=True)
+    torch.save(state, f)
+    r = run_training(dataclasses.replace(cfg, resume=True, chunk_seeds=2))
+    assert r.step == 2 and len(r.losses) == 1

@@ -9,6 +9,8 @@ Modules (import what you need; only :mod:`fp3.training.config` is light, the res
 - :mod:`fp3.training.lora`: LoRA through peft (r 32, alpha 16, Gaussian init), content hashes, merging.
 - :mod:`fp3.training.state`: atomic checkpoints and resume.
 - :mod:`fp3.training.loop`: :func:`run_training`, the loop (DDP/FSDP under torchrun).
+- :mod:`fp3.training.chunk_quality`: the chunk-quality figures (jerk, spread across noise seeds, errors over
+  the executed steps, gripper crossings) beside the demos', at every validation and for saved checkpoints.
 - :mod:`fp3.training.synthetic`: small processed episodes for tests and benchmarks.
 
 See docs/training.md.

@@ -138,7 +138,11 @@ class TrainConfig:
     action_eval_every: int = 25000
     """action-prediction error on held-out episodes every this many steps (0: never)"""
     action_eval_items: int = 16
-    """held-out windows sampled (DDIM) for the action-prediction error"""
+    """held-out windows sampled (DDIM) for the action-prediction error and the chunk quality"""
+    chunk_seeds: int = 3
+    """noise seeds sampled per held-out window for the chunk-quality figures at every validation (jerk, spread
+    across seeds, position / rotation error, gripper crossings, each beside the demos'; docs/training.md);
+    the spread needs 2 or more; 0: none"""
     resume: bool = False
     """continue from the newest complete checkpoint in ``out`` (bit-for-bit on CPU at the same ``threads``)"""
     overwrite: bool = False
@@ -170,7 +174,14 @@ class TrainConfig:
             raise ValueError(f"save_every must be >= 1, got {self.save_every}")
         if self.resume and self.overwrite:
             raise ValueError("give --resume (continue the run in out) or --overwrite (replace it), not both")
-        for name in ("keep_last", "num_workers", "val_every", "val_batches", "action_eval_every"):
+        for name in (
+            "keep_last",
+            "num_workers",
+            "val_every",
+            "val_batches",
+            "action_eval_every",
+            "chunk_seeds",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.log_every < 1:
