@@ -210,6 +210,28 @@ def icp(
     point_to_plane: bool = True,
 ) -> FloatArray:
     """The rigid ``T`` (base frame) that open3d's ICP finds to move ``source`` onto ``target`` (both (N, 3)).
+    See :func:`icp_with_normals`, which also returns the target normals it used."""
+    return icp_with_normals(
+        source,
+        target,
+        target_normals=target_normals,
+        max_distance=max_distance,
+        iterations=iterations,
+        point_to_plane=point_to_plane,
+    )[0]
+
+
+def icp_with_normals(
+    source: FloatArray,
+    target: FloatArray,
+    *,
+    target_normals: FloatArray | None = None,
+    max_distance: float = 0.02,
+    iterations: int = 30,
+    point_to_plane: bool = True,
+) -> tuple[FloatArray, FloatArray | None]:
+    """(``T``, the (N, 3) target normals the fit used, None for point-to-point): open3d's ICP moving
+    ``source`` onto ``target`` (both (N, 3), base frame).
 
     Point-to-plane (``point_to_plane``, the default) uses ``target_normals`` where given (the robot model's
     mesh normals) and otherwise estimates them from the target's ``NORMAL_NEIGHBOURS`` nearest points (within
@@ -236,7 +258,8 @@ def icp(
     )
     criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iterations)
     result = reg.registration_icp(src, tgt, max_distance, np.eye(4), estimation, criteria)
-    return np.array(result.transformation, dtype=np.float64)
+    normals = np.asarray(tgt.normals, dtype=np.float64).copy() if plane else None
+    return np.array(result.transformation, dtype=np.float64), normals
 
 
 def cloud_agreement(
@@ -322,7 +345,8 @@ class ExtrinsicCheck:
             "board": "the board seen by both cameras: their poses of it differ by",
             "clouds": "wrist vs third-person cloud + robot model: ICP implies a wrist error of",
         }[self.name]
-        return f"{what} {self.translation_mm:.2f} mm / {self.rotation_deg:.3f} deg ({self.n} points)"
+        said = f"{what} {self.translation_mm:.2f} mm / {self.rotation_deg:.3f} deg ({self.n} points)"
+        return f"{said}; {self.note}" if self.note else said
 
 
 def _error_at_camera(C: FloatArray, role: CameraRole, T_parent_cam: FloatArray, T_base_flange: FloatArray):
@@ -375,6 +399,94 @@ def board_check(
     return ExtrinsicCheck("board", n, 1000.0 * dp, float(np.rad2deg(dr)))
 
 
+#: a motion that moves the matched points along their normals by less than this fraction of its size (RMS)
+#: is one the scene does not fix (see :func:`observable_motions`)
+MIN_INFORMATION = 0.04
+
+
+@dataclasses.dataclass(frozen=True)
+class Observability:
+    """Which small rigid motions of a cloud its point-to-plane fit can tell.
+
+    Attributes:
+        centre: (3,) the points' centroid, which the motions turn about.
+        scale: the RMS distance (m) of the points from ``centre``: a rotation of ``w`` rad is compared with a
+            translation of ``w * scale`` m, about the distance it moves a point.
+        information: (6,) per direction, the mean squared motion along the normals that a unit motion makes
+            (ascending: 0 for a motion the scene cannot see, 1 for one straight along every normal).
+        directions: (6, 6) the matching unit twists (columns: rotation * scale, then translation).
+        observable: (6,) bool: ``information >= MIN_INFORMATION``.
+    """
+
+    centre: FloatArray
+    scale: float
+    information: FloatArray
+    directions: FloatArray
+    observable: npt.NDArray[np.bool_]
+
+    def project(self, C: FloatArray, *, about: npt.ArrayLike | None = None) -> FloatArray:
+        """A small base-frame correction ``C`` (4x4) less its part in the directions the scene does not fix.
+
+        What is left depends on the point the motions are told about (a tilt about a camera above a plane
+        is a tilt about the plane's centre plus a slide along it): ``about`` (e.g. the camera's centre, so
+        that a camera's own turn stays a turn) or, by default, :attr:`centre`."""
+        from scipy.spatial.transform import Rotation
+
+        a = self.centre if about is None else np.asarray(about, dtype=np.float64)
+        x = np.concatenate(
+            [Rotation.from_matrix(C[:3, :3]).as_rotvec() * self.scale, C[:3, :3] @ a + C[:3, 3] - a]
+        )
+        null = self.directions[:, ~self.observable].copy()
+        if null.size:
+            # each direction's motion at ``a``: t_a = t_centre + w x (a - centre)
+            null[3:] += np.cross(null[:3].T / self.scale, a - self.centre).T
+            Q, _ = np.linalg.qr(null)
+            x = x - Q @ (Q.T @ x)
+        R = Rotation.from_rotvec(x[:3] / self.scale).as_matrix()
+        out = np.eye(4)
+        out[:3, :3], out[:3, 3] = R, a + x[3:] - R @ a
+        return out
+
+    def unobserved(self) -> list[str]:
+        """The motions the scene does not fix, in words (base frame), e.g. ``rotation about (0.00, 0.00,
+        1.00)``."""
+        words = []
+        for k in np.flatnonzero(~self.observable):
+            v = self.directions[:, k]
+            rot, tr = v[:3], v[3:]
+            kind, axis = (
+                ("rotation about", rot)
+                if np.linalg.norm(rot) >= np.linalg.norm(tr)
+                else ("translation along", tr)
+            )
+            axis = axis / np.linalg.norm(axis)
+            axis = np.round(axis * np.sign(axis[np.argmax(np.abs(axis))]), 2) + 0.0  # no "-0.00"
+            words.append(f"{kind} ({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f})")
+        return words
+
+
+def observable_motions(
+    points: npt.ArrayLike, normals: npt.ArrayLike, *, min_information: float = MIN_INFORMATION
+) -> Observability:
+    """Which motions a point-to-plane fit of ``points`` (each matched to a target point with unit
+    ``normals``) can tell (Gelfand et al., "Geometrically stable sampling for the ICP algorithm", 2003).
+
+    A motion (rotation ``w`` about the centroid ``c``, translation ``t``) changes point i's distance to its
+    plane by ``((p_i - c) x n_i) . w + n_i . t``; the eigenvectors of the mean outer product of those rows,
+    the rotation scaled by the points' RMS distance from ``c``, are the directions, their eigenvalues the
+    information. A plane fixes its height and its two tilts, nothing else: a turn about its normal or a slide
+    along it leaves every point on it, and ICP's answer there is whatever the clutter, the occlusion edges
+    and the normals' noise pull it to."""
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    n = np.asarray(normals, dtype=np.float64)[:, :3]
+    c = p.mean(axis=0)
+    r = p - c
+    scale = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+    A = np.concatenate([np.cross(r, n) / scale, n], axis=1)
+    info, V = np.linalg.eigh(A.T @ A / len(A))
+    return Observability(c, scale, info, V, info >= min_information)
+
+
 def clouds_check(
     wrist_xyz: npt.ArrayLike,
     reference_xyz: npt.ArrayLike,
@@ -385,28 +497,42 @@ def clouds_check(
     max_points: int = 30000,
     seed: int = 0,
 ) -> ExtrinsicCheck:
-    """The whole wrist cloud ICP-fitted to the reference (the third-person cloud and the robot model)."""
+    """The whole wrist cloud ICP-fitted to the reference (the third-person cloud and the robot model), as
+    the error at the wrist camera that the fit implies, in the directions the scene fixes only.
+
+    A scene that is mostly the table plane fixes the camera's height and tilt but not a turn about the
+    table's normal or a slide along it: there ICP's figure is no measurement (the true calibrations read
+    0.07-0.38 deg of yaw at 1280x720, all of it about the optical axis of a wrist camera looking down). The
+    correction is therefore projected onto the directions :func:`observable_motions` finds, and the note says
+    what was left to the board check."""
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(seed)
     src = np.asarray(wrist_xyz, dtype=np.float64)[:, :3]
     if len(src) > max_points:
         src = src[rng.choice(len(src), max_points, replace=False)]
     tgt = np.asarray(reference_xyz, dtype=np.float64)[:, :3]
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(tgt)
     d, _ = tree.query(src, distance_upper_bound=max_distance)
     n = int(np.isfinite(d).sum())
     if n < 100:
         return ExtrinsicCheck("clouds", n, float("nan"), float("nan"))
-    C = icp(src, tgt, max_distance=max_distance, iterations=40)
+    C, normals = icp_with_normals(src, tgt, max_distance=max_distance, iterations=40)
+    note = ""
+    if normals is not None:
+        moved = src @ C[:3, :3].T + C[:3, 3]
+        d, j = tree.query(moved, distance_upper_bound=max_distance)
+        ok = np.isfinite(d)
+        seen = observable_motions(moved[ok], normals[j[ok]])
+        C = seen.project(C, about=(T_base_flange @ T_flange_cam)[:3, 3])
+        if not seen.observable.all():
+            note = (
+                "the scene does not fix "
+                + ", ".join(seen.unobserved())
+                + " (base frame): left out here, the board check covers it"
+            )
     t, r = _error_at_camera(C, CameraRole.WRIST, T_flange_cam, T_base_flange)
-    return ExtrinsicCheck(
-        "clouds",
-        n,
-        t,
-        r,
-        note="a scene that is mostly the table plane lets ICP slide along it: the board check covers that",
-    )
+    return ExtrinsicCheck("clouds", n, t, r, note=note)
 
 
 @dataclasses.dataclass(frozen=True)

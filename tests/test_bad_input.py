@@ -382,6 +382,18 @@ def test_calibrate_run_refuses_bad_options_when_read(args, words, capsys):
     assert rc == 2 and words in one_error_line(err, "calibrate")
 
 
+def test_calibrate_verify_refuses_a_file_with_no_camera(tmp_path, capsys):
+    """A calibration file whose 'cameras' is empty has nothing to verify: one line naming it (was: a KeyError
+    traceback from `_verify_sim`, issue 26)."""
+    empty = tmp_path / "calibration.json"
+    empty.write_text(json.dumps({"format": "fp3-calibration/1", "cameras": {}}))
+    before = md5s(tmp_path)
+    rc, out, err = run_cli(capsys, "calibrate", "verify", "--robot", "sim", "--file", str(empty))
+    line = one_error_line(err, "calibrate verify")
+    assert rc == 1 and str(empty) in line and "no camera calibration" in line and "fp3 calibrate run" in line
+    assert "PASS" not in out and md5s(tmp_path) == before
+
+
 def test_calibration_is_kept_in_a_fallback_file_when_saving_fails(tmp_path, capsys, monkeypatch):
     import time
 

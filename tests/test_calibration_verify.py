@@ -222,6 +222,80 @@ def test_verify_passes_the_truth_and_fails_5mm_or_half_a_degree_on_either_camera
         assert fig.translation_mm > 3.0 or fig.rotation_deg > 0.35, verdicts[role].line()
 
 
+def _plane_seen_from_above(rng, n=8000):
+    """A table-like patch z = 0 under a camera 0.45 m above it, and the patch's normals."""
+    p = np.column_stack([rng.uniform(0.3, 0.7, n), rng.uniform(-0.2, 0.2, n), np.zeros(n)])
+    return p, np.tile([0.0, 0.0, 1.0], (n, 1)), np.array([0.5, 0.0, 0.45])
+
+
+def test_a_plane_fixes_its_height_and_tilts_only():
+    """Seen from above, a plane fixes the camera's height and its two tilts; a turn about the plane's normal
+    and the two slides along it move no point off it (issue 26: ICP's figure there was no measurement). A
+    corner of three planes fixes all six."""
+    from calibration.verify import observable_motions
+
+    rng = np.random.default_rng(0)
+    p, n, c = _plane_seen_from_above(rng)
+    seen = observable_motions(p, n)
+    assert seen.observable.sum() == 3 and seen.information[:3].max() < 1e-12
+    words = sorted(seen.unobserved())  # the two slides: any two axes across the plane's normal
+    assert words[0] == "rotation about (0.00, 0.00, 1.00)" and len(words) == 3, words
+    assert all(w.startswith("translation along (") and w.endswith(", 0.00)") for w in words[1:]), words
+    # a yaw and a slide are projected out, a tilt and a lift kept, whatever their sizes
+    yaw_slide = make_pose(Rotation.from_rotvec([0, 0, np.deg2rad(0.4)]).as_matrix(), [0.003, -0.002, 0.0])
+    yaw_slide[:3, 3] += c - yaw_slide[:3, :3] @ c  # turned about the camera's centre: still a yaw and a slide
+    kept = seen.project(yaw_slide)
+    np.testing.assert_allclose(kept, np.eye(4), atol=1e-9)
+    tilt_lift = make_pose(Rotation.from_rotvec([np.deg2rad(0.3), 0, 0]).as_matrix(), [0, 0, 0.002])
+    tilt_lift[:3, 3] += c - tilt_lift[:3, :3] @ c  # the camera turned about its own centre, and lifted
+    np.testing.assert_allclose(seen.project(tilt_lift, about=c), tilt_lift, atol=1e-9)
+    # told about the plane's centre, the same motion is a tilt there plus a slide, which goes
+    about_centre = seen.project(tilt_lift)
+    np.testing.assert_allclose(about_centre[:3, :3], tilt_lift[:3, :3], atol=1e-9)
+    assert abs(about_centre[1, 3] - tilt_lift[1, 3]) > 1e-3
+    corner = rng.uniform(0, 0.3, (6000, 3))
+    normals = np.zeros_like(corner)
+    for k in range(3):
+        corner[2000 * k : 2000 * (k + 1), k] = 0.0
+        normals[2000 * k : 2000 * (k + 1), k] = 1.0
+    assert observable_motions(corner, normals).observable.all()
+
+
+@pytest.mark.slow
+def test_the_clouds_figure_reads_the_true_wrist_calibration_as_true_at_720p(model):
+    """At verify's own 1280x720, the whole-cloud ICP read 0.16 and 0.38 deg on the true calibrations at the
+    first two board spots (issue 26: 0.18-0.23 deg against the 0.25 deg limit), all of it a turn about the
+    optical axis of a wrist camera looking down at the table, which the table cannot fix. Only the directions
+    the scene fixes are reported now, and the note names the rest."""
+    from calibration.board import BoardConfig
+    from calibration.procedure import start_above_board
+    from calibration.twin_board import TableBoard, TwinBoardConfig
+    from fp3.commands.calibrate import _board_spot
+    from robot.sim import Twin, TwinConfig
+
+    config = TwinConfig(width=1280, height=720)
+    with Twin(config) as bare:
+        spots = _board_spot(bare, BoardConfig())[:2]
+    for (x, y), board in spots:
+        placement = TableBoard(config=TwinBoardConfig(board=board), centre=(x, y))
+        with Twin(config, edit_spec=placement.edit) as twin:
+            mounts = twin.true_mounts()
+            with twin.env() as env:
+                target = start_above_board(
+                    mounts[CameraRole.WRIST].T_parent_cam,
+                    board_centre=[x, y, 0.0],
+                    K=twin.cameras[1].K,
+                    board=board,
+                )
+                move_to(env, target)
+                obs = env.observe()
+        report, _ = verify_observation(obs, model, stride=2, board=board)
+        clouds = report.clouds
+        assert clouds.rotation_deg < 0.05 and clouds.translation_mm < 0.5, ((x, y), clouds)
+        assert "rotation about (0.00, 0.00, 1.00)" in clouds.note, clouds.note
+        assert report.verdicts()[CameraRole.WRIST].passed
+
+
 def test_verdicts_say_why_a_camera_is_not_verified():
     from calibration.verify import ExtrinsicCheck, GripperAgreement, VerifyReport
 

@@ -539,15 +539,27 @@ def _fallback_path(serial: str):
 
 
 def _load_mounts(cmd: Verify, file: str, serials=None):
+    """The calibrated cameras' mounts; a file with nothing to verify is refused (CalibrationFileError)."""
+    from calibration.errors import CalibrationFileError
     from calibration.store import CalibrationStore
     from robot.types import CameraRole
 
     store = CalibrationStore.load(file)
+    if not store.entries:
+        raise CalibrationFileError(
+            f"{file}: the file holds no camera calibration (its 'cameras' is empty), so there is nothing to "
+            "verify; run `fp3 calibrate run --camera third_person` (and `--camera wrist`) first"
+        )
     for line in store.stale(max_age_s=cmd.max_age_hours * 3600):
         print(f"warning: {line}")
     roles = tuple(r for r in CameraRole if any(e.role is r for e in store.entries.values()))
     if serials is not None:
         roles = tuple(r for r in roles if r in serials)
+        if not roles:
+            raise CalibrationFileError(
+                f"{file}: none of its cameras ({', '.join(sorted(store.entries))}) has a role that the site "
+                "config names a camera for; nothing to verify"
+            )
     return store.mounts(roles, serials=serials, max_age_s=cmd.max_age_hours * 3600)
 
 
