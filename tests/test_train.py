@@ -270,6 +270,36 @@ def test_max_minutes_stops_with_a_checkpoint_that_resumes_to_the_same_run(manife
 
 
 @pytest.mark.slow
+def test_resume_knows_its_data_by_content_not_by_the_path_typed(manifest, tmp_path, monkeypatch):
+    """The same manifest named absolutely, or relatively from another folder, resumes; another manifest under
+    the same relative path is refused; the closing decay's length may change."""
+    import shutil
+
+    from fp3.training.errors import CheckpointStateError
+    from fp3.training.loop import run_training
+    from fp3.training.synthetic import write_synthetic_dataset
+
+    here = tmp_path / "here"
+    shutil.copytree(manifest.parent, here / "data")
+    monkeypatch.chdir(here)
+    optim = OptimConfig(lr=1e-3, warmup_steps=1, schedule="wsd", decay_steps=2)
+    cfg = small_config("data/" + manifest.name, tmp_path / "run", steps=6, optim=optim)
+    run_training(cfg, stop_after=2)
+    absolute = dataclasses.replace(cfg, manifest=str(here / "data" / manifest.name), resume=True)
+    assert run_training(absolute, stop_after=1).step == 3
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree(here / "data", elsewhere / "data")  # the same data, moved: still this run's
+    monkeypatch.chdir(elsewhere)
+    longer_decay = dataclasses.replace(cfg, resume=True, optim=dataclasses.replace(optim, decay_steps=3))
+    assert run_training(longer_decay, stop_after=1).step == 4
+    other = tmp_path / "other"
+    write_synthetic_dataset(other / "data", n_train=4, n_val=1, length=16, n_points=64, seed=7)
+    monkeypatch.chdir(other)  # "data/manifest.json" now names other data
+    with pytest.raises(CheckpointStateError, match="manifest"):
+        run_training(dataclasses.replace(cfg, resume=True))
+
+
+@pytest.mark.slow
 def test_resume_refuses_a_changed_config(manifest, tmp_path):
     from fp3.training.errors import CheckpointStateError
     from fp3.training.loop import run_training

@@ -27,6 +27,7 @@ from torch import nn
 
 from fp3.training import chunk_quality as cq
 from fp3.training import data as tdata
+from fp3.training import state as tstate
 from fp3.training.config import TrainConfig, accumulation_steps
 from fp3.training.distributed import DistContext, check_config_agreement, shard_fsdp
 from fp3.training.errors import ActionRangeError, CheckpointStateError, NonFiniteLossError, TrainingError
@@ -49,6 +50,17 @@ RESUME_MAY_CHANGE = (
     "chunk_seeds",
     "max_grad_norm_warn",
 )
+#: optimiser fields that may change when resuming: the closing decay's length changes nothing before it starts
+RESUME_MAY_CHANGE_OPTIM = ("decay_steps",)
+
+
+def _resume_identity(identity: dict[str, Any], *, manifest: str) -> dict[str, Any]:
+    """The part of a run's config that a resume must keep: ``identity`` less what may change, the manifest
+    given as ``manifest`` (its data's digest, or its resolved path for a state saved before digests)."""
+    kept = {k: v for k, v in identity.items() if k not in RESUME_MAY_CHANGE}
+    kept["optim"] = {k: v for k, v in kept.get("optim", {}).items() if k not in RESUME_MAY_CHANGE_OPTIM}
+    kept["manifest"] = manifest
+    return kept
 
 
 @dataclasses.dataclass
@@ -231,6 +243,8 @@ class _Run:
     t_window: float = 0.0
     """start of the window the samples/s figure is measured over (reset at each train log)"""
     n_window: int = 0
+    data_sha256: str = ""
+    """the training data's digest (``fp3.training.state.data_digest``), saved with each checkpoint"""
 
 
 def _run(
@@ -310,6 +324,7 @@ def _set_up(
         sampler=sampler,
         collate=collate,
         params=[p for p in wrapped.parameters() if p.requires_grad],
+        data_sha256=tstate.data_digest(cfg.manifest) if ctx.is_main else "",
         logger=_Logger(cfg, out, ctx.is_main, start_step),
         bar=Progress(
             label="finetune" if cfg.lora else "train",
@@ -463,8 +478,15 @@ def _resume_weights(cfg: TrainConfig, ctx: DistContext, out: Path, model: nn.Mod
         log.info("--resume: no checkpoint in %s yet; starting at step 0", out)
         return None, None
     resume_state = tstate.load_training_state(last)
-    saved = {k: v for k, v in json.loads(resume_state["train_config"]).items() if k not in RESUME_MAY_CHANGE}
-    now = {k: v for k, v in json.loads(json.dumps(cfg.identity())).items() if k not in RESUME_MAY_CHANGE}
+    saved_identity = json.loads(resume_state["train_config"])
+    if "data_sha256" in resume_state:
+        saved_manifest = f"data sha256 {resume_state['data_sha256']}"
+        now_manifest = f"data sha256 {tstate.data_digest(cfg.manifest)}"
+    else:  # saved before digests: the same file, however it is named
+        saved_manifest = str(Path(saved_identity.get("manifest", "")).resolve())
+        now_manifest = str(Path(cfg.manifest).resolve())
+    saved = _resume_identity(saved_identity, manifest=saved_manifest)
+    now = _resume_identity(json.loads(json.dumps(cfg.identity())), manifest=now_manifest)
     if saved != now:
         raise CheckpointStateError(
             f"{last}: resuming with a different config ({tstate.describe_mismatch(saved, now)})"
@@ -717,6 +739,7 @@ def _checkpoint(run: _Run, done: int) -> Path:
         lora_meta=run.lora_meta,
         device=run.device,
         perception=run.train_ds.perception,
+        data_sha256=run.data_sha256,
     )
 
 
@@ -802,11 +825,13 @@ def save_training_checkpoint(
     lora_meta: Any,
     device: torch.device,
     perception: dict[str, Any] | None = None,
+    data_sha256: str = "",
 ) -> Path:
     """Write the checkpoint of ``step`` atomically (rank 0 writes; every rank gathers state and its RNG).
 
     ``perception``: the point-cloud settings the training data was converted with, kept in ``extra.json`` so
-    that ``fp3 run`` / ``fp3 eval`` make the robot's clouds the same way."""
+    that ``fp3 run`` / ``fp3 eval`` make the robot's clouds the same way. ``data_sha256``: the training
+    data's digest, which a resume compares (none: the resume compares the manifest's resolved path)."""
     from safetensors.torch import save_file
 
     from fp3.model.checkpoint import save_checkpoint
@@ -838,6 +863,7 @@ def save_training_checkpoint(
                 "rng": rngs,
                 "world_size": ctx.world_size,
                 "train_config": json.dumps(cfg.identity(), sort_keys=True),
+                **({"data_sha256": data_sha256} if data_sha256 else {}),
                 "sampler": {"step": step, "seed": cfg.seed, "global_batch": cfg.global_batch},
             },
             tmp / tstate.STATE_FILE,

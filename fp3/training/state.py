@@ -16,6 +16,7 @@ any moment leaves the previous checkpoint whole, and a half-written one is never
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
@@ -28,6 +29,24 @@ import numpy as np
 import torch
 
 from fp3.training.errors import CheckpointStateError
+
+
+def data_digest(manifest: str | os.PathLike) -> str:
+    """SHA-256 of what a run trains on, whatever its files are called: for each manifest entry in order, its
+    split, its instruction and its proprio and actions. A resume compares it, so the same data named by
+    another path (absolute, relative, moved, or collected again under new timestamps) resumes, and other data
+    under the same path does not."""
+    from fp3.data.processed import ProcessedFile, read_manifest
+
+    h = hashlib.sha256()
+    for entry in read_manifest(manifest):
+        h.update(json.dumps([entry.train, entry.lang]).encode())
+        with ProcessedFile(entry.path) as f:
+            for key, array in sorted(f.low_dim().items()):
+                h.update(key.encode())
+                h.update(np.ascontiguousarray(array, np.float64).tobytes())
+    return h.hexdigest()
+
 
 STATE_FILE = "training_state.pt"
 EMA_FILE = "ema.safetensors"
