@@ -1,4 +1,5 @@
-"""Benchmark of the Franka driver's per-tick cost on the workstation, against the fake Polymetis servers.
+"""Benchmark of the hardware drivers' per-tick cost on the workstation: the Franka driver against the fake
+Polymetis servers, then the 15 Hz loop with both ZEDs capturing at 60 fps through the fake pyzed.
 
 The fake client does what fairo's does per joint update (``update_current_policy``: ``torch.jit.script`` of a new
 parameter container, ``torch.jit.save``, the chunks streamed to ``UpdateController``), so the TorchScript cost is
@@ -13,12 +14,26 @@ to ``thread client``; the process's CPU time per tick (all threads, the fake ser
 own work, which the scheduler of a loaded machine does not inflate); the sender thread's time per update (controller check, update, gripper; ms); the client's
 scripting per update; the IK per tick.
 
-Run: python bench/hardware.py [--ticks 150] [--rounds 5]
+The camera table: the 15 Hz loop (read the state, read both cameras, send the target; the Franka driver's default,
+``thread once``) with two ZEDs at HD720 and 60 fps. The fake pyzed's grab holds the GIL for the frame period and
+the depth computation, as pyzed before 5.0.2 does (``sl.pyx`` has no ``with nogil`` before 5.0.2), and releases
+it from 5.0.2. Rows: ``no cameras`` (the baseline), ``4.0.8 threads`` (both cameras grabbed by threads of the
+loop's process: what the driver did before issue 26), ``4.0.8 processes`` (the default for pyzed 4.x: each camera
+grabbed in a child process, frames through shared memory) and ``5.4.0 threads`` (the default from 5.0.2).
+Columns: the tick (state + both reads + command) p50 / p99 and the p99's ratio to the baseline; the two reads
+per tick; each camera's achieved frame rate; the age of the frames read (exposure to read, p50). The fake
+devices are ``copy_to_child``: a capture process grabs its own copy, with no call per grab to the fake's hub in
+the loop's process (a cost the real SDK does not have). The fake's retrieve copies each frame into the SDK's
+buffers as the SDK's GPU-to-host copy does; the driver's conversion (BGRA to RGB, depth clean-up) is real.
+``--burn N`` runs N CPU-bound processes beside it (a loaded machine); the last line is the headline.
+
+Run: python bench/hardware.py [--ticks 150] [--rounds 5] [--only franka|cameras] [--burn N]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -137,6 +152,89 @@ def run(mode: str, ticks: int) -> dict[str, float]:
     }
 
 
+CAMERA_MODES = {  # name: (the fake pyzed's version, ZedConfig.capture), None: no cameras
+    "no cameras": None,
+    "4.0.8 threads": ("4.0.8", "thread"),
+    "4.0.8 processes (default)": ("4.0.8", "auto"),
+    "5.4.0 threads (default)": ("5.4.0", "auto"),
+}
+CAMERA_BASELINE = "no cameras"
+
+
+def run_cameras(mode: str, ticks: int) -> dict:
+    """The 15 Hz loop for ``ticks`` ticks: state, both cameras' newest frames, the target."""
+    from fakes import polymetis as fake
+    from fakes import pyzed as fake_pyzed
+    from fakes.pyzed import sl as fake_sl
+
+    from robot import Action, CameraRole
+    from robot.franka import FrankaConfig, FrankaRobot
+    from robot.zed import ZedCamera, ZedConfig
+
+    fake.reset()
+    sys.modules["polymetis"] = fake
+    fake.register(fake.FakeRobotServer())
+    fake.register(fake.FakeGripperServer())
+    fake_sl.reset()
+    sys.modules["pyzed"], sys.modules["pyzed.sl"] = fake_pyzed, fake_sl
+    spec = CAMERA_MODES[mode]
+    cameras = []
+    if spec is not None:
+        fake_sl.SDK_VERSION, capture = spec
+        config = ZedConfig(resolution="HD720", fps=60, capture=capture, open_timeout_s=30.0)
+        for serial, role in ((60000001, CameraRole.THIRD_PERSON), (60000002, CameraRole.WRIST)):
+            fake_sl.add_device(serial, copy_to_child=True)
+            cameras.append(ZedCamera(str(serial), role, config))
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1"))
+    tick, reads, ages = [], [], []
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(robot)
+        for cam in cameras:
+            stack.enter_context(cam)
+        period = 1 / 15
+        start = robot.state().T_base_flange.copy()
+        counts0 = [cam.frames_captured for cam in cameras]
+        t_start = time.perf_counter()
+        next_tick = t_start
+        for k in range(ticks):
+            target = start.copy()
+            target[:3, 3] += 0.04 * np.array([np.cos(k / 15) - 1, np.sin(k / 15), 0.0])
+            t0 = time.perf_counter()
+            robot.state()
+            t1 = time.perf_counter()
+            frames = [cam.read() for cam in cameras]
+            t2 = time.perf_counter()
+            robot.command(Action(T_base_flange=target, gripper_position=0.0))
+            t3 = time.perf_counter()
+            tick.append(t3 - t0)
+            reads.append(t2 - t1)
+            ages += [f.age_ns / 1e9 for f in frames]
+            next_tick += period
+            time.sleep(max(0.0, next_tick - time.perf_counter()))
+        elapsed = time.perf_counter() - t_start
+        fps = [(cam.frames_captured - n0) / elapsed for cam, n0 in zip(cameras, counts0)]
+        robot.wait_sent()
+    fake_sl.reset()
+    warm = 5
+    return {"tick": tick[warm:], "read": reads[warm:], "age": ages[2 * warm :], "fps": fps}
+
+
+def _camera_summary(blocks: list[dict]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for key in ("tick", "read", "age"):
+        values = [v for b in blocks for v in b[key]]
+        for q in (50, 99):
+            out[f"{key}_p{q}"] = _p(values, q)
+    fps = [f for b in blocks for f in b["fps"]]
+    out["fps"] = float(np.mean(fps)) if fps else float("nan")
+    return out
+
+
+def _burn() -> None:
+    while True:
+        pass
+
+
 def _summary(blocks: list[dict]) -> dict[str, float]:
     joined = {key: [v for b in blocks for v in b[key]] for key in ("tick", "cpu", "sender", "script", "ik")}
     out = {f"{key}_p{q}": _p(values, q) for key, values in joined.items() for q in (50, 99)}
@@ -155,13 +253,36 @@ def main() -> None:
         help="the modes take turns in this many blocks, so that a change of the "
         "machine's load falls on every mode alike",
     )
+    parser.add_argument("--only", choices=("franka", "cameras"), default=None, help="run one table only")
+    parser.add_argument("--burn", type=int, default=0, help="CPU-bound processes to run beside the benchmark")
     args = parser.parse_args()
+    import multiprocessing
+
     import torch
 
     torch.set_num_threads(1)
-    load_before = os.getloadavg()
+    burners = [
+        multiprocessing.get_context("spawn").Process(target=_burn, daemon=True) for _ in range(args.burn)
+    ]
+    for b in burners:
+        b.start()
+    try:
+        load_before = os.getloadavg()
+        per_block = max(args.ticks // args.rounds, 10)
+        headline = ""
+        if args.only in (None, "franka"):
+            franka_table(args, per_block, load_before, torch.__version__)
+        if args.only in (None, "cameras"):
+            headline = camera_table(args, per_block)
+    finally:
+        for b in burners:
+            b.terminate()
+    if headline:
+        print(headline)
+
+
+def franka_table(args: argparse.Namespace, per_block: int, load_before: tuple, torch_version: str) -> None:
     blocks: dict[str, list[dict]] = {mode: [] for mode in MODES}
-    per_block = max(args.ticks // args.rounds, 10)
     for _ in range(args.rounds):
         for mode in MODES:
             blocks[mode].append(run(mode, per_block + 5))
@@ -185,8 +306,8 @@ def main() -> None:
             )
         )
     print(
-        f"torch {torch.__version__}, {os.cpu_count()} CPUs, {per_block * args.rounds} ticks per mode at 15 Hz "
-        f"(tick 66.7 ms) in {args.rounds} rounds; load "
+        f"torch {torch_version}, {os.cpu_count()} CPUs, {per_block * args.rounds} ticks per mode at 15 Hz "
+        f"(tick 66.7 ms) in {args.rounds} rounds; {args.burn} CPU burners; load "
         f"average {load_before[0]:.2f} before, {os.getloadavg()[0]:.2f} after"
     )
     print_table(
@@ -203,6 +324,56 @@ def main() -> None:
             "updates sent",
             "replaced",
         ),
+    )
+    print()
+
+
+def camera_table(args: argparse.Namespace, per_block: int) -> str:
+    """The 15 Hz loop with two ZEDs at 60 fps; returns the headline."""
+    load_before = os.getloadavg()
+    blocks: dict[str, list[dict]] = {mode: [] for mode in CAMERA_MODES}
+    for _ in range(args.rounds):
+        for mode in CAMERA_MODES:
+            blocks[mode].append(run_cameras(mode, per_block + 5))
+    results = {mode: _camera_summary(b) for mode, b in blocks.items()}
+    base = results[CAMERA_BASELINE]
+    rows = []
+    for mode, r in results.items():
+        cams = CAMERA_MODES[mode] is not None
+        rows.append(
+            (
+                mode,
+                f"{r['tick_p50']:.2f}",
+                f"{r['tick_p99']:.2f}",
+                f"{r['tick_p50'] / base['tick_p50']:.2f} / {r['tick_p99'] / base['tick_p99']:.2f}",
+                f"{r['read_p50']:.2f} / {r['read_p99']:.2f}" if cams else "-",
+                f"{r['fps']:.1f}" if cams else "-",
+                f"{r['age_p50']:.0f}" if cams else "-",
+            )
+        )
+    print(
+        f"15 Hz loop (state, 2 camera reads, command) with two fake ZEDs at HD720 / 60 fps, "
+        f"{per_block * args.rounds} ticks per mode in {args.rounds} rounds; {os.cpu_count()} CPUs, {args.burn} CPU "
+        f"burners; load average {load_before[0]:.2f} before, {os.getloadavg()[0]:.2f} after"
+    )
+    print_table(
+        rows,
+        (
+            "pyzed, capture",
+            "tick p50 ms",
+            "tick p99 ms",
+            f"p50 / p99 vs {CAMERA_BASELINE}",
+            "2 reads p50 / p99 ms",
+            "fps per camera",
+            "frame age p50 ms",
+        ),
+    )
+    d, t, b = results["4.0.8 processes (default)"], results["4.0.8 threads"], base
+    return (
+        f"headline: 15 Hz loop, two ZEDs at 60 fps through pyzed 4.0.8's GIL-holding grab: tick p99 "
+        f"{d['tick_p99']:.1f} ms with the default (capture processes), {t['tick_p99']:.1f} ms with capture threads, "
+        f"{b['tick_p99']:.1f} ms without cameras (p50 {d['tick_p50']:.1f} / {t['tick_p50']:.1f} / "
+        f"{b['tick_p50']:.1f} ms)"
     )
 
 

@@ -565,6 +565,9 @@ class FakeZedDevice:
         compute_s: how long a grab computes (rectification, depth) once its frame is there; with the GIL held
             before SDK 5.0.2, as the frame wait.
         clock: None (paced on the wall clock) or a ``FakeClock``: stepped by :meth:`deliver`, dated by it.
+        copy_to_child: a child process that opens this camera works on a copy of the device made then, with no
+            call to the hub per grab (for benchmarks: the hub's calls cost the parent time the real SDK does not);
+            fault switches, counters and ``in_use`` then stay the parent's and do not reach the copy.
         grabs: grabs that returned a new frame so far; ``exposure_ns``: the true exposure time of the last one;
         ``opened_with``: the InitParameters of the last ``open``.
     """
@@ -578,8 +581,12 @@ class FakeZedDevice:
         latency_s: float = 0.01,
         compute_s: float = 0.002,
         clock: Any = None,
+        copy_to_child: bool = False,
     ) -> None:
+        if copy_to_child and clock is not None:
+            raise ValueError("a device copied to a child process is paced by the wall clock: no clock=")
         self.serial = int(serial)
+        self.copy_to_child = copy_to_child
         self.model = model
         self.wall_depth_m = wall_depth_m
         self.latency_s = latency_s
@@ -738,6 +745,19 @@ class _DeviceSide:
         self.device = None
         self.recording = None
 
+    def child_copy(self, serial: int | None) -> dict[str, Any] | None:
+        """The hub: what a child needs to make its own copy of a ``copy_to_child`` device, else None."""
+        device = _DEVICES.get(serial) if serial is not None else None
+        if device is None or not device.copy_to_child:
+            return None
+        return {
+            "serial": device.serial,
+            "model": device.model,
+            "wall_depth_m": device.wall_depth_m,
+            "latency_s": device.latency_s,
+            "compute_s": device.compute_s,
+        }
+
     def require(self) -> FakeZedDevice:
         if self.device is None:
             raise RuntimeError("camera not opened")
@@ -859,6 +879,7 @@ class Camera:
         self._stepped = False
         self._next_frame = 0.0
         self._frame: _Frame | None = None
+        self._templates: dict[tuple, np.ndarray] = {}
 
     def _call(self, method: str, *args: Any) -> Any:
         """A device-side call: here, or in the hub for a camera made in a child process."""
@@ -878,6 +899,14 @@ class Camera:
 
     def open(self, py_init: InitParameters | None = None) -> ERROR_CODE:
         init = py_init or InitParameters()
+        if self._side is None:
+            copy = self._call("child_copy", init._serial)
+            if copy is not None:  # this process works on its own copy of the device: no more hub calls
+                _DEVICES[copy["serial"]] = FakeZedDevice(**copy)
+                self._side = _DeviceSide()
+                if self._conn is not None:
+                    self._conn.close()
+                    self._conn = None
         err, fps, size, stepped = self._call("open", init)
         if err is ERROR_CODE.SUCCESS:
             self._opened, self._fps, self._size, self._stepped = True, fps, size, stepped
@@ -922,9 +951,8 @@ class Camera:
         if view is not VIEW.LEFT:
             return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
         w, h = _out_size(self._size, resolution)
-        image = np.empty((h, w, 4), dtype=np.uint8)
-        image[...] = self._frame.bgra if self._frame is not None else BGRA
-        py_mat._data = image
+        bgra = self._frame.bgra if self._frame is not None else BGRA
+        py_mat._data = self._copy_into(py_mat._data, ("image", w, h, bgra), (h, w, 4), np.uint8, bgra)
         return ERROR_CODE.SUCCESS
 
     def retrieve_measure(
@@ -940,13 +968,26 @@ class Camera:
             return ERROR_CODE.INVALID_FUNCTION_PARAMETERS
         w, h = _out_size(self._size, resolution)
         value = self._frame.depth if self._frame is not None else 0.0
-        depth = np.full((h, w), value, dtype=np.float32)
-        # The SDK's invalid values: NaN (occlusion), +inf (too far), -inf (too close).
-        depth[0, 0] = np.nan
-        depth[0, 1] = np.inf
-        depth[0, 2] = -np.inf
-        py_mat._data = depth
+        py_mat._data = self._copy_into(py_mat._data, ("depth", w, h, value), (h, w), np.float32, value)
         return ERROR_CODE.SUCCESS
+
+    def _copy_into(
+        self, buffer: np.ndarray | None, key: tuple, shape: tuple[int, ...], dtype: Any, value: Any
+    ) -> np.ndarray:
+        """The retrieved data, copied into the Mat's buffer when it fits (the SDK copies each frame from the
+        GPU into the Mat it was given, allocating only when the Mat does not match)."""
+        template = self._templates.get(key)
+        if template is None:
+            template = np.empty(shape, dtype)
+            template[...] = value
+            if dtype == np.float32:
+                # The SDK's invalid values: NaN (occlusion), +inf (too far), -inf (too close).
+                template[0, 0], template[0, 1], template[0, 2] = np.nan, np.inf, -np.inf
+            self._templates = {key: template, **{k: v for k, v in self._templates.items() if k[0] != key[0]}}
+        if buffer is None or buffer.shape != template.shape or buffer.dtype != template.dtype:
+            buffer = np.empty_like(template)
+        np.copyto(buffer, template)
+        return buffer
 
     def get_timestamp(self, time_reference: TIME_REFERENCE) -> Timestamp:
         if time_reference is TIME_REFERENCE.IMAGE:
