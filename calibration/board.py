@@ -41,19 +41,21 @@ class BoardConfig:
     legacy_pattern: bool = False
 
     def __post_init__(self) -> None:
+        # the messages name the options (--board.squares-x, ...) that the CLI's users type
         if self.squares_x < 3 or self.squares_y < 3:
             raise ConfigError(
-                f"board: squares_x and squares_y must be >= 3, got {self.squares_x}x{self.squares_y}"
+                f"--board.squares-x and --board.squares-y must be >= 3, got {self.squares_x} x {self.squares_y}"
             )
         if not 0 < self.marker_length < self.square_length:
             raise ConfigError(
-                f"board: need 0 < marker_length ({self.marker_length}) < square_length ({self.square_length}) metres"
+                f"need 0 < --board.marker-length ({self.marker_length}) < --board.square-length "
+                f"({self.square_length}), in metres"
             )
         import cv2
 
         if not hasattr(cv2.aruco, self.dictionary):
             raise ConfigError(
-                f"board.dictionary: {self.dictionary!r} is not an OpenCV predefined ArUco dictionary"
+                f"--board.dictionary: {self.dictionary!r} is not an OpenCV predefined ArUco dictionary"
             )
         n_markers = (self.squares_x * self.squares_y) // 2
         dict_size = (
@@ -61,7 +63,7 @@ class BoardConfig:
         )
         if dict_size is not None and n_markers > dict_size:
             raise ConfigError(
-                f"board: {n_markers} markers do not fit in {self.dictionary} ({dict_size} markers)"
+                f"--board.dictionary: {n_markers} markers do not fit in {self.dictionary} ({dict_size} markers)"
             )
 
     @property

@@ -101,12 +101,22 @@ def scale_refusal(
         return ""
     if abs(estimate.scale - 1.0) > max_error:
         return (
-            f"the board is printed at {estimate.scale:.1%} of its declared size: the depth camera measures "
+            f"{SCALE_REFUSAL_START} {estimate.scale:.1%} of its declared size: the depth camera measures "
             f"{estimate.square_mm(declared_square_m):.2f} mm squares, {declared_square_m * 1000:g} mm are "
-            f"declared (limit {max_error:.0%}). Reprint it at 100 % ('actual size'), or declare the printed "
+            f"declared (limit {max_error:.1%}). Reprint it at 100 % ('actual size'), or declare the printed "
             "size with --board.square-length and --board.marker-length"
         )
     return ""
+
+
+#: how :func:`scale_refusal`'s text starts (:func:`is_scale_refusal`)
+SCALE_REFUSAL_START = "the board is printed at"
+
+
+def is_scale_refusal(refusal: str) -> bool:
+    """Whether a result's refusal is the board's printed size (:func:`scale_refusal`): a fault of the print,
+    which no number of views can fix, unlike the solve's residuals."""
+    return refusal.startswith(SCALE_REFUSAL_START)
 
 
 def check_ruler(measured_mm: float, *, declared_square_m: float, max_error: float = MAX_SCALE_ERROR) -> str:
@@ -117,7 +127,7 @@ def check_ruler(measured_mm: float, *, declared_square_m: float, max_error: floa
     if abs(measured_mm / declared - 1.0) > max_error:
         return (
             f"a printed square measures {measured_mm:g} mm but {declared:g} mm are declared "
-            f"({measured_mm / declared:.1%}, limit {max_error:.0%}): reprint the board at 100 % ('actual "
+            f"({measured_mm / declared:.1%}, limit {max_error:.1%}): reprint the board at 100 % ('actual "
             "size'), or declare the printed size with --board.square-length and --board.marker-length"
         )
     return ""

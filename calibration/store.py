@@ -2,7 +2,7 @@
 
 Each entry holds the camera's pose in its parent frame (``T_base_cam`` for the third-person camera,
 ``T_flange_cam`` for the wrist camera; OpenCV camera axes; metres) as a 4x4 matrix and as DROID's 6 numbers
-(xyz + extrinsic Euler "xyz"), the residuals, the method, the number of views, the intrinsics it was solved
+(xyz + extrinsic Euler "xyz"; on load either one alone is the pose, and both must agree), the residuals, the method, the number of views, the intrinsics it was solved
 with, when it was made and how long it took. :meth:`CalibrationStore.mounts` turns the file into the
 ``robot.CameraMount`` objects that ``RobotEnv`` applies to every observation, and warns about entries older
 than ``max_age_s`` (DROID: one hour).
@@ -33,7 +33,13 @@ import numpy as np
 
 from calibration.errors import CalibrationFileError, CalibrationRejectedError
 from calibration.solve import HandEyeResult, Setup
-from robot.geometry import FloatArray, cartesian_position_from_pose, is_rotation
+from robot.geometry import (
+    FloatArray,
+    cartesian_position_from_pose,
+    is_rotation,
+    pose_error,
+    pose_from_cartesian_position,
+)
 from robot.mounts import CameraMount
 from robot.types import CameraRole
 
@@ -114,35 +120,49 @@ class CalibrationEntry:
 
     @classmethod
     def from_json(cls, serial: str, d: dict[str, Any], *, where: str) -> CalibrationEntry:
+        """The entry of camera ``serial`` from its JSON object; a field that is missing, of the wrong kind or
+        at odds with another raises :class:`CalibrationFileError` naming ``where``, the camera and the field.
+
+        The pose is in the file twice, as ``T_parent_cam`` and as DROID's 6-number ``pose``: either may be
+        given alone, and when both are they must agree (to 0.1 mm and 0.1 mrad), so an edit of one of them
+        is never silently overridden by the other."""
+        at = f"{where}: camera {serial!r}"
+        if not isinstance(d, dict):
+            raise CalibrationFileError(f"{at}: must be an object of fields (role, T_parent_cam, ...)")
+
         def field(name: str) -> Any:
             if name not in d:
-                raise CalibrationFileError(f"{where}: camera {serial!r} has no field {name!r}")
+                raise CalibrationFileError(f"{at} has no field {name!r}")
             return d[name]
+
+        def convert(name: str, fn, default: Any, what: str) -> Any:  # noqa: ANN001 - a converter
+            if name not in d:
+                return default
+            try:
+                return fn(d[name])
+            except (TypeError, ValueError, KeyError, IndexError, AttributeError):
+                raise CalibrationFileError(f"{at}: field {name!r} must be {what}, got {d[name]!r}") from None
 
         try:
             role = CameraRole(field("role"))
         except ValueError:
             raise CalibrationFileError(
-                f"{where}: camera {serial!r}: role {d['role']!r} is not one of {[r.value for r in CameraRole]}"
+                f"{at}: role {d['role']!r} is not one of {[r.value for r in CameraRole]}"
             ) from None
-        T = np.asarray(field("T_parent_cam"), dtype=np.float64)
-        if (
-            T.shape != (4, 4)
-            or not np.all(np.isfinite(T))
-            or not is_rotation(T[:3, :3], atol=1e-5)
-            or not np.allclose(T[3], [0, 0, 0, 1])
-        ):
-            raise CalibrationFileError(f"{where}: camera {serial!r}: T_parent_cam is not a 4x4 rigid pose")
-        K = np.asarray(d.get("K", np.eye(3)), dtype=np.float64)
+        parent = "flange" if role is CameraRole.WRIST else "base"
+        if "parent" in d and d["parent"] != parent:
+            raise CalibrationFileError(
+                f"{at}: field 'parent' is {d['parent']!r}, but a {role.value} camera's pose is in the "
+                f"{parent} frame (parent {parent!r}); fix 'parent' or 'role'"
+            )
+        T = _pose_from_fields(d, at)
+        K = convert("K", lambda v: np.asarray(v, dtype=np.float64), np.eye(3), "a 3x3 matrix")
         if K.shape != (3, 3):
-            raise CalibrationFileError(f"{where}: camera {serial!r}: K must be 3x3, got shape {K.shape}")
+            raise CalibrationFileError(f"{at}: K must be 3x3, got shape {K.shape}")
         try:
             timestamp = float(field("timestamp"))
         except (TypeError, ValueError):
-            raise CalibrationFileError(
-                f"{where}: camera {serial!r}: timestamp must be unix seconds"
-            ) from None
-        size = d.get("image_size", [0, 0])
+            raise CalibrationFileError(f"{at}: timestamp must be unix seconds") from None
         twin_pose = d.get("twin_pose")
         if twin_pose is not None:
             try:
@@ -150,28 +170,83 @@ class CalibrationEntry:
             except (TypeError, ValueError):
                 twin_pose = ()
             if len(twin_pose) != 6 or not all(math.isfinite(v) for v in twin_pose):
-                raise CalibrationFileError(
-                    f"{where}: camera {serial!r}: twin_pose must be 6 numbers (x y z m, Euler xyz rad)"
-                )
+                raise CalibrationFileError(f"{at}: twin_pose must be 6 numbers (x y z m, Euler xyz rad)")
+
+        def size(v: Any) -> tuple[int, int]:
+            w, h = (int(x) for x in v)
+            return w, h
+
+        def flag(v: Any) -> bool:
+            if not isinstance(v, bool):
+                raise TypeError
+            return v
+
+        def residuals(v: Any) -> dict[str, dict[str, float]]:
+            return {
+                str(k): {str(kk): float("nan") if vv is None else float(vv) for kk, vv in sub.items()}
+                for k, sub in v.items()
+            }
+
         return cls(
             serial=serial,
             role=role,
             T_parent_cam=T,
-            method=str(d.get("method", "unknown")),
-            n_views=int(d.get("n_views", 0)),
-            n_inliers=int(d.get("n_inliers", 0)),
-            residuals={
-                k: {kk: float("nan") if vv is None else float(vv) for kk, vv in v.items()}
-                for k, v in d.get("residuals", {}).items()
-            },
+            method=convert("method", str, "unknown", "text"),
+            n_views=convert("n_views", int, 0, "a whole number"),
+            n_inliers=convert("n_inliers", int, 0, "a whole number"),
+            residuals=convert("residuals", residuals, {}, "an object of objects of numbers"),
             K=K,
-            image_size=(int(size[0]), int(size[1])),
+            image_size=convert("image_size", size, (0, 0), "[width, height]"),
             timestamp=timestamp,
-            duration_s=float(d.get("duration_s", 0.0)),
-            forced=bool(d.get("forced", False)),
-            refusals=tuple(d.get("refusals", ())),
+            duration_s=convert("duration_s", float, 0.0, "a number of seconds"),
+            forced=convert("forced", flag, False, "true or false"),
+            refusals=convert("refusals", lambda v: tuple(str(x) for x in v), (), "a list of texts"),
             twin_pose=twin_pose,
         )
+
+
+#: how far apart a file's ``pose`` and ``T_parent_cam`` may be and still be one pose (m, rad): the 6 numbers
+#: as written round-trip to 1e-15; an edit smaller than this changes nothing a check could see
+POSE_AGREEMENT = (1e-4, 1e-4)
+
+
+def _pose_from_fields(d: dict[str, Any], at: str) -> FloatArray:
+    """The camera's pose from ``T_parent_cam`` and/or ``pose``; both given, they must agree."""
+    T = pose = None
+    if "T_parent_cam" in d:
+        try:
+            T = np.asarray(d["T_parent_cam"], dtype=np.float64)
+        except (TypeError, ValueError):
+            T = np.zeros(0)
+        if (
+            T.shape != (4, 4)
+            or not np.all(np.isfinite(T))
+            or not is_rotation(T[:3, :3], atol=1e-5)
+            or not np.allclose(T[3], [0, 0, 0, 1])
+        ):
+            raise CalibrationFileError(f"{at}: T_parent_cam is not a 4x4 rigid pose")
+    if "pose" in d:
+        try:
+            six = np.asarray(d["pose"], dtype=np.float64)
+        except (TypeError, ValueError):
+            six = np.zeros(0)
+        if six.shape != (6,) or not np.all(np.isfinite(six)):
+            raise CalibrationFileError(
+                f"{at}: pose must be 6 numbers (x y z in m, extrinsic Euler xyz in rad), got {d['pose']!r}"
+            )
+        pose = pose_from_cartesian_position(six)
+    if T is None and pose is None:
+        raise CalibrationFileError(f"{at} has no field 'T_parent_cam' (nor its 6-number 'pose')")
+    if T is not None and pose is not None:
+        dp, dr = pose_error(T, pose)
+        if dp > POSE_AGREEMENT[0] or dr > POSE_AGREEMENT[1]:
+            raise CalibrationFileError(
+                f"{at}: its 'pose' and 'T_parent_cam' are two different poses ({dp * 1000:.2f} mm, "
+                f"{math.degrees(dr):.3f} deg apart): the file holds the pose twice, so an edit must change "
+                f"both; or delete one of the two fields and the other is used (T_parent_cam as written "
+                f"is pose {np.round(cartesian_position_from_pose(T), 6).tolist()})"
+            )
+    return T if T is not None else pose
 
 
 def _finite(residuals: dict[str, dict[str, float]]) -> dict[str, dict[str, float | None]]:
@@ -180,6 +255,27 @@ def _finite(residuals: dict[str, dict[str, float]]) -> dict[str, dict[str, float
         k: {kk: (None if isinstance(vv, float) and not math.isfinite(vv) else vv) for kk, vv in v.items()}
         for k, v in residuals.items()
     }
+
+
+def _refusal_advice(result: HandEyeResult) -> str:
+    """The refusals and what fixes them: more or better views fix the solve's residuals and outliers, never
+    the board's printed size (its refusal says how: reprint it, or declare the printed size)."""
+    from calibration.scale import is_scale_refusal
+
+    size = [r for r in result.refusals if is_scale_refusal(r)]
+    views = [r for r in result.refusals if not is_scale_refusal(r)]
+    said = "; ".join([*views, *size])
+    if size and views:
+        return said + (
+            ". More or better views may fix the first; the board's size only a reprint or the declared "
+            "size fixes. Or --force saves it anyway (the file records that it was forced)"
+        )
+    if size:
+        return said + (
+            ". More views cannot fix this: the views are of a board of another size than declared. Or "
+            "--force saves it anyway (the file records that it was forced)"
+        )
+    return said + " (re-run with more or better views, or --force saves it anyway)"
 
 
 def entry_from_result(
@@ -197,9 +293,7 @@ def entry_from_result(
     outside the thresholds, unless ``force``."""
     if not result.accepted and not force:
         raise CalibrationRejectedError(
-            f"calibration of camera {serial} not saved: "
-            + "; ".join(result.refusals)
-            + " (re-run with more or better views, or force it)"
+            f"calibration of camera {serial} not saved: " + _refusal_advice(result)
         )
     role = CameraRole.THIRD_PERSON if result.setup is Setup.EYE_TO_HAND else CameraRole.WRIST
     return CalibrationEntry(

@@ -49,7 +49,9 @@ class TwinBoardConfig:
 
     def __post_init__(self) -> None:
         if not 0.5 <= self.print_scale <= 2.0:
-            raise ValueError(f"twin board print_scale must be within 0.5..2, got {self.print_scale}")
+            raise ValueError(
+                f"the twin board's print scale (--twin-print-scale) must be within 0.5..2, got {self.print_scale}"
+            )
 
     @property
     def printed_size(self) -> tuple[float, float]:

@@ -375,11 +375,46 @@ def test_calibrate_run_checks_its_file_before_moving(tmp_path, capsys):
         (("--method", "bogus"), "--method"),
         (("--views", "0"), "--views"),
         (("--settle-s", "-1"), "--settle-s"),
+        # issue 26: these named the field (print_scale), ran on (--start-distance -1, a NaN prior), or
+        # refused every result with "limit 0%" (--max-scale-error 0)
+        (("--twin-print-scale", "3"), "--twin-print-scale must be within 0.5..2"),
+        (("--max-scale-error", "0"), "--max-scale-error must be a fraction"),
+        (("--start-distance", "-1"), "--start-distance must be"),
+        (("--prior-pose", "0", "0", "0", "0", "0", "nan"), "--prior-pose must be finite"),
+        (("--width", "8"), "--width and --height must be within 16..4096"),
     ],
 )
 def test_calibrate_run_refuses_bad_options_when_read(args, words, capsys):
+    rc, out, err = run_cli(capsys, "calibrate", "run", "--robot", "sim", *args)
+    assert rc == 2 and words in one_error_line(err, "calibrate") and "views" not in out
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("--max-translation-mm", "-1"), "--max-translation-mm and --max-rotation-deg must be > 0"),
+        (("--width", "0"), "--width and --height must be within 16..4096"),
+        (("--max-age-hours", "-1"), "--max-age-hours must be >= 0"),
+    ],
+)
+def test_calibrate_verify_refuses_bad_options_by_their_names(args, words, tmp_path, capsys):
+    rc, out, err = run_cli(
+        capsys, "calibrate", "verify", "--robot", "sim", "--file", str(tmp_path / "none.json"), *args
+    )
+    assert rc == 2 and words in one_error_line(err, "calibrate verify") and "PASS" not in out
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("--board.squares-x", "1"), "--board.squares-x and --board.squares-y must be >= 3"),
+        (("--board.marker-length", "0.03"), "--board.marker-length (0.03) < --board.square-length"),
+    ],
+)
+def test_board_options_are_named_as_typed(args, words, capsys):
+    """tyro reports BoardConfig's own check in its box; the text names the options (was: squares_x ...)."""
     rc, _, err = run_cli(capsys, "calibrate", "run", "--robot", "sim", *args)
-    assert rc == 2 and words in one_error_line(err, "calibrate")
+    assert rc == 2 and words in " ".join(line.strip("│ ") for line in err.splitlines())
 
 
 def test_calibrate_verify_refuses_a_file_with_no_camera(tmp_path, capsys):

@@ -162,6 +162,35 @@ def test_many_corrupted_views_are_refused_with_a_reason_and_not_saved():
     assert forced.forced and forced.refusals == result.refusals
 
 
+def test_a_scale_refusal_does_not_ask_for_more_views():
+    """The board's printed size is a fault of the print: issue 26, its refusal ended "re-run with more or
+    better views", which no number of views fixes. The solve's own refusals still say so."""
+    import dataclasses
+
+    from calibration.scale import estimate_scale, scale_refusal
+
+    setup = Setup.EYE_IN_HAND
+    good = solve_hand_eye(_pairs(setup, _flange_poses(setup, 16), noise_px=0.2, seed=5), setup=setup, K=K)
+    assert good.accepted
+    size = scale_refusal(estimate_scale(np.full(50, 0.97)), declared_square_m=0.02)
+    assert size.startswith("the board is printed at 97.0%")
+    messages = {}
+    for name, refusals in {
+        "size": (size,),
+        "views": ("held-out translation RMS 6.0 mm > 5.0 mm",),
+        "both": ("held-out translation RMS 6.0 mm > 5.0 mm", size),
+    }.items():
+        with pytest.raises(CalibrationRejectedError) as info:
+            entry_from_result(
+                dataclasses.replace(good, refusals=refusals), serial="1", K=K, image_size=SIZE, duration_s=1.0
+            )
+        messages[name] = str(info.value)
+    assert "more or better views" not in messages["size"] and "More views cannot fix this" in messages["size"]
+    assert "Reprint it at 100 %" in messages["size"] and "--force" in messages["size"]
+    assert "re-run with more or better views" in messages["views"]
+    assert "More or better views may fix the first" in messages["both"] and "reprint" in messages["both"]
+
+
 def test_thresholds_refuse_an_inaccurate_calibration():
     setup = Setup.EYE_TO_HAND
     pairs = _pairs(setup, _flange_poses(setup, 16), noise_px=3.0, seed=4)

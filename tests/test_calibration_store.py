@@ -135,6 +135,80 @@ def test_malformed_files_name_the_file_and_the_field(tmp_path, content, match):
     assert str(path) in str(info.value)
 
 
+def _saved(tmp_path) -> tuple:
+    store = CalibrationStore()
+    store.put(_entry("22222222", CameraRole.THIRD_PERSON, T_BASE_THIRD))
+    path = store.save(tmp_path / "calibration.json")
+    return path, json.loads(path.read_text())
+
+
+def _write(path, data) -> None:
+    path.write_text(json.dumps(data))
+
+
+def test_an_edited_pose_is_never_ignored(tmp_path):
+    """The file holds the pose twice (T_parent_cam and DROID's 6 numbers). Issue 26: an edit of "pose" was
+    ignored on load (only T_parent_cam was read) and verify still passed. Now the two must agree, or the
+    file is refused naming both; either one alone is the pose."""
+    path, data = _saved(tmp_path)
+    cam = data["cameras"]["22222222"]
+    edited = list(cam["pose"])
+    edited[0] += 0.01  # 1 cm along x
+    cam["pose"] = edited
+    _write(path, data)
+    with pytest.raises(CalibrationFileError, match=r"'pose' and 'T_parent_cam' are two different poses") as e:
+        CalibrationStore.load(path)
+    assert str(path) in str(e.value) and "10.00 mm" in str(e.value) and "delete one" in str(e.value)
+    # the pose alone is the pose
+    del cam["T_parent_cam"]
+    _write(path, data)
+    T = CalibrationStore.load(path).entry(CameraRole.THIRD_PERSON).T_parent_cam
+    np.testing.assert_allclose(T[:3, 3], T_BASE_THIRD[:3, 3] + [0.01, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3], T_BASE_THIRD[:3, :3], atol=1e-12)
+    # T_parent_cam alone too, and the two as written agree (a save then a load changes nothing)
+    path, data = _saved(tmp_path)
+    del data["cameras"]["22222222"]["pose"]
+    _write(path, data)
+    np.testing.assert_allclose(
+        CalibrationStore.load(path).entry(CameraRole.THIRD_PERSON).T_parent_cam, T_BASE_THIRD
+    )
+    # an edit of the rotation only is seen as well
+    path, data = _saved(tmp_path)
+    data["cameras"]["22222222"]["pose"][5] += 0.01
+    _write(path, data)
+    with pytest.raises(CalibrationFileError, match="0.573 deg apart"):
+        CalibrationStore.load(path)
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "words"),
+    [
+        ("pose", [1, 2, 3], "pose must be 6 numbers"),
+        ("pose", "x", "pose must be 6 numbers"),
+        ("parent", "flange", "field 'parent' is 'flange'"),
+        ("n_views", "many", "field 'n_views' must be a whole number"),
+        ("n_inliers", None, "field 'n_inliers' must be a whole number"),
+        ("image_size", 1280, "field 'image_size' must be [width, height]"),
+        ("duration_s", "long", "field 'duration_s' must be a number of seconds"),
+        ("residuals", [1, 2], "field 'residuals' must be an object"),
+        ("forced", "false", "field 'forced' must be true or false"),
+        ("refusals", 3, "field 'refusals' must be a list"),
+        ("K", "eye", "field 'K' must be a 3x3 matrix"),
+        ("T_parent_cam", "identity", "T_parent_cam is not a 4x4 rigid pose"),
+    ],
+)
+def test_each_edited_field_is_checked_and_named(tmp_path, name, value, words):
+    """Every field of an entry, edited to something of the wrong kind, is one CalibrationFileError naming the
+    file, the camera and the field (was: a ValueError or TypeError traceback for the counts, the sizes, the
+    residuals; "false" read as forced)."""
+    path, data = _saved(tmp_path)
+    data["cameras"]["22222222"][name] = value
+    _write(path, data)
+    with pytest.raises(CalibrationFileError) as e:
+        CalibrationStore.load(path)
+    assert words in str(e.value) and str(path) in str(e.value) and "'22222222'" in str(e.value)
+
+
 def test_missing_file_says_how_to_make_one(tmp_path):
     with pytest.raises(CalibrationFileError, match="fp3 calibrate run"):
         CalibrationStore.load(tmp_path / "none.json")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import sys
 from typing import Annotated, Literal
 
@@ -113,8 +114,35 @@ def _check_run_options(cmd: Run) -> str:
         return f"--max-rotation must be in (0, pi] rad, got {cmd.max_rotation}"
     if not (cmd.max_translation_mm > 0 and cmd.max_rotation_deg > 0):
         return "--max-translation-mm and --max-rotation-deg must be > 0"
-    if cmd.width < 1 or cmd.height < 1:
-        return f"--width and --height must be >= 1, got {cmd.width} x {cmd.height}"
+    if not (16 <= cmd.width <= 4096 and 16 <= cmd.height <= 4096):
+        return f"--width and --height must be within 16..4096 pixels, got {cmd.width} x {cmd.height}"
+    if not 0 < cmd.max_scale_error < 0.5:
+        return f"--max-scale-error must be a fraction in (0, 0.5) (0.01: 1 %), got {cmd.max_scale_error}"
+    if not 0.5 <= cmd.twin_print_scale <= 2.0:
+        return f"--twin-print-scale must be within 0.5..2 (0.97: printed at 97 %), got {cmd.twin_print_scale}"
+    if not 0 < cmd.start_distance < 5:
+        return f"--start-distance must be in (0, 5) m, got {cmd.start_distance}"
+    if cmd.square_measured_mm is not None and not 0 < cmd.square_measured_mm < 1000:
+        return f"--square-measured-mm must be a length in mm, got {cmd.square_measured_mm}"
+    for flag, value in (("--prior-pose", cmd.prior_pose), ("--start", cmd.start)):
+        if value is not None and not all(math.isfinite(v) for v in value):
+            return f"{flag} must be finite numbers, got {' '.join(str(v) for v in value)}"
+    return ""
+
+
+def _check_verify_options(cmd: Verify) -> str:
+    """What is wrong with the options of ``verify`` ("" when nothing), checked before anything renders."""
+    if not (cmd.max_translation_mm > 0 and cmd.max_rotation_deg > 0):
+        return (
+            "--max-translation-mm and --max-rotation-deg must be > 0, got "
+            f"{cmd.max_translation_mm} and {cmd.max_rotation_deg}"
+        )
+    if not cmd.max_age_hours >= 0:
+        return f"--max-age-hours must be >= 0, got {cmd.max_age_hours}"
+    if not (16 <= cmd.width <= 4096 and 16 <= cmd.height <= 4096):
+        return f"--width and --height must be within 16..4096 pixels, got {cmd.width} x {cmd.height}"
+    if not 0 < cmd.port < 65536:
+        return f"--port must be in 1..65535, got {cmd.port}"
     return ""
 
 
@@ -195,6 +223,9 @@ def main(config: Config) -> int:
             print(f"fp3 calibrate: {problem}; nothing was moved", file=sys.stderr)
             return 2
         return _run_real(cmd) if cmd.robot == "real" else _run_sim(cmd)
+    if problem := _check_verify_options(cmd):
+        print(f"fp3 calibrate verify: {problem}", file=sys.stderr)
+        return 2
     return _verify_real(cmd) if cmd.robot == "real" else _verify_sim(cmd)
 
 
