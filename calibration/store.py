@@ -2,8 +2,8 @@
 
 Each entry holds the camera's pose in its parent frame (``T_base_cam`` for the third-person camera,
 ``T_flange_cam`` for the wrist camera; OpenCV camera axes; metres) as a 4x4 matrix and as DROID's 6 numbers
-(xyz + extrinsic Euler "xyz"; on load either one alone is the pose, and both must agree), the residuals, the method, the number of views, the intrinsics it was solved
-with, when it was made and how long it took. :meth:`CalibrationStore.mounts` turns the file into the
+(xyz + extrinsic Euler "xyz"; on load either one alone is the pose, and both must agree), the residuals,
+the method, the number of views, the intrinsics it was solved with, when it was made and how long it took. :meth:`CalibrationStore.mounts` turns the file into the
 ``robot.CameraMount`` objects that ``RobotEnv`` applies to every observation, and warns about entries older
 than ``max_age_s`` (DROID: one hour).
 
