@@ -9,6 +9,15 @@ absolute flange target (base frame, metres) and gripper position ([0, 1], 0 open
 A "new message" is a new object from the reader: oculus_reader builds fresh dicts for every logcat line and
 returns the same ones until the next, so a headset that stopped sending (asleep, unplugged, out of range)
 shows up as the same object returned again, and after ``headset_timeout_s`` the robot stops.
+
+A USB unplug: adb closes oculus_reader's logcat connection, and its loop (``reader.py``,
+``read_logcat_by_line``: ``while self.running: line = file_obj.readline().strip()``) then reads "" at once,
+for ever: a thread spinning at full speed on one core and competing for the GIL with the control loop, until
+the process ends. So the reader thread watches oculus_reader's logcat thread while the headset is silent (for
+``logcat_check_s``): a thread that burns CPU without delivering a message, or that has ended, is a dead
+connection; it is stopped (``running = False``: the spinning loop ends at once, where one blocked on a quiet
+headset is never disturbed) and the connection reopened with oculus_reader's own ``run()`` every
+``logcat_check_s`` until the headset is back.
 """
 
 from __future__ import annotations
@@ -61,18 +70,32 @@ class OculusConfig:
         poll_hz: how often the reader thread polls oculus_reader (DROID: 50 Hz).
         stop_timeout_s: how long :meth:`OculusAgent.close` waits for ``OculusReader.stop()``, which joins
             oculus_reader's logcat thread with no timeout (that thread blocks until adb delivers another line).
+        logcat_check_s: after this long without a new message, oculus_reader's logcat thread is checked: one
+            that spins on a closed connection (a USB unplug) or has ended is stopped and its connection
+            reopened, every ``logcat_check_s`` until the headset answers again.
     """
 
     mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
     ip_address: str | None = None
     poll_hz: float = 50.0
     stop_timeout_s: float = 2.0
+    logcat_check_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0 < self.poll_hz <= 1000:
             raise ConfigError(f"teleop.poll_hz must be in (0, 1000], got {self.poll_hz}")
         if not 0 < self.stop_timeout_s <= 60:
             raise ConfigError(f"teleop.stop_timeout_s must be in (0, 60] s, got {self.stop_timeout_s}")
+        if not 0 < self.logcat_check_s <= 60:
+            raise ConfigError(f"teleop.logcat_check_s must be in (0, 60] s, got {self.logcat_check_s}")
+
+
+def _thread_cpu_s(thread: threading.Thread) -> float | None:
+    """The CPU time (s) ``thread`` has used, or None where this platform cannot say (Linux can)."""
+    try:
+        return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))  # type: ignore[arg-type]
+    except (AttributeError, OSError, TypeError, OverflowError):
+        return None
 
 
 class OculusAgent:
@@ -106,6 +129,13 @@ class OculusAgent:
         self._last_logged = ""
         #: whether the last :meth:`close` saw oculus_reader stop (None before any close).
         self.reader_stopped: bool | None = None
+        # The logcat watchdog (real time: the mapping's clock may be a test's).
+        self._last_message_mono = time.monotonic()
+        self._watch: tuple[float, float] | None = None  # (monotonic s, logcat thread CPU s) at the last look
+        self._next_reconnect = 0.0
+        #: times the watchdog found oculus_reader's logcat connection dead, and reopened it
+        self.logcat_dead = 0
+        self.logcat_reopened = 0
 
     # Lifecycle ----------------------------------------------------------------------------------
 
@@ -192,7 +222,62 @@ class OculusAgent:
                 self.poll()
             except Exception:  # noqa: BLE001 - a bad message must not kill the thread; the timeout stops motion
                 log.exception("oculus_reader read failed")
+            try:
+                self.watch_logcat()
+            except Exception:  # noqa: BLE001 - the watchdog must not kill the reader thread
+                log.exception("checking oculus_reader's logcat thread failed")
             self._stop.wait(period)
+
+    def watch_logcat(self) -> bool | None:
+        """While the headset is silent, check oculus_reader's logcat thread: stop one that spins on a closed
+        adb connection, reopen a dead connection. Returns True when it found the connection dead this call,
+        False when it checked and found it alive, None when it did not look. The reader thread calls it."""
+        reader, cfg = self.reader, self.config
+        thread = getattr(reader, "thread", None)
+        if thread is None or not hasattr(reader, "running") or not callable(getattr(reader, "run", None)):
+            return None  # not oculus_reader's layout (a reader without a logcat thread)
+        now = time.monotonic()
+        if now - self._last_message_mono < cfg.logcat_check_s:
+            self._watch = None
+            return None
+        if thread.is_alive():
+            cpu = _thread_cpu_s(thread)
+            if cpu is None:
+                return None  # cannot tell a spin from a quiet headset: leave it
+            if self._watch is None or now - self._watch[0] < cfg.logcat_check_s:
+                if self._watch is None:
+                    self._watch = (now, cpu)
+                return None
+            t0, cpu0 = self._watch
+            self._watch = (now, cpu)
+            if (cpu - cpu0) < 0.1 * (now - t0):
+                return False  # blocked in readline: a quiet headset (asleep, taken off); it wakes by itself
+            # Spinning: readline() returns "" at once, for ever (adb closed the connection). Stop the loop.
+            self.logcat_dead += 1
+            log.warning(
+                "teleop: oculus_reader's logcat connection is closed (USB unplugged?): its thread spun on it, "
+                "using %.0f%% of a core; stopped it, reopening it every %.1f s until the headset answers",
+                100 * (cpu - cpu0) / (now - t0),
+                cfg.logcat_check_s,
+            )
+            reader.running = False
+            thread.join(timeout=1.0)
+            self._next_reconnect = now + cfg.logcat_check_s
+            return True
+        # The thread has ended (stopped above, or its shell failed): reopen the connection, at most every
+        # logcat_check_s.
+        if now < self._next_reconnect:
+            return None
+        self._next_reconnect = now + cfg.logcat_check_s
+        self._watch = None
+        try:
+            reader.run()  # oculus_reader's own: `am start`, then a new logcat thread
+        except Exception as exc:  # noqa: BLE001 - the headset is not back yet (ppadb: RuntimeError)
+            log.info("teleop: reopening oculus_reader's logcat failed (%s); retrying", exc)
+            return None
+        self.logcat_reopened += 1
+        log.warning("teleop: oculus_reader's logcat connection reopened")
+        return None
 
     # Reading ------------------------------------------------------------------------------------
 
@@ -211,6 +296,7 @@ class OculusAgent:
             if new:
                 self._last_obj = transforms
                 self.messages += 1
+                self._last_message_mono = time.monotonic()
             self.mapping.update(transforms or {}, buttons or {}, now, new=new)
         return new
 

@@ -428,3 +428,76 @@ def test_a_wifi_headset_that_is_not_there_says_headset_not_found(installed):
     fake_oculus.load([], headset_missing=True)
     with pytest.raises(ConfigError, match="found no Quest"):
         OculusAgent().start(thread=False)
+
+
+def _wait(predicate, timeout: float = 15.0) -> bool:
+    import time as _time
+
+    end = _time.monotonic() + timeout
+    while not predicate():
+        if _time.monotonic() > end:
+            return False
+        _time.sleep(0.02)
+    return True
+
+
+def test_a_usb_unplug_stops_oculus_readers_spinning_loop_and_the_reader_reconnects(installed):
+    """oculus_reader's logcat loop (reader.py) reads "" at once, for ever, once adb closes its connection: it
+    spins on a core and competes for the GIL until the process ends. The agent stops it, then reopens the
+    connection with the reader's own run() until the headset is back (issue 26, item 6)."""
+    import time as _time
+
+    msgs = recording(3, grip=set(), trigger=lambda k: 0.0)
+    fake_oculus.load([], live=True)
+    agent = OculusAgent(OculusConfig(logcat_check_s=0.3)).start()
+    try:
+        reader, adb = agent.reader, fake_oculus.adb
+        assert reader.live and adb.wait_logcats(1)
+        fake_oculus.send(msgs[0])
+        assert _wait(lambda: agent.messages >= 1)
+        logcat = reader.thread
+        adb.unplug()  # the cable: adb closes the logcat connection
+        assert _wait(lambda: reader.readlines > 1000)  # the real loop spins on the closed connection...
+        assert _wait(lambda: not logcat.is_alive())  # ...until the agent stops it
+        assert agent.logcat_dead == 1
+        _time.sleep(1.0)  # unplugged meanwhile: reconnecting fails quietly, nothing spins
+        spun = reader.readlines
+        _time.sleep(0.5)
+        assert reader.readlines == spun and agent.logcat_reopened == 0
+        adb.plug()  # the headset is back: a new logcat connection, and its messages arrive
+        assert adb.wait_logcats(2) and _wait(lambda: agent.logcat_reopened == 1)
+        fake_oculus.send(msgs[1])
+        assert _wait(lambda: agent.messages >= 2)
+        assert reader.thread is not logcat and reader.thread.is_alive()
+        fake_oculus.send(msgs[2])
+        assert _wait(lambda: agent.messages >= 3)
+    finally:
+        reader.running = False
+        fake_oculus.adb.unplug()  # lets the logcat thread end, so close() does not wait on it
+        agent.close()
+
+
+def test_a_quiet_headset_is_left_alone(installed):
+    """A headset that stops sending (asleep, taken off) leaves the logcat thread blocked in readline: not a
+    spin, so the agent neither stops nor reopens it, and the next message arrives on the same connection."""
+    import time as _time
+
+    msgs = recording(2, grip=set(), trigger=lambda k: 0.0)
+    fake_oculus.load([], live=True)
+    agent = OculusAgent(OculusConfig(logcat_check_s=0.2)).start()
+    try:
+        reader, adb = agent.reader, fake_oculus.adb
+        assert adb.wait_logcats(1)
+        fake_oculus.send(msgs[0])
+        assert _wait(lambda: agent.messages >= 1)
+        logcat = reader.thread
+        _time.sleep(1.5)  # quiet for several check periods
+        assert logcat.is_alive() and reader.running and adb.logcats == 1
+        assert agent.logcat_dead == 0 and agent.logcat_reopened == 0
+        assert reader.readlines <= 2  # blocked, not spinning
+        fake_oculus.send(msgs[1])
+        assert _wait(lambda: agent.messages >= 2)
+    finally:
+        reader.running = False
+        fake_oculus.adb.unplug()
+        agent.close()

@@ -15,27 +15,115 @@ A recording is a list of wire-format strings (what the APK logs). Install one wi
 agent constructs its reader; then :meth:`OculusReader.advance` delivers the next message (tests step it), or
 ``auto_advance`` delivers one per ``get_transformations_and_buttons()`` call. When the recording runs out, or
 :meth:`OculusReader.go_silent` is called, no new message arrives: the headset is "lost".
+
+``load(..., live=True)`` runs the reader as the real one does instead: ``run()`` starts the activity with
+``device.shell("am start ...")`` and a (non-daemon) thread that runs ``device.shell("logcat -T 0",
+read_logcat_by_line)``, and ``read_logcat_by_line`` is the real loop, line for line: ``while self.running:
+line = file_obj.readline().strip()``, the tag, ``process_data``, the lock. The device is the module's
+:data:`adb` (:class:`FakeAdbDevice`): each logcat is a local socket pair whose other end :func:`send` writes the
+APK's log lines into. :meth:`FakeAdbDevice.unplug` is the USB cable pulled: adb closes the shell's connection
+(the reader's ``readline()`` returns "" at once, for ever: the real loop then spins, and never ends by itself)
+and every later ``shell()`` raises ``RuntimeError`` as ppadb's does for a device adb no longer has;
+:meth:`FakeAdbDevice.plug` brings it back. The reader counts its ``readline()`` calls (``readlines``).
 """
 
 from __future__ import annotations
 
+import socket
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 _recording: list[str] = []
 _auto_advance = False
 _headset_missing = False
+_live = False
 instances: list[OculusReader] = []
 
+#: The logcat tag of the APK's lines (``OculusReader.tag``).
+TAG = "wE9ryARX"
 
-def load(messages: Sequence[str], *, auto_advance: bool = False, headset_missing: bool = False) -> None:
-    """Install the recording that the next ``OculusReader()`` replays (or make it find no headset)."""
-    global _recording, _auto_advance, _headset_missing
+
+class _AdbConnection:
+    """What ppadb hands a shell handler: the connection, with its ``socket``."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.socket = sock
+
+    def close(self) -> None:
+        self.socket.close()
+
+
+class FakeAdbDevice:
+    """The Quest as ppadb's ``Device`` sees it over USB: ``shell(cmd, handler=None)``."""
+
+    def __init__(self) -> None:
+        self.online = True
+        self.shells: list[str] = []
+        self._cond = threading.Condition()
+        self._writer: socket.socket | None = None  # the APK's end of the current logcat
+        self.logcats = 0  # logcat connections opened so far
+
+    def shell(self, cmd: str, handler: Callable[[_AdbConnection], object] | None = None) -> object:
+        if not self.online:
+            raise RuntimeError("ERROR: 'FAIL' 0016device not found")  # ppadb: adb's FAIL reply
+        self.shells.append(cmd)
+        if handler is None:
+            return ""
+        reader_end, writer_end = socket.socketpair()
+        with self._cond:
+            if self._writer is not None:
+                self._writer.close()
+            self._writer = writer_end
+            self.logcats += 1
+            self._cond.notify_all()
+        return handler(_AdbConnection(reader_end))
+
+    def send_line(self, line: str, timeout: float = 10.0) -> None:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._writer is not None, timeout=timeout):
+                raise RuntimeError("no logcat connection to write to")
+            assert self._writer is not None
+            self._writer.sendall(line.encode() + b"\n")
+
+    def wait_logcats(self, n: int, timeout: float = 10.0) -> bool:
+        """Wait until ``n`` logcat connections have been opened."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.logcats >= n, timeout=timeout)
+
+    def unplug(self) -> None:
+        """The USB cable pulled: adb closes the shell's connection; later shells fail."""
+        self.online = False
+        with self._cond:
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
+
+    def plug(self) -> None:
+        self.online = True
+
+
+#: The headset the live readers talk to.
+adb = FakeAdbDevice()
+
+
+def send(message: str) -> None:
+    """Live readers: the APK logs one wire-format message (a logcat line with its tag)."""
+    adb.send_line(f"01-01 12:00:00.000  4242  4273 I {TAG}: {message}")
+
+
+def load(
+    messages: Sequence[str], *, auto_advance: bool = False, headset_missing: bool = False, live: bool = False
+) -> None:
+    """Install the recording that the next ``OculusReader()`` replays (or make it find no headset), or with
+    ``live`` make it read the fake headset :data:`adb` as the real reader does."""
+    global _recording, _auto_advance, _headset_missing, _live, adb
     _recording = list(messages)
     _auto_advance = auto_advance
     _headset_missing = headset_missing
+    _live = live
+    adb = FakeAdbDevice()
     instances.clear()
 
 
@@ -96,13 +184,17 @@ class OculusReader:
     ) -> None:
         self.ip_address = ip_address
         self.port = port
+        self.live = _live
+        self.tag = TAG
+        self._lock = threading.Lock()
+        self.readlines = 0
         self.messages = list(_recording)
         self.auto_advance = _auto_advance
         self.index = -1
         self.last_transforms: dict = {}
         self.last_buttons: dict = {}
         self.silent = False
-        self.running = run
+        self.running = run and not self.live
         self.calls = 0
         self.stop_blocks = False
         self.unblock = threading.Event()
@@ -111,6 +203,48 @@ class OculusReader:
             if ip_address is not None:
                 raise TypeError("OculusReader.get_device() got an unexpected keyword argument 'client'")
             raise SystemExit(1)
+        if self.live:
+            self.device = adb
+            if run:
+                self.run()
+
+    # The real reader's run / logcat loop (live readers) -----------------------------------------------
+
+    def run(self) -> None:
+        self.running = True
+        self.device.shell(
+            'am start -n "com.rail.oculus.teleop/com.rail.oculus.teleop.MainActivity" -a '
+            "android.intent.action.MAIN -c android.intent.category.LAUNCHER"
+        )
+        self.thread = threading.Thread(
+            target=self.device.shell, args=("logcat -T 0", self.read_logcat_by_line)
+        )
+        self.thread.start()
+
+    def extract_data(self, line: str) -> str:
+        output = ""
+        if self.tag in line:
+            try:
+                output += line.split(self.tag + ": ")[1]
+            except ValueError:
+                pass
+        return output
+
+    def read_logcat_by_line(self, connection: _AdbConnection) -> None:
+        file_obj = connection.socket.makefile()
+        while self.running:
+            try:
+                line = file_obj.readline().strip()
+                self.readlines += 1
+                data = self.extract_data(line)
+                if data:
+                    transforms, buttons = OculusReader.process_data(data)
+                    with self._lock:
+                        self.last_transforms, self.last_buttons = transforms, buttons
+            except UnicodeDecodeError:
+                pass
+        file_obj.close()
+        connection.close()
 
     @staticmethod
     def process_data(string: str) -> tuple[dict | None, dict | None]:
@@ -146,9 +280,12 @@ class OculusReader:
         self.calls += 1
         if self.auto_advance:
             self.advance()
-        return self.last_transforms, self.last_buttons
+        with self._lock:
+            return self.last_transforms, self.last_buttons
 
     def stop(self) -> None:
         self.running = False
         if self.stop_blocks:  # thread.join() on a logcat thread stuck in readline()
             self.unblock.wait(timeout=30.0)
+        if self.live and hasattr(self, "thread"):
+            self.thread.join(timeout=30.0)  # the real one joins with no timeout
