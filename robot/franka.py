@@ -11,6 +11,11 @@ limits less a margin, and streamed (from a sender thread, by default) to a joint
 once at connect: as ``update_desired_joint_positions`` would, but with the client's parameter container scripted
 once instead of per update (``FrankaConfig.script_updates_once``).
 
+The Polymetis server's own limits (its Cartesian box, its joint velocity limits: a violation is a reflex that
+freezes the arm for 1 s and ends the controller) are kept by the safety layer (:class:`robot.safety.PolymetisLimits`,
+``[safety.polymetis]`` in the site config): the workspace is narrowed to the server's box less its push-back margin
+and each joint's step per tick to its push-back speed.
+
 Faults: a refused or lost connection, a controller that stopped (a Franka reflex, a limit, the user stop), or an
 absent gripper server each become a :class:`~robot.errors.RobotFaultError` that names the host and port and what
 to check. From then on the driver sends nothing (every call raises the same error, without contacting the servers)
@@ -36,7 +41,7 @@ from robot.errors import ConfigError, MissingDependencyError, RobotFaultError
 from robot.geometry import FloatArray
 from robot.kinematics import IKConfig, IKResult, PandaKinematics
 from robot.robot import Robot
-from robot.safety import SafetyConfig
+from robot.safety import DEFAULT_POLYMETIS_PRESET, POLYMETIS_PRESETS, SafetyConfig
 from robot.types import Action, RobotState
 
 log = logging.getLogger(__name__)
@@ -56,6 +61,11 @@ POLYMETIS_INSTALL_HINT = (
 
 #: DROID's per-tick joint bound (relative_max_joint_delta, rad per 1/15 s step).
 DROID_MAX_JOINT_DELTA = 0.2
+
+#: The default tolerance (rad) of the move home per joint: 0.05 rad, and on joint 7 the same torque (1.25 Nm at
+#: the 25 Nm/rad of joints 4 and 6) at its 10 Nm/rad: the stiffness Polymetis's trajectory executor holds the
+#: goal with (``default_Kq`` of franka_hardware.yaml: 40, 30, 50, 25, 35, 25, 10).
+HOME_TOLERANCE = (0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.125)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,14 +104,19 @@ class FrankaConfig:
         reflex_restarts_per_episode: after a reflex (the state froze, or the server ended the controller), wait
             for Polymetis's automatic recovery and restart the impedance controller, up to this many times per
             episode (from one ``home()`` to the next), as DROID does; each restart is logged and kept in
-            ``FrankaRobot.controller_restarts``. 0 (the default): a reflex is a fault.
+            ``FrankaRobot.controller_restarts``. Each restart holds the control loop in ``command()`` for the
+            recovery (Polymetis waits 1 s) plus the controller start. 0 (the default): a reflex, a contact
+            reflex at the NUC's collision thresholds included (DROID's franka_hardware.yaml: 40 Nm, 40 N), is a
+            fault that ends the episode; see docs/hardware.md ("Contact reflexes").
         reflex_recovery_timeout_s: how long (s) to wait for Polymetis's recovery (3 attempts, 1 s apart) before
             the reflex counts as a fault after all.
         home_joint_positions: the posture of ``home()`` (DROID's reset pose [0, -pi/5, 0, -4pi/5, 0, 3pi/5, 0]).
         home_joint_speed: mean joint speed (rad/s) of the blocking move home; Polymetis's rule is 1/8 of the
             velocity limit (2.175 rad/s / 8).
         home_min_time_s: shortest duration of the move home (Polymetis's ``time_to_go_default``, 1 s).
-        home_tolerance: the move home counts as done when every joint is within this (rad) of the target.
+        home_tolerance: the move home counts as done when every joint is within this (rad) of the target: one
+            number for every joint, or 7. The default, :data:`HOME_TOLERANCE`, allows joint 7 (held with 10
+            Nm/rad) 0.125 rad, the others 0.05 rad.
         gripper_speed: Robotiq finger speed (m/s) for position commands (DROID: 0.05).
         gripper_force: Robotiq grip force in percent of the force register's range: the Robotiq client sends
             ``int(255 * force / 100)``, so DROID's 0.1 (the default) is register 0, the gripper's minimum force,
@@ -112,11 +127,22 @@ class FrankaConfig:
         gripper_stall_s: a gripper that was commanded to a width, is not there, has not moved and holds no object
             for this long (s) is dead (the server accepts commands that nothing applies).
         gripper_stall_tolerance: the distance (m) from the commanded width that counts as "not there".
+        gripper_read_error_s: the Robotiq client reports ``error_code`` 1 (and the last width it read) for a
+            Modbus read that failed; a fault only when every state read has said so for this long (s), so that a
+            transient miss (one cycle of the client's 60 Hz) is a logged warning, not the end of the episode.
         rpc_timeout_s: a call to a server that has not answered after this long is a fault (a pulled cable makes
-            gRPC wait, not fail); the blocking moves of ``home()`` get their duration on top, joint updates 0.5 s
+            gRPC wait, not fail); a controller start has its own deadline (``controller_start_timeout_s``), the
+            move home its duration and that deadline on top, joint updates 0.5 s
             (the client scripts each one with TorchScript first) and the first update after connect 10 s (when
             TorchScript compiles the client's container class).
-        connect_timeout_s: the same bound for connecting.
+        connect_timeout_s: the same bound for connecting; also how long connect waits for the gripper server's
+            Robotiq client to register (it activates the gripper for 2 s or more after launch_gripper.py starts).
+        controller_start_timeout_s: the deadline (s) of starting the joint impedance controller (at connect,
+            after ``home()``, at each reflex restart) and, on top of its duration, of the move home: fairo's
+            ``start_joint_impedance`` builds the policy around the client's Pinocchio model, TorchScript-scripts it
+            whole and streams it to ``SetController``, and the server loads it and waits for the robot client's
+            next cycle. Past it the driver faults, saying that the call may still start the controller, and the
+            next connect waits for that call to end before it starts a controller of its own.
         ik: the inverse kinematics settings.
     """
 
@@ -138,15 +164,17 @@ class FrankaConfig:
     home_joint_positions: tuple[float, ...] = tuple(float(v) for v in panda.HOME_JOINT_POSITIONS)
     home_joint_speed: float = 2.175 / 8
     home_min_time_s: float = 1.0
-    home_tolerance: float = 0.05
+    home_tolerance: float | tuple[float, ...] = HOME_TOLERANCE
     gripper_speed: float = 0.05
     gripper_force: float = 0.1
     gripper_tolerance: float = 0.01
     gripper_stale_s: float = 0.5
     gripper_stall_s: float = 1.0
     gripper_stall_tolerance: float = 0.005
+    gripper_read_error_s: float = 0.5
     rpc_timeout_s: float = 1.0
     connect_timeout_s: float = 10.0
+    controller_start_timeout_s: float = 10.0
     ik: IKConfig = dataclasses.field(default_factory=IKConfig)
 
     def __post_init__(self) -> None:
@@ -169,11 +197,25 @@ class FrankaConfig:
             raise ConfigError(
                 f"robot.home_joint_positions {self.home_joint_positions} are outside the Panda's limits"
             )
+        tolerance = self.home_tolerance
+        if isinstance(tolerance, (int, float)) and not isinstance(tolerance, bool):
+            tolerance = (float(tolerance),) * 7
+        if (
+            not isinstance(tolerance, (tuple, list))
+            or len(tolerance) != 7
+            or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+                for v in tolerance
+            )
+        ):
+            raise ConfigError(
+                f"robot.home_tolerance must be a positive number or 7 of them (rad), got {self.home_tolerance!r}"
+            )
+        object.__setattr__(self, "home_tolerance", tuple(float(v) for v in tolerance))
         for name in (
             "max_joint_delta_per_tick",
             "home_joint_speed",
             "home_min_time_s",
-            "home_tolerance",
             "gripper_speed",
             "gripper_force",
             "gripper_tolerance",
@@ -184,6 +226,8 @@ class FrankaConfig:
             "gripper_stale_s",
             "gripper_stall_s",
             "gripper_stall_tolerance",
+            "gripper_read_error_s",
+            "controller_start_timeout_s",
         ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -236,19 +280,28 @@ def gripper_width_from_position(position: float, max_width: float) -> float:
     return float(max_width * (1.0 - min(max(float(position), 0.0), 1.0)))
 
 
-def scale_joint_step(delta: FloatArray, max_delta: float) -> FloatArray:
-    """The joint step ``delta`` (rad) scaled as a whole so that no joint moves more than ``max_delta``.
+def scale_joint_step(delta: FloatArray, max_delta: float | FloatArray) -> FloatArray:
+    """The joint step ``delta`` (rad) scaled as a whole so that no joint moves more than ``max_delta`` (one bound
+    for every joint, or one per joint).
 
     As DROID's ``RobotIKSolver.joint_velocity_to_delta`` does: clipping each joint on its own would turn the step (and so the
     flange's path) towards the joints that happen to be within the bound.
     """
     delta = np.asarray(delta, dtype=np.float64)
-    largest = float(np.max(np.abs(delta)))
-    return delta * (max_delta / largest) if largest > max_delta else delta
+    bound = np.broadcast_to(np.asarray(max_delta, dtype=np.float64), delta.shape)
+    size = np.abs(delta)
+    over = size > bound
+    if not np.any(over):
+        return delta
+    return delta * float(np.min(bound[over] / size[over]))
 
 
 class _NoController(Exception):
     """The server said no controller runs, and a restart is allowed (handled by ``FrankaRobot._send``)."""
+
+
+class _GripperThreadDied(Exception):
+    """The gripper client's command thread is dead (named by ``FrankaRobot._gripper_failed``)."""
 
 
 def _stamp_ns(proto: Any) -> int:
@@ -280,7 +333,10 @@ class FrankaRobot(Robot):
 
     Args:
         config: where the servers are, gains, gripper settings.
-        safety: the limits of the shared safety layer (applied in :meth:`robot.Robot.command`).
+        safety: the limits of the shared safety layer (applied in :meth:`robot.Robot.command`). Its
+            ``polymetis`` (the server's Cartesian box and joint velocity limits; the
+            :data:`~robot.safety.DEFAULT_POLYMETIS_PRESET` one when None) narrows the workspace box
+            (:meth:`~robot.safety.SafetyConfig.within_polymetis`) and bounds each joint's step per tick.
         read_only: connect and read state without starting a controller; commands and ``home()`` are refused.
             ``fp3 check-hardware`` uses this.
         kinematics: the FK/IK model (the twin's Panda); built from ``config.ik`` when omitted.
@@ -298,7 +354,25 @@ class FrankaRobot(Robot):
         clock: Callable[[], int] | None = None,
         sleep: Callable[[float], None] | None = None,
     ) -> None:
-        super().__init__(name=f"Franka at {config.robot_address}", safety=safety)
+        requested = safety or SafetyConfig()
+        limits = requested.polymetis or POLYMETIS_PRESETS[DEFAULT_POLYMETIS_PRESET]
+        narrowed = requested.within_polymetis(limits)
+        super().__init__(name=f"Franka at {config.robot_address}", safety=narrowed)
+        if (narrowed.workspace_min, narrowed.workspace_max) != (
+            requested.workspace_min,
+            requested.workspace_max,
+        ):
+            log.info(
+                "workspace box %s .. %s narrowed to %s .. %s: the Polymetis server's Cartesian box %s .. %s less its "
+                "%.2f m push-back margin ([safety.polymetis] in the site config)",
+                list(requested.workspace_min),
+                list(requested.workspace_max),
+                list(narrowed.workspace_min),
+                list(narrowed.workspace_max),
+                list(limits.cartesian_pos_lower),
+                list(limits.cartesian_pos_upper),
+                limits.cartesian_pos_margin,
+            )
         self._clock = clock or time.monotonic_ns
         self._sleep = sleep or time.sleep
         self.config = config
@@ -338,6 +412,13 @@ class FrankaRobot(Robot):
         # Every SDK call runs on this worker so that a call that never returns is caught by a timeout; after
         # one, the (stuck) worker is abandoned and a fresh one is made at the next connect.
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        #: Calls that act on the arm or the gripper (a controller start, an update, a move) abandoned at their
+        #: deadline: each may still complete (a controller started at an old pose, an old target), so the next
+        #: connect waits for them before it starts anything.
+        self._abandoned: list[tuple[str, concurrent.futures.Future]] = []
+        self._gripper_error_since: int | None = None
+        #: Gripper states read with ``error_code`` set (failed Modbus reads of the Robotiq client).
+        self.gripper_read_errors = 0
 
     # Faults --------------------------------------------------------------------------------------
 
@@ -365,9 +446,12 @@ class FrankaRobot(Robot):
                 raise first
             raise RobotFaultError(f"{self._fault} (the driver sends nothing until it is reconnected)")
 
-    def _bounded(self, fn: Callable[..., T], args: Any, kwargs: Any, timeout_s: float) -> T:
+    def _bounded(
+        self, fn: Callable[..., T], args: Any, kwargs: Any, timeout_s: float, abandon_as: str | None = None
+    ) -> T:
         """``fn(*args, **kwargs)`` on a worker thread; ``TimeoutError`` if it has not returned in time. The sender
-        thread has its own worker, so a state read never queues behind an update in flight."""
+        thread has its own worker, so a state read never queues behind an update in flight. ``abandon_as``: the
+        call acts on the robot; if it times out it is kept (as that) for the next connect to wait for."""
         sender = threading.current_thread() is self._sender
         executor = self.sender_executor if sender else self._executor
         if executor is None:
@@ -387,17 +471,52 @@ class FrankaRobot(Robot):
                 self.sender_executor = None
             else:
                 self._executor = None
+            if abandon_as is not None:
+                self._abandoned.append((abandon_as, future))
             raise TimeoutError(f"no answer within {timeout_s:.1f} s") from None
 
     def _robot_call(
-        self, what: str, fn: Callable[..., T], *args: Any, _timeout_s: float | None = None, **kwargs: Any
+        self,
+        what: str,
+        fn: Callable[..., T],
+        *args: Any,
+        _timeout_s: float | None = None,
+        _acts: bool = False,
+        **kwargs: Any,
     ) -> T:
+        """``fn`` under the deadline, any failure a fault; ``_acts``: the call acts on the arm (see
+        ``_abandoned``)."""
         self._require_healthy()
         try:
-            return self._bounded(fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s)
+            return self._bounded(
+                fn, args, kwargs, _timeout_s or self.config.rpc_timeout_s, abandon_as=what if _acts else None
+            )
         except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the robot link
             self._robot_failed(what, exc)
             raise AssertionError("unreachable") from exc  # _robot_failed always raises
+
+    def _await_abandoned(self) -> None:
+        """Before connecting: wait (up to ``controller_start_timeout_s``) for the calls that acted on the robot and
+        were abandoned at their deadline; refuse to connect while one still runs."""
+        pending = [(what, future) for what, future in self._abandoned if not future.done()]
+        if pending:
+            timeout = self.config.controller_start_timeout_s
+            log.warning(
+                "waiting up to %.1f s for calls to %s abandoned before the last fault to end: %s",
+                timeout,
+                self.config.robot_address,
+                ", ".join(what for what, _ in pending),
+            )
+            concurrent.futures.wait([future for _, future in pending], timeout=timeout)
+            still = [what for what, future in pending if not future.done()]
+            if still:
+                raise RobotFaultError(
+                    f"the call(s) to {self.config.robot_address} abandoned at their deadline before the last fault "
+                    f"({', '.join(still)}) have still not returned {timeout:.1f} s later, and each would still act "
+                    f"on the robot when it does (start a controller at an old pose, send an old target). Check the "
+                    f"NUC's launch_robot.py log and the network to {self.config.host}, then connect again."
+                )
+        self._abandoned.clear()
 
     def _robot_failed(self, what: str, exc: BaseException) -> None:
         if "no controller running" in _describe(exc):
@@ -425,12 +544,30 @@ class FrankaRobot(Robot):
             raise AssertionError("unreachable") from exc
 
     def _gripper_failed(self, what: str, exc: BaseException) -> None:
+        if self._gripper_thread_dead():
+            self._gripper_client_thread_died(what)
         self._raise_fault(
             f"lost the Robotiq gripper server at {self.config.gripper_address} while {what} ({_describe(exc)}). "
             f"The driver has stopped sending commands. Check on the NUC that launch_gripper.py "
             f"(gripper=robotiq_2f gripper.comport=/dev/ttyUSB0) is still running, and the gripper's USB/RS-485 "
             f"cable; then reconnect.",
             exc,
+        )
+
+    def _gripper_thread_dead(self) -> bool:
+        """fairo's GripperInterface sends every command from one thread (``_command_thr``), which dies with the
+        first RPC error it meets: from then on the client's commands wait forever."""
+        thread = getattr(self._gripper, "_command_thr", None)
+        return isinstance(thread, threading.Thread) and not thread.is_alive()
+
+    def _gripper_client_thread_died(self, what: str) -> None:
+        self._raise_fault(
+            f"the Polymetis gripper client's command thread (GripperInterface._command_thr, in this process) has "
+            f"died (found while {what}): a Goto RPC to the gripper server at {self.config.gripper_address} failed, "
+            f"and the client's thread re-raises the first such error ('GRIPPER SERVER ERROR', its traceback is "
+            f"on this process's stderr) and ends, after which every gripper command of this client waits "
+            f"forever. The driver has stopped sending commands. Check launch_gripper.py on the NUC and the "
+            f"network, then reconnect (a new client has a new thread)."
         )
 
     def _read_both(self) -> tuple[Any, Any, int]:
@@ -463,8 +600,9 @@ class FrankaRobot(Robot):
         import torch
 
         self._torch = torch
-        self._fault = None
         cfg = self.config
+        self._await_abandoned()
+        self._fault = None
         try:
             self._robot = self._bounded(
                 polymetis.RobotInterface,
@@ -479,16 +617,25 @@ class FrankaRobot(Robot):
                 f"robot_client=franka_hardware is running on it and listening on port {cfg.port}, that the Franka is "
                 f"unlocked with FCI enabled in Desk, and that this machine's polymetis version equals the NUC's."
             ) from exc
+        gripper_kwargs = dict(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port)
         try:
             self._gripper = self._bounded(
-                polymetis.GripperInterface,
-                (),
-                dict(ip_address=cfg.gripper_host or cfg.host, port=cfg.gripper_port),
-                cfg.connect_timeout_s,
+                polymetis.GripperInterface, (), gripper_kwargs, cfg.connect_timeout_s
             )
-            metadata = getattr(self._gripper, "metadata", None)
-            max_width = float(getattr(metadata, "max_width", 0.0) or 0.0)
             first_state = self._bounded(self._gripper.get_state, (), {}, cfg.connect_timeout_s)
+            # fairo's GripperInterface asks for the metadata once, in its constructor, and only logs a warning
+            # when the server has none: the server gets it from its Robotiq client's InitRobotClient, which
+            # comes after the client has activated the gripper (2 s or more), or never. Ask again meanwhile.
+            t0 = self._clock()
+            while getattr(self._gripper, "metadata", None) is None:
+                if (self._clock() - t0) / 1e9 >= cfg.connect_timeout_s:
+                    break
+                self._sleep(1.0)
+                self._gripper = self._bounded(
+                    polymetis.GripperInterface, (), gripper_kwargs, cfg.connect_timeout_s
+                )
+            if getattr(self._gripper, "metadata", None) is not None:
+                first_state = self._bounded(self._gripper.get_state, (), {}, cfg.connect_timeout_s)
         except Exception as exc:  # noqa: BLE001
             self._robot = None
             raise RobotFaultError(
@@ -497,11 +644,25 @@ class FrankaRobot(Robot):
                 f"listening on port {cfg.gripper_port}, and that the gripper is powered and its USB adapter is "
                 f"/dev/ttyUSB0 (readable by that user)."
             ) from exc
+        metadata = getattr(self._gripper, "metadata", None)
+        if metadata is None:
+            self._robot = self._gripper = None
+            raise RobotFaultError(
+                f"the gripper server at {cfg.gripper_address} answers, but no Robotiq client has registered with it "
+                f"in {cfg.connect_timeout_s:.0f} s (it has no metadata: fairo's gripper server gets it from its "
+                f"client's InitRobotClient, after the client has opened the serial port and activated the "
+                f"gripper). The Robotiq client of launch_gripper.py did not start: look in its log for 'Unable to "
+                f"open comport', 'Failed to contact gripper' or 'Unable to activate!' (check the gripper's power, "
+                f"its USB/RS-485 adapter and that /dev/ttyUSB0 is readable), or the server was started with "
+                f"gripper=none. Start it with launch_gripper.py gripper=robotiq_2f gripper.comport=/dev/ttyUSB0."
+            )
+        max_width = float(getattr(metadata, "max_width", 0.0) or 0.0)
         if not max_width > 0:
             self._robot = self._gripper = None
             raise RobotFaultError(
-                f"the gripper server at {cfg.gripper_address} reports no gripper (max_width = {max_width}): it was "
-                f"started without one (gripper=none?). Start it with launch_gripper.py gripper=robotiq_2f."
+                f"the gripper server at {cfg.gripper_address} reports a gripper of max_width {max_width} m: its "
+                f"client is not the Robotiq 2F-85's (whose stroke is 0.085 m). Start it with launch_gripper.py "
+                f"gripper=robotiq_2f."
             )
         if _stamp_ns(first_state) == 0:
             self._robot = self._gripper = None
@@ -515,6 +676,7 @@ class FrankaRobot(Robot):
             self._kin = PandaKinematics(cfg.ik, home=cfg.home_joint_positions)
         self._last_gripper_target = None
         self._robot_stamp = self._gripper_stamp = self._finger = self._gripper_goal = None
+        self._gripper_error_since = None
         self._reflex_suspected = None
         self._restarts_this_episode = 0
         self._check_torchscript()
@@ -538,14 +700,37 @@ class FrankaRobot(Robot):
                 "ending the controller already running",
                 self._robot.terminate_current_policy,
                 return_log=False,
+                _acts=True,
             )
-        self._robot_call(
-            "starting the joint impedance controller",
-            self._robot.start_joint_impedance,
-            Kq=torch.tensor(cfg.Kq, dtype=torch.float32),
-            Kqd=torch.tensor(cfg.Kqd, dtype=torch.float32),
-            adaptive=cfg.adaptive_impedance,
-        )
+        what = "starting the joint impedance controller"
+        self._require_healthy()
+        t0 = time.monotonic()
+        try:
+            self._bounded(
+                self._robot.start_joint_impedance,
+                (),
+                dict(
+                    Kq=torch.tensor(cfg.Kq, dtype=torch.float32),
+                    Kqd=torch.tensor(cfg.Kqd, dtype=torch.float32),
+                    adaptive=cfg.adaptive_impedance,
+                ),
+                cfg.controller_start_timeout_s,
+                abandon_as=what,
+            )
+        except TimeoutError as exc:
+            self._raise_fault(
+                f"the joint impedance controller on the Polymetis server at {cfg.robot_address} did not start within "
+                f"{cfg.controller_start_timeout_s:.1f} s ([robot] controller_start_timeout_s): the client scripts the "
+                f"whole impedance policy (with its Pinocchio model) with TorchScript and streams it, the server loads "
+                f"it. The server answers otherwise, and the call is still running: it may yet start the controller, "
+                f"which would hold the arm where it was. The driver has stopped sending commands. The next connect "
+                f"waits for that call to end, then starts a controller of its own; if this machine is loaded, raise "
+                f"controller_start_timeout_s.",
+                exc,
+            )
+        except Exception as exc:  # noqa: BLE001 - any failure of the SDK is a fault of the robot link
+            self._robot_failed(what, exc)
+        log.info("started the joint impedance controller in %.2f s", time.monotonic() - t0)
         if not self._robot_call("checking the new controller", self._robot.is_running_policy):
             self._raise_fault(
                 f"the joint impedance controller did not start on the Polymetis server at {self.config.robot_address}. "
@@ -608,9 +793,12 @@ class FrankaRobot(Robot):
                 result.position_error * 1e3,
                 math.degrees(result.rotation_error),
             )
-        q = state.joint_positions + scale_joint_step(
-            result.q - state.joint_positions, self.config.max_joint_delta_per_tick
-        )
+        step = result.q - state.joint_positions
+        velocity_bounds = self.safety.joint_step_bounds()
+        bounds = np.minimum(self.config.max_joint_delta_per_tick, velocity_bounds)
+        if np.any(np.abs(step) > velocity_bounds):
+            self.safety.note_joint_step_bounded()
+        q = state.joint_positions + scale_joint_step(step, bounds)
         q, _ = self.safety.clamp_joint_targets(q)
         return q
 
@@ -660,6 +848,7 @@ class FrankaRobot(Robot):
                 self._robot.update_desired_joint_positions,
                 positions,
                 _timeout_s=self._update_timeout_s(),
+                _acts=True,
             )
             return
         self._robot_call(
@@ -669,6 +858,7 @@ class FrankaRobot(Robot):
             self._robot._get_msg_generator,
             self._robot.grpc_connection.UpdateController,
             _timeout_s=self._update_timeout_s(),
+            _acts=True,
         )
 
     def _update_timeout_s(self) -> float:
@@ -814,7 +1004,20 @@ class FrankaRobot(Robot):
             f"{reason}: the Franka stopped (a reflex: Polymetis waits 1 s, recovers, then ends the controller) or "
             f"franka_panda_client died. The driver has stopped sending commands (the server would have accepted "
             f"and ignored them). Look in Desk and the NUC's launch_robot.py log for the reason, clear it, then "
-            f"reconnect and home."
+            f"reconnect and home.{self._restart_hint()}"
+        )
+
+    def _restart_hint(self) -> str:
+        if self.config.reflex_restarts_per_episode:
+            return (
+                f" (All {self.config.reflex_restarts_per_episode} controller restarts of this episode, "
+                f"[robot] reflex_restarts_per_episode, were used.)"
+            )
+        return (
+            " A contact at the NUC's collision thresholds (DROID's franka_hardware.yaml: 40 Nm, 40 N) is such a "
+            "reflex too: [robot] reflex_restarts_per_episode = N lets the driver restart the controller after up to "
+            "N of them per episode, each holding the control loop for Polymetis's 1 s recovery plus the "
+            "controller start (default 0: a reflex ends the episode; see docs/hardware.md, 'Contact reflexes')."
         )
 
     def _restarts_left(self) -> bool:
@@ -853,13 +1056,29 @@ class FrankaRobot(Robot):
             f"the Robotiq client behind the gripper server at {cfg.gripper_address} (launch_gripper.py "
             f"gripper=robotiq_2f on the NUC)"
         )
+        if self._gripper_thread_dead():
+            self._gripper_client_thread_died("reading the gripper state")
         error_code = int(getattr(gripper, "error_code", 0) or 0)
-        if error_code:
-            self._raise_fault(
-                f"{where} reports error_code {error_code}: its Modbus read of the gripper failed, so the width it "
-                f"reports is stale. Check the gripper's power and its USB/RS-485 adapter (/dev/ttyUSB0) and the "
-                f"launch_gripper.py log; then reconnect."
-            )
+        if not error_code:
+            self._gripper_error_since = None
+        else:
+            self.gripper_read_errors += 1
+            since = self._gripper_error_since
+            if since is None:
+                self._gripper_error_since = since = now
+                log.warning(
+                    "%s reports error_code %d (a failed Modbus read; the width is the last one read): a fault if "
+                    "it persists for %.2f s",
+                    where,
+                    error_code,
+                    cfg.gripper_read_error_s,
+                )
+            if (now - since) / 1e9 >= cfg.gripper_read_error_s:
+                self._raise_fault(
+                    f"{where} has reported error_code {error_code} for {(now - since) / 1e9:.2f} s: its Modbus "
+                    f"reads of the gripper fail, so the width it reports is stale. Check the gripper's power and "
+                    f"its USB/RS-485 adapter (/dev/ttyUSB0) and the launch_gripper.py log; then reconnect."
+                )
         stamp = _stamp_ns(gripper)
         last = self._gripper_stamp
         if last is None or stamp != last[0]:
@@ -890,27 +1109,79 @@ class FrankaRobot(Robot):
             f"the joint impedance controller on the Polymetis server at {self.config.robot_address} is no longer "
             f"running{detail}: a Franka reflex, a joint or Cartesian limit of the server, or the user stop ended it. The "
             f"driver has stopped sending commands. Look in Desk and the NUC's launch_robot.py log for the reason, "
-            f"clear it, then reconnect (which restarts the controller) and home."
+            f"clear it, then reconnect (which restarts the controller) and home.{self._restart_hint()}"
         )
 
-    def _command_gripper(
-        self, position: float, *, blocking: bool = False, timeout_s: float | None = None
-    ) -> None:
+    def _command_gripper(self, position: float) -> None:
+        """``goto`` the width for ``position``, unless it is within the tolerance of the last one sent.
+
+        fairo's ``goto`` hands the command to its client's one-slot queue and command thread; this returns once
+        that thread's Goto RPC has returned, i.e. the server has cached the command (not when the fingers have
+        moved: see :meth:`_wait_for_fingers`), and a dead command thread is named (:meth:`_send_goto`)."""
         last = self._last_gripper_target
         if last is not None and abs(position - last) < self.config.gripper_tolerance:
             return
         width = gripper_width_from_position(position, self.max_width)
-        self._gripper_call(
-            "commanding the gripper",
-            self._gripper.goto,
-            width=width,
-            speed=self.config.gripper_speed,
-            force=self.config.gripper_force,
-            blocking=blocking,
-            _timeout_s=timeout_s,
-        )
+        self._gripper_call("commanding the gripper", self._send_goto, self._gripper, width)
         self._last_gripper_target = float(position)
         self._gripper_goal = (width, self._clock())
+
+    def _send_goto(self, gripper: Any, width: float) -> None:
+        """``gripper.goto(width)``, returning once the client's command thread has sent it (its Goto RPC returned).
+
+        fairo's ``blocking=True`` would ``join()`` the client's queue, which never returns once that thread is
+        dead (and a worker stuck there would also hold up the process's exit); so the command is queued without
+        blocking and the queue's ``all_tasks_done`` is waited on here, while the thread lives, for at most the RPC
+        deadline. A client without that queue (not fairo's) gets ``blocking=True``."""
+        cfg = self.config
+        kwargs = dict(width=width, speed=cfg.gripper_speed, force=cfg.gripper_force)
+        pending = getattr(gripper, "_command_queue", None)
+        thread = getattr(gripper, "_command_thr", None)
+        if not (isinstance(thread, threading.Thread) and hasattr(pending, "all_tasks_done")):
+            gripper.goto(**kwargs, blocking=True)
+            return
+        if not thread.is_alive():
+            raise _GripperThreadDied()
+        gripper.goto(**kwargs, blocking=False)
+        end = time.monotonic() + cfg.rpc_timeout_s
+        with pending.all_tasks_done:
+            while pending.unfinished_tasks:
+                if not thread.is_alive():
+                    raise _GripperThreadDied()
+                if time.monotonic() > end:
+                    raise TimeoutError(
+                        f"the gripper client did not send the command within {cfg.rpc_timeout_s} s"
+                    )
+                pending.all_tasks_done.wait(0.005)
+
+    def _wait_for_fingers(self, what: str) -> None:
+        """Block until the fingers are at the last commanded width (within ``gripper_stall_tolerance``) or hold an
+        object, reading the gripper state: the gripper server only caches a command, so nothing else says when
+        the fingers got there. At most a full stroke at the commanded speed plus ``gripper_stall_s``."""
+        cfg = self.config
+        goal = self._gripper_goal
+        if goal is None:
+            return
+        timeout_s = self.max_width / cfg.gripper_speed + cfg.gripper_stall_s
+        t0 = self._clock()
+        while True:
+            state = self._gripper_call("reading the gripper state", self._gripper.get_state)
+            now = self._clock()
+            self._check_gripper_alive(state, now)
+            width = float(state.width)
+            if not int(getattr(state, "error_code", 0) or 0) and (
+                abs(width - goal[0]) <= cfg.gripper_stall_tolerance or bool(state.is_grasped)
+            ):
+                return
+            waited = (now - t0) / 1e9
+            if waited >= timeout_s:
+                self._raise_fault(
+                    f"the gripper at {cfg.gripper_address} was commanded to {goal[0] * 1e3:.1f} mm {what} but is at "
+                    f"{width * 1e3:.1f} mm after {waited:.1f} s (a full stroke at {cfg.gripper_speed} m/s takes "
+                    f"{self.max_width / cfg.gripper_speed:.1f} s). Check the gripper and the launch_gripper.py log; "
+                    f"then reconnect."
+                )
+            self._sleep(0.05)
 
     def _home(self) -> None:
         self._require_writable("home")
@@ -918,7 +1189,9 @@ class FrankaRobot(Robot):
         self._require_healthy()
         torch = self._torch
         cfg = self.config
-        self._command_gripper(0.0, blocking=True, timeout_s=cfg.rpc_timeout_s + 5.0)
+        self._command_gripper(0.0)
+        # The arm must not move while the fingers still open (a goto returns once the server cached it).
+        self._wait_for_fingers("(opening before the move home)")
         q_now = np.asarray(
             self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions,
             dtype=np.float64,
@@ -930,6 +1203,7 @@ class FrankaRobot(Robot):
                 "ending the impedance controller before homing",
                 self._robot.terminate_current_policy,
                 return_log=False,
+                _acts=True,
             )
         log.info("homing: %.1f s to %s", time_to_go, np.round(home, 3).tolist())
         self._robot_call(
@@ -937,17 +1211,25 @@ class FrankaRobot(Robot):
             self._robot.move_to_joint_positions,
             torch.tensor(home, dtype=torch.float32),
             time_to_go=time_to_go,
-            _timeout_s=time_to_go + cfg.rpc_timeout_s + 2.0,
+            # the client scripts and sends the trajectory policy first, as it does the impedance controller
+            _timeout_s=time_to_go + cfg.controller_start_timeout_s + cfg.rpc_timeout_s,
+            _acts=True,
         )
         q_end = np.asarray(
             self._robot_call("reading the joints", self._robot.get_robot_state).joint_positions,
             dtype=np.float64,
         )
-        off = float(np.max(np.abs(q_end - home)))
-        if off > cfg.home_tolerance:
+        off = np.abs(q_end - home)
+        tolerance = np.asarray(cfg.home_tolerance, dtype=np.float64)
+        if np.any(off > tolerance):
+            joints = ", ".join(
+                f"joint {i + 1} {off[i]:.3f} rad (tolerance {tolerance[i]:.3f})"
+                for i in np.flatnonzero(off > tolerance)
+            )
             self._raise_fault(
-                f"the move home on {cfg.robot_address} ended {off:.3f} rad from the home posture: the trajectory "
-                f"was cut short (a reflex or a collision?). Check Desk and the NUC's log."
+                f"the move home on {cfg.robot_address} ended away from the home posture: {joints}. The trajectory "
+                f"was cut short (a reflex or a collision?), or a joint is held off by a torque its stiffness cannot "
+                f"overcome (a cable; [robot] home_tolerance). Check Desk and the NUC's log."
             )
         self._start_controller()
         self._restarts_this_episode = 0  # home() starts an episode

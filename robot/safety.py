@@ -4,6 +4,13 @@ It bounds the flange target to a workspace box, limits the translation and rotat
 relative to the measured pose (DROID's 7.5 cm and 0.15 rad per 1/15 s), keeps joint targets inside the
 joint limits less a margin, refuses NaN/inf or malformed targets (the robot holds its pose), and latches a
 stop that only :meth:`SafetyLayer.release_stop` releases. Every clip or refusal is reported, never silent.
+
+On the real robot it also knows the limits of the Polymetis server behind it (:class:`PolymetisLimits`):
+``franka_panda_client`` ends the controller (a reflex: the arm freezes 1 s) when the end effector leaves its
+Cartesian box or a joint passes its velocity limit, and its safety controller pushes back from a margin inside
+each. :meth:`SafetyConfig.within_polymetis` narrows the workspace box to the server's box less that margin, and
+:meth:`SafetyLayer.joint_step_bounds` turns the velocity limits less their margin into a bound on each joint's
+step per control tick (the Franka driver scales its IK step to it).
 """
 
 from __future__ import annotations
@@ -23,6 +30,77 @@ from robot.types import Action, RobotState
 
 log = logging.getLogger(__name__)
 
+_NUMBERS = (int, float)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolymetisLimits:
+    """The limits of the Polymetis Franka client (``franka_panda_client.cpp``, ``checkStateLimits``), as its
+    ``robot_client/franka_hardware.yaml`` sets them. Past a hard limit the client throws: a reflex (the arm
+    freezes for ``RECOVERY_WAIT_SECS``, 1 s) after which the server ends the controller. The safety controller
+    pushes back from a margin inside each limit with a spring (stiffness 200 N/m on the position, 20 Nm s/rad on
+    the velocity).
+
+    Attributes:
+        cartesian_pos_lower: ``limits.cartesian_pos_lower`` (m, base frame), checked on ``O_T_EE``: the flange
+            when Desk's end-effector transformation is the identity (DROID's ``endeffector-config.json``); with
+            another transformation, move the box by it.
+        cartesian_pos_upper: ``limits.cartesian_pos_upper`` (m).
+        cartesian_pos_margin: ``safety_controller.margins.cartesian_pos`` (m): push-back from this far inside.
+        joint_vel: ``limits.joint_vel`` (rad/s), per joint.
+        joint_vel_margin: ``safety_controller.margins.joint_vel`` (rad/s): push-back from this far below.
+    """
+
+    cartesian_pos_lower: tuple[float, float, float]
+    cartesian_pos_upper: tuple[float, float, float]
+    cartesian_pos_margin: float = 0.05
+    joint_vel: tuple[float, ...] = (2.075, 2.075, 2.075, 2.075, 2.51, 2.51, 2.51)
+    joint_vel_margin: float = 0.5
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.cartesian_pos_lower, float), np.asarray(self.cartesian_pos_upper, float)
+        m = self.cartesian_pos_margin
+        if lo.shape != (3,) or hi.shape != (3,) or not (isinstance(m, _NUMBERS) and m >= 0):
+            raise ConfigError(
+                f"safety.polymetis: cartesian_pos_lower / cartesian_pos_upper must be 3 numbers and "
+                f"cartesian_pos_margin >= 0, got {self.cartesian_pos_lower}, {self.cartesian_pos_upper}, {m!r}"
+            )
+        if not np.all(lo + m < hi - m):
+            raise ConfigError(
+                f"safety.polymetis: the box {self.cartesian_pos_lower} .. {self.cartesian_pos_upper} less its "
+                f"{m} m push-back margin is empty"
+            )
+        vel, vm = np.asarray(self.joint_vel, float), self.joint_vel_margin
+        if vel.shape != (7,) or not (isinstance(vm, _NUMBERS) and 0 <= vm) or not np.all(vel - vm > 0):
+            raise ConfigError(
+                f"safety.polymetis: joint_vel must be 7 numbers above joint_vel_margin >= 0, got "
+                f"{self.joint_vel}, {vm!r}"
+            )
+
+    @property
+    def pushback_box(self) -> tuple[FloatArray, FloatArray]:
+        """The box (m) inside which the safety controller does not push: the Cartesian limits less the margin."""
+        lo, hi = np.asarray(self.cartesian_pos_lower, float), np.asarray(self.cartesian_pos_upper, float)
+        return lo + self.cartesian_pos_margin, hi - self.cartesian_pos_margin
+
+    @property
+    def pushback_joint_vel(self) -> FloatArray:
+        """The joint speeds (rad/s) from which the safety controller pushes back: the limits less the margin."""
+        return np.asarray(self.joint_vel, float) - self.joint_vel_margin
+
+
+#: ``robot_client/franka_hardware.yaml`` of fairo at 0a01a7fa (the commit DROID pins), as Polymetis ships it:
+#: x 0.1 .. 1.0, y -0.4 .. 0.4, z -0.05 .. 1.0 m, so pushing back from x 0.15, |y| 0.35 and z 0.0.
+FAIRO_LIMITS = PolymetisLimits(cartesian_pos_lower=(0.1, -0.4, -0.05), cartesian_pos_upper=(1.0, 0.4, 1.0))
+#: DROID's ``config/panda/franka_hardware.yaml`` (droid-dataset/droid 1548722), copied over fairo's by its NUC
+#: set-up: the box widened to -1 .. 1 m on every axis; the joint velocity limits and margins are fairo's.
+DROID_LIMITS = PolymetisLimits(cartesian_pos_lower=(-1.0, -1.0, -1.0), cartesian_pos_upper=(1.0, 1.0, 1.0))
+#: The server configurations by name (``[safety.polymetis] preset``).
+POLYMETIS_PRESETS: dict[str, PolymetisLimits] = {"fairo": FAIRO_LIMITS, "droid": DROID_LIMITS}
+#: What the Franka driver assumes when the site config names none: the stock file, the tighter box (a site
+#: that runs DROID's file and keeps this default loses reach, logged, instead of its controller).
+DEFAULT_POLYMETIS_PRESET = "fairo"
+
 
 @dataclasses.dataclass(frozen=True)
 class SafetyConfig:
@@ -38,6 +116,11 @@ class SafetyConfig:
             back (see :mod:`robot.panda`).
         rotation_tolerance: how far from orthonormal (max abs entry of R^T R - I) a target may be before
             it is refused as malformed.
+        polymetis: the limits of the Polymetis server behind the robot, or None (the twin). The Franka driver
+            sets :data:`DEFAULT_POLYMETIS_PRESET`'s when none is given and narrows the workspace to them
+            (:meth:`within_polymetis`).
+        control_hz: the control rate the per-tick bounds are for; the joint velocity limits of ``polymetis``
+            become a bound on each joint's step per tick at this rate.
     """
 
     workspace_min: tuple[float, float, float] = (0.15, -0.65, 0.12)
@@ -46,6 +129,8 @@ class SafetyConfig:
     max_rotation_per_tick: float = 0.15
     joint_limit_margin: float = panda.JOINT_LIMIT_MARGIN
     rotation_tolerance: float = 1e-3
+    polymetis: PolymetisLimits | None = None
+    control_hz: float = 15.0
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.workspace_min), np.asarray(self.workspace_max)
@@ -54,11 +139,32 @@ class SafetyConfig:
                 f"safety.workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max} "
                 "on every axis"
             )
-        for name in ("max_translation_per_tick", "max_rotation_per_tick"):
+        for name in ("max_translation_per_tick", "max_rotation_per_tick", "control_hz"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
+            if not (isinstance(value, _NUMBERS) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"safety.{name} must be a positive number, got {value}")
         panda.check_joint_limit_margin("safety.joint_limit_margin", self.joint_limit_margin)
+        if self.polymetis is not None and not isinstance(self.polymetis, PolymetisLimits):
+            raise ConfigError(f"safety.polymetis must be PolymetisLimits, got {self.polymetis!r}")
+
+    def within_polymetis(self, limits: PolymetisLimits) -> SafetyConfig:
+        """This config for a robot behind a Polymetis server with ``limits``: the workspace box narrowed to
+        the server's Cartesian box less its push-back margin (a flange target outside it would be pushed back,
+        and past the box the server ends the controller), and ``polymetis`` set (the joint step bound)."""
+        lo, hi = limits.pushback_box
+        new_lo = np.maximum(np.asarray(self.workspace_min, float), lo)
+        new_hi = np.minimum(np.asarray(self.workspace_max, float), hi)
+        if not np.all(new_lo < new_hi):
+            raise ConfigError(
+                f"safety.workspace_min/max {self.workspace_min} .. {self.workspace_max} lie outside the Polymetis "
+                f"server's Cartesian box less its push-back margin ({lo.tolist()} .. {hi.tolist()})"
+            )
+        return dataclasses.replace(
+            self,  # rounded to the nm: 0.1 + 0.05 is 0.15000000000000002 in binary
+            workspace_min=tuple(round(float(v), 9) for v in new_lo),
+            workspace_max=tuple(round(float(v), 9) for v in new_hi),
+            polymetis=limits,
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +199,13 @@ class SafetyLayer:
         lower, upper = panda.JOINT_LIMITS
         self._q_lo = lower + self.config.joint_limit_margin
         self._q_hi = upper - self.config.joint_limit_margin
+        # The box targets are clipped to: the workspace, and inside the server's push-back box (should a config
+        # carry server limits without having been narrowed by within_polymetis).
+        self._box_lo = np.asarray(self.config.workspace_min, dtype=np.float64)
+        self._box_hi = np.asarray(self.config.workspace_max, dtype=np.float64)
+        if self.config.polymetis is not None:
+            lo, hi = self.config.polymetis.pushback_box
+            self._box_lo, self._box_hi = np.maximum(self._box_lo, lo), np.minimum(self._box_hi, hi)
 
     # The latched stop -----------------------------------------------------------------------------
 
@@ -134,8 +247,7 @@ class SafetyLayer:
         clipped: list[str] = []
 
         target_p = action.T_base_flange[:3, 3].astype(np.float64)
-        lo, hi = np.asarray(cfg.workspace_min), np.asarray(cfg.workspace_max)
-        boxed = np.clip(target_p, lo, hi)
+        boxed = np.clip(target_p, self._box_lo, self._box_hi)
         if not np.array_equal(boxed, target_p):
             clipped.append("workspace")
 
@@ -167,6 +279,20 @@ class SafetyLayer:
             self.n_clipped += 1
             self._log_clip(", ".join(clipped))
         return SafetyReport(action=Action(T_base_flange=T, gripper_position=gripper), clipped=tuple(clipped))
+
+    def joint_step_bounds(self) -> FloatArray:
+        """The largest step (rad) each joint target may take from the measured joint in one control tick: the
+        server's joint velocity less its push-back margin, over one tick (``inf`` without server limits). At
+        fairo's (and DROID's) limits and 15 Hz: 1.575 / 15 = 0.105 rad on joints 1-4, 2.01 / 15 = 0.134 rad on
+        joints 5-7, where DROID's 0.2 rad per tick would ask for 3 rad/s."""
+        if self.config.polymetis is None:
+            return np.full(7, np.inf)
+        return self.config.polymetis.pushback_joint_vel / self.config.control_hz
+
+    def note_joint_step_bounded(self) -> None:
+        """Count and log (rate-limited) a joint step the driver scaled down to :meth:`joint_step_bounds`."""
+        self.n_clipped += 1
+        self._log_clip("the Polymetis joint velocity limits")
 
     def clamp_joint_targets(self, q: FloatArray) -> tuple[FloatArray, bool]:
         """Joint targets kept inside the limits less the margin; also whether anything was clamped."""

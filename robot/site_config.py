@@ -16,6 +16,7 @@ Layout::
     force = 0.1                   # percent of the Robotiq's force range: 0.1 is its minimum
     tolerance = 0.01
     stale_s = 0.5                 # a state not refreshed by the Robotiq client for this long: dead client
+    read_error_s = 0.5            # error_code (failed Modbus reads) in every state for this long: a fault
     [zed]                         # settings shared by every camera (robot.zed.ZedConfig fields)
     [[cameras]]                   # one table per camera
     serial = "12345678"
@@ -24,6 +25,8 @@ Layout::
     [calibration]
     file = "calibration.json"     # relative to the site config's folder
     [safety]                      # optional overrides of robot.safety.SafetyConfig
+    [safety.polymetis]            # the limits of the NUC's franka_hardware.yaml (robot.safety.PolymetisLimits)
+    preset = "fairo"              # or "droid"; any PolymetisLimits field here overrides the preset's
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from typing import Any
 from robot.errors import ConfigError, MissingDependencyError
 from robot.franka import FrankaConfig, FrankaRobot
 from robot.kinematics import IKConfig
-from robot.safety import SafetyConfig
+from robot.safety import DEFAULT_POLYMETIS_PRESET, POLYMETIS_PRESETS, PolymetisLimits, SafetyConfig
 from robot.types import CameraRole
 from robot.zed import ZedCamera, ZedConfig
 
@@ -50,6 +53,7 @@ _GRIPPER_KEYS = {
     "stale_s": "gripper_stale_s",
     "stall_s": "gripper_stall_s",
     "stall_tolerance": "gripper_stall_tolerance",
+    "read_error_s": "gripper_read_error_s",
 }
 
 
@@ -194,13 +198,32 @@ def parse_site_config(data: Mapping[str, Any], *, source: str | Path) -> SiteCon
             if not calibration_file.is_absolute():
                 calibration_file = src.parent / calibration_file
 
-    safety_table = _table(where, "safety", data.get("safety", {}))
+    safety_table = dict(_table(where, "safety", data.get("safety", {})))
     _no_unknown(where, "safety", safety_table, [f.name for f in dataclasses.fields(SafetyConfig)])
+    if "polymetis" in safety_table:
+        safety_table["polymetis"] = _polymetis_limits(where, safety_table["polymetis"])
     safety = _build(where, "safety", SafetyConfig, safety_table)
 
     return SiteConfig(
         path=src, robot=robot, cameras=tuple(cameras), calibration_file=calibration_file, safety=safety
     )
+
+
+def _polymetis_limits(where: str, value: Any) -> PolymetisLimits:
+    """``[safety.polymetis]``: a preset (the server's franka_hardware.yaml: fairo's stock file, or DROID's), with
+    any :class:`~robot.safety.PolymetisLimits` field overriding it."""
+    table = _table(where, "safety.polymetis", value)
+    fields = [f.name for f in dataclasses.fields(PolymetisLimits)]
+    _no_unknown(where, "safety.polymetis", table, ("preset", *fields))
+    preset = table.get("preset", DEFAULT_POLYMETIS_PRESET)
+    if preset not in POLYMETIS_PRESETS:
+        raise ConfigError(
+            f"{where}: [safety.polymetis] preset must be one of {sorted(POLYMETIS_PRESETS)} (the franka_hardware.yaml "
+            f"the NUC runs), got {preset!r}"
+        )
+    base = dataclasses.asdict(POLYMETIS_PRESETS[preset])
+    overrides = {k: v for k, v in table.items() if k != "preset"}
+    return _build(where, "safety.polymetis", PolymetisLimits, {**base, **overrides})
 
 
 def _tomllib() -> Any:

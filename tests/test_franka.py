@@ -93,8 +93,9 @@ def test_cartesian_target_becomes_joint_targets_that_reach_it(servers) -> None: 
     with _robot() as robot:
         state = robot.state()
         target = state.T_base_flange.copy()
-        target[:3, 3] += [0.04, 0.03, -0.03]
-        target[:3, :3] = Rotation.from_rotvec([0.0, 0.08, -0.05]).as_matrix() @ target[:3, :3]
+        # small enough for one tick under the server's joint velocity limits (0.105 rad per tick on joints 1-4)
+        target[:3, 3] += [0.02, 0.015, -0.015]
+        target[:3, :3] = Rotation.from_rotvec([0.0, 0.04, -0.025]).as_matrix() @ target[:3, :3]
         report = robot.command(Action(T_base_flange=target, gripper_position=0.0))
         assert report.ok
     sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
@@ -173,7 +174,7 @@ def test_gripper_commands_map_to_width_and_repeats_are_not_resent(servers) -> No
         assert robot.state().gripper_position == pytest.approx(1.0)
     gotos = [c[1] for c in gripper_server.commands if c[0] == "goto"]
     assert [round(g["width"], 6) for g in gotos] == [0.085, round(0.085 * 0.4, 6), 0.0]
-    assert all(g["speed"] == 0.07 and g["force"] == 0.2 and g["blocking"] is False for g in gotos)
+    assert all(g["speed"] == 0.07 and g["force"] == 0.2 and g["grasp"] is False for g in gotos)
 
 
 def test_home_opens_gripper_moves_to_droid_reset_pose_and_restarts_the_controller(servers) -> None:  # noqa: ANN001
@@ -192,9 +193,7 @@ def test_home_opens_gripper_moves_to_droid_reset_pose_and_restarts_the_controlle
     np.testing.assert_allclose(goal, panda.HOME_JOINT_POSITIONS, atol=1e-6)
     # The largest joint move is joint 2's pi/5 rad, at 2.175/8 rad/s.
     assert time_to_go == pytest.approx(np.pi / 5 / (2.175 / 8), rel=1e-5)
-    assert (
-        gripper_server.commands[0][1]["blocking"] is True and gripper_server.commands[0][1]["width"] == 0.085
-    )
+    assert gripper_server.commands[0][0] == "goto" and gripper_server.commands[0][1]["width"] == 0.085
 
 
 def test_read_only_starts_no_controller_and_refuses_commands(servers) -> None:  # noqa: ANN001
@@ -232,10 +231,10 @@ def test_absent_gripper_server_is_a_clear_error_and_nothing_is_sent(fake_polymet
     assert robot_server.commands == []
 
 
-def test_gripper_server_without_a_gripper_is_refused(fake_polymetis) -> None:  # noqa: ANN001, F811
+def test_gripper_server_with_a_gripper_of_no_stroke_is_refused(fake_polymetis) -> None:  # noqa: ANN001, F811
     fake_polymetis.register(fake_polymetis.FakeRobotServer())
     fake_polymetis.register(fake_polymetis.FakeGripperServer(max_width=0.0))
-    with pytest.raises(RobotFaultError, match="reports no gripper"):
+    with pytest.raises(RobotFaultError, match="max_width 0.0 m"):
         _robot().connect()
 
 
@@ -462,14 +461,22 @@ def test_a_dead_robotiq_client_is_noticed(clocked) -> None:  # noqa: ANN001
     _assert_dead_and_silent(robot, robot_server, gripper_server)
 
 
-def test_a_failed_modbus_read_is_a_fault(clocked) -> None:  # noqa: ANN001
+def test_a_transient_modbus_miss_is_tolerated_and_a_persistent_one_is_a_fault(clocked) -> None:  # noqa: ANN001
+    """robotiq_gripper_client.py sets error_code 1 for one cycle (of its 60 Hz) whose Modbus read failed, and
+    reports the last width it read: one such state is a warning; every state saying so for read_error_s is not."""
     clock, robot_server, gripper_server, make = clocked
     robot = make()
     robot.connect()
     _tick(robot, clock)
-    gripper_server.fail_reads()  # robotiq_gripper_client.py: error_code = 1, the last width read
-    n, error = _ticks_until_fault(robot, clock, 3)
-    assert n == 1 and "error_code 1" in str(error) and "Modbus" in str(error)
+    gripper_server.fail_reads(cycles=1)  # the next client cycle's read fails, then reads work again
+    for _ in range(20):
+        _tick(robot, clock)
+    assert robot.fault is None and robot.gripper_read_errors == 1
+    gripper_server.fail_reads()  # from now on every read fails
+    n, error = _ticks_until_fault(robot, clock, 20)
+    # Seen first at tick 1; 0.5 s later (7.5 ticks) is tick 9.
+    assert n == 9 and "error_code 1" in str(error) and "Modbus" in str(error) and "0.53 s" in str(error)
+    assert robot.config.gripper_read_error_s == 0.5
     _assert_dead_and_silent(robot, robot_server, gripper_server)
 
 
@@ -856,3 +863,353 @@ def test_the_loopback_guard_refuses_other_addresses(loopback_only) -> None:  # n
         with pytest.raises(NonLoopbackSocketError):
             s.bind(("0.0.0.0", 0))
         s.bind(("127.0.0.1", 0))  # loopback is fine
+
+
+# What the real SDKs do that the fakes used to hide (issue 26) ---------------------------------------------
+
+
+def _site(tmp_path: Path, text: str):  # noqa: ANN202
+    from robot.site_config import load_site_config
+
+    path = tmp_path / "site.toml"
+    path.write_text('[robot]\nhost = "127.0.0.1"\n' + text)
+    return load_site_config(path)
+
+
+# The controller start: the client scripts the whole impedance policy.
+
+
+def test_the_fake_start_scripts_and_streams_the_impedance_policy_as_fairo_does(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    robot_server.q = np.array([0.1, -0.5, 0.2, -2.2, 0.1, 1.9, 0.3])
+    with _robot(Kq=(60.0, 50.0, 60.0, 40.0, 30.0, 20.0, 10.0)):
+        pass
+    assert robot_server.loaded_policies == 1
+    # the TorchScript archive the server loaded: HybridJointImpedanceControl
+    policy = robot_server.loaded_policy
+    np.testing.assert_allclose(policy.joint_pos_desired.detach().numpy(), robot_server.q, atol=1e-6)
+    np.testing.assert_allclose(torch.diag(policy.joint_pd.Kq).detach().numpy(), [60, 50, 60, 40, 30, 20, 10])
+    np.testing.assert_allclose(torch.diag(policy.joint_pd.Kx).detach().numpy(), [400, 400, 400, 15, 15, 15])
+    assert policy.is_terminated() is False
+
+
+def test_a_controller_start_slower_than_the_rpc_timeout_is_no_fault(servers) -> None:  # noqa: ANN001
+    """start_joint_impedance scripts, streams and has the server load the whole policy: it gets its own deadline
+    (controller_start_timeout_s, 10 s), not the 1 s of an RPC."""
+    robot_server, _ = servers
+    robot_server.controller_start_delay_s = 1.3  # a loaded machine: the start takes longer than rpc_timeout_s
+    robot = _robot()
+    assert robot.config.rpc_timeout_s == 1.0
+    with robot:
+        robot.command(Action.hold(robot.state()))
+        assert robot.fault is None and robot_server.policy is not None
+    assert len([c for c in robot_server.commands if c[0] == "start_joint_impedance"]) == 1
+    assert robot.config.controller_start_timeout_s == 10.0
+
+
+def test_a_controller_start_past_its_deadline_may_still_start_and_reconnect_waits_for_it(servers) -> None:  # noqa: ANN001
+    robot_server, gripper_server = servers
+    robot_server.controller_start_delay_s = 1.0
+    robot = _robot(controller_start_timeout_s=0.3)
+    with pytest.raises(RobotFaultError) as info:
+        robot.connect()
+    message = str(info.value)
+    assert "did not start within 0.3 s" in message and "may yet start the controller" in message
+    assert "lost the Polymetis" not in message
+    assert robot.fault is not None and robot.safety.stopped
+    # The abandoned call goes on and starts the controller on the server.
+    deadline = time.monotonic() + 10
+    while robot_server.policy is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert robot_server.policy is not None
+    # Reconnecting waits for that call, ends its controller, starts one of its own.
+    robot_server.controller_start_delay_s = 0.0
+    robot.disconnect()
+    robot.release_stop()
+    robot.connect()
+    names = [c[0] for c in robot_server.commands]
+    assert names.count("start_joint_impedance") == 2
+    assert names.index("terminate_current_policy") > names.index("start_joint_impedance")
+    robot.command(Action.hold(robot.state()))
+    assert robot.fault is None
+    robot.disconnect()
+
+
+def test_reconnect_refuses_while_an_abandoned_start_still_runs(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    robot_server.controller_start_delay_s = 3.0
+    robot = _robot(controller_start_timeout_s=0.2)
+    with pytest.raises(RobotFaultError, match="did not start within 0.2 s"):
+        robot.connect()
+    robot.release_stop()
+    with pytest.raises(RobotFaultError, match="still not returned"):
+        robot.connect()  # waits 0.2 s more for the start abandoned 2.8 s before its end
+    time.sleep(3.0)
+    robot_server.controller_start_delay_s = 0.0
+    robot.release_stop()
+    robot.connect()
+    assert robot.fault is None
+    robot.disconnect()
+
+
+# Polymetis's limits: joint velocity and the Cartesian box.
+
+
+def test_fast_moves_stay_under_the_servers_joint_velocity_limit(clocked) -> None:  # noqa: ANN001
+    """franka_panda_client.cpp checkStateLimits: a joint faster than franka_hardware.yaml's joint_vel (2.075 rad/s
+    on joints 1-4) is a reflex. DROID's 0.2 rad per 1/15 s tick asks for 3 rad/s; the driver keeps every step under
+    the push-back speed (1.575 rad/s: 0.105 rad per tick)."""
+    clock, robot_server, _, make = clocked
+    robot_server.enforce_limits()
+    with make() as robot:
+        start = robot.state()
+        goal = start.T_base_flange[:3, 3] + [0.0, 0.3, -0.1]
+        for _ in range(60):
+            clock.advance(TICK_S)
+            state = robot.state()
+            target = state.T_base_flange.copy()
+            target[:3, 3] = goal
+            robot.command(Action(T_base_flange=target, gripper_position=0.0))
+            assert robot_server.limit_violations == []
+        np.testing.assert_allclose(robot.state().T_base_flange[:3, 3], goal, atol=2e-3)
+        sent = [c[1] for c in robot_server.commands if c[0] == "update_desired_joint_positions"]
+        steps = np.abs(np.diff(np.array([start.joint_positions, *sent]), axis=0))
+        assert steps[:, :4].max() <= 1.575 / 15 + 1e-6 and steps[:, 4:].max() <= 2.01 / 15 + 1e-6
+        assert steps.max() > 0.1  # the bound was what limited the move
+
+
+@pytest.mark.parametrize(
+    "box, preset, y_reached",
+    [
+        (((0.1, -0.4, -0.05), (1.0, 0.4, 1.0)), None, 0.35),  # fairo's stock yaml, the driver's default
+        (((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), "droid", 0.5),  # DROID's yaml
+    ],
+)
+def test_targets_stay_inside_the_servers_cartesian_box(clocked, box, preset, y_reached) -> None:  # noqa: ANN001
+    """Stock fairo's franka_hardware.yaml has y in -0.4 .. 0.4 m (push-back from 0.35); our workspace allows
+    0.65, and only DROID's file widens the box (to 1 m)."""
+    clock, robot_server, _, _ = clocked
+    robot_server.enforce_limits(cartesian_pos_lower=box[0], cartesian_pos_upper=box[1])
+    safety = None
+    if preset is not None:
+        from robot.safety import POLYMETIS_PRESETS
+
+        safety = SafetyConfig(polymetis=POLYMETIS_PRESETS[preset])
+    robot = FrankaRobot(
+        FrankaConfig(host="127.0.0.1", send_in_thread=False),
+        safety=safety,
+        kinematics=default_kinematics(),
+        clock=clock,
+        sleep=clock.sleep,
+    )
+    with robot:
+        for _ in range(40):
+            clock.advance(TICK_S)
+            target = robot.state().T_base_flange.copy()
+            target[1, 3] = 0.5  # inside our default workspace (y up to 0.65)
+            robot.command(Action(T_base_flange=target, gripper_position=0.0))
+        assert robot_server.limit_violations == [] and robot.fault is None
+        assert robot.state().T_base_flange[1, 3] == pytest.approx(y_reached, abs=2e-3)
+        assert robot.safety.config.workspace_max[1] == pytest.approx(min(0.65, box[1][1] - 0.05))
+
+
+def test_the_site_names_its_polymetis_server(tmp_path: Path) -> None:
+    from robot.safety import DROID_LIMITS, FAIRO_LIMITS
+
+    assert FrankaRobot(FrankaConfig(host="127.0.0.1")).safety.config.polymetis == FAIRO_LIMITS  # the default
+    site = _site(tmp_path, '[safety.polymetis]\npreset = "droid"\n')
+    assert site.safety.polymetis == DROID_LIMITS
+    robot = site.make_robot()
+    assert robot.safety.config.workspace_max == (0.85, 0.65, 0.95)  # DROID's box leaves our workspace whole
+    site = _site(
+        tmp_path, "[safety.polymetis]\ncartesian_pos_upper = [1.0, 0.3, 1.0]\njoint_vel_margin = 0.6\n"
+    )
+    assert site.safety.polymetis.cartesian_pos_lower == (0.1, -0.4, -0.05)  # the rest from the default preset
+    assert site.make_robot().safety.config.workspace_max == (0.85, 0.25, 0.95)
+    np.testing.assert_allclose(site.make_robot().safety.joint_step_bounds()[0], (2.075 - 0.6) / 15)
+    with pytest.raises(ConfigError, match="preset"):
+        _site(tmp_path, '[safety.polymetis]\npreset = "stock"\n')
+    with pytest.raises(ConfigError, match="unknown key"):
+        _site(tmp_path, "[safety.polymetis]\ncartesian_box = 1\n")
+
+
+# The Robotiq client as it is: a one-slot queue on a thread that dies on the first RPC error.
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # as fairo's thread
+def test_the_fake_gripper_client_queues_on_one_thread_that_dies_as_fairos(fake_polymetis) -> None:  # noqa: ANN001, F811
+    import threading
+
+    server = fake_polymetis.register(fake_polymetis.FakeGripperServer())
+    client = fake_polymetis.GripperInterface(ip_address="127.0.0.1")
+    client.goto(width=0.04, speed=0.05, force=0.1, blocking=True)  # returns once the server cached it
+    assert server.commands[-1] == ("goto", {"width": 0.04, "speed": 0.05, "force": 0.1, "grasp": False})
+    server.fail_gotos(1)
+    client.goto(width=0.03, speed=0.05, force=0.1, blocking=False)  # returns: the thread then dies
+    client._command_thr.join(timeout=5)
+    assert not client._command_thr.is_alive()
+    client.goto(width=0.02, speed=0.05, force=0.1, blocking=False)  # fills the slot that nothing empties
+    third = threading.Thread(target=client.goto, args=(0.01, 0.05, 0.1, False), daemon=True)
+    third.start()
+    third.join(timeout=0.3)
+    assert third.is_alive()  # waits in put() for good
+    assert [c[1]["width"] for c in server.commands] == [0.04]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # as fairo's thread
+def test_a_failed_goto_that_kills_the_gripper_clients_thread_is_named(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make()
+    robot.connect()
+    _tick(robot, clock)
+    gripper_server.fail_gotos(1)
+    n, error = _ticks_until_fault(robot, clock, 10, gripper=1.0)
+    assert n <= 2
+    assert "command thread" in str(error) and "GRIPPER SERVER ERROR" in str(error)
+    assert "no answer within" not in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_home_waits_for_the_fingers_to_open_before_the_arm_moves(clocked) -> None:  # noqa: ANN001
+    """GripperInterface.goto(blocking=True) returns once the server cached the command, before the fingers move
+    (they open at the commanded speed: 85 mm at 0.05 m/s is 1.7 s)."""
+    clock, robot_server, _, _ = clocked
+    gripper_server = fake_polymetis_moving_gripper(clock)
+    gripper_server.width = 0.0
+    robot = FrankaRobot(
+        FrankaConfig(host="127.0.0.1", send_in_thread=False),
+        kinematics=default_kinematics(),
+        clock=clock,
+        sleep=clock.sleep,
+    )
+    robot.connect()
+    widths = []
+    move = robot._robot.move_to_joint_positions
+
+    def recording_move(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        gripper_server._advance()
+        widths.append(gripper_server.width)
+        return move(*args, **kwargs)
+
+    robot._robot.move_to_joint_positions = recording_move
+    t0 = clock.seconds
+    robot.home()
+    assert len(widths) == 1 and widths[0] >= 0.085 - robot.config.gripper_stall_tolerance
+    assert clock.seconds - t0 >= (0.085 - 0.005) / 0.05
+    robot.disconnect()
+
+
+def fake_polymetis_moving_gripper(clock):  # noqa: ANN001, ANN201
+    from fakes import polymetis
+
+    return polymetis.register(polymetis.FakeGripperServer(clock=clock, moving=True))
+
+
+def test_a_gripper_that_does_not_open_before_the_move_home_is_a_fault(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, _ = clocked
+    gripper_server = fake_polymetis_moving_gripper(clock)
+    gripper_server.width = 0.0
+    robot = FrankaRobot(
+        FrankaConfig(host="127.0.0.1", send_in_thread=False),
+        kinematics=default_kinematics(),
+        clock=clock,
+        sleep=clock.sleep,
+    )
+    robot.connect()
+    gripper_server.object_width = 0.02  # something between the fingers keeps them from opening (no grasp)
+    gripper_server.jam()
+    with pytest.raises(RobotFaultError, match="commanded to 85.0 mm"):
+        robot.home()
+    assert "move_to_joint_positions" not in [c[0] for c in robot_server.commands]
+
+
+def test_a_gripper_server_whose_robotiq_client_never_started_says_so(fake_polymetis) -> None:  # noqa: ANN001, F811
+    """fairo's gripper server has metadata only after its Robotiq client's InitRobotClient; GripperInterface then
+    just logs "Metadata unavailable from server." (the client failed to open the port or to activate the
+    gripper, or the server runs with gripper=none)."""
+    from fakes.clock import FakeClock
+
+    clock = FakeClock()
+    fake_polymetis.register(fake_polymetis.FakeRobotServer(clock=clock))
+    fake_polymetis.register(fake_polymetis.FakeGripperServer(clock=clock, client_started=False))
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), clock=clock, sleep=clock.sleep)
+    t0 = clock.seconds
+    with pytest.raises(RobotFaultError) as info:
+        robot.connect()
+    message = str(info.value)
+    assert "no Robotiq client has registered" in message and "Unable to open comport" in message
+    assert "max_width" not in message
+    assert 10.0 <= clock.seconds - t0 <= 11.5  # connect_timeout_s
+
+
+def test_a_robotiq_client_that_registers_while_connect_waits_is_used(fake_polymetis) -> None:  # noqa: ANN001, F811
+    from fakes.clock import FakeClock
+
+    clock = FakeClock()
+    fake_polymetis.register(fake_polymetis.FakeRobotServer(clock=clock))
+    gripper_server = fake_polymetis.register(
+        fake_polymetis.FakeGripperServer(clock=clock, client_started=False)
+    )
+
+    def sleep(seconds: float) -> None:
+        clock.sleep(seconds)
+        if clock.seconds >= 1003.0:  # activating the gripper took 3 s
+            gripper_server.start_client()
+
+    robot = FrankaRobot(FrankaConfig(host="127.0.0.1", send_in_thread=False), clock=clock, sleep=sleep)
+    with robot:
+        assert robot.max_width == 0.085 and robot.state().gripper_position == 0.0
+
+
+# Contact reflexes and homing.
+
+
+def test_a_contact_reflex_with_the_default_config_is_a_fault_that_names_the_site_choice(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, gripper_server, make = clocked
+    robot = make()
+    assert FrankaConfig(host="127.0.0.1").reflex_restarts_per_episode == 0  # the default: a reflex ends it
+    robot.connect()
+    _tick(robot, clock)
+    robot_server.reflex()  # a contact at the collision thresholds (40 Nm / 40 N in DROID's yaml)
+    _, error = _ticks_until_fault(robot, clock, 5)
+    assert "reflex_restarts_per_episode" in str(error) and "40 Nm" in str(error)
+    _assert_dead_and_silent(robot, robot_server, gripper_server)
+
+
+def test_a_reflex_restart_holds_the_control_loop_for_the_recovery(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, make = clocked
+    robot = make(reflex_restarts_per_episode=1)
+    robot.connect()
+    _tick(robot, clock)
+    robot_server.reflex()
+    held = []
+    for _ in range(3):
+        t0 = clock.seconds
+        _tick(robot, clock)
+        held.append(clock.seconds - t0)
+    assert max(held) >= 1.0  # one command() waited for Polymetis's 1 s recovery
+    assert len(robot.controller_restarts) == 1
+    robot.disconnect()
+
+
+def test_home_tolerates_joint_7_held_off_by_its_low_stiffness(servers) -> None:  # noqa: ANN001
+    """The move home ends where the trajectory executor's stiffness (default_Kq: 10 Nm/rad on joint 7) balances
+    what it does not model (a wrist camera's cable): 1 Nm holds joint 7 0.1 rad off, over a 0.05 rad tolerance."""
+    robot_server, _ = servers
+    robot_server.q = np.array([0.3, 0.0, 0.0, -2.0, 0.0, 2.2, 0.5])
+    robot_server.external_torque = np.array([0, 0, 0, 0, 0, 0, 1.0])
+    with _robot() as robot:
+        robot.home()
+        assert robot.fault is None
+        assert robot.state().joint_positions[6] == pytest.approx(-0.1, abs=1e-6)
+
+
+def test_home_still_faults_when_a_joint_ends_far_from_home(servers) -> None:  # noqa: ANN001
+    robot_server, _ = servers
+    robot_server.external_torque = np.array([0, 0, 0, 2.5, 0, 0, 0])  # 0.1 rad on joint 4 (25 Nm/rad)
+    with _robot() as robot:
+        with pytest.raises(RobotFaultError, match=r"joint 4 0\.100 rad \(tolerance 0\.050\)"):
+            robot.home()
+    assert FrankaConfig(host="127.0.0.1", home_tolerance=0.08).home_tolerance == (0.08,) * 7
+    with pytest.raises(ConfigError, match="home_tolerance"):
+        FrankaConfig(host="127.0.0.1", home_tolerance=(0.05, 0.05))

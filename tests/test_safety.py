@@ -184,3 +184,74 @@ def test_repeated_clips_are_logged_once_per_second_and_all_counted(caplog):
     assert all(r.clipped == ("translation",) for r in reports)
     assert layer.n_clipped == 50
     assert len([r for r in caplog.records if "clipped" in r.getMessage()]) == 1
+
+
+# The limits of the Polymetis server (issue 26) ----------------------------------------------------------
+
+
+def test_polymetis_presets_are_the_servers_franka_hardware_files():
+    """fairo polymetis/conf/robot_client/franka_hardware.yaml at 0a01a7fa: limits.cartesian_pos_lower/upper,
+    limits.joint_vel, safety_controller.margins.cartesian_pos / joint_vel; DROID's config/panda/ file widens only
+    the box (franka_panda_client.cpp's checkStateLimits checks O_T_EE against it)."""
+    from robot.safety import DEFAULT_POLYMETIS_PRESET, DROID_LIMITS, FAIRO_LIMITS, POLYMETIS_PRESETS
+
+    assert FAIRO_LIMITS.cartesian_pos_lower == (0.1, -0.4, -0.05)
+    assert FAIRO_LIMITS.cartesian_pos_upper == (1.0, 0.4, 1.0)
+    assert DROID_LIMITS.cartesian_pos_lower == (-1.0, -1.0, -1.0) and DROID_LIMITS.cartesian_pos_upper == (
+        1,
+        1,
+        1,
+    )
+    for limits in (FAIRO_LIMITS, DROID_LIMITS):
+        assert limits.joint_vel == (2.075, 2.075, 2.075, 2.075, 2.51, 2.51, 2.51)
+        assert limits.cartesian_pos_margin == 0.05 and limits.joint_vel_margin == 0.5
+        np.testing.assert_allclose(limits.pushback_joint_vel, [1.575] * 4 + [2.01] * 3)
+    assert POLYMETIS_PRESETS == {"fairo": FAIRO_LIMITS, "droid": DROID_LIMITS}
+    assert DEFAULT_POLYMETIS_PRESET == "fairo"
+
+
+def test_the_workspace_is_narrowed_to_the_servers_pushback_box():
+    from robot.safety import DROID_LIMITS, FAIRO_LIMITS
+
+    narrowed = SafetyConfig().within_polymetis(FAIRO_LIMITS)
+    assert narrowed.workspace_min == (0.15, -0.35, 0.12) and narrowed.workspace_max == (0.85, 0.35, 0.95)
+    assert narrowed.polymetis is FAIRO_LIMITS
+    assert SafetyConfig().within_polymetis(DROID_LIMITS).workspace_max == SafetyConfig().workspace_max
+    # A target at y = 0.5 (inside our workspace) is clipped to the push-back box of fairo's file.
+    report = SafetyLayer(narrowed).filter(
+        Action(make_pose(R_DOWN, [0.5, 0.5, 0.4]), 0.0), state_at(p=(0.5, 0.33, 0.4))
+    )
+    assert report.clipped == ("workspace",) and report.action.T_base_flange[1, 3] == pytest.approx(0.35)
+    # A layer given the limits without the narrowing still keeps to the box.
+    report = SafetyLayer(SafetyConfig(polymetis=FAIRO_LIMITS)).filter(
+        Action(make_pose(R_DOWN, [0.5, -0.5, 0.4]), 0.0), state_at(p=(0.5, -0.33, 0.4))
+    )
+    assert report.action.T_base_flange[1, 3] == pytest.approx(-0.35)
+    with pytest.raises(ConfigError, match="outside the Polymetis server's Cartesian box"):
+        SafetyConfig(workspace_min=(0.15, 0.4, 0.12)).within_polymetis(FAIRO_LIMITS)
+
+
+def test_joint_step_bounds_follow_the_servers_velocity_limits():
+    from robot.safety import FAIRO_LIMITS
+
+    assert np.all(np.isinf(SafetyLayer().joint_step_bounds()))  # the twin: no server
+    bounds = SafetyLayer(SafetyConfig(polymetis=FAIRO_LIMITS)).joint_step_bounds()
+    np.testing.assert_allclose(bounds, [0.105] * 4 + [0.134] * 3)  # at 15 Hz; DROID's 0.2 rad is 3 rad/s
+    bounds = SafetyLayer(SafetyConfig(polymetis=FAIRO_LIMITS, control_hz=30.0)).joint_step_bounds()
+    np.testing.assert_allclose(bounds[0], 1.575 / 30)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(cartesian_pos_lower=(0.0, 0.0), cartesian_pos_upper=(1.0, 1.0, 1.0)),
+        dict(cartesian_pos_lower=(0.0, 0.0, 0.0), cartesian_pos_upper=(0.08, 1.0, 1.0)),  # empty less margins
+        dict(cartesian_pos_lower=(0, 0, 0), cartesian_pos_upper=(1, 1, 1), joint_vel=(2.0,) * 6),
+        dict(cartesian_pos_lower=(0, 0, 0), cartesian_pos_upper=(1, 1, 1), joint_vel_margin=3.0),
+    ],
+)
+def test_bad_polymetis_limits_are_rejected(kwargs):
+    from robot.safety import PolymetisLimits
+
+    with pytest.raises(ConfigError, match="safety.polymetis"):
+        PolymetisLimits(**kwargs)

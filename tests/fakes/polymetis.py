@@ -5,7 +5,10 @@ It follows the SOURCE at fairo ``0a01a7fa`` (the commit DROID pins), not the doc
 - ``polymetis/python/polymetis/robot_interface.py``: ``RobotInterface(time_to_go_default=1.0, use_grav_comp=True,
   *, ip_address="localhost", port=50051, enforce_version=True)`` whose constructor fetches the server's metadata
   (so an absent server fails there), ``get_robot_state()``, ``get_joint_positions()``,
-  ``start_joint_impedance(Kq=None, Kqd=None, adaptive=True, **kwargs)``, ``update_desired_joint_positions``
+  ``start_joint_impedance(Kq=None, Kqd=None, adaptive=True, **kwargs)`` (builds ``HybridJointImpedanceControl``
+  or ``JointImpedanceControl`` around the client's robot model, ``torch.jit.script``s the whole policy and streams
+  it to ``SetController``, whose libtorch loads it: the fake does the same with torchcontrol's module tree and a
+  TorchScript stand-in for the Pinocchio model, see ``_torchscript.py``), ``update_desired_joint_positions``
   (``update_current_policy``: ``torch.jit.script(ParamDictContainer(param_dict))`` then ``torch.jit.save`` into
   the bytes that are streamed, so what cannot be scripted fails here as there), ``move_to_joint_positions``,
   ``is_running_policy()`` (``GetEpisodeInterval``: start != -1 and end == -1), ``terminate_current_policy``.
@@ -19,13 +22,18 @@ It follows the SOURCE at fairo ``0a01a7fa`` (the commit DROID pins), not the doc
   that comes more than ``THRESHOLD_NS`` (1 s) after the previous one.
 - ``polymetis/src/clients/franka_panda_client/franka_panda_client.cpp``: after a libfranka exception (a reflex)
   the client waits ``RECOVERY_WAIT_SECS`` (1 s), calls ``automaticErrorRecovery()`` and resumes its loop, up to
-  ``RECOVERY_MAX_TRIES`` (3) times; then it gives up and sends nothing more.
+  ``RECOVERY_MAX_TRIES`` (3) times; then it gives up and sends nothing more. ``checkStateLimits`` throws (a
+  reflex) when the end effector leaves ``limits.cartesian_pos_*`` or a joint passes ``limits.joint_vel`` of
+  ``franka_hardware.yaml`` (:meth:`FakeRobotServer.enforce_limits`).
 - ``polymetis/python/polymetis/gripper_interface.py``, ``robot_servers/gripper_server.py`` and
   ``robot_client/robotiq_gripper/robotiq_gripper_client.py``: the gripper server only caches: ``GetState``
   returns the last state the Robotiq client pushed with ``ControlUpdate``, ``Goto`` overwrites the command cache
   and returns at once, whether or not a client is there to apply it. The client (a separate process, 60 Hz)
   stamps each state with the current time; when a Modbus read fails it sets ``error_code = 1`` and sends the last
-  width it read.
+  width it read. The server has metadata only once its client has called ``InitRobotClient`` (after activating
+  the gripper); ``GripperInterface`` then asks for it once, in its constructor, and only logs a warning when it
+  gets none. ``goto`` / ``grasp`` go through a one-slot queue served by one daemon thread, which dies with the
+  first RPC error (:class:`GripperInterface`).
 
 The "servers" are in-process :class:`FakeRobotServer` / :class:`FakeGripperServer` objects registered under a
 host and port; no socket is opened. Both take a ``clock`` (``time.time_ns`` by default, the NUC's clock); tests
@@ -34,8 +42,12 @@ the connection, ``kill()`` makes every later call fail as a dead gRPC channel do
 the running policy at once (a limit of the server, the user stop), ``reflex(recoverable=...)`` is a Franka reflex
 as the client and server above handle it, ``fail_after(n)`` raises on the n-th next call, ``hang()`` makes calls
 block as over a pulled cable; on the gripper server ``kill_client()`` (the Robotiq client died: stale cache,
-commands cached and never applied), ``fail_reads()`` (Modbus reads fail: ``error_code`` 1, width frozen) and
-``jam()`` (reads work, the fingers ignore commands).
+commands cached and never applied), ``fail_reads()`` (Modbus reads fail: ``error_code`` 1, width frozen; with
+``cycles=n`` only the next n client cycles), ``fail_gotos(n)`` (the next n Goto RPCs fail), ``jam()`` (reads
+work, the fingers ignore commands), and ``client_started=False`` / ``start_client()`` (no Robotiq client has
+registered yet, or ever: ``gripper=none``, a client that could not open or activate the gripper). Timing as the
+SDK has it: ``controller_start_delay_s`` (a slow ``SetController``), ``moving=True`` (fingers at the commanded
+speed), ``external_torque`` (the move home ends tau / Kq short of its goal).
 Every command that would move hardware is appended to ``server.commands``, so tests can check what was (and was
 not) sent.
 """
@@ -45,6 +57,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 import io
+import logging
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -53,8 +67,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from fakes._torchscript import PandaModel as _PandaModel
+from fakes._torchscript import impedance_policy_archive as _impedance_policy_archive
 from fakes._torchscript import load_params as _load_params
+from fakes._torchscript import load_policy as _load_policy
 from fakes._torchscript import script as _script
+
+log = logging.getLogger(__name__)
 
 __version__ = "0.2.0-fake"
 
@@ -262,6 +281,62 @@ class FakeRobotServer(_FaultSwitches):
         self._reflex_recoverable = True
         self._frozen_state: RobotState | None = None
         self.client_gave_up = False
+        #: extra seconds (wall clock) that SetController takes on top of loading the policy: a loaded NUC, or
+        #: the libtorch load of a policy that embeds a URDF (tests of the driver's controller-start deadline)
+        self.controller_start_delay_s = 0.0
+        #: how many policies SetController loaded (each is the archive the client scripted), and the last one
+        self.loaded_policies = 0
+        self.loaded_policy: Any = None
+        #: an unmodelled torque (Nm) on each joint (the wrist camera's cable, friction): a joint controller of
+        #: stiffness K settles tau / K rad short of its target, so the move home ends that far from the goal
+        self.external_torque = np.zeros(7)
+        self._limits: dict[str, Any] | None = None
+        self._last_update: tuple[np.ndarray, int] | None = None
+        #: the hard limits the robot client tripped on (franka_panda_client.cpp checkStateLimits), in order
+        self.limit_violations: list[str] = []
+
+    def enforce_limits(
+        self,
+        *,
+        joint_vel: Any = (2.075, 2.075, 2.075, 2.075, 2.51, 2.51, 2.51),
+        cartesian_pos_lower: Any = (0.1, -0.4, -0.05),
+        cartesian_pos_upper: Any = (1.0, 0.4, 1.0),
+    ) -> None:
+        """Check the limits of ``franka_hardware.yaml`` as ``franka_panda_client.cpp``'s ``checkStateLimits``
+        does (the defaults are fairo's stock file): a joint velocity or an end-effector position (``O_T_EE``: the
+        flange, with DROID's Desk end-effector configuration, whose transformation is the identity) past a limit
+        throws in the robot client, which is a reflex (:meth:`reflex`: frozen 1 s, then the controller ends).
+
+        The fake arm reaches each joint target at once, so the velocity is judged as the real arm would move
+        between two updates: the step from the previous target over the time since the previous update
+        (server clock). The position is the flange of the new target (the DH chain of the Panda)."""
+        self._limits = {
+            "joint_vel": np.asarray(joint_vel, dtype=np.float64),
+            "lower": np.asarray(cartesian_pos_lower, dtype=np.float64),
+            "upper": np.asarray(cartesian_pos_upper, dtype=np.float64),
+            "model": _PandaModel(),
+        }
+
+    def _check_limits(self, q: np.ndarray) -> str | None:
+        """The hard limit a move to ``q`` (now) would trip, or None."""
+        limits, now = self._limits, self.clock()
+        if limits is None:
+            return None
+        last = self._last_update
+        self._last_update = (q.copy(), now)
+        if last is not None and now > last[1]:
+            velocity = np.abs(q - last[0]) / ((now - last[1]) / 1e9)
+            over = np.flatnonzero(velocity > limits["joint_vel"])
+            if over.size:
+                i = int(over[0])
+                return f"Joint velocity dim {i}: {velocity[i]:.3f} rad/s, limit {limits['joint_vel'][i]}"
+        position, _ = limits["model"].forward_kinematics(torch.tensor(q, dtype=torch.float64))
+        p = position.numpy()
+        outside = np.flatnonzero((p < limits["lower"]) | (p > limits["upper"]))
+        if outside.size:
+            i = int(outside[0])
+            return f"EE position dim {i}: {p[i]:.3f} m, limits {limits['lower'][i]}, {limits['upper'][i]}"
+        return None
 
     def stop_controller(self) -> None:
         """The running policy ends at once (a limit check of the server, the user stop): the server keeps
@@ -316,10 +391,25 @@ class FakeRobotServer(_FaultSwitches):
 
 @dataclasses.dataclass
 class GripperMetadata:
-    """The fields of the gripper server's metadata that clients read (0 without a configured gripper)."""
+    """polymetis_pb2.GripperMetadata, as the Robotiq client sends it with ``InitRobotClient`` (``max_width`` is
+    the gripper's stroke, 0.085 m for the 2F-85)."""
 
     max_width: float = 0.085
     polymetis_version: str = __version__
+    hz: int = 60
+
+
+@dataclasses.dataclass
+class GripperCommand:
+    """polymetis_pb2.GripperCommand (the fields GripperInterface sets; ``timestamp`` from GetCurrentTime)."""
+
+    width: float = 0.0
+    speed: float = 0.0
+    force: float = 0.0
+    grasp: bool = False
+    epsilon_inner: float = -1.0
+    epsilon_outer: float = -1.0
+    timestamp: int = 0
 
 
 @dataclasses.dataclass
@@ -337,11 +427,15 @@ class GripperState:
 
 class FakeGripperServer(_FaultSwitches):
     """The gripper server (a cache) with the Robotiq 2F-85 client behind it; the fingers reach each commanded
-    width at once, or stop on an object of ``object_width`` (then ``is_grasped``).
+    width at once (or, with ``moving=True``, at the commanded speed on the server's clock, reporting
+    ``is_moving``), or stop on an object of ``object_width`` (then ``is_grasped``).
 
-    ``max_width=0`` mimics ``launch_gripper.py gripper=none`` (a server without a gripper). ``width`` is where the
-    fingers really are; the state the server returns is the client's last report, refreshed at every call while
-    the client runs.
+    ``client_started=False`` is a server whose Robotiq client never registered (``launch_gripper.py
+    gripper=none``, or a client that failed to open or activate the gripper, or one still activating it): the
+    server's metadata is unset, so ``GetRobotClientMetadata`` fails and fairo's ``GripperInterface`` only logs
+    "Metadata unavailable from server." and has no ``metadata``; :meth:`start_client` registers it later.
+    ``width`` is where the fingers really are; the state the server returns is the client's last report,
+    refreshed at every call while the client runs (one client cycle per call).
     """
 
     def __init__(
@@ -351,14 +445,23 @@ class FakeGripperServer(_FaultSwitches):
         port: int = 50052,
         max_width: float = 0.085,
         clock: Callable[[], int] | None = None,
+        client_started: bool = True,
+        moving: bool = False,
     ) -> None:
         self.host, self.port = host, port
         self._init_faults(clock)
-        self.metadata = GripperMetadata(max_width=max_width)
+        self._max_width = max_width
+        self.metadata: GripperMetadata | None = (
+            GripperMetadata(max_width=max_width) if client_started else None
+        )
+        self.moving = moving
+        self._move: tuple[float, float, float, int] | None = None  # (from, to, speed, start ns)
+        self._goto_fail_in = 0
+        self._read_failures_left: int | None = None
         self.width = max_width
         self.object_width: float | None = None
         self.commands: list[tuple[str, Any]] = []
-        self.client_alive = True
+        self.client_alive = client_started
         self.reads_fail = False
         self._jammed = False
         self._read_width = max_width
@@ -376,9 +479,20 @@ class FakeGripperServer(_FaultSwitches):
         its gFLT register): the client keeps reporting fresh states of fingers that do not move."""
         self._jammed = True
 
-    def fail_reads(self, failing: bool = True) -> None:
-        """Modbus reads of the gripper fail: the client reports ``error_code = 1`` and the last width it read."""
+    def start_client(self) -> None:
+        """The Robotiq client registers now (``InitRobotClient`` with its metadata) and starts its loop."""
+        self.metadata = GripperMetadata(max_width=self._max_width)
+        self.client_alive = True
+
+    def fail_reads(self, failing: bool = True, *, cycles: int | None = None) -> None:
+        """Modbus reads of the gripper fail: the client reports ``error_code = 1`` and the last width it read;
+        with ``cycles``, only that many client cycles fail (a transient miss), then reads work again."""
         self.reads_fail = failing
+        self._read_failures_left = cycles if failing else None
+
+    def fail_gotos(self, n: int = 1) -> None:
+        """The next ``n`` Goto RPCs fail on the channel (a dropped RPC) while every other call still works."""
+        self._goto_fail_in = n
 
     def _grasped(self) -> bool:
         return (
@@ -391,20 +505,39 @@ class FakeGripperServer(_FaultSwitches):
         """One cycle of the Robotiq client: apply a new command, read the gripper, push the state."""
         if not self.client_alive:
             return
+        now = self.clock()
         if self._cmd is not None and self._cmd is not self._applied_cmd and not self._jammed:
             self._applied_cmd = self._cmd
-            target = float(min(max(self._cmd["width"], 0.0), self.metadata.max_width))
+            target = float(min(max(self._cmd["width"], 0.0), self._max_width))
             if self.object_width is not None and target < self.object_width:
                 target = max(target, self.object_width)
-            self.width = target
-        now = self.clock()
-        if not self.reads_fail:
+            if self.moving:
+                self._move = (self.width, target, max(float(self._cmd["speed"]), 1e-3), now)
+            else:
+                self.width = target
+        moving = False
+        if self._move is not None:
+            start, target, speed, t0 = self._move
+            travelled = speed * (now - t0) / 1e9
+            if travelled >= abs(target - start):
+                self.width, self._move = target, None
+            else:
+                self.width = start + travelled * (1.0 if target > start else -1.0)
+                moving = True
+        failing = self.reads_fail
+        if failing and self._read_failures_left is not None:
+            self._read_failures_left -= 1
+            if self._read_failures_left < 0:
+                self.reads_fail = failing = False
+                self._read_failures_left = None
+        if not failing:
             self._read_width = self.width
         self._cache = GripperState(
             timestamp=Timestamp(seconds=now // 1_000_000_000, nanos=now % 1_000_000_000),
             width=self._read_width,
-            is_grasped=self._grasped(),
-            error_code=1 if self.reads_fail else 0,
+            is_grasped=self._grasped() and not moving,
+            is_moving=moving,
+            error_code=1 if failing else 0,
         )
 
 
@@ -468,7 +601,34 @@ class _ControllerServerStub:
                 server.commands.append(("ignored_update", q.copy()))
             else:
                 server.commands.append(("update_desired_joint_positions", q.copy()))
-                server.q = q.copy()
+                violation = server._check_limits(q)
+                if violation is not None:
+                    # checkStateLimits throws in the robot client's control callback: a reflex, the arm stops.
+                    server.limit_violations.append(violation)
+                    server.reflex()
+                else:
+                    server.q = q.copy()
+        return LogInterval(start=len(server.commands), end=-1)
+
+    def SetController(self, chunks: Any) -> LogInterval:  # noqa: N802 - the RPC's name
+        """polymetis_server.cpp: read every chunk, load the TorchScript policy (libtorch), swap it in, then spin
+        until the robot client's next ControlUpdate runs it (during a reflex no ControlUpdate comes: the fake
+        answers CANCELLED instead of spinning)."""
+        server = self._server
+        server._rpc("SetController")
+        blob = b"".join(chunk.torchscript_binary_chunk for chunk in chunks)
+        try:
+            policy = _load_policy(blob)
+            policy({"joint_positions": torch.zeros(7), "joint_velocities": torch.zeros(7)})
+        except Exception as exc:  # noqa: BLE001 - libtorch's load error, as the server reports it
+            raise _InactiveRpcError(StatusCode.CANCELLED, f"Failed to load new controller: {exc}") from None
+        if server.controller_start_delay_s > 0:
+            time.sleep(server.controller_start_delay_s)
+        server.loaded_policies += 1
+        server.loaded_policy = policy
+        if server._reflex_at is not None:
+            raise _InactiveRpcError(StatusCode.CANCELLED, "the robot client sends no ControlUpdate (reflex)")
+        server._last_update = (server.q.copy(), server.clock())
         return LogInterval(start=len(server.commands), end=-1)
 
 
@@ -555,7 +715,11 @@ class RobotInterface(BaseRobotInterface):
         self.use_grav_comp = use_grav_comp
         self.Kq_default = torch.Tensor(self.metadata.default_Kq)
         self.Kqd_default = torch.Tensor(self.metadata.default_Kqd)
+        self.Kx_default = torch.Tensor(self.metadata.default_Kx)
+        self.Kxd_default = torch.Tensor(self.metadata.default_Kxd)
         self.hz = self.metadata.hz
+        # fairo builds a RobotModelPinocchio from the server's URDF here; the fake's stand-in (see _torchscript.py)
+        self.robot_model = _PandaModel()
 
     def get_joint_positions(self) -> torch.Tensor:
         return torch.Tensor(self.get_robot_state().joint_positions)
@@ -563,7 +727,22 @@ class RobotInterface(BaseRobotInterface):
     def get_joint_velocities(self) -> torch.Tensor:
         return torch.Tensor(self.get_robot_state().joint_velocities)
 
+    def _send_policy_archive(self, name: str, blob: bytes) -> None:
+        """``send_torch_policy(blocking=False)`` after its ``torch.jit.script``: the saved archive streamed in
+        chunks to ``SetController`` (a failure re-raised as a bare ``RpcError``)."""
+        chunks = [
+            ControllerChunk(torchscript_binary_chunk=blob[i : i + MAX_BYTES_PER_MSG])
+            for i in range(0, len(blob), MAX_BYTES_PER_MSG)
+        ]
+        try:
+            self.grpc_connection.SetController(iter(chunks))
+        except _InactiveRpcError as exc:
+            raise _server_error(exc) from None
+        self._server.policy = name
+
     def _send_torch_policy(self, name: str) -> None:
+        """SetController for the policies the fake does not script (``move_to_joint_positions``'s
+        ``JointTrajectoryExecutor``): the RPC and its reflex behaviour, without a policy archive."""
         try:
             self._server._rpc("SetController")
             if self._server._reflex_at is not None:
@@ -582,13 +761,25 @@ class RobotInterface(BaseRobotInterface):
         adaptive: bool = True,
         **kwargs: Any,
     ) -> list[RobotState] | None:
-        self.get_joint_positions()
+        """As fairo's: build ``HybridJointImpedanceControl`` (``adaptive``) or ``JointImpedanceControl`` at the
+        current joints around the client's robot model, ``torch.jit.script`` and save it, stream it to
+        ``SetController`` (which loads it): as long as scripting, saving and loading such a policy takes."""
+        joint_pos_current = self.get_joint_positions()
         gains = {
             "Kq": self.Kq_default if Kq is None else Kq,
             "Kqd": self.Kqd_default if Kqd is None else Kqd,
             "adaptive": adaptive,
         }
-        self._send_torch_policy("hybrid_joint_impedance" if adaptive else "joint_impedance")
+        blob = _impedance_policy_archive(
+            joint_pos_current,
+            gains["Kq"],
+            gains["Kqd"],
+            self.Kx_default,
+            self.Kxd_default,
+            adaptive,
+            self.robot_model,
+        )
+        self._send_policy_archive("hybrid_joint_impedance" if adaptive else "joint_impedance", blob)
         self._server.policy_gains = gains
         self._server.commands.append(("start_joint_impedance", gains))
         return None
@@ -611,33 +802,113 @@ class RobotInterface(BaseRobotInterface):
         self._server.commands.append(
             ("move_to_joint_positions", (goal.numpy().astype(np.float64), time_to_go))
         )
-        # Blocking: the trajectory runs to the end, then the default controller holds the goal.
-        self._server.q = goal.numpy().astype(np.float64)
+        # Blocking: the trajectory runs to the end, then the default controller holds the goal, short of it by
+        # the unmodelled torque over the default joint stiffness (metadata default_Kq, or the Kq given).
+        stiffness = (self.Kq_default if Kq is None else torch.Tensor(Kq)).numpy().astype(np.float64)
+        self._server.q = goal.numpy().astype(np.float64) - self._server.external_torque / stiffness
         self._server.policy = None
         return []
 
 
+class _GripperServerStub:
+    """The gripper client's ``grpc_connection`` (polymetis_pb2_grpc.GripperServerStub): gripper_server.py's
+    RPCs, answered by the in-process server found at each call (a channel connects lazily, so an absent server
+    fails the first call, not the constructor)."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self._host, self._port = host, port
+
+    def _server(self) -> FakeGripperServer:
+        return _lookup(self._host, self._port, FakeGripperServer)
+
+    def GetRobotClientMetadata(self, _: Any) -> GripperMetadata:  # noqa: N802 - the RPC's name
+        server = self._server()
+        server._rpc("GetRobotClientMetadata")
+        if server.metadata is None:
+            # gripper_server.py returns its ``self.metadata = None`` until a client's InitRobotClient: gRPC
+            # cannot serialise None, and the call fails.
+            raise _InactiveRpcError(StatusCode.UNKNOWN, "Exception serializing response!")
+        return server.metadata
+
+    def GetState(self, _: Any) -> GripperState:  # noqa: N802 - the RPC's name
+        server = self._server()
+        server._rpc("GetState")
+        return dataclasses.replace(server._cache)
+
+    def Goto(self, cmd: GripperCommand) -> None:  # noqa: N802 - the RPC's name
+        """gripper_server.py: overwrite the command cache and return at once (the Robotiq client applies it at
+        its next cycle, if it runs)."""
+        server = self._server()
+        server._rpc("Goto")
+        if server._goto_fail_in > 0:
+            server._goto_fail_in -= 1
+            raise _InactiveRpcError(StatusCode.UNAVAILABLE, "Socket closed")
+        entry = {"width": cmd.width, "speed": cmd.speed, "force": cmd.force, "grasp": cmd.grasp}
+        server.commands.append(("grasp" if cmd.grasp else "goto", entry))
+        server._cmd = {**entry, "width": 0.0 if cmd.grasp else cmd.width}
+        server._advance()
+
+
 class GripperInterface:
-    """As fairo's ``GripperInterface`` (the version DROID pins, which exposes ``metadata``)."""
+    """As fairo's ``GripperInterface`` (gripper_interface.py at 0a01a7fa):
+
+    - the constructor asks for the metadata; when that fails (no Robotiq client has registered with the server,
+      or no server answers) it only logs "Metadata unavailable from server." and the object has no ``metadata``;
+    - ``goto`` / ``grasp`` put the command into a one-slot ``queue.Queue(maxsize=1)`` served by a daemon thread
+      (``_command_thr``) that calls the Goto RPC; ``blocking=True`` joins the queue, i.e. returns once the server
+      has cached the command, before the fingers move; a full slot makes ``put`` wait;
+    - the thread re-raises the first RPC error as ``RpcError("GRIPPER SERVER ERROR -- ...")`` and dies with it:
+      the next command fills the slot for good, the one after waits in ``put`` forever, and a blocking one
+      waits in ``join`` forever.
+    """
 
     def __init__(self, ip_address: str = "localhost", port: int = 50052) -> None:
-        self._server: FakeGripperServer = _lookup(ip_address, port, FakeGripperServer)
-        self._server._rpc("GetRobotClientMetadata")
-        self.metadata = self._server.metadata
+        self.grpc_connection = _GripperServerStub(ip_address, port)
+        try:
+            self.metadata = self.grpc_connection.GetRobotClientMetadata(EMPTY)
+        except RpcError:
+            log.warning("Metadata unavailable from server.")
+        self._command_thr = threading.Thread(target=self._command_executor, daemon=True)
+        self._command_queue: queue.Queue = queue.Queue(maxsize=1)
+        self._command_thr.start()
+
+    def _command_executor(self) -> None:
+        while True:
+            command, msg = self._command_queue.get()
+            try:
+                command(msg)
+            except _InactiveRpcError as e:
+                raise RpcError(f"GRIPPER SERVER ERROR --\n{e.details()}") from None
+            self._command_queue.task_done()
+
+    def _send_gripper_command(self, command: Callable[[Any], Any], msg: Any, blocking: bool = True) -> None:
+        self._command_queue.put((command, msg))
+        if blocking:
+            self._command_queue.join()
 
     def get_state(self) -> GripperState:
-        self._server._rpc("GetState")
-        return dataclasses.replace(self._server._cache)
+        return self.grpc_connection.GetState(EMPTY)
 
     def goto(self, width: float, speed: float, force: float, blocking: bool = True) -> None:
-        self._server._rpc("Goto")
-        cmd = {"width": width, "speed": speed, "force": force, "blocking": blocking}
-        self._server.commands.append(("goto", cmd))
-        self._server._cmd = dict(cmd)
-        self._server._advance()
+        cmd = GripperCommand(width=width, speed=speed, force=force, grasp=False, timestamp=time.time_ns())
+        self._send_gripper_command(self.grpc_connection.Goto, cmd, blocking=blocking)
 
-    def grasp(self, speed: float, force: float, blocking: bool = True) -> None:
-        self._server._rpc("Grasp")
-        self._server.commands.append(("grasp", {"speed": speed, "force": force, "blocking": blocking}))
-        self._server._cmd = {"width": 0.0, "speed": speed, "force": force, "blocking": blocking}
-        self._server._advance()
+    def grasp(
+        self,
+        speed: float,
+        force: float,
+        grasp_width: float = 0.0,
+        epsilon_inner: float = -1.0,
+        epsilon_outer: float = -1.0,
+        blocking: bool = True,
+    ) -> None:
+        cmd = GripperCommand(
+            width=grasp_width,
+            speed=speed,
+            force=force,
+            grasp=True,
+            epsilon_inner=epsilon_inner,
+            epsilon_outer=epsilon_outer,
+            timestamp=time.time_ns(),
+        )
+        self._send_gripper_command(self.grpc_connection.Goto, cmd, blocking=blocking)
