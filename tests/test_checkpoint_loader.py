@@ -108,3 +108,55 @@ def test_demo_eval_and_run_all_load_through_it(tmp_path, monkeypatch, capsys):
     assert eval_path == ck and eval_kw["language_cache"] == "L"
     assert eval_kw.get("zero_language_fallback", True) is True
     assert run_path == ck and run_kw["zero_language"] is True and run_kw["zero_language_fallback"] is True
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        ({"foo": 1, "bar": 2}, "keys {bar, foo}"),
+        ({"module": {"blocks.0.weight": None}}, "keys {module}"),
+        ({"model": {"weights": {}}}, "keys {model}"),
+        ([1, 2, 3], "it is a list"),
+    ],
+)
+def test_convert_checkpoint_refuses_an_unknown_file_before_building_a_model(
+    tmp_path, capsys, monkeypatch, content, words
+):
+    """Issue 26: any dict that was not a released FP3 checkpoint was taken for Uni3D: a file with keys
+    {foo, bar} cost 37 s (the large model built) and then listed 486 missing keys. It is told by its keys
+    now, before any model is built, and refused in one line naming them."""
+    import torch
+
+    import fp3.model
+    from fp3.cli import main
+
+    def no_model(*a, **k):
+        raise AssertionError("a model was built for a file that is no checkpoint")
+
+    monkeypatch.setattr(fp3.model, "FP3Model", no_model)
+    monkeypatch.setattr("fp3.model.checkpoint.FP3Model", no_model, raising=False)
+    path = tmp_path / "weights.pt"
+    torch.save(content, path)
+    rc = main(
+        ["convert-checkpoint", "--input", str(path), "--output", str(tmp_path / "out"), "--model", "tiny"]
+    )
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert rc == 2 and "Traceback" not in err, err
+    assert last.startswith("fp3 convert-checkpoint: ") and str(path) in last and words in last, last
+    assert "neither a released FP3 checkpoint" in last and "building the" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_convert_checkpoint_kind_uni3d_refuses_a_released_file(tmp_path, capsys):
+    import torch
+
+    from fp3.cli import main
+
+    path = tmp_path / "fp3.pth"
+    torch.save({"model": {"nets": {"w": torch.zeros(2)}}}, path)
+    rc = main(
+        ["convert-checkpoint", "--input", str(path), "--output", str(tmp_path / "o"), "--kind", "uni3d"]
+    )
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc == 2 and "--kind uni3d, but the file is a released FP3 checkpoint" in last

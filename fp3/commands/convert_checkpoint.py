@@ -5,6 +5,9 @@
 * Uni3D ``model.pt`` (``{'module': state dict}``, keys ``point_encoder.*``): loaded strictly into every view's
   point encoder; the rest of the network keeps its fresh (seeded) init, and the folder has no stats yet, so it
   is a starting point for training, not a policy.
+
+The layout is told by the file's keys before any model is built (``fp3.model.checkpoint.checkpoint_layout``);
+a file that is neither is refused at once, naming its top-level keys.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ def main(config: Config) -> int:
     from fp3.model.checkpoint import (
         CheckpointError,
         _torch_load,
+        checkpoint_layout,
         load_release_checkpoint,
         load_uni3d_into,
         save_checkpoint,
@@ -63,9 +67,17 @@ def main(config: Config) -> int:
         kind = config.kind
         obj = None
         say(f"reading {config.input} ...")
-        if kind == "auto":
+        if kind != "release":
+            # told by the keys before the model is built: an unknown dict is refused at once (was: taken
+            # for Uni3D, a large model built for 37 s, then 486 missing keys listed)
             obj = _torch_load(config.input, allow_pickle=config.allow_pickle)
-            kind = "release" if isinstance(obj, dict) and "model" in obj else "uni3d"
+            found = checkpoint_layout(obj, source=config.input)
+            if kind == "uni3d" and found != "uni3d":
+                raise CheckpointError(
+                    f"{config.input}: --kind uni3d, but the file is a released FP3 checkpoint (its 'model' holds "
+                    "'nets' / 'ema'); use --kind release or auto"
+                )
+            kind = found
         say(f"building the {cfg.name} model and matching the file's tensors (large: a minute on CPU) ...")
         if kind == "release":
             model, stats, info = load_release_checkpoint(

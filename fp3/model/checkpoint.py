@@ -199,6 +199,38 @@ def _torch_load(path: str | Path, *, allow_pickle: bool) -> Any:
         return torch.load(p, map_location="cpu", weights_only=False)
 
 
+# ------------------------------------------------------------------------------------------------ layouts
+def checkpoint_layout(obj: Any, *, source: str = "checkpoint") -> str:
+    """``"release"`` or ``"uni3d"``: which layout a loaded file has, told by its keys alone (before any model
+    is built); anything else raises :class:`CheckpointError` naming its top-level keys and what each layout
+    holds.
+
+    Released FP3: a dict whose ``model`` holds ``nets`` (or ``ema``) state dicts. Uni3D: tensors named
+    ``point_encoder.*`` (``module.`` prefix allowed), in ``module`` or ``state_dict`` (DeepSpeed, Lightning) or
+    at the top level."""
+    if isinstance(obj, Mapping):
+        model = obj.get("model")
+        if isinstance(model, Mapping) and any(isinstance(model.get(k), Mapping) for k in ("nets", "ema")):
+            return "release"
+        inner = obj.get("module", obj.get("state_dict", obj))
+        if isinstance(inner, Mapping) and any(
+            isinstance(k, str)
+            and k.removeprefix("module.").startswith("point_encoder.")
+            and isinstance(v, torch.Tensor)
+            for k, v in inner.items()
+        ):
+            return "uni3d"
+        keys = sorted(str(k) for k in obj)
+        shown = ", ".join(keys[:8]) + (f" ... ({len(keys)} keys)" if len(keys) > 8 else "")
+        what = f"a dict with keys {{{shown}}}" if keys else "an empty dict"
+    else:
+        what = f"a {type(obj).__name__}"
+    raise CheckpointError(
+        f"{source}: neither a released FP3 checkpoint (a dict whose 'model' holds 'nets' / 'ema' state dicts) "
+        f"nor a Uni3D model.pt ('point_encoder.*' tensors, under 'module'): it is {what}"
+    )
+
+
 # ------------------------------------------------------------------------------------------------ Uni3D
 #: parts of Uni3D's timm model (and of the Uni3D wrapper) that FP3 does not use: patch embed, abs pos embed,
 #: cls token and head of the 2D ViT, its RoPE, and CLIP's logit scale
