@@ -1029,6 +1029,18 @@ def test_the_site_names_its_polymetis_server(tmp_path: Path) -> None:
     np.testing.assert_allclose(site.make_robot().safety.joint_step_bounds()[0], (2.075 - 0.6) / 15)
     with pytest.raises(ConfigError, match="preset"):
         _site(tmp_path, '[safety.polymetis]\npreset = "stock"\n')
+    # The example site config documents these defaults.
+    from robot.franka import HOME_TOLERANCE
+    from robot.site_config import load_site_config
+
+    example = (
+        (REPO / "examples" / "site.example.toml").read_text().replace('"ROBOT_HOST_HERE"', '"127.0.0.1"')
+    )
+    (tmp_path / "example.toml").write_text(example)
+    site = load_site_config(tmp_path / "example.toml")
+    assert site.safety.polymetis == FAIRO_LIMITS and site.robot.controller_start_timeout_s == 10.0
+    assert site.robot.home_tolerance == HOME_TOLERANCE and site.robot.gripper_read_error_s == 0.5
+    assert site.robot.reflex_restarts_per_episode == 0
     with pytest.raises(ConfigError, match="unknown key"):
         _site(tmp_path, "[safety.polymetis]\ncartesian_box = 1\n")
 
