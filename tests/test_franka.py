@@ -944,7 +944,9 @@ def test_reconnect_refuses_while_an_abandoned_start_still_runs(servers) -> None:
     robot.release_stop()
     with pytest.raises(RobotFaultError, match="still not returned"):
         robot.connect()  # waits 0.2 s more for the start abandoned 2.8 s before its end
-    time.sleep(3.0)
+    deadline = time.monotonic() + 15
+    while robot_server.policy is None and time.monotonic() < deadline:  # the abandoned start ends, late
+        time.sleep(0.02)
     robot_server.controller_start_delay_s = 0.0
     robot.release_stop()
     robot.connect()
