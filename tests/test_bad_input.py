@@ -699,6 +699,12 @@ def test_convert_leaves_out_an_earlier_output_that_is_not_plausible(tmp_path, ca
         (("--n-val", "-1"), 2, "--n-val"),
         (("--text-encoder", "no.such.module:encode"), 2, "--text-encoder"),
         (("--text-encoder", "json:no_such_function"), 2, "no_such_function"),
+        # issue 26: these named PerceptionConfig's fields (perception.n_points, crop_max) or were taken
+        (("--n-points", "0"), 2, "--n-points must be >= 1"),
+        (("--crop-min", "1", "1", "1"), 2, "--crop-min (1.0, 1.0, 1.0) must be below --crop-max"),
+        (("--voxel-size", "-1"), 2, "--voxel-size must be >= 0"),
+        (("--svo-width", "0"), 2, "--svo-width and --svo-height must be within"),
+        (("--intrinsics-resolution", "0", "720"), 2, "--intrinsics-resolution takes W H"),
     ],
 )
 def test_convert_refuses_bad_options_before_converting(args, code, words, tmp_path, capsys):

@@ -138,6 +138,47 @@ def test_droid_k_with_small_frames_gives_the_true_wall(tmp_path):
     )
 
 
+def test_a_k_already_for_the_stored_frames_is_refused_not_scaled_again(tmp_path, capsys):
+    """Issue 26: a DROID-layout file whose K is for its stored 320x180 frames (fx 174, principal point at
+    their centre) was read as DROID's 1280x720 K and scaled again (fx 43.6), and the cloud came out four
+    times too wide, unflagged. It is refused now, naming the option that says what K is for; with that
+    option (fp3 convert --intrinsics-resolution 320 180) K is used as it is and the wall is where it is."""
+    from fp3.commands.convert import Config, main
+    from fp3.perception.cloud import backproject
+
+    raw = tmp_path / "raw"
+    ep = droid_without_svo(raw / EP, n=3)
+    K_small = np.array([[174.0, 0.0, 159.5], [0.0, 174.0, 89.5], [0.0, 0.0, 1.0]])
+    with h5py.File(ep / "trajectory.h5", "a") as f:
+        for serial in (HAND, EXT1, EXT2):
+            key = f"observation/camera_intrinsics/{serial}_left"
+            f[key][...] = np.broadcast_to(K_small, f[key].shape)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 1.0, np.float32), units="m", n=3)
+    with RawEpisode(ep) as r, pytest.raises(EpisodeFormatError) as info:
+        r.frame("third_person", 0)
+    said = str(info.value)
+    assert "principal point (159.5, 89.5) is 38% of the image off the centre of the 1280x720" in said
+    assert "--intrinsics-resolution 320 180" in said and "DROID's, K for 1280x720" in said
+    with RawEpisode(ep, intrinsics_resolution=(320, 180)) as r:
+        fr = r.frame("third_person", 0)
+    np.testing.assert_allclose(fr.K, K_small)
+    pts, _ = backproject(fr.depth, fr.K)
+    assert pts[:, 0].max() == pytest.approx(160 / 174, abs=0.01)  # not 160 / 43.6 = 3.7 m
+    # the command: refused (the episode FAILED, with why), then converted with the option
+    base = dict(input=str(raw), output=str(tmp_path / "out"), n_points=64, workers=1, progress=False)
+    assert main(Config(**base)) == 1
+    assert "--intrinsics-resolution 320 180" in capsys.readouterr().out
+    assert main(Config(**base, intrinsics_resolution=(320, 180))) == 0
+    with ProcessedFile(tmp_path / "out" / EP / "trajectory_pcd.h5") as pf:
+        assert json.loads(pf._f.attrs["fp3_flags"]) == []
+    # the field of view tells a K for a smaller image too, when its principal point happens to fit
+    with pytest.raises(EpisodeFormatError, match="150 deg horizontal field of view"):
+        scale_intrinsics(
+            [[174.0, 0, 639.5], [0, 174.0, 359.5], [0, 0, 1]], from_size=(1280, 720), to_size=(320, 180)
+        )
+
+
 def test_depth_units_come_from_the_source(tmp_path):
     ep = droid_without_svo(tmp_path / EP)
     for serial in (HAND, EXT1, EXT2):
@@ -372,6 +413,34 @@ def test_mp4_with_depth_pngs(tmp_path):
     cv2.imwrite(str(ep / "recordings/Depth" / EXT1 / "1.png"), np.full((180, 320), 7, np.uint8))
     with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError, match="16-bit"):
         r.frame("third_person", 1)
+
+
+def test_a_depth_png_of_metres_is_refused_and_a_cloud_at_the_camera_is_flagged(tmp_path):
+    """Issue 26: a uint16 depth PNG holding metres (0.7 m -> 1) read as DROID's millimetres put the whole cloud
+    within a few mm of the camera, inside the crop box, so the out-of-box flag (which counts points inside it)
+    said nothing. Such a PNG is refused; and any view whose depth lies mostly nearer than any ZED measures
+    (here an RGB-D file that says "mm" of metres) is flagged."""
+    import cv2
+
+    ep = droid_without_svo(tmp_path / "png" / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_video(ep / "recordings/MP4" / f"{serial}.mp4", [smooth_texture(180, 320)] * 3)
+        for i in range(3):
+            metres = np.full((180, 320), 0.7 + 0.4 * i, np.float32)
+            path = ep / "recordings/Depth" / serial / f"{i}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), np.round(metres).astype(np.uint16))
+    with RawEpisode(ep, frames="mp4-depth") as r, pytest.raises(EpisodeFormatError) as info:
+        r.frame("third_person", 0)
+    assert "the PNG holds metres" in str(info.value) and "99 % of its depths are under 100" in str(info.value)
+    raw = tmp_path / "rgbd"
+    ep = droid_without_svo(raw / EP, n=3)
+    for serial in (HAND, EXT1, EXT2):
+        write_rgbd(ep, serial, np.full((180, 320), 0.7, np.float32), units="mm", n=3)
+    s = run_convert(raw, tmp_path / "out", settings=SMALL, workers=1, progress=False)
+    assert s.converted == 1 and len(s.flagged) == 2, s.lines()
+    assert all("within 0.1 m of the camera (median down to 0.7 mm)" in why for _, why in s.flagged)
+    assert all("fewer than" not in why for _, why in s.flagged)  # the crop box flag did not see it
 
 
 def test_mp4_frames_are_matched_by_droids_timestamps_json(tmp_path):

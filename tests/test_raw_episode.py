@@ -47,6 +47,9 @@ def make_obs(t: int, *, h: int = H, w: int = W):
     from robot import CameraFrame, CameraRole, Observation, RobotState
 
     T = flange_pose(t)
+    # K_SMALL at another size is K_SMALL scaled: a K must be one for the frames it comes with (fp3.data.frames
+    # refuses a principal point far off the image's centre)
+    K = K_SMALL if (h, w) == (H, W) else np.diag([w / W, h / H, 1.0]) @ K_SMALL
     state = RobotState(np.full(7, 0.1 * t), np.zeros(7), T, min(1.0, 0.1 * t), 1_000_000_000 + t * 66_666_667)
     rgb = np.zeros((h, w, 3), np.uint8)
     rgb[..., 0] = t % 256
@@ -57,7 +60,7 @@ def make_obs(t: int, *, h: int = H, w: int = W):
             CameraRole.THIRD_PERSON,
             rgb,
             np.full((h, w), 0.5 + 0.01 * t, np.float32),
-            K_SMALL,
+            K,
             state.timestamp_ns,
         ),
         CameraRole.WRIST: CameraFrame(
@@ -65,7 +68,7 @@ def make_obs(t: int, *, h: int = H, w: int = W):
             CameraRole.WRIST,
             rgb,
             np.full((h, w), 0.2 + 0.01 * t, np.float32),
-            K_SMALL,
+            K,
             state.timestamp_ns,
         ),
     }

@@ -41,6 +41,10 @@ class Config:
     """width of depth and images read from DROID's SVO recordings (released: 320)"""
     svo_height: int = 180
     """height of depth and images read from SVO recordings (released: 180)"""
+    intrinsics_resolution: tuple[int, int] | None = None
+    """W H: the image size trajectory.h5's camera_intrinsics are for (default: the file's
+    fp3_intrinsics_resolution attribute, else DROID's 1280 720); e.g. 320 180 for a file whose K is already
+    for its stored 320x180 frames"""
     third_person_serial: str = ""
     """which exterior camera (by serial) is the third-person view; overrides --third-person"""
     third_person: str = "ext1"
@@ -79,6 +83,9 @@ def main(config: Config) -> int:
             flag = "--" + name.replace("_", "-")
             print(f"fp3 convert: {flag} must be >= 0, got {getattr(config, name)}", file=sys.stderr)
             return 2
+    if problem := _check_sizes(config):
+        print(f"fp3 convert: {problem}", file=sys.stderr)
+        return 2
     if config.merge_manifests:
         try:
             print(f"manifest: {merge_manifests(config.output)}")
@@ -109,7 +116,7 @@ def main(config: Config) -> int:
             seed=config.seed,
         )
     except ValueError as e:
-        print(f"fp3 convert: {e}", file=sys.stderr)
+        print(f"fp3 convert: {_as_options(str(e))}", file=sys.stderr)
         return 2
     encoder = None
     if config.text_encoder:
@@ -153,6 +160,9 @@ def main(config: Config) -> int:
         stereo_baselines=tuple(baselines),
         drop_idle=not config.keep_idle,
         svo_resolution=(config.svo_width, config.svo_height),
+        intrinsics_resolution=None
+        if config.intrinsics_resolution is None
+        else (int(config.intrinsics_resolution[0]), int(config.intrinsics_resolution[1])),
         third_person_serial=config.third_person_serial or None,
         third_person=config.third_person,
         frames=config.frames,
@@ -191,3 +201,37 @@ def main(config: Config) -> int:
         )
         return 1
     return 0
+
+
+def _check_sizes(config: Config) -> str:
+    """What is wrong with the image sizes given ("" when nothing)."""
+    if not (16 <= config.svo_width <= 4096 and 16 <= config.svo_height <= 4096):
+        return f"--svo-width and --svo-height must be within 16..4096 pixels, got {config.svo_width} x {config.svo_height}"
+    size = config.intrinsics_resolution
+    if size is not None and not (16 <= size[0] <= 8192 and 16 <= size[1] <= 8192):
+        return f"--intrinsics-resolution takes W H in pixels (e.g. 1280 720), got {size[0]} {size[1]}"
+    return ""
+
+
+#: PerceptionConfig's field names -> the options a user typed
+_OPTIONS = {
+    "perception.n_points": "--n-points",
+    "perception.crop_min": "--crop-min",
+    "perception.crop_max": "--crop-max",
+    "perception.voxel_size": "--voxel-size",
+    "crop_max": "--crop-max",
+    "crop_min": "--crop-min",
+    "n_points": "--n-points",
+    "voxel_size": "--voxel-size",
+}
+
+
+def _as_options(message: str) -> str:
+    """A PerceptionConfig message with its field names as the options of this command."""
+    import re
+
+    return re.sub(
+        r"\b(perception\.)?(n_points|crop_min|crop_max|voxel_size)\b",
+        lambda m: _OPTIONS[m.group(0)],
+        message,
+    )

@@ -48,6 +48,17 @@ from robot.episode import TRAJECTORY_FILE, find_episodes
 log = logging.getLogger(__name__)
 
 
+#: a frame whose median valid depth is nearer than this (m; ZED mini: 0.1 m, ZED 2: 0.3 m) is no ZED's
+NEAR_CAMERA_M = 0.1
+
+
+def _median_depth(depth: np.ndarray) -> float:
+    """The median of a frame's valid depth (m; inf when it has none)."""
+    d = np.asarray(depth)
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(np.median(d)) if d.size else float("inf")
+
+
 @dataclasses.dataclass(frozen=True)
 class ConvertSettings:
     """What determines a processed file (an output with other settings is converted again).
@@ -68,7 +79,8 @@ class ConvertSettings:
         stereo_baselines: ``(serial, metres)`` pairs: the rectified baseline of a ``stereo-mp4`` camera that is
             not one of DROID's (fp3.data.raw.RawEpisode.stereo_baseline).
         out_of_box_fraction: flag an episode when more than this fraction of a view's frames has fewer than N
-            points in the crop box (wrong extrinsics, units or intrinsics put the cloud elsewhere).
+            points in the crop box (wrong extrinsics, units or intrinsics put the cloud elsewhere), or has
+            most of its depth nearer than any ZED measures (:data:`NEAR_CAMERA_M`: the cloud at the camera).
         text_encoder: a name for the encoder used (recorded; ``""`` when none).
     """
 
@@ -262,6 +274,8 @@ def convert_episode(
         kept: list[int] = []
         padded = 0
         padded_by_role = dict.fromkeys(roles, 0)
+        near_by_role = dict.fromkeys(roles, 0)
+        nearest: dict[str, float] = dict.fromkeys(roles, float("inf"))
         unmatched = 0
         for t in keep:
             try:
@@ -281,6 +295,12 @@ def convert_episode(
                     seed=cfg.seed + int(t),
                 )
                 clouds[r].append(view.points)
+                # a cloud collapsed at the camera (depth in the wrong units) lies inside the crop box, which
+                # the padded count above cannot see: most of the frame nearer than any ZED measures is
+                median = _median_depth(fr.depth)
+                if median < NEAR_CAMERA_M:
+                    near_by_role[r] += 1
+                    nearest[r] = min(nearest[r], median)
                 intr[r].append(fr.K)
                 padded += int(view.padded)
                 padded_by_role[r] += int(view.padded)
@@ -296,6 +316,13 @@ def convert_episode(
             "(wrong extrinsics, depth units or intrinsics?)"
             for r in roles
             if padded_by_role[r] > settings.out_of_box_fraction * len(kept)
+        ]
+        flags += [
+            f"{r}: {near_by_role[r]} of {len(kept)} frames have most of their depth within {NEAR_CAMERA_M:g} m "
+            f"of the camera (median down to {nearest[r] * 1000:.1f} mm), nearer than any ZED measures: the cloud "
+            "is at the camera (depth units: metres read as millimetres?)"
+            for r in roles
+            if near_by_role[r] > settings.out_of_box_fraction * len(kept)
         ]
         from robot.episode import pose_to_droid6
 

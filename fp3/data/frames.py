@@ -8,7 +8,8 @@ Frame sources (``recordings/`` of an episode folder; DROID's names, reference/dr
 - ``mp4-depth``: ``MP4/<serial>.mp4`` (left eye) + ``Depth/<serial>/<i>.png`` (uint16 millimetres, frame ``i``
   of the recording, as DROID's ``svo2depth.py`` names them; 0 is invalid). That script as committed writes
   micrometres wrapped modulo 2**16 (it asks the SDK for millimetres, then multiplies by 1000): such PNGs, values
-  beyond a ZED's range, are refused (:data:`ZED_MAX_DEPTH_MM`).
+  beyond a ZED's range, are refused (:data:`ZED_MAX_DEPTH_MM`), and so are PNGs of metres, nearly all nearer
+  than any ZED measures (:data:`ZED_MIN_DEPTH_MM`).
 - ``stereo-mp4``: ``MP4/<serial>-stereo.mp4``, the left and right rectified images side by side; depth comes
   from OpenCV's semi-global matching (:func:`stereo_depth`) with the baseline between the ``_left`` and
   ``_right`` extrinsics of ``trajectory.h5``. No ZED SDK, no GPU.
@@ -17,8 +18,10 @@ Geometry is checked, never guessed:
 
 - **Intrinsics.** ``trajectory.h5`` holds K for the resolution the camera recorded at (DROID: 1280 x 720, the
   ``HD720`` of ``zed_camera.py``; ours: the stored frames' size, written as the ``intrinsics_resolution``
-  attribute). A frame of another size gets K scaled to it (:func:`scale_intrinsics`, pixel-centre convention);
-  a different aspect ratio, or a principal point outside the frame, is refused.
+  attribute; ``intrinsics_resolution`` / ``fp3 convert --intrinsics-resolution W H`` says otherwise). A frame of
+  another size gets K scaled to it (:func:`scale_intrinsics`, pixel-centre convention); a different aspect
+  ratio, a principal point outside the frame, or a K that cannot be for the size it is taken to be for
+  (:func:`implausible_intrinsics`: a K already for the stored frames, read as DROID's 1280 x 720) is refused.
 - **Depth units** come from the source (the ``units`` attribute, the PNG format), never from the values.
 - **Time.** A step's frame is the one whose timestamp equals the step's ``observation/timestamp/cameras/
   <serial>_frame_received`` (DROID's ``MP4Reader``/``SVOReader`` compare the same numbers); without frame
@@ -56,6 +59,9 @@ DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
 #: committed writes micrometres wrapped modulo 2**16: it sets coordinate_units = MILLIMETER, then multiplies by 1000)
 ZED_MAX_DEPTH_MM = 40_000
 PNG_BEYOND_RANGE_FRACTION = 0.01
+#: nearer than any ZED measures (ZED mini: 0.1 m, ZED 2: 0.3 m): a "millimetre" PNG whose valid pixels lie
+#: within this nearly all (99th percentile) holds metres (a uint16 PNG of metres: 0, 1, 2 ... "mm")
+ZED_MIN_DEPTH_MM = 100
 
 
 class FrameMismatchError(EpisodeFormatError):
@@ -83,6 +89,8 @@ def scale_intrinsics(
             f"{what}: K's principal point ({cx:.1f}, {cy:.1f}) is outside the {w0}x{h0} image it is said to be "
             "for: the intrinsics belong to another resolution"
         )
+    if why := implausible_intrinsics(K, (w0, h0)):
+        raise EpisodeFormatError(f"{what}: {why}{_resolution_hint(K, (w0, h0), (w1, h1))}")
     if (w0, h0) == (w1, h1):
         return K.copy()
     sx, sy = w1 / w0, h1 / h0
@@ -95,6 +103,56 @@ def scale_intrinsics(
     out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (cx + 0.5) * sx - 0.5
     out[1, 1], out[1, 2] = K[1, 1] * sy, (cy + 0.5) * sy - 0.5
     return out
+
+
+#: a camera's principal point lies within this fraction of the image size of its centre (a ZED's rectified
+#: images: within 2 %; a K for a quarter-size image read as DROID's 1280x720: 37 %)
+MAX_PRINCIPAL_POINT_OFFSET = 0.15
+#: the horizontal field of view (deg) a pinhole K may imply (ZED 2: 102 at HD720, ZED mini: 87; a K for
+#: 320x180 read as 1280x720: 150)
+FIELD_OF_VIEW_DEG = (20.0, 130.0)
+
+
+def implausible_intrinsics(K: npt.ArrayLike, size: tuple[int, int]) -> str:
+    """Why ``K`` cannot be the intrinsics of a ``size`` = (width, height) image ("" when it can be): a
+    principal point far from the image's centre, or a field of view no camera of this kind has. What a K for
+    another resolution looks like (DROID's files hold K for 1280x720: a K already for the stored 320x180
+    frames, read as DROID's, was scaled again, fx 174 -> 43.6, and put the wrist cloud 111-240 mm off)."""
+    K = np.asarray(K, dtype=np.float64)
+    w, h = int(size[0]), int(size[1])
+    fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
+    off = max(abs(cx - (w - 1) / 2) / w, abs(cy - (h - 1) / 2) / h)
+    if off > MAX_PRINCIPAL_POINT_OFFSET:
+        return (
+            f"K's principal point ({cx:.1f}, {cy:.1f}) is {off:.0%} of the image off the centre of the {w}x{h} "
+            f"image it is taken to be for (a camera's is within {MAX_PRINCIPAL_POINT_OFFSET:.0%})"
+        )
+    lo, hi = FIELD_OF_VIEW_DEG
+    fov = math.degrees(2 * math.atan2(w / 2, fx)) if fx > 0 else float("nan")
+    if not lo <= fov <= hi:
+        return (
+            f"K's fx {fx:.1f} gives the {w}x{h} image it is taken to be for a {fov:.0f} deg horizontal field of "
+            f"view (a camera's: {lo:.0f}-{hi:.0f}; a ZED 2 at HD720: 102)"
+        )
+    return ""
+
+
+def _resolution_hint(K: np.ndarray, assumed: tuple[int, int], frames: tuple[int, int]) -> str:
+    """What to do about a K that is not for ``assumed``: name the resolution it looks like it is for."""
+    guess = (round(2 * K[0, 2] + 1), round(2 * K[1, 2] + 1))
+    out = ". The intrinsics belong to another resolution"
+    if abs(guess[0] - frames[0]) <= 2 and abs(guess[1] - frames[1]) <= 2:
+        out += (
+            f": its principal point is the centre of the stored {frames[0]}x{frames[1]} frames, so K is for "
+            f"them already; convert with --intrinsics-resolution {frames[0]} {frames[1]}"
+        )
+    else:
+        out += f" (its principal point is the centre of a {guess[0]}x{guess[1]} image): give it with "
+        out += "--intrinsics-resolution W H"
+    return out + (
+        f" (a file without an fp3_intrinsics_resolution attribute is read as DROID's, K for "
+        f"{DROID_INTRINSICS_RESOLUTION[0]}x{DROID_INTRINSICS_RESOLUTION[1]})"
+    )
 
 
 def depth_to_metres(depth: np.ndarray, units: str, *, what: str) -> np.ndarray:
@@ -462,6 +520,16 @@ class Mp4DepthSource(FrameSource):
                     "millimetres. DROID's svo2depth.py as committed writes (millimetres x 1000) mod 65536 "
                     "(coordinate_units = MILLIMETER, then * 1000), which cannot be undone: export the depth again "
                     "with one of the two removed, or use the stereo MP4 (--frames stereo-mp4)"
+                )
+            near = float(np.percentile(raw[valid], 99)) if valid.any() else float("inf")
+            if near < ZED_MIN_DEPTH_MM:
+                raise EpisodeFormatError(
+                    f"{p}: 99 % of its depths are under {ZED_MIN_DEPTH_MM} (its largest: {int(raw[valid].max())}); "
+                    f"read as millimetres the whole frame would lie within {ZED_MIN_DEPTH_MM / 10:g} cm of the "
+                    "camera, nearer than any ZED measures (ZED mini: 10 cm, ZED 2: 30 cm): the PNG holds metres "
+                    "(whole metres in a uint16 cannot be used). Export the depth again in millimetres (DROID's "
+                    "svo2depth.py with coordinate_units = MILLIMETER and no * 1000), or use the stereo MP4 "
+                    "(--frames stereo-mp4)"
                 )
         depth = depth_to_metres(raw, self.depth_units, what=str(p))
         rgb = self.video.read(index)
