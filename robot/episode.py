@@ -32,6 +32,11 @@ building, scene_id`` (DROID's integer, :func:`droid_scene_id`; omitted when ther
 (the scene's name as the plan gives it), ``current_task, time, robot_serial_number, version_number, success,
 failure``.
 
+The cameras are the writer's ``cameras``; a camera whose ``CameraSpec`` has no baseline takes its first
+frame's ``baseline`` when the frame has one (the twin's ``SimFrame``), and a frame's ``companions`` (the twin's
+DROID rig: its second exterior camera rides on the third-person frame) are recorded as more exterior cameras
+(``exterior_2``), both decided at the first step.
+
 Crash safety: an episode is written under ``<root>/.incomplete/<name>/``; every step is written to SWMR HDF5
 files and flushed (frames first, then trajectory.h5, then a step counter), so a killed writer leaves files that
 open read-only and hold every step counted before the kill. By default the writes happen in a background thread
@@ -517,6 +522,15 @@ class RawEpisodeWriter:
         """
         self._require_open()
         state = observation.robot
+        frames = {getattr(r, "value", r): f for r, f in observation.frames.items()}
+        poses = {getattr(r, "value", r): T for r, T in observation.T_base_cam.items()}
+        # cameras recorded beside another (the twin's DROID rig: its second exterior camera rides on the
+        # third-person frame, so that no env, policy or viewer sees a third camera)
+        for frame in list(frames.values()):
+            for c in getattr(frame, "companions", ()) or ():
+                frames[c.role], poses[c.role] = c.frame, c.T_base_cam
+        if self.n_steps == 0:
+            self._adopt_first_frames(frames)
         rows: dict[str, np.ndarray] = {}
         rows["action/cartesian_position"] = pose_to_droid6(action.T_base_flange)
         rows["action/gripper_position"] = np.float64(action.gripper_position)
@@ -539,8 +553,6 @@ class RawEpisodeWriter:
         start = time.time_ns() if step_start_ns is None else int(step_start_ns)
         rows["observation/timestamp/control/step_start"] = np.int64(start // 1_000_000)
         frames_rows: dict[str, dict[str, np.ndarray]] = {}
-        frames = {getattr(r, "value", r): f for r, f in observation.frames.items()}
-        poses = {getattr(r, "value", r): T for r, T in observation.T_base_cam.items()}
         if set(frames) != set(self._by_role):
             raise ValueError(
                 f"step {self.n_steps}: frames for roles {sorted(frames)}, episode records {sorted(self._by_role)}"
@@ -594,6 +606,38 @@ class RawEpisodeWriter:
         else:
             self._queue.put((index, rows, frames_rows))
         return index
+
+    def _adopt_first_frames(self, frames: Mapping[str, Any]) -> None:
+        """At the first step (before anything is written): a camera without a baseline takes its frame's
+        (``SimFrame.baseline``: the ZED the twin's camera stands in for), so that DROID's ``_right`` keys are
+        written; a companion camera (a role the writer was not given, ``exterior_<n>``) is added to the
+        episode. The set of cameras and keys is fixed from then on."""
+        for role, frame in frames.items():
+            baseline = getattr(frame, "baseline", None)
+            spec = self._by_role.get(role)
+            if spec is None:
+                rest = str(role)[len(EXTRA_EXTERIOR_PREFIX) :]
+                if not (str(role).startswith(EXTRA_EXTERIOR_PREFIX) and rest.isdigit()):
+                    continue  # a frame of a role not recorded: the check in add_step names it
+                spec = CameraSpec(serial=str(frame.serial), role=str(role), baseline=baseline)
+                if any(c.serial == spec.serial for c in self.cameras):
+                    raise ValueError(f"camera {spec.serial} ({role}) is recorded twice")
+                self._frames[spec.serial] = _Appender(
+                    self.path / RGBD_DIR / f"{spec.serial}.h5", compression=self.compression
+                )
+                self._frames[spec.serial].file.attrs["serial"] = spec.serial
+                self._frames[spec.serial].file.attrs["role"] = spec.role
+            elif spec.baseline is None and baseline is not None:
+                if not (np.isfinite(baseline) and baseline > 0):
+                    raise ValueError(
+                        f"camera {spec.serial}: a stereo baseline must be a positive number of metres"
+                    )
+                spec = dataclasses.replace(spec, baseline=float(baseline))
+            else:
+                continue
+            self._by_role[role] = spec
+            self.cameras = [c for c in self.cameras if c.role != role] + [spec]
+        self._traj.file.attrs["fp3_camera_roles"] = json.dumps({c.serial: c.role for c in self.cameras})
 
     def _write_step(
         self, index: int, rows: dict[str, np.ndarray], frames_rows: dict[str, dict[str, np.ndarray]]

@@ -896,6 +896,70 @@ def test_with_one_exterior_camera_droids_parser_needs_ext2(tmp_path):
         droid_parse(tmp_path, ep3)
 
 
+def _record_twin(root: Path, scene, n: int = 3) -> Path:
+    """A few steps of the twin recorded as `fp3 collect` records them (teleop/session.py: a CameraSpec per env
+    camera, serial and role only), the arm holding still."""
+    from robot.sim import Twin, TwinConfig
+    from robot.types import Action
+
+    with Twin(TwinConfig(scene=scene)) as twin, twin.env() as env:
+        cams = [CameraSpec(serial=c.serial, role=c.role.value) for c in env.cameras]
+        w = RawEpisodeWriter(
+            root, metadata=EpisodeMetadata(current_task="put the ball in the bin"), cameras=cams
+        )
+        for _ in range(n):
+            obs = env.observe()
+            action = Action(T_base_flange=obs.robot.T_base_flange, gripper_position=0.0)
+            env.step(action)
+            w.add_step(observation=obs, action=action)
+        truth = twin.world.T_base_cam("exterior_2") if scene.droid_rig else None
+        return w.close(success=True), truth
+
+
+def test_the_twins_droid_rig_episodes_pass_droids_parser(tmp_path):
+    """Issue 26: the twin's recorded episodes failed DROID's parse_trajectory: its schema needs ext1 *and*
+    ext2, and the twin had one exterior camera and no _right keys. With DROID's rig
+    (SceneConfig(droid_rig=True)) the twin has DROID's second exterior ZED 2, rendered with each third-person
+    frame and recorded beside it; every twin camera's frames carry the baseline of the ZED it stands in for,
+    so the episode has DROID's six _left/_right eyes (its collector refuses fewer). The env and the policy
+    still see two cameras."""
+    from robot.sim import SceneConfig
+
+    ep, truth = _record_twin(tmp_path / "rig", SceneConfig(droid_rig=True))
+    ok, record = droid_parse(tmp_path / "rig", ep)
+    assert ok, "DROID's parse_trajectory rejected the twin's episode"
+    # DROID names the exterior cameras in serial order
+    assert (record["wrist_cam_serial"], record["ext1_cam_serial"], record["ext2_cam_serial"]) == (
+        "sim_wrist",
+        "sim_exterior_2",
+        "sim_third_person",
+    )
+    np.testing.assert_allclose(record["ext1_cam_extrinsics"], pose_to_droid6(truth), atol=1e-9)
+    with h5py.File(ep / "trajectory.h5") as f:
+        eyes = sorted(f["observation/camera_intrinsics"].keys())
+        assert len(eyes) == 6 and all(k.endswith(("_left", "_right")) for k in eyes), eyes
+        for serial, baseline in (("sim_third_person", 0.12), ("sim_exterior_2", 0.12), ("sim_wrist", 0.063)):
+            left = f[f"observation/camera_extrinsics/{serial}_left"][0]
+            right = f[f"observation/camera_extrinsics/{serial}_right"][0]
+            assert np.linalg.norm(left[:3] - right[:3]) == pytest.approx(baseline)
+    steps = droid_reader_timesteps(ep / "trajectory.h5")
+    assert len(steps) == 3
+    with RawEpisode(ep) as r:
+        assert r.cameras == {"wrist": "sim_wrist", "third_person": "sim_third_person"}
+        assert r.stereo_baseline("third_person") == pytest.approx(0.12)
+        main = r.frame("third_person", 0)
+        assert np.isfinite(main.depth).mean() > 0.5
+    with RawEpisode(ep, third_person="sim_exterior_2") as r:
+        fr = r.frame("third_person", 0)
+        assert fr.rgb.shape == (180, 320, 3) and np.isfinite(fr.depth).mean() > 0.5
+        assert np.abs(fr.rgb.astype(int) - main.rgb.astype(int)).mean() > 5  # its own view, not a copy
+    # the default twin: one exterior camera, still refused by DROID's schema (ext2), now with _right keys
+    ep1, _ = _record_twin(tmp_path / "one", SceneConfig(), n=1)
+    assert droid_parse(tmp_path / "one", ep1) == (False, None)
+    with h5py.File(ep1 / "trajectory.h5") as f:
+        assert "observation/camera_extrinsics/sim_third_person_right" in f
+
+
 def test_convert_command_frames_third_person_and_override_options(tmp_path, capsys):
     from fp3.commands.convert import Config, main
     from fp3.data.processed import VIEW_NAMES

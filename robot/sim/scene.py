@@ -31,6 +31,8 @@ GRIPPER_DRIVER_CLOSED = 0.8  # rad, the driver joint's upper limit
 FLANGE_SITE = "flange"
 THIRD_PERSON_CAMERA = "third_person"
 WRIST_CAMERA = "wrist"
+#: DROID's rig has two exterior ZED 2s: the twin's second one (``SceneConfig.droid_rig``)
+EXTERIOR_2_CAMERA = "exterior_2"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +60,12 @@ class SceneConfig:
         visual_mesh_cell: grid size (m) to which the visual meshes are simplified for faster software
             rendering (4 mm keeps the look and cuts the triangles 3x); None keeps the full meshes. The
             collision meshes and the dynamics are the same either way.
+        droid_rig: add DROID's second exterior ZED 2 (camera ``exterior_2``), so that the twin's recorded
+            episodes have DROID's three cameras (``parse_trajectory`` needs ``ext1`` and ``ext2``). It is
+            recorded, not used: the env, the policy and the viewer see the two cameras they know.
+        exterior_2_position, exterior_2_target, exterior_2_pose: where that camera is (as the third-person
+            camera's three fields; default: the third-person camera's place mirrored to the right of the
+            table, as DROID's two exterior cameras stand on either side).
     """
 
     third_person_position: tuple[float, float, float] = (1.0, 0.65, 0.65)
@@ -75,9 +83,13 @@ class SceneConfig:
     servo_kp: tuple[float, ...] = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
     max_resolution: tuple[int, int] = (1280, 720)
     visual_mesh_cell: float | None = 0.004
+    droid_rig: bool = False
+    exterior_2_position: tuple[float, float, float] = (1.0, -0.65, 0.65)
+    exterior_2_target: tuple[float, float, float] = (0.4, 0.0, 0.15)
+    exterior_2_pose: tuple[float, float, float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("third_person_pose", "wrist_pose_in_flange"):
+        for name in ("third_person_pose", "wrist_pose_in_flange", "exterior_2_pose"):
             pose = getattr(self, name)
             if pose is not None and (len(pose) != 6 or not np.all(np.isfinite(np.asarray(pose, float)))):
                 raise ConfigError(
@@ -205,6 +217,14 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
         up=np.array([0.0, 0.0, 1.0]),
     )
     world.add_camera(name=THIRD_PERSON_CAMERA, pos=pos, quat=quat, fovy=ZED2_FOVY_DEG)
+    if config.droid_rig:
+        pos, quat = _camera_pos_quat(
+            config.exterior_2_pose,
+            config.exterior_2_position,
+            config.exterior_2_target,
+            up=np.array([0.0, 0.0, 1.0]),
+        )
+        world.add_camera(name=EXTERIOR_2_CAMERA, pos=pos, quat=quat, fovy=ZED2_FOVY_DEG)
     return spec
 
 

@@ -1,4 +1,5 @@
-"""The MuJoCo twin of the DROID setup: one robot, a third-person and a wrist camera, true extrinsics."""
+"""The MuJoCo twin of the DROID setup: one robot, a third-person and a wrist camera (with
+``SceneConfig.droid_rig`` also DROID's second exterior camera, recorded only), true extrinsics."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from robot.safety import SafetyConfig
 from robot.sim.camera import SimCamera, SimCameraConfig
 from robot.sim.depth_noise import DepthNoiseConfig
 from robot.sim.robot import SimRobot
-from robot.sim.scene import THIRD_PERSON_CAMERA, WRIST_CAMERA, SceneConfig, build_spec
+from robot.sim.scene import EXTERIOR_2_CAMERA, THIRD_PERSON_CAMERA, WRIST_CAMERA, SceneConfig, build_spec
 from robot.sim.world import SimWorld
 from robot.types import CameraRole
 
@@ -93,6 +94,23 @@ class Twin:
             )
             for i, (role, name) in enumerate(CAMERA_NAMES.items())
         ]
+        if self.config.scene.droid_rig:
+            # DROID's second exterior ZED 2: rendered with each third-person frame and recorded beside it
+            # (the episode writer's ``exterior_2``); no env, policy or viewer sees it
+            exterior_2 = SimCamera(
+                self.world,
+                camera=EXTERIOR_2_CAMERA,
+                role=CameraRole.THIRD_PERSON,
+                config=SimCameraConfig(
+                    width=self.config.width,
+                    height=self.config.height,
+                    min_depth=0.3,
+                    depth_noise=self.config.depth_noise,
+                    seed=self.config.seed + len(self.cameras),
+                ),
+            )
+            third = next(c for c in self.cameras if c.role is CameraRole.THIRD_PERSON)
+            third.companions.append((exterior_2, EXTERIOR_2_CAMERA))
         self.mounts = self.true_mounts()
 
     @property
