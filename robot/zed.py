@@ -8,8 +8,9 @@ Where the grabbing runs (``ZedConfig.capture``): pyzed before 5.0.2 calls the SD
 (zed-python-api's ``sl.pyx`` has no ``with nogil`` before 5.0.2), for the whole wait for the next frame and the
 depth computation: a camera at 60 fps holds the GIL almost all the time, and two of them starve the 15 Hz loop,
 the Franka sender and its RPC time-outs. So by default (``"auto"``) a camera whose SDK reports a version before
-5.0.2 is grabbed in a child process of its own (``"process"``): it opens the camera, grabs, converts each frame
-into shared memory and says so through a pipe; ``read()`` copies the newest frame out. From 5.0.2 (``grab``,
+5.0.2 is grabbed in a child process of its own (``"process"``): it opens the camera, grabs, copies each frame
+as retrieved into shared memory and says so through a socket; ``read()`` converts the newest one out (at the
+loop's rate, not the camera's: the conversion is the copy). From 5.0.2 (``grab``,
 ``retrieve_*`` and ``get_timestamp`` release the GIL) each camera is grabbed by a thread of this process
 (``"thread"``). Either can be forced.
 
@@ -523,8 +524,15 @@ def _capture(
 
 
 class _ShmLayout:
-    """Shared memory of a capture process: a header of per-slot sequence numbers (-1 while the slot is being
-    written), then ``slots`` frames, each an (H, W, 3) uint8 rgb and an (H, W) float32 depth in metres."""
+    """Shared memory of a capture process: an int64 header, then ``slots`` frames as the SDK retrieved them,
+    each an (H, W, 4) uint8 BGRA image and an (H, W) float32 depth in metres with the SDK's invalid values.
+    ``read()`` converts (at the loop's rate, and into the arrays it returns, so the conversion is the copy)
+    instead of the capture process (at the camera's).
+
+    Header: per slot ``k`` at ``4 k``: its frame's sequence number (1, 2, ...; -1 while the slot is being
+    written, 0 never written), the SDK's IMAGE timestamp (ns) and the warning's ``ERROR_CODE`` value (0: none).
+    The newest frame is the slot with the highest sequence; nothing is sent per frame, so the loop's process is
+    not woken at the camera's rate."""
 
     def __init__(self, size: tuple[int, int], slots: int) -> None:
         w, h = size
@@ -533,23 +541,23 @@ class _ShmLayout:
         def align(n: int) -> int:
             return (n + 63) // 64 * 64
 
-        self.header = align(8 * slots)
-        self.rgb = align(h * w * 3)
-        self.slot = self.rgb + align(h * w * 4)
+        self.header = align(8 * 4 * slots)
+        self.image = align(h * w * 4)
+        self.slot = self.image + align(h * w * 4)
         self.total = self.header + slots * self.slot
 
     def views(self, buf: Any) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
         w, h = self.size
-        header = np.ndarray((self.slots,), np.int64, buffer=buf, offset=0)
-        rgbs = [
-            np.ndarray((h, w, 3), np.uint8, buffer=buf, offset=self.header + k * self.slot)
+        header = np.ndarray((self.slots, 4), np.int64, buffer=buf, offset=0)
+        images = [
+            np.ndarray((h, w, 4), np.uint8, buffer=buf, offset=self.header + k * self.slot)
             for k in range(self.slots)
         ]
         depths = [
-            np.ndarray((h, w), np.float32, buffer=buf, offset=self.header + k * self.slot + self.rgb)
+            np.ndarray((h, w), np.float32, buffer=buf, offset=self.header + k * self.slot + self.image)
             for k in range(self.slots)
         ]
-        return header, rgbs, depths
+        return header, images, depths
 
 
 def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:
@@ -611,7 +619,7 @@ def _capture_process_main(conn: Connection, sl_name: str, serial: str, role: str
         _, name, slots = message
         shm = _attach_shared_memory(name)
         layout = _ShmLayout(info.size, slots)
-        header, rgbs, depths = views = list(layout.views(shm.buf))
+        header, images, depths = views = list(layout.views(shm.buf))
         grabber = _Grabber(sl, cam, cfg, info.size)
         stop = threading.Event()
         sequence = 0
@@ -646,11 +654,14 @@ def _capture_process_main(conn: Connection, sl_name: str, serial: str, role: str
             nonlocal sequence
             sequence += 1
             slot = sequence % slots
-            header[slot] = -1
-            bgra_to_rgb(bgra, out=rgbs[slot])
-            depth_to_metres(depth, "METER", out=depths[slot])
-            header[slot] = sequence
-            send(("frame", sequence, slot, image_ns, warning))
+            header[slot, 0] = -1
+            np.copyto(images[slot], bgra)
+            np.copyto(depths[slot], depth)
+            header[slot, 1] = image_ns
+            header[slot, 2] = getattr(sl.ERROR_CODE, warning).value if warning else 0
+            header[slot, 0] = sequence
+            if warning:
+                send(("warning", warning))
 
         _capture(
             grabber,
@@ -658,7 +669,7 @@ def _capture_process_main(conn: Connection, sl_name: str, serial: str, role: str
             stopped=lambda: stop.is_set() or gone.is_set(),
             serve=serve,
             deliver=deliver,
-            bad=lambda description, code: send(("bad", description, code)),
+            bad=lambda description, code: send(("bad", description, code, sequence)),
             wait=stop.wait,
         )
     except (OSError, EOFError):
@@ -672,7 +683,7 @@ def _capture_process_main(conn: Connection, sl_name: str, serial: str, role: str
             log.warning("camera %s: error while closing: %s", serial, exc)
         views.clear()
         if shm is not None:
-            header = rgbs = depths = None  # noqa: F841 - no view of the buffer may outlive it
+            header = images = depths = None  # noqa: F841 - no view of the buffer may outlive it
             try:
                 shm.close()
             except BufferError:
@@ -700,19 +711,6 @@ def _end_children() -> None:
     for process in list(_CHILDREN):
         if process.poll() is None:
             process.terminate()
-
-
-@dataclasses.dataclass(frozen=True)
-class _SharedFrame:
-    """A frame a capture process wrote into shared memory, not yet copied out (``read()`` does that)."""
-
-    sequence: int
-    child_sequence: int
-    slot: int
-    timestamp_ns: int
-    received_ns: int
-    sdk_timestamp_ns: int
-    warning: str
 
 
 class ZedCamera(Camera):
@@ -753,11 +751,14 @@ class ZedCamera(Camera):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._cond = threading.Condition()
-        self._latest: ZedFrame | _SharedFrame | None = None
+        self._latest: ZedFrame | None = None  # capture="thread"; a capture process's are in shared memory
         self._sequence = 0
+        self._frames = 0
         self._last_read_sequence = -1
         self._failure: CameraError | None = None
+        self._failure_as_of = 0  # capture="process": the frames there were when it was reported
         self._bad_in_row = 0
+        self._bad_mark: int | None = None
         self._requests: queue.Queue[tuple[Callable[[], None], threading.Event, list[BaseException]]] = (
             queue.Queue()
         )
@@ -772,7 +773,6 @@ class ZedCamera(Camera):
         self._copied: ZedFrame | None = None
         self.capture_mode = ""
         self.sdk_version = ""
-        self.frames_captured = 0
         self.grab_failures = 0
         self.frames_rejected = 0
         self.n_stale = 0
@@ -796,6 +796,8 @@ class ZedCamera(Camera):
         self._latest = None
         self._copied = None
         self._bad_in_row = 0
+        self._bad_mark = None
+        self._frames = 0
         self._last_read_sequence = -1
         if self.capture_mode == "thread":
             cam, info = _open_camera(sl, self.serial, self.role, cfg)
@@ -805,12 +807,15 @@ class ZedCamera(Camera):
             self._thread.start()
         else:
             self._start_process(sl)
-        with self._cond:
-            self._cond.wait_for(
-                lambda: self._latest is not None or self._failure is not None, timeout=cfg.open_timeout_s
-            )
-            first, failure = self._latest, self._failure
-        if first is None:
+        deadline = time.monotonic() + cfg.open_timeout_s
+        while True:
+            failure, first = self._failure, self.frames_captured > 0
+            remaining = deadline - time.monotonic()
+            if first or failure is not None or remaining <= 0:
+                break
+            with self._cond:  # notified by a frame (capture thread) or a failure; a capture process is polled
+                self._cond.wait(min(remaining, 0.005 if self._views is not None else remaining))
+        if not first:
             self._shutdown()
             raise failure or CameraError(
                 f"camera {self.serial} ({self.role.value}) opened but delivered no frame within "
@@ -827,6 +832,13 @@ class ZedCamera(Camera):
             "child process" if self.capture_mode == "process" else "thread",
             self.sdk_version or "?",
         )
+
+    @property
+    def frames_captured(self) -> int:
+        """Good frames so far (a capture process counts them in shared memory)."""
+        if self._views is not None:
+            return self._newest_slot()[0]
+        return self._frames
 
     def _apply(self, info: _CameraInfo) -> None:
         self.model = info.model
@@ -937,6 +949,8 @@ class ZedCamera(Camera):
             self._thread.join(timeout=2.0)
         if conn is not None:
             conn.close()
+        if self._views is not None:
+            self._frames = self._newest_slot()[0]
         self._views = None
         if self._shm is not None:
             try:
@@ -971,23 +985,11 @@ class ZedCamera(Camera):
             except (EOFError, OSError):
                 break
             kind = message[0]
-            if kind == "frame":
-                _, child_sequence, slot, image_ns, warning = message
-                received, sdk_ns = self._stamp(image_ns)
-                self._publish(
-                    _SharedFrame(
-                        sequence=0,
-                        child_sequence=child_sequence,
-                        slot=slot,
-                        timestamp_ns=received - self.config.capture_latency_ns,
-                        received_ns=received,
-                        sdk_timestamp_ns=sdk_ns,
-                        warning=warning,
-                    ),
-                    warning,
-                )
-            elif kind == "bad":
-                self._bad(message[1], message[2])
+            if kind == "bad":
+                _, description, code, frames = message
+                self._bad(description, code, frames)
+            elif kind == "warning":
+                self._count_warning(message[1])
             elif kind == "reply":
                 _, rid, error = message
                 waiting = self._replies.get(rid)
@@ -1006,7 +1008,8 @@ class ZedCamera(Camera):
                     f"camera {self.serial} ({self.role.value}): its capture process ended (exit code "
                     f"{process.returncode}); the SDK may have crashed (a hub or a bad cable often makes it). "
                     f"Reconnect the camera."
-                )
+                ),
+                as_of=2**62,  # for good: no frame comes after this
             )
 
     def _stamp(self, image_ns: int) -> tuple[int, int]:
@@ -1030,17 +1033,20 @@ class ZedCamera(Camera):
             warning=warning,
         )
 
-    def _publish(self, frame: ZedFrame | _SharedFrame, warning: str) -> None:
-        """A good new frame: it becomes the newest."""
+    def _count_warning(self, warning: str) -> None:
+        self.grab_warnings += 1
+        if self.grab_warnings == 1 or self.grab_warnings % 100 == 0:
+            log.warning(
+                "camera %s: grab warns %s (%d warnings so far); the frame is used",
+                self.serial,
+                warning,
+                self.grab_warnings,
+            )
+
+    def _publish(self, frame: ZedFrame, warning: str) -> None:
+        """capture="thread": a good new frame becomes the newest."""
         if warning:
-            self.grab_warnings += 1
-            if self.grab_warnings == 1 or self.grab_warnings % 100 == 0:
-                log.warning(
-                    "camera %s: grab warns %s (%d warnings so far); the frame is used",
-                    self.serial,
-                    warning,
-                    self.grab_warnings,
-                )
+            self._count_warning(warning)
         if self._failure is not None:
             log.warning("camera %s: frames flow again after %d bad grabs", self.serial, self._bad_in_row)
         self._bad_in_row = 0
@@ -1048,21 +1054,28 @@ class ZedCamera(Camera):
             self._failure = None
             self._sequence += 1
             self._latest = dataclasses.replace(frame, sequence=self._sequence)
-            self.frames_captured += 1
+            self._frames += 1
             self._cond.notify_all()
 
-    def _bad(self, description: str, rejected: str | None) -> None:
-        """A grab that failed, or whose frame the SDK flagged bad (``rejected``: its code): no new frame."""
+    def _bad(self, description: str, rejected: str | None, frames: int | None = None) -> None:
+        """A grab that failed, or whose frame the SDK flagged bad (``rejected``: its code): no new frame.
+        ``frames``: a capture process's count of good frames so far (good frames since the last bad grab end
+        a run of bad ones)."""
+        if frames is not None:
+            if frames != self._bad_mark:
+                self._bad_in_row = 0
+            self._bad_mark = frames
         self._bad_in_row += 1
         n, cfg = self._bad_in_row, self.config
-        if n >= cfg.max_consecutive_failures and self._failure is None:
+        if n >= cfg.max_consecutive_failures and self._current_failure() is None:
             self._fail(
                 CameraError(
                     f"camera {self.serial} ({self.role.value}): {n} grabs failed in a row (last: {description}). "
                     f"Check its USB cable (directly into the workstation, no hub; a ZED mini's USB-C plug works "
                     f"one way round) and that the USB controller can carry every camera (lower the resolution "
                     f"or fps). The other cameras keep running."
-                )
+                ),
+                as_of=frames or 0,
             )
         # counted once handled: whoever sees this count (a test stepping the fake) sees the failure too
         if rejected is None:
@@ -1077,9 +1090,21 @@ class ZedCamera(Camera):
                 self.frames_rejected,
             )
 
-    def _fail(self, error: CameraError) -> None:
+    def _current_failure(self) -> CameraError | None:
+        """The failure reported, unless a capture process has delivered good frames since."""
+        failure = self._failure
+        if failure is None or self._views is None or self._newest_slot()[0] <= self._failure_as_of:
+            return failure
+        with self._cond:
+            if self._failure is failure:
+                self._failure = None
+        log.warning("camera %s: frames flow again after %d bad grabs", self.serial, self._bad_in_row)
+        return None
+
+    def _fail(self, error: CameraError, as_of: int = 0) -> None:
         with self._cond:
             self._failure = error
+            self._failure_as_of = as_of
             self._cond.notify_all()
         log.error("%s", error)
 
@@ -1125,59 +1150,89 @@ class ZedCamera(Camera):
 
     # Reading -------------------------------------------------------------------------------------
 
-    def _copy_out(self, item: _SharedFrame) -> ZedFrame:
-        """The frame a capture process wrote, copied out of shared memory (a newer one if it was overwritten)."""
+    def _newest_slot(self) -> tuple[int, int]:
+        """(sequence, slot) of a capture process's newest frame; (0, -1) before its first."""
+        assert self._views is not None
+        sequences = self._views[0][:, 0]
+        slot = int(np.argmax(sequences))
+        sequence = int(sequences[slot])
+        return (sequence, slot) if sequence > 0 else (0, -1)
+
+    def _warning_name(self, value: int) -> str:
+        if value == 0:
+            return ""
+        try:
+            return code_name(self._sl.ERROR_CODE(value))
+        except (ValueError, AttributeError, TypeError):
+            return f"ERROR_CODE {value}"
+
+    def _copy_out(self, sequence: int, slot: int) -> ZedFrame:
+        """A capture process's frame, converted out of shared memory (the newest if it was overwritten)."""
         copied = self._copied
-        if copied is not None and copied.sequence == item.sequence:
+        if copied is not None and copied.sequence == sequence:
             return copied
         assert self._views is not None
-        header, rgbs, depths = self._views
+        header, images, depths = self._views
         for _ in range(8):
-            slot, expected = item.slot, item.child_sequence
-            if header[slot] == expected:
-                rgb, depth = rgbs[slot].copy(), depths[slot].copy()
-                if header[slot] == expected:  # not rewritten meanwhile
+            if header[slot, 0] == sequence:
+                image_ns, warning = int(header[slot, 1]), int(header[slot, 2])
+                rgb, depth = bgra_to_rgb(images[slot]), depth_to_metres(depths[slot], "METER")
+                if header[slot, 0] == sequence:  # not rewritten meanwhile
+                    received, sdk_ns = self._stamp(image_ns)
                     frame = ZedFrame(
                         serial=self.serial,
                         role=self.role,
                         rgb=rgb,
                         depth=depth,
                         K=self.K.copy(),
-                        timestamp_ns=item.timestamp_ns,
-                        received_ns=item.received_ns,
-                        sdk_timestamp_ns=item.sdk_timestamp_ns,
-                        warning=item.warning,
-                        sequence=item.sequence,
+                        timestamp_ns=received - self.config.capture_latency_ns,
+                        received_ns=received,
+                        sdk_timestamp_ns=sdk_ns,
+                        warning=self._warning_name(warning),
+                        sequence=sequence,
                     )
                     self._copied = frame
                     return frame
-            # Newer frames took its slot: their messages are on their way.
-            with self._cond:
-                seen = item.sequence
-                self._cond.wait_for(
-                    lambda seen=seen: self._latest is not None and self._latest.sequence != seen, timeout=0.1
-                )
-                newer = self._latest
-            assert isinstance(newer, _SharedFrame)
-            item = newer
+            sequence, slot = self._newest_slot()  # newer frames took its slot: take the newest
         raise CameraError(f"camera {self.serial}: its frames were overwritten faster than read() copied them")
+
+    def _newest(self) -> tuple[CameraError | None, ZedFrame | None]:
+        """Wait up to ``read_timeout_s`` for a frame read() has not returned yet; (failure, newest frame)."""
+        cfg = self.config
+        if self._views is None:
+            with self._cond:
+                self._cond.wait_for(
+                    lambda: (
+                        self._failure is not None
+                        or (self._latest is not None and self._latest.sequence != self._last_read_sequence)
+                    ),
+                    timeout=cfg.read_timeout_s,
+                )
+                return self._failure, self._latest
+        deadline = time.monotonic() + cfg.read_timeout_s
+        while True:
+            failure = self._current_failure()
+            sequence, slot = self._newest_slot()
+            remaining = deadline - time.monotonic()
+            if (
+                failure is not None
+                or (sequence > 0 and sequence != self._last_read_sequence)
+                or remaining <= 0
+            ):
+                break
+            with self._cond:  # a failure notifies; frames are polled
+                self._cond.wait(min(remaining, 0.002))
+        if failure is not None or sequence == 0:
+            return failure, None
+        return None, self._copy_out(sequence, slot)
 
     def _read(self) -> ZedFrame:
         cfg = self.config
-        with self._cond:
-            self._cond.wait_for(
-                lambda: (
-                    self._failure is not None
-                    or (self._latest is not None and self._latest.sequence != self._last_read_sequence)
-                ),
-                timeout=cfg.read_timeout_s,
-            )
-            failure, item = self._failure, self._latest
+        failure, frame = self._newest()
         if failure is not None:
             raise CameraError(str(failure))
-        if item is None:
+        if frame is None:
             raise CameraError(f"camera {self.serial} ({self.role.value}): no frame yet")
-        frame = self._copy_out(item) if isinstance(item, _SharedFrame) else item
         self._last_read_sequence = frame.sequence
         age = self._clock() - frame.timestamp_ns
         stale = age > cfg.stale_after_ns
@@ -1194,7 +1249,7 @@ class ZedCamera(Camera):
     @property
     def failure(self) -> CameraError | None:
         """The error the camera is failing with now, or None."""
-        return self._failure
+        return self._current_failure()
 
     # Recording -----------------------------------------------------------------------------------
 
