@@ -265,16 +265,13 @@ def _refusal_advice(result: HandEyeResult) -> str:
     size = [r for r in result.refusals if is_scale_refusal(r)]
     views = [r for r in result.refusals if not is_scale_refusal(r)]
     said = "; ".join([*views, *size])
-    if size and views:
-        return said + (
-            ". More or better views may fix the first; the board's size only a reprint or the declared "
-            "size fixes. Or --force saves it anyway (the file records that it was forced)"
-        )
     if size:
-        return said + (
-            ". More views cannot fix this: the views are of a board of another size than declared. Or "
-            "--force saves it anyway (the file records that it was forced)"
+        first = (
+            ". More views cannot fix this: the views are of a board of another size than declared"
+            if not views
+            else ". Fix the board's size first (the residuals may come from it too): more views cannot fix it"
         )
+        return said + first + ". Or --force saves it anyway (the file records that it was forced)"
     return said + " (re-run with more or better views, or --force saves it anyway)"
 
 

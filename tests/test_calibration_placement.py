@@ -371,6 +371,8 @@ def test_cli_refuses_a_board_printed_at_97_percent(tmp_path, capsys):
     captured = capsys.readouterr()
     assert rc == 1, captured.out
     assert "printed at 97.0% of its declared size" in captured.err and "19.40 mm squares" in captured.err
+    # issue 26: the refusal said "re-run with more or better views", which no number of views fixes
+    assert "more views cannot fix" in captured.err.lower() and "more or better views" not in captured.err
     assert not path.exists()
 
 

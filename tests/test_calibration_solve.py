@@ -188,7 +188,8 @@ def test_a_scale_refusal_does_not_ask_for_more_views():
     assert "more or better views" not in messages["size"] and "More views cannot fix this" in messages["size"]
     assert "Reprint it at 100 %" in messages["size"] and "--force" in messages["size"]
     assert "re-run with more or better views" in messages["views"]
-    assert "More or better views may fix the first" in messages["both"] and "reprint" in messages["both"]
+    assert "more views cannot fix it" in messages["both"] and "Reprint it" in messages["both"]
+    assert "more or better views" not in messages["both"]
 
 
 def test_thresholds_refuse_an_inaccurate_calibration():
