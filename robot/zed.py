@@ -8,9 +8,9 @@ Where the grabbing runs (``ZedConfig.capture``): pyzed before 5.0.2 calls the SD
 (zed-python-api's ``sl.pyx`` has no ``with nogil`` before 5.0.2), for the whole wait for the next frame and the
 depth computation: a camera at 60 fps holds the GIL almost all the time, and two of them starve the 15 Hz loop,
 the Franka sender and its RPC time-outs. So by default (``"auto"``) a camera whose SDK reports a version before
-5.0.2 is grabbed in a child process of its own (``"process"``): it opens the camera, grabs, copies each frame
-as retrieved into shared memory and says so through a socket; ``read()`` converts the newest one out (at the
-loop's rate, not the camera's: the conversion is the copy). From 5.0.2 (``grab``,
+5.0.2 is grabbed in a child process of its own (``"process"``): it opens the camera, grabs and converts each
+frame into shared memory; ``read()`` copies the newest one out (nothing is sent per frame: the loop's process is
+not woken at the camera's rate). From 5.0.2 (``grab``,
 ``retrieve_*`` and ``get_timestamp`` release the GIL) each camera is grabbed by a thread of this process
 (``"thread"``). Either can be forced.
 
@@ -524,10 +524,9 @@ def _capture(
 
 
 class _ShmLayout:
-    """Shared memory of a capture process: an int64 header, then ``slots`` frames as the SDK retrieved them,
-    each an (H, W, 4) uint8 BGRA image and an (H, W) float32 depth in metres with the SDK's invalid values.
-    ``read()`` converts (at the loop's rate, and into the arrays it returns, so the conversion is the copy)
-    instead of the capture process (at the camera's).
+    """Shared memory of a capture process: an int64 header, then ``slots`` frames, each an (H, W, 3) uint8 rgb
+    and an (H, W) float32 depth in metres (NaN where invalid), converted by the capture process so that
+    ``read()`` only copies them out: the loop's process spends a memcpy per camera and tick, nothing else.
 
     Header: per slot ``k`` at ``4 k``: its frame's sequence number (1, 2, ...; -1 while the slot is being
     written, 0 never written), the SDK's IMAGE timestamp (ns) and the warning's ``ERROR_CODE`` value (0: none).
@@ -542,7 +541,7 @@ class _ShmLayout:
             return (n + 63) // 64 * 64
 
         self.header = align(8 * 4 * slots)
-        self.image = align(h * w * 4)
+        self.image = align(h * w * 3)
         self.slot = self.image + align(h * w * 4)
         self.total = self.header + slots * self.slot
 
@@ -550,7 +549,7 @@ class _ShmLayout:
         w, h = self.size
         header = np.ndarray((self.slots, 4), np.int64, buffer=buf, offset=0)
         images = [
-            np.ndarray((h, w, 4), np.uint8, buffer=buf, offset=self.header + k * self.slot)
+            np.ndarray((h, w, 3), np.uint8, buffer=buf, offset=self.header + k * self.slot)
             for k in range(self.slots)
         ]
         depths = [
@@ -655,8 +654,8 @@ def _capture_process_main(conn: Connection, sl_name: str, serial: str, role: str
             sequence += 1
             slot = sequence % slots
             header[slot, 0] = -1
-            np.copyto(images[slot], bgra)
-            np.copyto(depths[slot], depth)
+            bgra_to_rgb(bgra, out=images[slot])
+            depth_to_metres(depth, "METER", out=depths[slot])
             header[slot, 1] = image_ns
             header[slot, 2] = getattr(sl.ERROR_CODE, warning).value if warning else 0
             header[slot, 0] = sequence
@@ -1167,7 +1166,7 @@ class ZedCamera(Camera):
             return f"ERROR_CODE {value}"
 
     def _copy_out(self, sequence: int, slot: int) -> ZedFrame:
-        """A capture process's frame, converted out of shared memory (the newest if it was overwritten)."""
+        """A capture process's frame, copied out of shared memory (the newest if it was overwritten)."""
         copied = self._copied
         if copied is not None and copied.sequence == sequence:
             return copied
@@ -1176,7 +1175,7 @@ class ZedCamera(Camera):
         for _ in range(8):
             if header[slot, 0] == sequence:
                 image_ns, warning = int(header[slot, 1]), int(header[slot, 2])
-                rgb, depth = bgra_to_rgb(images[slot]), depth_to_metres(depths[slot], "METER")
+                rgb, depth = images[slot].copy(), depths[slot].copy()
                 if header[slot, 0] == sequence:  # not rewritten meanwhile
                     received, sdk_ns = self._stamp(image_ns)
                     frame = ZedFrame(
