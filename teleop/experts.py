@@ -381,17 +381,26 @@ class TaskBackend:
         width, height: render resolution (FP3: 320 x 180).
         seed: seeds the per-demo placements (with the scene index and the attempt number).
         realtime: pace the loop to wall time.
+        droid_rig: also render and record DROID's second exterior ZED 2 (``SceneConfig.droid_rig``).
     """
 
     robot_serial = "sim"
 
     def __init__(
-        self, task: Any, *, width: int = 320, height: int = 180, seed: int = 0, realtime: bool = False
+        self,
+        task: Any,
+        *,
+        width: int = 320,
+        height: int = 180,
+        seed: int = 0,
+        realtime: bool = False,
+        droid_rig: bool = False,
     ) -> None:
         from robot.sim.tasks import get_task
 
         self.task = get_task(task) if isinstance(task, str) else task
         self.width, self.height, self.seed, self.realtime = width, height, seed, realtime
+        self.droid_rig = droid_rig
         self.twin: Any = None
         self.env: Any = None
         self.task_scene: Any = None
@@ -409,13 +418,18 @@ class TaskBackend:
     def open_scene(self, scene: Any, index: int) -> Any:
         import contextlib
 
-        from robot.sim import TwinConfig
+        from robot.sim import SceneConfig, TwinConfig
 
         @contextlib.contextmanager
         def opened() -> Any:
             self._scene_index = index
             self.task_scene = self.task_scene_for(scene, index)
-            config = TwinConfig(width=self.width, height=self.height, realtime=self.realtime)
+            config = TwinConfig(
+                width=self.width,
+                height=self.height,
+                realtime=self.realtime,
+                scene=SceneConfig(droid_rig=self.droid_rig),
+            )
             twin = self.task.make_twin(self.task_scene, config)
             self.twin = twin
             try:
@@ -472,6 +486,7 @@ def task_backend_and_expert(
     seed: int = 0,
     realtime: bool = False,
     speed: float = 1.0,
+    droid_rig: bool = False,
 ) -> tuple[TaskBackend, Any] | None:
     """For ``fp3 collect --robot sim --teleop scripted``: the backend and the scripted operator of the plan's
     task when it is one of the twin's tasks (:data:`robot.sim.tasks.TASKS`), else None."""
@@ -479,7 +494,9 @@ def task_backend_and_expert(
 
     if plan.task not in TASKS or plan.task not in EXPERTS:
         return None
-    backend = TaskBackend(plan.task, width=width, height=height, seed=seed, realtime=realtime)
+    backend = TaskBackend(
+        plan.task, width=width, height=height, seed=seed, realtime=realtime, droid_rig=droid_rig
+    )
     return backend, _BackendExpert(backend, speed)
 
 

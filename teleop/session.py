@@ -279,12 +279,22 @@ class TwinBackend:
         width, height: render resolution (FP3: 320 x 180).
         seed: seeds the per-demo placements (with the scene index and the attempt number).
         realtime: pace the loop to wall time.
+        droid_rig: also render and record DROID's second exterior ZED 2 (``SceneConfig.droid_rig``).
     """
 
     robot_serial = "sim"
 
-    def __init__(self, *, width: int = 320, height: int = 180, seed: int = 0, realtime: bool = False) -> None:
+    def __init__(
+        self,
+        *,
+        width: int = 320,
+        height: int = 180,
+        seed: int = 0,
+        realtime: bool = False,
+        droid_rig: bool = False,
+    ) -> None:
         self.width, self.height, self.seed, self.realtime = width, height, seed, realtime
+        self.droid_rig = droid_rig
         self.twin: Any = None
         self.env: RobotEnv | None = None  # the open scene's environment (None between scenes)
         self._scene_index = 0
@@ -292,11 +302,14 @@ class TwinBackend:
 
     @contextlib.contextmanager
     def open_scene(self, scene: Scene, index: int) -> Iterator[RobotEnv]:
-        from robot.sim import Twin, TwinConfig
+        from robot.sim import SceneConfig, Twin, TwinConfig
 
         self._scene_index = index
         config = TwinConfig(
-            width=self.width, height=self.height, realtime=self.realtime, scene=twin_scene_config(scene.twin)
+            width=self.width,
+            height=self.height,
+            realtime=self.realtime,
+            scene=twin_scene_config(scene.twin, SceneConfig(droid_rig=self.droid_rig)),
         )
         with Twin(config, edit_spec=twin_edit_spec(scene.twin)) as twin:
             self.twin = twin

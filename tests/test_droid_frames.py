@@ -990,3 +990,29 @@ def test_convert_command_frames_third_person_and_override_options(tmp_path, caps
             Rotation.from_euler("xyz", want[:, 3:]).as_matrix(),
             atol=1e-12,
         )
+
+
+@pytest.mark.slow
+def test_fp3_collect_with_droids_rig_writes_episodes_droids_parser_takes(tmp_path):
+    """`fp3 collect --droid-rig`: the scripted twin demo is recorded with DROID's second exterior ZED 2 and
+    passes DROID's parse_trajectory; without the switch the same collection does not (its schema needs ext2)."""
+    from fp3.cli import main
+
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        'task = "clean_table"\ninstruction = "put the paper ball into the bin"\nn_scenes = 1\ndemos_per_scene = 1\n'
+    )
+    results = {}
+    for name, extra in (("rig", ["--droid-rig"]), ("one", [])):
+        root = tmp_path / name
+        argv = ["collect", "--robot", "sim", "--teleop", "scripted", "--plan", str(plan), "--root", str(root)]
+        assert main([*argv, "--yes", "--no-progress", *extra]) == 0
+        (ep,) = [p.parent for p in (root / "success").rglob("trajectory.h5")]
+        results[name] = droid_parse(root, ep)
+    ok, record = results["rig"]
+    assert (
+        ok
+        and record["ext2_cam_serial"] == "sim_third_person"
+        and record["ext1_cam_serial"] == "sim_exterior_2"
+    )
+    assert results["one"] == (False, None)

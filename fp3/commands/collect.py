@@ -45,6 +45,10 @@ class Config:
     """twin render height (FP3: 180)"""
     seed: int = 0
     """seeds the twin's per-demo object placements"""
+    droid_rig: bool = False
+    """sim: DROID's rig, with a second exterior ZED 2 rendered and recorded (camera exterior_2), so that the
+    episodes pass DROID's own parse_trajectory (its schema needs two exterior cameras); the policy still sees
+    two cameras"""
     oculus_ip: str | None = None
     """the Quest's IP for adb over Wi-Fi (default: USB)"""
     left_controller: bool = False
@@ -138,12 +142,17 @@ def main(config: Config) -> int:
                     seed=config.seed,
                     realtime=realtime,
                     speed=config.scripted_speed,
+                    droid_rig=config.droid_rig,
                 )
             if task_pair is not None:
                 backend = task_pair[0]
             else:
                 backend = TwinBackend(
-                    width=config.width, height=config.height, seed=config.seed, realtime=realtime
+                    width=config.width,
+                    height=config.height,
+                    seed=config.seed,
+                    realtime=realtime,
+                    droid_rig=config.droid_rig,
                 )
         else:
             backend = _franka_backend(config)
