@@ -608,7 +608,8 @@ def test_a_capture_process_that_dies_is_reported_and_its_memory_freed(fake_zed) 
     finally:
         cam.disconnect()
     assert not Path("/dev/shm", name.lstrip("/")).exists()
-    assert not fake_zed._DEVICES[30000034].in_use  # the hub closed the dead child's camera
+    # the hub closes the dead child's camera when it sees the child's connection end: a thread of its own
+    _wait_for(lambda: not fake_zed._DEVICES[30000034].in_use)
 
 
 def test_svo_recording_in_a_capture_process(fake_zed, tmp_path: Path) -> None:  # noqa: ANN001, F811
