@@ -19,7 +19,8 @@ The camera table: the 15 Hz loop (read the state, read both cameras, send the ta
 the depth computation, as pyzed before 5.0.2 does (``sl.pyx`` has no ``with nogil`` before 5.0.2), and releases
 it from 5.0.2. Rows: ``no cameras`` (the baseline), ``4.0.8 threads`` (both cameras grabbed by threads of the
 loop's process: what the driver did before issue 26), ``4.0.8 processes`` (the default for pyzed 4.x: each camera
-grabbed in a child process, frames through shared memory) and ``5.4.0 threads`` (the default from 5.0.2).
+grabbed in a child process, frames through shared memory; once more with frames retrieved at 640x360, which
+the processes then copy out a quarter of) and ``5.4.0 threads`` (the default from 5.0.2).
 Columns: the tick (state + both reads + command) p50 / p99 and the p99's ratio to the baseline; the two reads
 per tick; each camera's achieved frame rate; the age of the frames read (exposure to read, p50). The fake
 devices are ``copy_to_child``: a capture process grabs its own copy, with no call per grab to the fake's hub in
@@ -152,11 +153,12 @@ def run(mode: str, ticks: int) -> dict[str, float]:
     }
 
 
-CAMERA_MODES = {  # name: (the fake pyzed's version, ZedConfig.capture), None: no cameras
+CAMERA_MODES = {  # name: (the fake pyzed's version, ZedConfig.capture, retrieve_size), None: no cameras
     "no cameras": None,
-    "4.0.8 threads": ("4.0.8", "thread"),
-    "4.0.8 processes (default)": ("4.0.8", "auto"),
-    "5.4.0 threads (default)": ("5.4.0", "auto"),
+    "4.0.8 threads": ("4.0.8", "thread", None),
+    "4.0.8 processes (default)": ("4.0.8", "auto", None),
+    "4.0.8 processes, 640x360": ("4.0.8", "auto", (640, 360)),
+    "5.4.0 threads (default)": ("5.4.0", "auto", None),
 }
 CAMERA_BASELINE = "no cameras"
 
@@ -180,8 +182,10 @@ def run_cameras(mode: str, ticks: int) -> dict:
     spec = CAMERA_MODES[mode]
     cameras = []
     if spec is not None:
-        fake_sl.SDK_VERSION, capture = spec
-        config = ZedConfig(resolution="HD720", fps=60, capture=capture, open_timeout_s=30.0)
+        fake_sl.SDK_VERSION, capture, retrieve = spec
+        config = ZedConfig(
+            resolution="HD720", fps=60, capture=capture, retrieve_size=retrieve, open_timeout_s=30.0
+        )
         for serial, role in ((60000001, CameraRole.THIRD_PERSON), (60000002, CameraRole.WRIST)):
             fake_sl.add_device(serial, copy_to_child=True)
             cameras.append(ZedCamera(str(serial), role, config))
@@ -369,11 +373,12 @@ def camera_table(args: argparse.Namespace, per_block: int) -> str:
         ),
     )
     d, t, b = results["4.0.8 processes (default)"], results["4.0.8 threads"], base
+    q = results["4.0.8 processes, 640x360"]
     return (
         f"headline: 15 Hz loop, two ZEDs at 60 fps through pyzed 4.0.8's GIL-holding grab: tick p99 "
-        f"{d['tick_p99']:.1f} ms with the default (capture processes), {t['tick_p99']:.1f} ms with capture threads, "
-        f"{b['tick_p99']:.1f} ms without cameras (p50 {d['tick_p50']:.1f} / {t['tick_p50']:.1f} / "
-        f"{b['tick_p50']:.1f} ms)"
+        f"{d['tick_p99']:.1f} ms with the default (capture processes; {q['tick_p99']:.1f} ms retrieving 640x360), "
+        f"{t['tick_p99']:.1f} ms with capture threads, {b['tick_p99']:.1f} ms without cameras (p50 "
+        f"{d['tick_p50']:.1f} / {q['tick_p50']:.1f} / {t['tick_p50']:.1f} / {b['tick_p50']:.1f} ms)"
     )
 
 
