@@ -53,6 +53,7 @@ and depth are made in the child from a small description of the frame, so no fra
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import dataclasses
 import enum
@@ -1032,10 +1033,20 @@ def _start_hub() -> None:
     key = os.urandom(16)
     address = os.path.join(folder, "hub")
     _hub_listener = Listener(address, family="AF_UNIX", authkey=key)
+    atexit.register(_stop_hub, _hub_listener, folder)
     threading.Thread(
         target=_hub_accept, args=(_hub_listener, folder), name="fake-pyzed-hub", daemon=True
     ).start()
     os.environ[_HUB_ENV] = f"{os.getpid()}|{address}|{key.hex()}"
+
+
+def _stop_hub(listener: Listener, folder: str) -> None:
+    """At this process's end: close the hub (which removes its socket), then its folder."""
+    try:
+        listener.close()
+    except OSError:
+        pass
+    shutil.rmtree(folder, ignore_errors=True)
 
 
 def _hub_accept(listener: Listener, folder: str) -> None:
