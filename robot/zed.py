@@ -10,9 +10,8 @@ depth computation: a camera at 60 fps holds the GIL almost all the time, and two
 the Franka sender and its RPC time-outs. So by default (``"auto"``) a camera whose SDK reports a version before
 5.0.2 is grabbed in a child process of its own (``"process"``): it opens the camera, grabs and converts each
 frame into shared memory; ``read()`` copies the newest one out (nothing is sent per frame: the loop's process is
-not woken at the camera's rate). From 5.0.2 (``grab``,
-``retrieve_*`` and ``get_timestamp`` release the GIL) each camera is grabbed by a thread of this process
-(``"thread"``). Either can be forced.
+not woken at the camera's rate). From 5.0.2 (``grab``, ``retrieve_*`` and ``get_timestamp`` release the GIL) each
+camera is grabbed by a thread of this process (``"thread"``). Either can be forced.
 
 Frames and units: the left rectified image (rgb uint8) and the SDK's DEPTH measure of the left eye, in metres
 (``UNIT.METER`` is requested explicitly: SDK 4.0 defaults to millimetres, a trap DROID fell into), NaN where the
