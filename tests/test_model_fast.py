@@ -71,6 +71,42 @@ def test_fast_path_in_float64_is_the_eager_chunk():
     assert (ref2 - ref).abs().max() > 1e-3
 
 
+@pytest.mark.parametrize(
+    "changes",
+    [{"action_pos_embed": True}, {"prediction_type": "sample", "obs_horizon": 1}],
+    ids=["action-pos-embed", "sample-to1"],
+)
+def test_fast_path_in_float64_is_the_eager_chunk_for_the_departures(changes):
+    """The switches the twin config uses go through the packed decoder and its DDIM loop exactly too."""
+    torch.manual_seed(0)
+    model = FP3Model(get_config("tiny").replace(**changes)).double().eval()
+    pc, pr, la = _obs(torch.float64)
+    To = model.cfg.obs_horizon
+    pc, pr = pc[:, :To].contiguous(), pr[:, :To].contiguous()
+    noise = torch.randn(1, 16, 10, dtype=torch.float64)
+    ref = model.sample({"point_clouds": pc, "proprio": pr, "lang": la}, noise=noise)
+    out = ChunkRunner(model, config=InferenceConfig(dtype="fp32"), num_inference_steps=10)(
+        pc, pr, la, noise=noise
+    )
+    assert (out - ref).abs().max() < 1e-12
+
+
+def test_action_position_embedding_tells_the_chunks_steps_apart():
+    """Without it (the release) a causal decoder fed one token at every step answers the same at every step:
+    attention over equal values is that value; with it the steps differ. Off, the state dict is the release's."""
+    from fp3.model.transformer import Denoiser
+
+    for on in (False, True):
+        torch.manual_seed(0)
+        den = Denoiser(get_config("tiny").replace(action_pos_embed=on)).eval()
+        assert ("action_pos" in den.state_dict()) == on
+        same = torch.randn(1, 1, 10).expand(2, 16, 10)
+        with torch.no_grad():
+            out = den(same, torch.tensor([5, 5]), torch.randn(2, 7, 128))
+        spread = (out - out[:, :1]).abs().max().item()
+        assert (spread > 1e-3) if on else (spread < 1e-5), (on, spread)
+
+
 def test_fast_path_fp32_matches_eager_fp32():
     torch.manual_seed(1)
     model = FP3Model(get_config("tiny")).eval()

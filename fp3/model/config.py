@@ -166,6 +166,10 @@ class ModelConfig:
     """DEPARTURE: False applies point dropout and patch dropout only in training mode; True as released (always)"""
     normalize_proprio: bool = False
     """min-max normalise proprio with the checkpoint's stats (the release feeds it raw: False)"""
+    action_pos_embed: bool = False
+    """DEPARTURE when True: a learned position embedding (1, Tp, width) added to the decoder's action tokens
+    (initialised N(0, 0.02)). The release has none: its causal decoder can tell the chunk's steps apart only
+    by how many tokens each one sees. False (the release) adds no parameter, so released weights still load"""
     proprio_angles: Literal["raw", "sincos"] = "raw"
     """DEPARTURE when "sincos": the network sees the 3 Euler angles of the proprio as (sin, cos) pairs (10 inputs
     instead of 7). "raw" is the release. A top-down gripper has roll at +-pi, where DROID's Euler angles jump by

@@ -178,6 +178,8 @@ class PackedDecoder(nn.Module):
         # rounding goes straight into the predicted noise (the head) or into every modulation (the time MLP)
         self.time_mlp = copy.deepcopy(den.diffusion_step_encoder).to(stream_dtype)
         self.action_emb = copy.deepcopy(den.action_emb).to(stream_dtype)
+        pos = getattr(den, "action_pos", None)
+        self.register_buffer("action_pos", None if pos is None else pos.detach().to(stream_dtype).clone())
         self.action_pred = copy.deepcopy(den.action_pred).to(stream_dtype)
         self._layer: Callable[..., torch.Tensor] = _decoder_layer
 
@@ -204,6 +206,8 @@ class PackedDecoder(nn.Module):
     def eps(self, x: torch.Tensor, mods: torch.Tensor) -> torch.Tensor:
         """Predicted noise (B, Tp, A) for the sample ``x`` under one step's (B, L, 6, D) modulations."""
         h = self.action_emb(x.to(self.stream_dtype))
+        if self.action_pos is not None:
+            h = h + self.action_pos
         for i in range(self.n_layers):
             h = self._layer(h, mods[:, i], *self.layer_weights(i), self.n_heads)
         return self.action_pred(F.layer_norm(h, (h.shape[-1],), self.ln_f)).to(x.dtype)

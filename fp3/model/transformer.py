@@ -160,6 +160,8 @@ class Denoiser(nn.Module):
             SinusoidalPosEmb(D), nn.Linear(D, 4 * D), nn.Mish(), nn.Linear(4 * D, D)
         )
         self.action_emb = nn.Linear(cfg.action_dim, D)
+        if cfg.action_pos_embed:  # a departure (ModelConfig.action_pos_embed); the release has no such key
+            self.action_pos = nn.Parameter(torch.randn(1, cfg.pred_horizon, D) * 0.02)
         self.action_pred = nn.Sequential(
             nn.Linear(D, cfg.mlp_size), nn.GELU(), nn.Linear(cfg.mlp_size, cfg.action_dim)
         )
@@ -177,7 +179,14 @@ class Denoiser(nn.Module):
         if context.dtype == torch.float64:
             t = t.double()
         cond = context + self.diffusion_step_encoder(t).unsqueeze(1)
-        return self.action_pred(self.decoder(self.action_emb(sample), cond))
+        return self.action_pred(self.decoder(self.embed_actions(sample), cond))
+
+    def embed_actions(self, sample: torch.Tensor) -> torch.Tensor:
+        """(B, Tp, A) actions -> (B, Tp, D) decoder tokens (with the step's position embedding when the config
+        has one)."""
+        h = self.action_emb(sample)
+        pos = getattr(self, "action_pos", None)
+        return h if pos is None else h + pos.to(h.dtype)
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor, obs_tokens: torch.Tensor) -> torch.Tensor:
         return self.denoise(sample, timestep, self.context(obs_tokens))
