@@ -5,7 +5,7 @@ chunk on the same noise, for: the whole path in bf16 with the observation encode
 (decoder bf16, encoders fp32); and the encoders alone in bf16 (decoder fp32). The split chose
 ``InferenceConfig.encoder_dtype``'s default. Accuracy only: the speed of each is bench/gpu.py's.
 
-    python bench/bf16_error.py [--checkpoint fp3/checkpoints/clean_table_tiny] [--seeds 3]
+    python bench/bf16_error.py [--checkpoint fp3/checkpoints/clean_table_twin] [--seeds 3]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", default=str(ROOT / "fp3/checkpoints/clean_table_tiny"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "fp3/checkpoints/clean_table_twin"))
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds (the worst is printed)")
     args = ap.parse_args()
     torch.set_num_threads(1)

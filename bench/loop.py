@@ -1,4 +1,4 @@
-"""Benchmark of the closed loop on the twin with the ``tiny`` FP3 policy: sync against async.
+"""Benchmark of the closed loop on the twin with FP3 policies: sync against async.
 
 For each mode it runs the twin in real time at 15 Hz with the live viewer serving (no browser attached) and
 reports the achieved control rate, the loop period and its jitter (|period - 66.7 ms|, p50 and p99), the
@@ -6,8 +6,9 @@ policy's inference time, the ticks the watchdog held, and the viewer's redraw ra
 same loop with a policy that costs nothing (the scripted circle), so the table separates the twin's and the
 viewer's cost from the policy's.
 
-Run: python bench/loop.py [--ticks 150] [--width 320 --height 180] [--device cpu]
-The tiny network has random weights (no trained checkpoint is needed to time it).
+Run: python bench/loop.py [--ticks 150] [--width 320 --height 180] [--device cpu] [--checkpoint PATH]
+The tiny network has random weights (no trained checkpoint is needed to time it); the shipped checkpoint
+(``fp3 demo``'s, or --checkpoint) runs at its own horizons, as ``fp3 demo`` runs it.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def free_port() -> int:
 
 def run(policy, mode: str, ticks: int, width: int, height: int) -> dict[str, float]:  # noqa: ANN001
     from fp3.runner import RunnerConfig, RunSession
+    from fp3.runner.policies import runner_horizons
     from robot.sim import Twin, TwinConfig
     from viewer.server import LiveViewer, ViewerConfig
 
@@ -58,7 +60,8 @@ def run(policy, mode: str, ticks: int, width: int, height: int) -> dict[str, flo
     viewer.wait_until_ready()
     try:
         with Twin(TwinConfig(width=width, height=height, realtime=True)) as twin, twin.env() as env:
-            session = RunSession(env, policy, RunnerConfig(mode=mode, max_steps=ticks), viewer=viewer)
+            config = RunnerConfig(mode=mode, max_steps=ticks, **runner_horizons(policy))
+            session = RunSession(env, policy, config, viewer=viewer)
             session.runner.warm_up("")
             t0 = time.perf_counter()
             result = session.run_episode("")
@@ -96,6 +99,7 @@ def main() -> None:
     parser.add_argument(
         "--device", default=None, help="torch device of the policy (default: cuda if available)"
     )
+    parser.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: the shipped one)")
     args = parser.parse_args()
 
     import torch
@@ -113,6 +117,12 @@ def main() -> None:
             "tiny FP3, sync": run(tiny, "sync", args.ticks, args.width, args.height),
             "tiny FP3, async": run(tiny, "async", args.ticks, args.width, args.height),
         }
+        from fp3.checkpoints import shipped_checkpoint
+
+        path = Path(args.checkpoint) if args.checkpoint else shipped_checkpoint()
+        trained = FP3ChunkPolicy.from_checkpoint(path, device=device, zero_language=True, seed=0)
+        for mode in ("sync", "async"):
+            results[f"{path.name}, {mode}"] = run(trained, mode, args.ticks, args.width, args.height)
     rows = []
     for name, r in results.items():
         rows.append(

@@ -36,7 +36,7 @@ def test_checkpoint_path_resolves_the_shipped_default_and_refuses_the_rest(tmp_p
 def test_the_shipped_checkpoint_loads_with_a_zero_language_fallback():
     err = io.StringIO()
     loaded = load_checkpoint_policy(shipped_checkpoint(), command="eval", device="cpu", seed=7, stderr=err)
-    assert loaded.language == "zero" and loaded.name == "FP3 clean_table_tiny"
+    assert loaded.language == "zero" and loaded.name == "FP3 clean_table_twin"
     lang = loaded.policy.lang_embedding
     assert lang.shape == (loaded.policy.policy.cfg.lang_dim,) and not np.any(lang)
     assert loaded.policy.seed == 7 and str(loaded.policy.policy.device) == "cpu"

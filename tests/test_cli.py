@@ -57,7 +57,7 @@ def test_demo_runs_the_shipped_checkpoint_headless_and_counts_successes():
         env=env,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "policy FP3 clean_table_tiny, async chunks" in proc.stdout
+    assert "policy FP3 clean_table_twin, async chunks" in proc.stdout
     assert re.search(r"episode 1/1 clean_table_train_01 / \w+: (SUCCESS|failure), \d+ ticks", proc.stdout), (
         proc.stdout
     )

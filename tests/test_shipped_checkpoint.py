@@ -18,7 +18,7 @@ def test_files_size_and_recipe():
     folder = shipped_checkpoint()
     size = sum(f.stat().st_size for f in folder.iterdir() if f.is_file())
     assert size <= 30 * 2**20, f"{folder}: {size / 2**20:.1f} MiB, over the 30 MB the issue allows"
-    assert json.loads((folder / "config.json").read_text())["name"] == "tiny"
+    assert json.loads((folder / "config.json").read_text())["name"] == "twin"
     readme = (folder / "README.md").read_text()
     for step in ("fp3 collect", "fp3 convert", "fp3 train", "fp3 export", "fp3 eval"):
         assert step in readme, f"the recipe in {folder / 'README.md'} has no `{step}` step"
@@ -52,17 +52,18 @@ def first_chunks():
         lang_embedding=np.zeros(shipped.policy.cfg.lang_dim, np.float32),
         seed=0,
     )
-    chunks = {}
+    to = shipped.policy.cfg.obs_horizon  # the history every policy gets, and where its chunk's "now" is
+    chunks = {"obs_horizon": to}
     with twin, twin.env() as env:
         for placement in (5, 6):
             rng = np.random.default_rng(placement)
             task.place(twin, scene, rng)
             env.reset()
             obs = env.observe(task.instruction)
-            expert = ExpertChunkPolicy(make_expert("clean_table", twin, rng))
+            expert = ExpertChunkPolicy(make_expert("clean_table", twin, rng), obs_horizon=to)
             for name, policy in (("shipped", shipped), ("untrained", untrained), ("expert", expert)):
                 policy.reset()
-                chunks[name, placement] = policy.predict_chunk([obs, obs], task.instruction)
+                chunks[name, placement] = policy.predict_chunk([obs] * to, task.instruction)
     return chunks
 
 
@@ -81,12 +82,14 @@ def test_predicts_a_finite_valid_chunk(first_chunks):
 def test_the_trained_chunk_is_nearer_the_experts_than_the_untrained_networks(first_chunks):
     """Over the 8 executed actions, the shipped weights must be nearer the demonstrator's path (mean position
     error) than the same network with its initial weights, by a margin (20%) that a second random
-    initialisation would not clear. The policy is weak (its README's table), so this checks that the file holds
+    initialisation would not clear. The policy is short of its target (its README's table), so this checks that the file holds
     trained weights, not that it performs well."""
 
+    executed = slice(first_chunks["obs_horizon"] - 1, first_chunks["obs_horizon"] - 1 + 8)
+
     def err(name, placement):
-        a = first_chunks[name, placement].T_base_flange[1:9, :3, 3]
-        b = first_chunks["expert", placement].T_base_flange[1:9, :3, 3]
+        a = first_chunks[name, placement].T_base_flange[executed, :3, 3]
+        b = first_chunks["expert", placement].T_base_flange[executed, :3, 3]
         return float(np.linalg.norm(a - b, axis=1).mean())
 
     for placement in (5, 6):

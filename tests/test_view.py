@@ -228,7 +228,7 @@ def test_perception_comes_from_the_checkpoint_the_eval_record_or_the_flags(tmp_p
 
     assert perception_for(Config(path=str(tmp_path)))[0] == PerceptionConfig()
     shipped = perception_for(Config(path=str(tmp_path), checkpoint=str(shipped_checkpoint())))[0]
-    assert shipped.n_points == 1024 and shipped.crop_min == (-1.0, -1.0, 0.01)  # its extra.json
+    assert shipped.n_points == 256 and shipped.crop_min == (-1.0, -1.0, 0.01)  # its extra.json
     (tmp_path / "policy.json").write_text(json.dumps({"checkpoint": "c", "perception": {"n_points": 99}}))
     cfg, origin = perception_for(Config(path=str(tmp_path), crop_max=(0.9, 0.9, 0.9)))
     assert (cfg.n_points, cfg.crop_max) == (99, (0.9, 0.9, 0.9)) and "--crop-max given" in origin
@@ -310,14 +310,17 @@ def shipped_eval(tmp_path_factory):
 def test_rollout_clouds_and_chunks_are_the_policys(shipped_eval) -> None:
     """At each step a chunk was predicted from, the viewer's clouds are the policy's input, exactly; the chunk
     drawn is the one it returned."""
+    from fp3.checkpoints import shipped_checkpoint
     from fp3.commands.view import Config, perception_for
     from fp3.data.replay import browse
+    from fp3.model.config import ModelConfig
 
     out, chunks = shipped_eval
     perception, origin = perception_for(Config(path=str(out)))
-    assert perception.n_points == 1024 and "clean_table_tiny" in origin
+    assert perception.n_points == 256 and "clean_table_twin" in origin
     found = browse(out, perception=perception, perception_origin=origin)
     assert found.kind == "eval" and len(found.entries) == 2
+    to = ModelConfig.from_json((shipped_checkpoint() / "config.json").read_text()).obs_horizon
     k = 0
     for entry in found.entries:
         ep = entry.open()
@@ -337,7 +340,7 @@ def test_rollout_clouds_and_chunks_are_the_policys(shipped_eval) -> None:
                 np.testing.assert_allclose(step.chunk.T_base_flange, policy_chunk.T_base_flange, atol=1e-12)
                 np.testing.assert_allclose(step.chunk.gripper, policy_chunk.gripper, atol=1e-12)
             later = ep.step(5)
-            assert later.chunk.executed == 1 + 5 and later.chunk.chunk_id == 1  # index To-1+5 of chunk 1
+            assert later.chunk.executed == to - 1 + 5 and later.chunk.chunk_id == 1  # index To-1+5 of chunk 1
         finally:
             ep.close()
     assert k == len(chunks) == 4

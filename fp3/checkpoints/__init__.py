@@ -1,8 +1,8 @@
 """Checkpoints that ship with the package (small enough for git; each folder has a README with its recipe).
 
-* ``clean_table_tiny``: the ``tiny`` config trained with ``fp3 train`` on 80 twin demos of ``clean_table``
+* ``clean_table_twin``: the ``twin`` config trained with ``fp3 train`` on 80 twin demos of ``clean_table``
   (8 training scenes x 10, scripted expert), without language (run it with a zero language embedding).
-  What ``fp3 demo`` runs. Its recipe and its ``fp3 eval`` table: ``clean_table_tiny/README.md``.
+  What ``fp3 demo`` runs. Its recipe, curves and ``fp3 eval`` table: ``clean_table_twin/README.md``.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 
 #: what ``fp3 demo`` runs
-DEMO_CHECKPOINT = "clean_table_tiny"
+DEMO_CHECKPOINT = "clean_table_twin"
 
 
 class ShippedCheckpointMissing(FileNotFoundError):

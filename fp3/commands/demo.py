@@ -2,8 +2,8 @@
 
 This is the first thing to run. It builds the twin of the DROID setup (Panda + Robotiq 2F-85, a ZED 2
 stand-in in front of the table and a ZED mini stand-in on the wrist) in the ``clean_table`` task's training
-scenes, loads the checkpoint that ships with the package (``tiny``, trained with ``fp3 train`` on 80 twin
-demos: fp3/checkpoints/clean_table_tiny/README.md), and runs it as ``fp3 run`` does on the robot: async
+scenes, loads the checkpoint that ships with the package (``twin``, trained with ``fp3 train`` on 80 twin
+demos: fp3/checkpoints/clean_table_twin/README.md), and runs it as ``fp3 run`` does on the robot: async
 chunk execution at 15 Hz, through the same contract, safety layer and watchdog. Each episode places the
 paper ball anew and ends on the task's success check or after 30 s (a failure says how far it got: reached,
 grasped, lifted, over the bin); the success count comes at the end.
@@ -33,7 +33,7 @@ class Config:
     policy: Literal["checkpoint", "expert"] = "checkpoint"
     """checkpoint: the FP3 network; expert: the task's scripted expert (reads the ball's true pose)"""
     checkpoint: str = ""
-    """checkpoint folder (default: the shipped clean_table_tiny)"""
+    """checkpoint folder (default: the shipped clean_table_twin)"""
     mode: Literal["sync", "async"] = "async"
     """chunk execution (fp3 run's --mode): async predicts the next chunk while the current one runs"""
     seed: int = 0

@@ -60,9 +60,9 @@ class InferenceConfig:
             the per-point torch loop; ignored on the CPU.
         encoder_dtype: with ``dtype`` "bf16", the observation encoders' (point encoders, state / camera /
             language embeddings) precision: "fp32" keeps them in the model's dtype (they run once per chunk,
-            the decoder ten times), "bf16" runs them under bf16 autocast too. ``bench/bf16_error.py`` on the
-            shipped ``clean_table_tiny`` with twin clouds, bf16 vs fp32 chunk on the same noise (worst of 3
-            seeds): all bf16 1.41 mm / 0.31 deg; encoders fp32 (the default) 0.40 mm / 0.10 deg; encoders
+            the decoder ten times), "bf16" runs them under bf16 autocast too. ``bench/bf16_error.py`` on
+            ``clean_table_tiny`` (shipped before issue 24) with twin clouds, bf16 vs fp32 chunk on the same
+            noise (worst of 3 seeds): all bf16 1.41 mm / 0.31 deg; encoders fp32 (the default) 0.40 mm / 0.10 deg; encoders
             alone in bf16 1.28 mm / 0.24 deg. In a one-seed probe, keeping only the point positions' or the
             proprio's embedding in fp32 did not help (1.15-1.42 mm): the rounding is spread over the point
             encoders' transformer blocks.
