@@ -1088,15 +1088,7 @@ def test_home_waits_for_the_fingers_to_open_before_the_arm_moves(clocked) -> Non
     """GripperInterface.goto(blocking=True) returns once the server cached the command, before the fingers move
     (they open at the commanded speed: 85 mm at 0.05 m/s is 1.7 s)."""
     clock, robot_server, _, _ = clocked
-    gripper_server = fake_polymetis_moving_gripper(clock)
-    gripper_server.width = 0.0
-    robot = FrankaRobot(
-        FrankaConfig(host="127.0.0.1", send_in_thread=False),
-        kinematics=default_kinematics(),
-        clock=clock,
-        sleep=clock.sleep,
-    )
-    robot.connect()
+    gripper_server, robot = connected_with_closed_moving_gripper(clock)
     widths = []
     move = robot._robot.move_to_joint_positions
 
@@ -1119,8 +1111,9 @@ def fake_polymetis_moving_gripper(clock):  # noqa: ANN001, ANN201
     return polymetis.register(polymetis.FakeGripperServer(clock=clock, moving=True))
 
 
-def test_a_gripper_that_does_not_open_before_the_move_home_is_a_fault(clocked) -> None:  # noqa: ANN001
-    clock, robot_server, _, _ = clocked
+def connected_with_closed_moving_gripper(clock):  # noqa: ANN001, ANN201
+    """(the gripper server, a connected robot on the fake clock) with the fingers closed and moving at the
+    commanded speed."""
     gripper_server = fake_polymetis_moving_gripper(clock)
     gripper_server.width = 0.0
     robot = FrankaRobot(
@@ -1130,6 +1123,12 @@ def test_a_gripper_that_does_not_open_before_the_move_home_is_a_fault(clocked) -
         sleep=clock.sleep,
     )
     robot.connect()
+    return gripper_server, robot
+
+
+def test_a_gripper_that_does_not_open_before_the_move_home_is_a_fault(clocked) -> None:  # noqa: ANN001
+    clock, robot_server, _, _ = clocked
+    gripper_server, robot = connected_with_closed_moving_gripper(clock)
     gripper_server.object_width = 0.02  # something between the fingers keeps them from opening (no grasp)
     gripper_server.jam()
     with pytest.raises(RobotFaultError, match="commanded to 85.0 mm"):
